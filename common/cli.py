@@ -1,0 +1,79 @@
+"""The ``relief`` console script: one entry point, one subcommand per job.
+
+Each subcommand lives in the package that owns it and is imported only when used, so
+``common`` never imports ``capture_client`` or ``render_server`` at module level and a
+broken optional part cannot stop the others from starting. A subcommand's ``main(argv)``
+returns the process exit status.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+from collections.abc import Callable, Sequence
+
+from common.errors import ReliefError
+
+#: subcommand -> (module, function, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
+    "client": ("capture_client.main", "main", "run the capture client of one camera pair"),
+    "server": ("render_server.main", "main", "run the central render server (window or headless)"),
+    "replay": ("capture_client.replay", "main",
+               "replay recordings through the network simulator into a server"),
+    "demo": ("common.demo", "main",
+             "synthetic scene + clients + network simulator + server on this machine"),
+    "record": ("capture_client.recording", "main", "record a pair's stream to a file"),
+    "calibrate": ("capture_client.calibrate", "main",
+                  "stereo calibration of a pair from ChArUco / chessboard captures"),
+    "depth": ("capture_client.stereo.cli", "main",
+              "disparity map of an already rectified image pair"),
+    "synth": ("common.synthetic.cli", "main", "write a synthetic ground-truth dataset"),
+    "bench": ("common.bench", "main", "benchmarks: stereo | codec | render | e2e"),
+    "netsim": ("common.netsim_proxy", "main", "network-simulator proxy between clients and server"),
+    "keys": ("common.keys", "main", "generate CURVE key pairs for clients and the server"),
+}
+
+
+def _usage() -> str:
+    width = max(len(name) for name in SUBCOMMANDS)
+    lines = ["usage: relief <command> [options]", "", "commands:"]
+    for name, (_mod, _fn, help_text) in SUBCOMMANDS.items():
+        lines.append(f"  {name.ljust(width)}  {help_text}")
+    lines += ["", "Run 'relief <command> --help' for the options of one command."]
+    return "\n".join(lines)
+
+
+def _resolve(name: str) -> Callable[[Sequence[str]], int]:
+    module_name, func_name, _ = SUBCOMMANDS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and (exc.name == module_name or module_name.startswith(exc.name + ".")):
+            raise ReliefError(f"'relief {name}' is not built yet ({module_name} is missing)") \
+                from exc
+        raise
+    return getattr(module, func_name)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0 if args else 2
+    name, rest = args[0], args[1:]
+    if name not in SUBCOMMANDS:
+        print(f"relief: unknown command '{name}'\n\n{_usage()}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return int(_resolve(name)(rest) or 0)
+    except ReliefError as exc:
+        print(f"relief {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
