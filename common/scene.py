@@ -1,0 +1,379 @@
+"""Scene model: the TOML file that describes one production, loaded into frozen dataclasses.
+
+A scene says exactly what a production needs and nothing more: the bounding box the person
+stays in, the blue-screen key colour, frame size and rate, the trigger mode, the server's
+address, and the camera pairs present (1-5, one per box face), each with its two source URIs
+and its calibration — either a calibration file (``relief calibrate`` writes it) or the
+thesis' simple rig (distance, azimuth, elevation, verge angle). Unknown or wrong-typed keys
+are rejected with the file, the key and a hint; every component gets its own frozen config.
+
+Example (see deploy/scenes/)::
+
+    [box]
+    centre_m = [0.0, 1.0, 0.0]
+    size_m = [1.2, 2.0, 1.2]
+
+    [frames]
+    width = 720
+    height = 576
+    fps = 25
+
+    [pairs.front]
+    left = "synthetic://front/left"
+    right = "synthetic://front/right"
+    rig = { distance_m = 3.5, azimuth_deg = 0, elevation_deg = 0, verge_deg = 6, fov_deg = 50 }
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.errors import ConfigError
+
+FACES: tuple[str, ...] = ("front", "right", "back", "left", "top")
+#: outward unit normal of each box face (world y up; 'front' faces +z)
+FACE_NORMALS: dict[str, tuple[float, float, float]] = {
+    "front": (0.0, 0.0, 1.0), "right": (1.0, 0.0, 0.0), "back": (0.0, 0.0, -1.0),
+    "left": (-1.0, 0.0, 0.0), "top": (0.0, 1.0, 0.0),
+}
+#: default simple-rig placement of each face's pair
+FACE_DEFAULT_ANGLES_DEG: dict[str, tuple[float, float]] = {
+    "front": (0.0, 0.0), "right": (90.0, 0.0), "back": (180.0, 0.0), "left": (270.0, 0.0),
+    "top": (0.0, 90.0),
+}
+TRIGGER_MODES: tuple[str, ...] = ("hardware", "software", "free")
+SECURITY_MODES: tuple[str, ...] = ("plain", "curve")
+
+
+@dataclass(frozen=True)
+class BoxConfig:
+    """The bounding box the object stays inside (world metres, y up)."""
+
+    centre_m: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    size_m: tuple[float, float, float] = (1.2, 2.0, 1.2)
+
+    @property
+    def half_m(self) -> tuple[float, float, float]:
+        return (self.size_m[0] / 2, self.size_m[1] / 2, self.size_m[2] / 2)
+
+
+@dataclass(frozen=True)
+class BackgroundConfig:
+    """Blue-screen key colour (BGR 0-255, or 'auto': median of the first frame) and the plate."""
+
+    key: str | tuple[int, int, int] = "auto"
+    hue_band_deg: float = 20.0
+    min_saturation: int = 60
+    min_value: int = 30
+    plate_bgr: tuple[int, int, int] = (40, 40, 40)
+
+
+@dataclass(frozen=True)
+class FramesConfig:
+    width: int = 720
+    height: int = 576
+    fps: float = 25.0
+
+
+@dataclass(frozen=True)
+class TriggerConfig:
+    mode: str = "software"
+    slop_ms: float = 10.0
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Where the render server binds (clients connect there; only this address is configured)."""
+
+    address: str = "tcp://127.0.0.1:5555"
+    trigger_address: str = "tcp://127.0.0.1:5556"
+    security: str = "plain"
+    swap_deadline_ms: float = 60.0
+
+
+@dataclass(frozen=True)
+class SimpleRig:
+    """The thesis' verged rig: both cameras look at the box centre from distance r; the right
+    camera is the left one rotated by the verge angle about the centre (dz = r(1 - cos theta),
+    dx = r sin theta). Azimuth 0 is the +z side, 90 the +x side; elevation up is positive."""
+
+    distance_m: float = 3.5
+    azimuth_deg: float = 0.0
+    elevation_deg: float = 0.0
+    verge_deg: float = 6.0
+    fov_deg: float = 50.0
+
+
+@dataclass(frozen=True)
+class PairConfig:
+    """One camera pair: the face it looks at, its two sources and its calibration."""
+
+    face: str
+    left: str
+    right: str
+    rig: SimpleRig | None = None
+    calibration: Path | None = None
+    stereo_preset: str = "default"
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    name: str
+    box: BoxConfig
+    background: BackgroundConfig
+    frames: FramesConfig
+    trigger: TriggerConfig
+    server: ServerConfig
+    pairs: tuple[PairConfig, ...]
+    source_path: Path | None = None
+    seed: int = 0
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    def pair(self, face: str) -> PairConfig:
+        for p in self.pairs:
+            if p.face == face:
+                return p
+        names = ", ".join(p.face for p in self.pairs)
+        raise ConfigError(f"no camera pair '{face}' in this scene (it has: {names})",
+                          file=str(self.source_path) if self.source_path else None, key="pairs")
+
+    @property
+    def scene_id(self) -> str:
+        """A short stable hash of what defines the geometry (box, frames, rigs)."""
+        blob = json.dumps({"box": [self.box.centre_m, self.box.size_m],
+                           "frames": [self.frames.width, self.frames.height],
+                           "pairs": [[p.face, repr(p.rig), str(p.calibration)]
+                                     for p in self.pairs]}, sort_keys=True)
+        return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+# --------------------------------------------------------------------------- validation
+
+class _Section:
+    """Reads one TOML table, type-checks each key and rejects the ones it was not asked for."""
+
+    def __init__(self, data: Any, where: str, file: str | None) -> None:
+        if not isinstance(data, dict):
+            raise ConfigError(f"must be a table, got {type(data).__name__}", file=file, key=where)
+        self.data = data
+        self.where = where
+        self.file = file
+        self.used: set[str] = set()
+
+    def _key(self, name: str) -> str:
+        return f"{self.where}.{name}" if self.where else name
+
+    def get(self, name: str, kind: type | tuple[type, ...], default: Any = None, *,
+            required: bool = False) -> Any:
+        self.used.add(name)
+        if name not in self.data:
+            if required:
+                raise ConfigError("is required", file=self.file, key=self._key(name))
+            return default
+        value = self.data[name]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if isinstance(value, bool) and bool not in kinds:
+            raise ConfigError(f"must be {_kind_name(kinds)}, got a boolean", file=self.file,
+                              key=self._key(name))
+        if not isinstance(value, kinds):
+            raise ConfigError(f"must be {_kind_name(kinds)}, got {type(value).__name__} "
+                              f"{value!r}", file=self.file, key=self._key(name))
+        return value
+
+    def vector(self, name: str, n: int, default: tuple[float, ...], *,
+               positive: bool = False) -> tuple[float, ...]:
+        value = self.get(name, list, list(default))
+        if len(value) != n or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                                      for v in value):
+            raise ConfigError(f"must be a list of {n} numbers, got {value!r}", file=self.file,
+                              key=self._key(name))
+        if positive and any(v <= 0 for v in value):
+            raise ConfigError(f"must be positive, got {value!r}", file=self.file,
+                              key=self._key(name))
+        return tuple(float(v) for v in value)
+
+    def section(self, name: str) -> _Section:
+        self.used.add(name)
+        return _Section(self.data.get(name, {}), self._key(name), self.file)
+
+    def finish(self) -> None:
+        for key in self.data:
+            if key not in self.used:
+                close = difflib.get_close_matches(key, sorted(self.used), n=1)
+                hint = f"did you mean '{close[0]}'?" if close else \
+                    f"known keys here: {', '.join(sorted(self.used)) or '(none)'}"
+                raise ConfigError("unknown key", file=self.file, key=self._key(key), hint=hint)
+
+
+def _kind_name(kinds: tuple[type, ...]) -> str:
+    names = {int: "an integer", float: "a number", str: "a string", list: "a list",
+             bool: "true/false", dict: "a table"}
+    return " or ".join(names.get(k, k.__name__) for k in kinds)
+
+
+def _choice(value: str, choices: tuple[str, ...], file: str | None, key: str) -> str:
+    if value not in choices:
+        raise ConfigError(f"must be one of {', '.join(choices)}, got '{value}'", file=file,
+                          key=key)
+    return value
+
+
+def _positive(value: float, file: str | None, key: str) -> float:
+    if not value > 0:
+        raise ConfigError(f"must be positive, got {value}", file=file, key=key)
+    return value
+
+
+def _rig(sec: _Section, face: str) -> SimpleRig:
+    az0, el0 = FACE_DEFAULT_ANGLES_DEG[face]
+    rig = SimpleRig(
+        distance_m=_positive(sec.get("distance_m", float, 3.5), sec.file, sec._key("distance_m")),
+        azimuth_deg=sec.get("azimuth_deg", float, az0),
+        elevation_deg=sec.get("elevation_deg", float, el0),
+        verge_deg=sec.get("verge_deg", float, 6.0),
+        fov_deg=sec.get("fov_deg", float, 50.0),
+    )
+    if not 0.5 <= abs(rig.verge_deg) <= 45:
+        raise ConfigError(f"verge angle {rig.verge_deg} deg is outside 0.5..45 deg", file=sec.file,
+                          key=sec._key("verge_deg"), hint="the thesis rig uses 6 deg")
+    if not 5 <= rig.fov_deg <= 150:
+        raise ConfigError(f"field of view {rig.fov_deg} deg is outside 5..150", file=sec.file,
+                          key=sec._key("fov_deg"))
+    if not -90 <= rig.elevation_deg <= 90:
+        raise ConfigError("must be within -90..90 deg", file=sec.file,
+                          key=sec._key("elevation_deg"))
+    sec.finish()
+    return rig
+
+
+def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
+                base_dir: Path | None = None) -> SceneConfig:
+    """Validate a parsed TOML mapping into a :class:`SceneConfig` (raises ConfigError)."""
+    root = _Section(dict(data), "", file)
+    name = root.get("name", str, Path(file).stem if file else "scene")
+    seed = root.get("seed", int, 0)
+
+    box_s = root.section("box")
+    box = BoxConfig(centre_m=box_s.vector("centre_m", 3, (0.0, 1.0, 0.0)),  # type: ignore[arg-type]
+                    size_m=box_s.vector("size_m", 3, (1.2, 2.0, 1.2), positive=True))  # type: ignore[arg-type]
+    box_s.finish()
+
+    bg_s = root.section("background")
+    key_raw = bg_s.get("key", (str, list), "auto")
+    if isinstance(key_raw, str):
+        if key_raw != "auto":
+            raise ConfigError(f"must be 'auto' or [B, G, R], got '{key_raw}'", file=file,
+                              key="background.key")
+        key: str | tuple[int, int, int] = "auto"
+    else:
+        if len(key_raw) != 3 or not all(isinstance(v, int) and 0 <= v <= 255 for v in key_raw):
+            raise ConfigError(f"must be [B, G, R] integers 0-255, got {key_raw!r}", file=file,
+                              key="background.key")
+        key = (key_raw[0], key_raw[1], key_raw[2])
+    plate = bg_s.vector("plate_bgr", 3, (40, 40, 40))
+    background = BackgroundConfig(
+        key=key, hue_band_deg=bg_s.get("hue_band_deg", float, 20.0),
+        min_saturation=bg_s.get("min_saturation", int, 60),
+        min_value=bg_s.get("min_value", int, 30),
+        plate_bgr=(int(plate[0]), int(plate[1]), int(plate[2])))
+    bg_s.finish()
+
+    fr_s = root.section("frames")
+    frames = FramesConfig(width=fr_s.get("width", int, 720), height=fr_s.get("height", int, 576),
+                          fps=_positive(fr_s.get("fps", float, 25.0), file, "frames.fps"))
+    for k in ("width", "height"):
+        v = getattr(frames, k)
+        if not 16 <= v <= 8192:
+            raise ConfigError(f"must be within 16..8192 px, got {v}", file=file, key=f"frames.{k}")
+    fr_s.finish()
+
+    tr_s = root.section("trigger")
+    trigger = TriggerConfig(
+        mode=_choice(tr_s.get("mode", str, "software"), TRIGGER_MODES, file, "trigger.mode"),
+        slop_ms=_positive(tr_s.get("slop_ms", float, 10.0), file, "trigger.slop_ms"))
+    tr_s.finish()
+
+    sv_s = root.section("server")
+    server = ServerConfig(
+        address=sv_s.get("address", str, "tcp://127.0.0.1:5555"),
+        trigger_address=sv_s.get("trigger_address", str, "tcp://127.0.0.1:5556"),
+        security=_choice(sv_s.get("security", str, "plain"), SECURITY_MODES, file,
+                         "server.security"),
+        swap_deadline_ms=_positive(sv_s.get("swap_deadline_ms", float, 60.0), file,
+                                   "server.swap_deadline_ms"))
+    for k in ("address", "trigger_address"):
+        if "://" not in getattr(server, k):
+            raise ConfigError(f"must be a ZeroMQ endpoint like tcp://HOST:PORT, got "
+                              f"'{getattr(server, k)}'", file=file, key=f"server.{k}")
+    sv_s.finish()
+
+    pairs_s = root.section("pairs")
+    pairs: list[PairConfig] = []
+    for face in pairs_s.data:
+        where = f"pairs.{face}"
+        if face not in FACES:
+            close = difflib.get_close_matches(face, FACES, n=1)
+            raise ConfigError("is not a box face", file=file, key=where,
+                              hint=f"did you mean '{close[0]}'?" if close else
+                              f"faces are {', '.join(FACES)}")
+        p_s = pairs_s.section(face)
+        left = p_s.get("left", str, required=True)
+        right = p_s.get("right", str, required=True)
+        for k, uri in (("left", left), ("right", right)):
+            if "://" not in uri:
+                raise ConfigError(f"must be a source URI like v4l2:///dev/video0, "
+                                  f"dv1394://, iidc://GUID, file://PATH or synthetic://, "
+                                  f"got '{uri}'", file=file, key=f"{where}.{k}")
+        calib_raw = p_s.get("calibration", str, None)
+        rig = None
+        calibration = None
+        if "rig" in p_s.data and calib_raw is not None:
+            raise ConfigError("give either 'rig' or 'calibration', not both", file=file, key=where)
+        if calib_raw is not None:
+            calibration = Path(calib_raw)
+            if not calibration.is_absolute() and base_dir is not None:
+                calibration = base_dir / calibration
+        else:
+            rig = _rig(p_s.section("rig"), face)
+        preset = p_s.get("stereo_preset", str, "default")
+        p_s.finish()
+        pairs.append(PairConfig(face=face, left=left, right=right, rig=rig,
+                                calibration=calibration, stereo_preset=preset))
+    if not 1 <= len(pairs) <= 5:
+        raise ConfigError(f"a scene needs 1 to 5 camera pairs, found {len(pairs)}", file=file,
+                          key="pairs", hint="add a [pairs.front] table with left/right sources")
+    root.finish()
+    return SceneConfig(name=name, box=box, background=background, frames=frames, trigger=trigger,
+                       server=server, pairs=tuple(pairs), source_path=Path(file) if file else None,
+                       seed=seed)
+
+
+def load_scene(path: str | Path) -> SceneConfig:
+    """Load and validate a scene TOML file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError("scene file not found", file=str(p),
+                          hint="examples are in deploy/scenes/") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read scene file: {exc.strerror}", file=str(p)) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"not valid TOML: {exc}", file=str(p)) from None
+    return parse_scene(data, file=str(p), base_dir=p.parent)
+
+
+def default_scene_path() -> Path:
+    """The scene `relief synth` / `relief demo` use when none is given (4 synthetic pairs)."""
+    return Path(__file__).resolve().parent / "scenes" / "four_pairs.toml"
