@@ -1,0 +1,555 @@
+"""Payload codecs for one pair-frame: colour (JPEG), silhouette (1-bit) and relief depth.
+
+The capture client encodes what it streams with these functions and the render server
+decodes with them (off the event loop). Only the silhouette's bounding box (the *crop*)
+is coded, and background pixels inside the crop are filled so that JPEG spends ~nothing
+on them. Every payload is self-describing: a 10-byte header followed by the body::
+
+    offset size  field
+    0      2     magic b"RP"
+    2      1     kind: b"C" colour, b"M" mask, b"D" depth
+    3      1     coder: 0 raw, 1 zstd, 2 lz4, 3 jpeg, 4 rvl (nibble varint, numpy)
+    4      1     predictor (depth): 0 none, 1 left, 2 gradient (left + up - upleft)
+    5      1     bits per sample: colour 8, mask 1, depth 12 or 16
+    6      2     width  (uint16, little endian)
+    8      2     height (uint16, little endian)
+
+Depth is a relief height map, float32 in [0, 1] (1 = the box face nearest the camera),
+NaN where there is no estimate. It is quantised to ``bits`` (0 reserved for invalid,
+1 .. 2**bits - 1 for [0, 1]; max error ``0.5 / (2**bits - 2)`` of the box depth), then
+predicted, zig-zag mapped, split into low/high byte planes and coded losslessly. The
+default (16 bit, gradient predictor, zstd level 1) was chosen by ``relief bench codec``.
+Decoders check the declared dimensions against :class:`CodecLimits` and the
+decompressed size *before* allocating, and raise :class:`~common.errors.CodecError`
+with a message saying what is malformed.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import zstandard
+
+from common.errors import CodecError
+
+HEADER = struct.Struct("<2scBBBHH")
+MAGIC = b"RP"
+
+KIND_COLOR, KIND_MASK, KIND_DEPTH = b"C", b"M", b"D"
+_KIND_NAMES = {KIND_COLOR: "colour", KIND_MASK: "mask", KIND_DEPTH: "depth"}
+
+CODER_RAW, CODER_ZSTD, CODER_LZ4, CODER_JPEG, CODER_RVL = 0, 1, 2, 3, 4
+CODER_NAMES = {CODER_RAW: "raw", CODER_ZSTD: "zstd", CODER_LZ4: "lz4", CODER_JPEG: "jpeg",
+               CODER_RVL: "rvl"}
+_CODER_IDS = {v: k for k, v in CODER_NAMES.items()}
+
+PRED_NONE, PRED_LEFT, PRED_GRAD = 0, 1, 2
+PREDICTOR_NAMES = {PRED_NONE: "none", PRED_LEFT: "left", PRED_GRAD: "grad"}
+_PRED_IDS = {v: k for k, v in PREDICTOR_NAMES.items()}
+
+Fill = Literal["smear", "mean", "none"]
+DepthCoder = Literal["raw", "zstd", "lz4", "rvl"]
+Predictor = Literal["none", "left", "grad"]
+
+
+@dataclass(frozen=True)
+class CodecLimits:
+    """What a decoder accepts before it allocates anything (anti decompression-bomb)."""
+
+    max_width_px: int = 4096
+    max_height_px: int = 4096
+
+
+DEFAULT_LIMITS = CodecLimits()
+
+
+@dataclass(frozen=True)
+class DepthCodec:
+    """How depth is coded. Level only matters to the encoder."""
+
+    bits: int = 16
+    predictor: Predictor = "grad"
+    coder: DepthCoder = "zstd"
+    level: int = 1
+
+    @property
+    def name(self) -> str:
+        level = str(self.level) if self.coder == "zstd" else ""
+        return f"q{self.bits}-{self.predictor}-{self.coder}{level}"
+
+
+DEFAULT_DEPTH_CODEC = DepthCodec()
+
+
+@dataclass(frozen=True)
+class PayloadInfo:
+    """The decoded 10-byte payload header."""
+
+    kind: str          # 'colour' | 'mask' | 'depth'
+    coder: str
+    predictor: str
+    bits: int
+    width: int
+    height: int
+
+    @property
+    def codec(self) -> str:
+        """Codec id as carried in the wire header, e.g. 'jpeg', 'bits-zstd', 'q16-grad-zstd'."""
+        if self.kind == "colour":
+            return self.coder
+        if self.kind == "mask":
+            return f"bits-{self.coder}"
+        return f"q{self.bits}-{self.predictor}-{self.coder}"
+
+
+def peek(payload: bytes | bytearray | memoryview, *, expect: bytes | None = None,
+         limits: CodecLimits = DEFAULT_LIMITS) -> PayloadInfo:
+    """Parse and check a payload header (no body decoding). ``expect`` is a kind byte."""
+    if len(payload) < HEADER.size:
+        raise CodecError(f"payload is {len(payload)} bytes, shorter than its "
+                         f"{HEADER.size}-byte header")
+    magic, kind, coder, pred, bits, width, height = HEADER.unpack_from(payload)
+    if magic != MAGIC:
+        raise CodecError(f"payload magic is {magic!r}, expected {MAGIC!r}")
+    if kind not in _KIND_NAMES:
+        raise CodecError(f"payload kind {kind!r} unknown (expected C, M or D)")
+    name = _KIND_NAMES[kind]
+    if expect is not None and kind != expect:
+        raise CodecError(f"payload is a {name} payload, expected {_KIND_NAMES[expect]}")
+    if coder not in CODER_NAMES:
+        raise CodecError(f"{name} payload has unknown coder id {coder}")
+    if pred not in PREDICTOR_NAMES:
+        raise CodecError(f"{name} payload has unknown predictor id {pred}")
+    if width > limits.max_width_px or height > limits.max_height_px:
+        raise CodecError(f"{name} payload declares {width}x{height} px, limit "
+                         f"{limits.max_width_px}x{limits.max_height_px}")
+    allowed_bits = {KIND_COLOR: (8,), KIND_MASK: (1,), KIND_DEPTH: (12, 16)}[kind]
+    if bits not in allowed_bits:
+        raise CodecError(f"{name} payload has {bits} bits per sample, expected "
+                         f"{' or '.join(map(str, allowed_bits))}")
+    return PayloadInfo(name, CODER_NAMES[coder], PREDICTOR_NAMES[pred], bits, width, height)
+
+
+def _header(kind: bytes, coder: int, pred: int, bits: int, width: int, height: int) -> bytes:
+    if not (0 <= width <= 0xFFFF and 0 <= height <= 0xFFFF):
+        raise CodecError(f"image of {width}x{height} px does not fit a uint16 payload header")
+    return HEADER.pack(MAGIC, kind, coder, pred, bits, width, height)
+
+
+# --------------------------------------------------------------------------- lossless byte coders
+
+def _compress(raw: bytes, coder: int, level: int) -> bytes:
+    if coder == CODER_RAW:
+        return raw
+    if coder == CODER_ZSTD:
+        return zstandard.ZstdCompressor(level=level, write_content_size=True).compress(raw)
+    if coder == CODER_LZ4:
+        return _lz4().compress(raw, store_size=False)
+    raise CodecError(f"coder {CODER_NAMES.get(coder, coder)} is not a byte coder")
+
+
+def _decompress(body: memoryview, coder: int, expected: int, what: str) -> bytes:
+    """Decompress ``body`` to exactly ``expected`` bytes, never allocating more."""
+    if coder == CODER_RAW:
+        if len(body) != expected:
+            raise CodecError(f"{what}: raw body is {len(body)} bytes, expected {expected}")
+        return bytes(body)
+    if coder == CODER_ZSTD:
+        try:
+            declared = zstandard.get_frame_parameters(body).content_size
+        except zstandard.ZstdError as exc:
+            raise CodecError(f"{what}: zstd frame header unreadable ({exc})") from None
+        if declared != expected:
+            shown = "unknown" if declared == zstandard.CONTENTSIZE_UNKNOWN else declared
+            raise CodecError(f"{what}: zstd frame declares {shown} bytes, expected {expected}")
+        dobj = zstandard.ZstdDecompressor().decompressobj()
+        try:
+            out = dobj.decompress(body)
+        except zstandard.ZstdError as exc:
+            raise CodecError(f"{what}: zstd data corrupt ({exc})") from None
+        if not dobj.eof or len(out) != expected:
+            raise CodecError(f"{what}: zstd frame truncated ({len(out)} of {expected} bytes)")
+        if dobj.unused_data:
+            raise CodecError(f"{what}: {len(dobj.unused_data)} stray bytes after the zstd frame")
+        return out
+    if coder == CODER_LZ4:
+        lz4 = _lz4()
+        try:
+            # uncompressed_size bounds the output buffer: LZ4 never writes past it
+            out = lz4.decompress(body, uncompressed_size=expected)
+        except lz4.LZ4BlockError as exc:
+            raise CodecError(f"{what}: lz4 data corrupt or larger than {expected} bytes "
+                             f"({exc})") from None
+        if len(out) != expected:
+            raise CodecError(f"{what}: lz4 block gave {len(out)} bytes, expected {expected}")
+        return out
+    raise CodecError(f"{what}: coder {CODER_NAMES[coder]} not valid here")
+
+
+def _lz4() -> Any:
+    try:
+        import lz4.block as lz4_block
+    except ModuleNotFoundError:
+        raise CodecError("payload uses lz4 but the 'lz4' package is not installed "
+                         "(pip install lz4, or encode with zstd)") from None
+    return lz4_block
+
+
+# --------------------------------------------------------------------------------------- colour
+
+def fill_background(bgr: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_],
+                    fill: Fill = "smear") -> npt.NDArray[np.uint8]:
+    """Replace background pixels so JPEG spends ~nothing on them and does not ring into
+    the silhouette edge. 'smear' pushes nearby foreground colour outwards (normalised box
+    blur at 1/4 resolution), 'mean' uses the mean foreground colour, 'none' leaves them."""
+    if fill == "none":
+        return bgr
+    m8 = mask.astype(np.uint8)
+    if not m8.any():
+        return np.zeros_like(bgr)
+    mean = cv2.mean(bgr, mask=m8)[:3]
+    if fill == "mean":
+        out = np.empty_like(bgr)
+        out[:] = np.array(mean, np.float64).round().astype(np.uint8)
+    elif fill == "smear":
+        h, w = mask.shape
+        sw, sh = max(1, w // 4), max(1, h // 4)
+        fg = cv2.resize(m8.astype(np.float32), (sw, sh), interpolation=cv2.INTER_AREA)
+        col = cv2.resize(bgr.astype(np.float32) * m8[..., None], (sw, sh),
+                         interpolation=cv2.INTER_AREA)
+        wsum = cv2.blur(fg, (5, 5))
+        csum = cv2.blur(col, (5, 5))
+        small = np.empty((sh, sw, 3), np.float32)
+        small[:] = np.array(mean, np.float32)
+        ok = wsum > 1e-3
+        small[ok] = csum[ok] / wsum[ok, None]
+        out = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+        out = np.clip(out, 0, 255).astype(np.uint8)
+    else:
+        raise CodecError(f"unknown background fill {fill!r} (use 'smear', 'mean' or 'none')")
+    cv2.copyTo(bgr, m8, out)
+    return out
+
+
+def encode_color(bgr: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_] | None = None,
+                 quality: int = 90, *, fill: Fill = "smear") -> bytes:
+    """JPEG-code a BGR uint8 (H, W, 3) image; ``mask`` (bool, H x W) marks the object and the
+    rest is filled (see :func:`fill_background`). 0x0 images give a header-only payload."""
+    if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[2] != 3:
+        raise CodecError(f"colour must be uint8 (H, W, 3), got {bgr.dtype} {bgr.shape}")
+    if not 1 <= quality <= 100:
+        raise CodecError(f"JPEG quality {quality} outside 1..100")
+    height, width = bgr.shape[:2]
+    head = _header(KIND_COLOR, CODER_JPEG, PRED_NONE, 8, width, height)
+    if width == 0 or height == 0:
+        return head
+    if mask is not None:
+        _check_mask_shape(mask, (height, width))
+        bgr = fill_background(bgr, mask, fill)
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise CodecError(f"OpenCV could not JPEG-encode a {width}x{height} image")
+    return head + buf.tobytes()
+
+
+def jpeg_size(data: bytes | memoryview) -> tuple[int, int, int]:
+    """(width, height, components) from a JPEG's SOF marker, without decoding pixels."""
+    mv = memoryview(data)
+    if len(mv) < 4 or mv[0] != 0xFF or mv[1] != 0xD8:
+        raise CodecError("colour body is not a JPEG (no SOI marker)")
+    pos = 2
+    while pos + 4 <= len(mv):
+        if mv[pos] != 0xFF:
+            raise CodecError(f"JPEG marker expected at byte {pos}")
+        marker = mv[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        seglen = (mv[pos + 2] << 8) | mv[pos + 3]
+        if seglen < 2:
+            raise CodecError(f"JPEG segment at byte {pos} has length {seglen}")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if pos + 10 > len(mv):
+                break
+            h = (mv[pos + 5] << 8) | mv[pos + 6]
+            w = (mv[pos + 7] << 8) | mv[pos + 8]
+            return w, h, mv[pos + 9]
+        if marker == 0xDA:
+            raise CodecError("JPEG has no frame (SOF) marker before its scan")
+        pos += 2 + seglen
+    raise CodecError("JPEG truncated before its frame (SOF) marker")
+
+
+def decode_color(payload: bytes | memoryview, *,
+                 limits: CodecLimits = DEFAULT_LIMITS) -> npt.NDArray[np.uint8]:
+    """Inverse of :func:`encode_color`: BGR uint8 (H, W, 3)."""
+    info = peek(payload, expect=KIND_COLOR, limits=limits)
+    if info.coder != "jpeg":
+        raise CodecError(f"colour payload coder {info.coder!r} not supported (only jpeg)")
+    body = memoryview(payload)[HEADER.size:]
+    if info.width == 0 or info.height == 0:
+        if len(body):
+            raise CodecError(f"empty colour payload carries {len(body)} stray bytes")
+        return np.zeros((info.height, info.width, 3), np.uint8)
+    w, h, comps = jpeg_size(body)
+    if (w, h) != (info.width, info.height) or comps != 3:
+        raise CodecError(f"JPEG is {w}x{h} with {comps} components, header says "
+                         f"{info.width}x{info.height} colour")
+    img = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
+    if img is None or img.shape != (h, w, 3):
+        raise CodecError(f"JPEG of {w}x{h} px is corrupt (OpenCV could not decode it)")
+    return img
+
+
+# ----------------------------------------------------------------------------------------- mask
+
+def _check_mask_shape(mask: npt.NDArray[np.bool_], shape: tuple[int, int]) -> None:
+    if mask.shape != shape:
+        raise CodecError(f"mask is {mask.shape}, expected {shape} (same as the image)")
+
+
+def encode_mask(mask: npt.NDArray[np.bool_], *, coder: Literal["zstd", "lz4", "raw"] = "zstd",
+                level: int = 3) -> bytes:
+    """1-bit silhouette (bool, H x W): packbits row-major, then ``coder``."""
+    if mask.ndim != 2:
+        raise CodecError(f"mask must be (H, W), got shape {mask.shape}")
+    height, width = mask.shape
+    cid = _CODER_IDS[coder]
+    packed = np.packbits(mask.astype(bool, copy=False), axis=None).tobytes()
+    return _header(KIND_MASK, cid, PRED_NONE, 1, width, height) + _compress(packed, cid, level)
+
+
+def decode_mask(payload: bytes | memoryview, *,
+                limits: CodecLimits = DEFAULT_LIMITS) -> npt.NDArray[np.bool_]:
+    info = peek(payload, expect=KIND_MASK, limits=limits)
+    n = info.width * info.height
+    raw = _decompress(memoryview(payload)[HEADER.size:], _CODER_IDS[info.coder], (n + 7) // 8,
+                      "mask payload")
+    bits = np.unpackbits(np.frombuffer(raw, np.uint8), count=n)
+    return bits.reshape(info.height, info.width).astype(bool)
+
+
+# ---------------------------------------------------------------------------------------- depth
+
+def quantise_height(height01: npt.NDArray[np.floating], bits: int = 16) -> npt.NDArray[np.uint16]:
+    """float [0, 1] (non-finite = invalid) -> uint16 codes, 0 = invalid, 1..2**bits-1 valid.
+    Values outside [0, 1] are clipped."""
+    if bits not in (12, 16):
+        raise CodecError(f"depth bits must be 12 or 16, got {bits}")
+    steps = float((1 << bits) - 2)
+    h = np.asarray(height01, dtype=np.float32)
+    valid = np.isfinite(h)
+    q = np.clip(np.where(valid, h, 0.0), 0.0, 1.0) * steps + 1.0
+    out = np.rint(q).astype(np.uint16)
+    out[~valid] = 0
+    return out
+
+
+def dequantise_height(codes: npt.NDArray[np.uint16], bits: int = 16) -> npt.NDArray[np.float32]:
+    steps = float((1 << bits) - 2)
+    h = (codes.astype(np.float32) - 1.0) / np.float32(steps)
+    h[codes == 0] = np.nan
+    return h
+
+
+def _zigzag(r: npt.NDArray[np.uint16]) -> npt.NDArray[np.uint16]:
+    s = r.view(np.int16)
+    return ((s << 1) ^ (s >> 15)).view(np.uint16)
+
+
+def _unzigzag(z: npt.NDArray[np.uint16]) -> npt.NDArray[np.uint16]:
+    return (z >> 1) ^ (-(z & 1).view(np.int16)).view(np.uint16)
+
+
+def _predict(q: npt.NDArray[np.uint16], pred: int) -> npt.NDArray[np.uint16]:
+    """Residual of ``q`` (mod 2**16). grad residual = vertical delta of the horizontal delta,
+    which equals x - (left + up - upleft) and inverts with two cumulative sums."""
+    if pred == PRED_NONE:
+        return q
+    r = q.copy()
+    r[:, 1:] -= q[:, :-1]
+    if pred == PRED_GRAD:
+        r[1:] -= r[:-1].copy()
+    return r
+
+
+def _unpredict(r: npt.NDArray[np.uint16], pred: int) -> npt.NDArray[np.uint16]:
+    if pred == PRED_NONE:
+        return r
+    if pred == PRED_GRAD:
+        r = np.cumsum(r, axis=0, dtype=np.uint16)
+    return np.cumsum(r, axis=1, dtype=np.uint16)
+
+
+def encode_depth(height01: npt.NDArray[np.floating], codec: DepthCodec = DEFAULT_DEPTH_CODEC
+                 ) -> bytes:
+    """Relief height map (float32 (H, W) in [0, 1], NaN = no estimate) -> payload."""
+    if height01.ndim != 2:
+        raise CodecError(f"depth must be (H, W), got shape {height01.shape}")
+    height, width = height01.shape
+    pred = _PRED_IDS[codec.predictor]
+    cid = _CODER_IDS[codec.coder]
+    if cid == CODER_RVL and pred != PRED_LEFT:
+        raise CodecError(f"depth coder rvl predicts from the previous valid code: use "
+                         f"predictor 'left', not {codec.predictor!r}")
+    q = quantise_height(height01, codec.bits)
+    if cid == CODER_RVL:
+        return _header(KIND_DEPTH, cid, pred, codec.bits, width, height) + rvl_encode(q)
+    r = _predict(q, pred)
+    if pred != PRED_NONE:
+        r = _zigzag(r)
+    head = _header(KIND_DEPTH, cid, pred, codec.bits, width, height)
+    # low bytes then high bytes: the high plane of small residuals is almost all zero
+    planes = r.view(np.uint8).reshape(-1, 2).T.tobytes()
+    return head + _compress(planes, cid, codec.level)
+
+
+def decode_depth(payload: bytes | memoryview, *,
+                 limits: CodecLimits = DEFAULT_LIMITS) -> npt.NDArray[np.float32]:
+    """Inverse of :func:`encode_depth`: float32 (H, W), NaN where invalid."""
+    codes = decode_depth_codes(payload, limits=limits)
+    info = peek(payload, expect=KIND_DEPTH, limits=limits)
+    return dequantise_height(codes, info.bits)
+
+
+def decode_depth_codes(payload: bytes | memoryview, *,
+                       limits: CodecLimits = DEFAULT_LIMITS) -> npt.NDArray[np.uint16]:
+    """The quantised uint16 codes (0 = invalid) of a depth payload."""
+    info = peek(payload, expect=KIND_DEPTH, limits=limits)
+    n = info.width * info.height
+    cid = _CODER_IDS[info.coder]
+    pred = _PRED_IDS[info.predictor]
+    body = memoryview(payload)[HEADER.size:]
+    if cid == CODER_RVL:
+        q = rvl_decode(body, n).reshape(info.height, info.width)
+        return _check_bits(q, info.bits)
+    if cid in (CODER_RAW, CODER_ZSTD, CODER_LZ4):
+        raw = _decompress(body, cid, 2 * n, "depth payload")
+        r = np.frombuffer(raw, np.uint8).reshape(2, n).T.copy().view(np.uint16).ravel()
+    else:
+        raise CodecError(f"depth payload coder {info.coder!r} not valid for depth")
+    r = r.reshape(info.height, info.width)
+    if pred != PRED_NONE:
+        r = _unzigzag(r)
+    return _check_bits(_unpredict(r, pred), info.bits)
+
+
+def _check_bits(q: npt.NDArray[np.uint16], bits: int) -> npt.NDArray[np.uint16]:
+    top = (1 << bits) - 1
+    if bits < 16 and q.size and int(q.max()) > top:
+        raise CodecError(f"depth payload holds code {int(q.max())}, above the {bits}-bit "
+                         f"maximum {top} (corrupt data)")
+    return q
+
+
+# --------------------------------------------------------------------- RVL-style nibble varints
+
+def rvl_encode(codes: npt.NDArray[np.uint16]) -> bytes:
+    """RVL (Wilson 2017), vectorised in numpy: the flat code stream as alternating
+    (zero-run length, valid-run length, zig-zag deltas of the valid codes to the previous
+    valid code), every symbol a nibble varint (3 data bits + a continuation bit)."""
+    q = codes.astype(np.int64).ravel()
+    valid = q != 0
+    if q.size:
+        change = np.flatnonzero(np.diff(valid.astype(np.int8))) + 1
+        starts = np.concatenate(([0], change))
+        lengths = np.diff(np.concatenate((starts, [q.size])))
+        if valid[0]:
+            lengths = np.concatenate(([0], lengths))
+    else:
+        lengths = np.zeros(0, np.int64)
+    if lengths.size % 2:
+        lengths = np.concatenate((lengths, [0]))
+    pairs = lengths.reshape(-1, 2)
+    vals = q[valid]
+    delta = np.diff(vals, prepend=0)
+    zz = np.where(delta >= 0, 2 * delta, -2 * delta - 1)
+    n_pairs = pairs.shape[0]
+    symbols = np.empty(2 * n_pairs + zz.size, np.int64)
+    pair_pos = 2 * np.arange(n_pairs) + np.concatenate(([0], np.cumsum(pairs[:-1, 1])))
+    is_val = np.ones(symbols.size, bool)
+    is_val[pair_pos] = False
+    is_val[pair_pos + 1] = False
+    symbols[pair_pos] = pairs[:, 0]
+    symbols[pair_pos + 1] = pairs[:, 1]
+    symbols[is_val] = zz
+    return struct.pack("<II", q.size, symbols.size) + _nibbles_encode(symbols)
+
+
+def _nibbles_encode(s: npt.NDArray[np.int64]) -> bytes:
+    nbits = np.zeros(s.shape, np.int64)
+    pos = s > 0
+    nbits[pos] = np.floor(np.log2(s[pos])).astype(np.int64) + 1
+    nnib = np.maximum(1, (nbits + 2) // 3)
+    total = int(nnib.sum())
+    owner = np.repeat(np.arange(s.size), nnib)
+    first = np.concatenate(([0], np.cumsum(nnib)[:-1]))
+    k = np.arange(total) - np.repeat(first, nnib)
+    nib = ((s[owner] >> (3 * k)) & 7).astype(np.uint8)
+    nib |= np.where(k < nnib[owner] - 1, 8, 0).astype(np.uint8)
+    if total % 2:
+        nib = np.concatenate((nib, np.zeros(1, np.uint8)))
+    return (nib[0::2] | (nib[1::2] << 4)).astype(np.uint8).tobytes()
+
+
+def rvl_decode(body: memoryview | bytes, expected: int) -> npt.NDArray[np.uint16]:
+    """Inverse of :func:`rvl_encode`; every count is checked before it is used."""
+    if len(body) < 8:
+        raise CodecError("depth payload: RVL body shorter than its 8-byte count header")
+    count, nsym = struct.unpack_from("<II", body)
+    if count != expected:
+        raise CodecError(f"depth payload: RVL stream holds {count} samples, expected {expected}")
+    packed = np.frombuffer(body, np.uint8, offset=8)
+    # a symbol takes at least one nibble; there are at most 2 symbols per sample (+2)
+    if nsym > 2 * packed.size or nsym > 2 * expected + 2:
+        raise CodecError(f"depth payload: RVL declares {nsym} symbols, more than its "
+                         f"{len(packed)} bytes or {expected} samples can hold")
+    nib = np.empty(packed.size * 2, np.uint8)
+    nib[0::2] = packed & 15
+    nib[1::2] = packed >> 4
+    ends = np.flatnonzero((nib & 8) == 0)
+    if ends.size < nsym:
+        raise CodecError(f"depth payload: RVL stream truncated ({ends.size} of {nsym} symbols)")
+    out = np.zeros(expected, np.uint16)
+    if nsym == 0:
+        if expected:
+            raise CodecError(f"depth payload: RVL runs cover 0 of {expected} samples")
+        return out
+    ends = ends[:nsym]
+    used = int(ends[-1]) + 1
+    starts = np.concatenate(([0], ends[:-1] + 1))
+    k = np.arange(used) - np.repeat(starts, ends - starts + 1)
+    if int(k.max()) > 6:
+        raise CodecError("depth payload: RVL symbol longer than 21 bits (corrupt data)")
+    symbols = np.add.reduceat((nib[:used] & 7).astype(np.int64) << (3 * k), starts)
+    # walk the run pairs (one per valid run: about one per image row); values go in bulk
+    is_val = np.ones(nsym, bool)
+    positions = np.empty(0, np.int64)
+    runs: list[npt.NDArray[np.int64]] = []
+    i = pos = 0
+    while i < nsym:
+        if i + 1 >= nsym:
+            raise CodecError("depth payload: RVL run pair cut in half")
+        zeros, valid = int(symbols[i]), int(symbols[i + 1])
+        is_val[i:i + 2] = False
+        pos += zeros
+        if pos + valid > expected or i + 2 + valid > nsym:
+            raise CodecError(f"depth payload: RVL runs overrun the {expected}-sample image")
+        runs.append(np.arange(pos, pos + valid))
+        pos += valid
+        i += 2 + valid
+    if pos != expected:
+        raise CodecError(f"depth payload: RVL runs cover {pos} of {expected} samples")
+    if runs:
+        positions = np.concatenate(runs)
+    zz = symbols[is_val]
+    codes = np.cumsum(np.where(zz & 1, -((zz + 1) >> 1), zz >> 1))
+    if codes.size and (int(codes.min()) < 1 or int(codes.max()) > 0xFFFF):
+        raise CodecError("depth payload: RVL code out of range 1..65535 (corrupt data)")
+    out[positions] = codes
+    return out
