@@ -553,3 +553,77 @@ def rvl_decode(body: memoryview | bytes, expected: int) -> npt.NDArray[np.uint16
         raise CodecError("depth payload: RVL code out of range 1..65535 (corrupt data)")
     out[positions] = codes
     return out
+
+
+# ---------------------------------------------------------------------------- whole pair-frame
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    """The three payloads of one pair-frame and the crop (x, y, w, h) they cover."""
+
+    crop: tuple[int, int, int, int]
+    color: bytes
+    mask: bytes
+    depth: bytes
+
+
+@dataclass(frozen=True)
+class DecodedFrame:
+    """Full-frame images rebuilt from an :class:`EncodedFrame` (outside the crop: black,
+    background, NaN)."""
+
+    bgr: npt.NDArray[np.uint8]
+    mask: npt.NDArray[np.bool_]
+    height01: npt.NDArray[np.float32]
+    crop: tuple[int, int, int, int]
+
+
+def silhouette_crop(mask: npt.NDArray[np.bool_]) -> tuple[int, int, int, int]:
+    """Bounding box (x, y, w, h) of the true pixels; (0, 0, 0, 0) for an empty mask."""
+    if not mask.any():
+        return (0, 0, 0, 0)
+    x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
+    return (int(x), int(y), int(w), int(h))
+
+
+def encode_frame(bgr: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_],
+                 height01: npt.NDArray[np.floating], *, quality: int = 90,
+                 depth_codec: DepthCodec = DEFAULT_DEPTH_CODEC, fill: Fill = "smear"
+                 ) -> EncodedFrame:
+    """Code only the silhouette's bounding box of a full frame: colour (H, W, 3) uint8,
+    mask (H, W) bool, height01 (H, W) float32 in [0, 1] with NaN. Depth outside the
+    silhouette is sent as invalid."""
+    shape = bgr.shape[:2]
+    _check_mask_shape(mask, shape)
+    if height01.shape != shape:
+        raise CodecError(f"depth is {height01.shape}, expected {shape} (same as the image)")
+    x, y, w, h = silhouette_crop(mask)
+    m = mask[y:y + h, x:x + w]
+    d = np.where(m, height01[y:y + h, x:x + w], np.float32(np.nan)).astype(np.float32)
+    return EncodedFrame((x, y, w, h), encode_color(bgr[y:y + h, x:x + w], m, quality, fill=fill),
+                        encode_mask(m), encode_depth(d, depth_codec))
+
+
+def decode_frame(frame: EncodedFrame, width: int, height: int, *,
+                 limits: CodecLimits = DEFAULT_LIMITS) -> DecodedFrame:
+    """Inverse of :func:`encode_frame` into a ``width`` x ``height`` frame."""
+    if width > limits.max_width_px or height > limits.max_height_px:
+        raise CodecError(f"frame of {width}x{height} px exceeds the limit "
+                         f"{limits.max_width_px}x{limits.max_height_px}")
+    x, y, w, h = frame.crop
+    if x < 0 or y < 0 or w < 0 or h < 0 or x + w > width or y + h > height:
+        raise CodecError(f"crop {frame.crop} does not fit a {width}x{height} frame")
+    parts = {"colour": decode_color(frame.color, limits=limits),
+             "mask": decode_mask(frame.mask, limits=limits),
+             "depth": decode_depth(frame.depth, limits=limits)}
+    for name, img in parts.items():
+        if img.shape[:2] != (h, w):
+            raise CodecError(f"{name} payload is {img.shape[1]}x{img.shape[0]} px, crop is "
+                             f"{w}x{h}")
+    bgr = np.zeros((height, width, 3), np.uint8)
+    mask = np.zeros((height, width), bool)
+    depth = np.full((height, width), np.nan, np.float32)
+    bgr[y:y + h, x:x + w] = parts["colour"]
+    mask[y:y + h, x:x + w] = parts["mask"]
+    depth[y:y + h, x:x + w] = parts["depth"]
+    return DecodedFrame(bgr, mask, depth, frame.crop)
