@@ -1,0 +1,431 @@
+"""Filter-bank stereo matcher: rectified pair -> float32 disparity map (NaN = no estimate).
+
+Stage 5 of the client pipeline. Both images are described per pixel by the steerable
+filter bank (filterbank.py); for each disparity of the scene's range only, the L1 distance
+between left and right descriptors is computed for the silhouette's bounding box only
+(uint8 SIMD absdiff over all channels in one call), aggregated over a square window
+(running-sum box filter), and the winner taken per pixel; equiangular subpixel refinement,
+a left-right consistency check, a texture floor and a uniqueness ratio mark unreliable
+pixels NaN. Rows are split over worker threads (OpenCV and NumPy release the GIL) with
+enough overlap that the result does not depend on the split.
+
+Disparity convention: left-image coordinates, x_right = x_left - d; the range is inclusive
+and may be negative (verged rigs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from capture_client.stereo.filterbank import FilterBankConfig, SteerableFilterBank
+
+F32 = NDArray[np.float32]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class MatcherConfig:
+    """Options of :class:`FilterBankMatcher` (every field is also a ``match(**options)`` key).
+
+    ``window_px``: side of the square cost-aggregation window (odd). ``subpixel``:
+    ``"equiangular"`` (right for L1 costs), ``"parabola"`` or ``"none"``. ``lr_check``: keep a
+    pixel only if the right view's winner points back to within ``lr_tolerance_px``.
+    ``uniqueness``: minimum relative margin (second best - best) / second best, second best
+    taken more than 1 px from the winner; 0 disables. ``min_texture``: local filter energy
+    (grey levels^2) below which a pixel is declared textureless (NaN). ``threads``: worker
+    threads splitting the rows (1 = run inline).
+    """
+
+    filters: FilterBankConfig = field(default_factory=FilterBankConfig)
+    window_px: int = 7
+    subpixel: str = "equiangular"
+    lr_check: bool = True
+    lr_tolerance_px: int = 1
+    uniqueness: float = 0.0
+    min_texture: float = 1.0
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.window_px < 1 or self.window_px % 2 == 0:
+            raise ValueError(f"MatcherConfig.window_px must be odd and >= 1, got {self.window_px}")
+        if self.subpixel not in ("equiangular", "parabola", "none"):
+            raise ValueError(f"MatcherConfig.subpixel must be 'equiangular', 'parabola' or "
+                             f"'none', got {self.subpixel!r}")
+        if self.threads < 1:
+            raise ValueError(f"MatcherConfig.threads must be >= 1, got {self.threads}")
+        if not 0.0 <= self.uniqueness < 1.0:
+            raise ValueError(f"MatcherConfig.uniqueness must be in [0, 1), got {self.uniqueness}")
+
+
+#: presets from fastest to most accurate; DEFAULT_PRESET is what a user gets without options
+PRESETS: dict[str, MatcherConfig] = {
+    "fast": MatcherConfig(filters=FilterBankConfig(
+        orders=(1, 2), orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))),
+        window_px=5, uniqueness=0.0),
+    "balanced": MatcherConfig(),
+    "accurate": MatcherConfig(filters=FilterBankConfig(sigmas_px=(2.0, 1.0)), window_px=9,
+                              uniqueness=0.02),
+}
+DEFAULT_PRESET = "balanced"
+
+_FILTER_KEYS = {f.name for f in dataclasses.fields(FilterBankConfig)}
+_MATCHER_KEYS = {f.name for f in dataclasses.fields(MatcherConfig)} - {"filters"}
+
+
+def make_config(preset: str = DEFAULT_PRESET, **options: Any) -> MatcherConfig:
+    """A :class:`MatcherConfig` from a preset name plus overrides of matcher or filter fields.
+
+    Unknown names are rejected by name (``ValueError``), e.g. ``Invalid option 'windw_px'``.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown stereo preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    base = PRESETS[preset]
+    filt = {k: v for k, v in options.items() if k in _FILTER_KEYS}
+    mat = {k: v for k, v in options.items() if k in _MATCHER_KEYS}
+    unknown = sorted(set(options) - set(filt) - set(mat))
+    if unknown:
+        raise ValueError(f"Invalid stereo option {unknown[0]!r}; valid options: "
+                         f"{', '.join(sorted(_MATCHER_KEYS | _FILTER_KEYS))}")
+    filters = dataclasses.replace(base.filters, **filt) if filt else base.filters
+    return dataclasses.replace(base, filters=filters, **mat)
+
+
+@dataclass
+class MatchResult:
+    """Disparity (H, W) float32 (NaN = none), confidence (H, W) float32 in [0, 1] (0 where
+    NaN), and wall time per stage in ms (of the slowest worker)."""
+
+    disparity: F32
+    confidence: F32
+    stage_ms: dict[str, float]
+
+
+def to_grey(img: NDArray[Any], name: str) -> tuple[F32, BoolArray | None]:
+    """Grey float32 (H, W) on the 0-255 scale and the mask of non-finite input pixels (or None).
+
+    Accepts (H, W), (H, W, 1), (H, W, 3) BGR, (H, W, 4) BGRA; uint8 / uint16 / float inputs.
+    """
+    a = np.asarray(img)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (3, 4)):
+        raise ValueError(f"{name} image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4); "
+                         f"got shape {a.shape}")
+    if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.integer)
+                                   or np.issubdtype(a.dtype, np.floating)):
+        raise ValueError(f"{name} image must be an integer or float array, got {a.dtype}")
+    bad: BoolArray | None = None
+    if np.issubdtype(a.dtype, np.floating):
+        finite = np.isfinite(a)
+        if not finite.all():
+            bad = ~finite if a.ndim == 2 else ~finite.all(axis=2)
+            a = np.where(finite, a, 0.0)
+        f = np.clip(a, -1e6, 1e6).astype(np.float32)
+    else:
+        f = a.astype(np.float32)
+    if f.ndim == 3:
+        f = cv2.cvtColor(f, cv2.COLOR_BGR2GRAY if f.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    return np.ascontiguousarray(f), bad
+
+
+class FilterBankMatcher:
+    """Reusable matcher for a stream of same-sized frames (filter bank, thread pool, buffers).
+
+    >>> m = FilterBankMatcher("balanced")
+    >>> disp = m.match(left, right, -20, 20, mask=silhouette)
+    """
+
+    def __init__(self, config: MatcherConfig | str = DEFAULT_PRESET, **options: Any) -> None:
+        if isinstance(config, str):
+            config = make_config(config, **options)
+        elif options:
+            config = dataclasses.replace(config, **options)
+        self.config = config
+        self.bank = SteerableFilterBank(config.filters)
+        self._pool: ThreadPoolExecutor | None = None
+
+    def close(self) -> None:
+        """Stop the worker threads (idempotent)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def __enter__(self) -> FilterBankMatcher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=False)
+
+    # ------------------------------------------------------------------ public API
+    def match(self, left: NDArray[Any], right: NDArray[Any], min_disparity: int,
+              max_disparity: int, mask: NDArray[np.bool_] | None = None) -> F32:
+        """Disparity (H, W) float32 of a rectified pair; NaN where there is no estimate.
+
+        left, right: (H, W) grey or (H, W, 3) BGR, uint8 / float on the 0-255 scale, same
+        shape. The range [min_disparity, max_disparity] is inclusive (may be negative).
+        mask: bool (H, W); estimates only inside it (NaN elsewhere).
+        """
+        return self.match_full(left, right, min_disparity, max_disparity, mask).disparity
+
+    def match_full(self, left: NDArray[Any], right: NDArray[Any], min_disparity: int,
+                   max_disparity: int, mask: NDArray[np.bool_] | None = None) -> MatchResult:
+        """Like :meth:`match`, also returning the confidence and per-stage timings."""
+        t0 = time.perf_counter()
+        left_a, right_a = np.asarray(left), np.asarray(right)
+        if left_a.shape != right_a.shape:
+            raise ValueError(f"left and right images differ in shape: {left_a.shape} vs "
+                             f"{right_a.shape}")
+        dmin, dmax = _check_range(min_disparity, max_disparity)
+        gl, bad_l = to_grey(left_a, "left")
+        gr, bad_r = to_grey(right_a, "right")
+        h, w = gl.shape
+        disp = np.full((h, w), np.nan, dtype=np.float32)
+        conf = np.zeros((h, w), dtype=np.float32)
+        if mask is not None:
+            m = np.asarray(mask)
+            if m.shape != (h, w):
+                raise ValueError(f"mask shape {m.shape} does not match the images ({h}, {w})")
+            m = m.astype(bool, copy=False)
+        else:
+            m = None
+        stage_ms = {"prepare": 0.0, "filters": 0.0, "cost": 0.0, "select": 0.0}
+        if h == 0 or w == 0:
+            return MatchResult(disp, conf, stage_ms)
+        # ROI: the mask's bounding box; only disparities that can land inside the image
+        if m is not None:
+            rows = np.flatnonzero(m.any(axis=1))
+            if rows.size == 0:
+                stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
+                return MatchResult(disp, conf, stage_ms)
+            cols = np.flatnonzero(m.any(axis=0))
+            y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        else:
+            y0, y1, x0, x1 = 0, h, 0, w
+        dmin_e, dmax_e = max(dmin, x0 - w + 1), min(dmax, x1 - 1)
+        if dmin_e > dmax_e:
+            stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
+            return MatchResult(disp, conf, stage_ms)
+        invalid_l = _dilate(bad_l, self.bank.radius_px)
+        invalid_r = _dilate(bad_r, self.bank.radius_px)
+        job = _Job(gl, gr, dmin_e, dmax_e, x0, x1, invalid_l, invalid_r)
+        chunks = self._split_rows(y0, y1)
+        stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
+        if len(chunks) == 1:
+            outs = [self._match_rows(job, *chunks[0])]
+        else:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.config.threads,
+                                                thread_name_prefix="stereo")
+            futs = [self._pool.submit(self._match_rows, job, a, b) for a, b in chunks]
+            outs = [f.result() for f in futs]
+        for (a, b), (d_chunk, c_chunk, ms) in zip(chunks, outs, strict=True):
+            disp[a:b, x0:x1] = d_chunk
+            conf[a:b, x0:x1] = c_chunk
+            for k, v in ms.items():
+                stage_ms[k] = max(stage_ms[k], v)
+        if m is not None:
+            disp[~m] = np.nan
+            conf[~m] = 0.0
+        return MatchResult(disp, conf, stage_ms)
+
+    # ------------------------------------------------------------------ internals
+    def _split_rows(self, y0: int, y1: int) -> list[tuple[int, int]]:
+        n = self.config.threads
+        rows = y1 - y0
+        # below ~32 rows per worker the overlap costs more than the second core gains
+        n = max(1, min(n, rows // 32))
+        edges = [y0 + (rows * i) // n for i in range(n + 1)]
+        return [(edges[i], edges[i + 1]) for i in range(n)]
+
+    def _match_rows(self, job: _Job, ya: int, yb: int) -> tuple[F32, F32, dict[str, float]]:
+        cfg = self.config
+        bank = self.bank
+        t0 = time.perf_counter()
+        h, w = job.left.shape
+        ra = cfg.window_px // 2
+        margin = bank.margin_px
+        # rows with aggregation context, then filter context around those
+        fa, fb = max(0, ya - ra), min(h, yb + ra)
+        ia, ib = max(0, fa - margin), min(h, fb + margin)
+        # columns: the left ROI and every right column it can match
+        cx0 = max(0, min(job.x0, job.x0 - job.dmax))
+        cx1 = min(w, max(job.x1, job.x1 - job.dmin))
+        ix0, ix1 = max(0, cx0 - margin), min(w, cx1 + margin)
+        feats = []
+        energies = []
+        for img in (job.left, job.right):
+            q, e = bank.features(np.ascontiguousarray(img[ia:ib, ix0:ix1]))
+            feats.append(np.ascontiguousarray(q[:, fa - ia:fb - ia, cx0 - ix0:cx1 - ix0]))
+            energies.append(e[fa - ia:fb - ia, cx0 - ix0:cx1 - ix0])
+        fl, fr = feats
+        t1 = time.perf_counter()
+
+        c = bank.channels
+        hf, wc = fb - fa, cx1 - cx0
+        wr = job.x1 - job.x0
+        fl2 = fl.reshape(c * hf, wc)
+        fr2 = fr.reshape(c * hf, wc)
+        big = np.uint16(255 * c)
+        n_d = job.dmax - job.dmin + 1
+        vol = np.empty((n_d, yb - ya, wr), dtype=np.float32)
+        plane = np.empty((hf, wr), dtype=np.uint16)
+        wk = cfg.window_px
+        r0, r1 = ya - fa, ya - fa + (yb - ya)
+        for i, d in enumerate(range(job.dmin, job.dmax + 1)):
+            xa, xb = max(job.x0, d), min(job.x1, w + d)      # left columns with a partner
+            if xb <= xa:
+                vol[i] = np.inf
+                continue
+            la, lb = xa - cx0, xb - cx0
+            diff = cv2.absdiff(fl2[:, la:lb], fr2[:, la - d:lb - d])
+            s = np.add.reduce(diff.reshape(c, -1), axis=0, dtype=np.uint16)
+            pa, pb = xa - job.x0, xb - job.x0
+            if pa > 0 or pb < wr:
+                plane[:, :pa] = big
+                plane[:, pb:] = big
+            plane[:, pa:pb] = s.reshape(hf, lb - la)
+            agg = cv2.boxFilter(plane, cv2.CV_32F, (wk, wk), normalize=False,
+                                borderType=cv2.BORDER_REFLECT_101)
+            vol[i] = agg[r0:r1]
+            if pa > 0 or pb < wr:
+                vol[i, :, :pa] = np.inf
+                vol[i, :, pb:] = np.inf
+        t2 = time.perf_counter()
+
+        disp, conf = self._select(vol, job, ya, yb, energies[0][r0:r1, job.x0 - cx0:job.x1 - cx0])
+        t3 = time.perf_counter()
+        ms = {"filters": (t1 - t0) * 1e3, "cost": (t2 - t1) * 1e3, "select": (t3 - t2) * 1e3}
+        return disp, conf, ms
+
+    def _select(self, vol: F32, job: _Job, ya: int, yb: int,
+                energy: F32) -> tuple[F32, F32]:
+        cfg = self.config
+        n_d, hh, wr = vol.shape
+        # winner-take-all with running minima (argmin over axis 0 is ~15x slower)
+        best = vol[0].copy()
+        idx = np.zeros((hh, wr), dtype=np.int32)
+        less = np.empty((hh, wr), dtype=bool)
+        for i in range(1, n_d):
+            np.less(vol[i], best, out=less)
+            np.minimum(best, vol[i], out=best)
+            np.copyto(idx, i, where=less)
+        rows = np.arange(hh)[:, None]
+        cols = np.arange(wr)[None, :]
+        im = np.clip(idx - 1, 0, n_d - 1)
+        ip = np.clip(idx + 1, 0, n_d - 1)
+        c0 = best
+        cm = vol[im, rows, cols]
+        cp = vol[ip, rows, cols]
+        interior = (idx > 0) & (idx < n_d - 1) & np.isfinite(cm) & np.isfinite(cp)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if cfg.subpixel == "equiangular":
+                den = 2.0 * (np.maximum(cm, cp) - c0)
+                off = np.where(den > 0, (cm - cp) / den, 0.0)
+            elif cfg.subpixel == "parabola":
+                den = 2.0 * (cm - 2.0 * c0 + cp)
+                off = np.where(den > 0, (cm - cp) / den, 0.0)
+            else:
+                off = np.zeros_like(c0)
+        off = np.where(interior, np.clip(off, -0.5, 0.5), 0.0)
+        disp = (idx + job.dmin).astype(np.float32) + off.astype(np.float32)
+        valid = np.isfinite(c0)
+        if cfg.lr_check and n_d > 1:
+            valid &= self._lr_consistent(vol, idx, job)
+        if cfg.min_texture > 0:
+            valid &= energy >= cfg.min_texture
+        # confidence: curvature of the cost at the winner relative to its level
+        with np.errstate(divide="ignore", invalid="ignore"):
+            curv = np.where(interior, np.maximum(cm, cp) - c0, 0.0)
+            conf = np.where(valid, curv / (curv + c0 / max(1, cfg.window_px) + 1.0), 0.0)
+        if cfg.uniqueness > 0 and n_d > 3:
+            second = np.full((hh, wr), np.inf, dtype=np.float32)
+            for i in range(n_d):
+                far = np.abs(idx - i) > 1
+                np.minimum(second, np.where(far, vol[i], np.inf), out=second)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                margin = np.where(np.isfinite(second), (second - c0) / second, 1.0)
+            valid &= margin >= cfg.uniqueness
+        if job.invalid_l is not None:
+            valid &= ~job.invalid_l[ya:yb, job.x0:job.x1]
+        if job.invalid_r is not None:
+            xr = np.clip(job.x0 + cols - (idx + job.dmin), 0, job.right.shape[1] - 1)
+            valid &= ~job.invalid_r[ya + rows, xr]
+        disp[~valid] = np.nan
+        conf = np.where(valid, conf, 0.0).astype(np.float32)
+        return disp, conf
+
+    def _lr_consistent(self, vol: F32, idx: NDArray[np.int32], job: _Job) -> BoolArray:
+        """Right-view winner per right column (same costs, sheared), checked against idx."""
+        n_d, hh, wr = vol.shape
+        # right column xr = x - d, stored at xr - (x0 - dmax) in [0, wr + n_d - 1)
+        wrr = wr + n_d - 1
+        best = np.full((hh, wrr), np.inf, dtype=np.float32)
+        ridx = np.zeros((hh, wrr), dtype=np.int32)
+        less = np.empty((hh, wr), dtype=bool)
+        for i in range(n_d):
+            off = n_d - 1 - i                     # (x - d) - (x0 - dmax) with x = x0
+            b = best[:, off:off + wr]
+            np.less(vol[i], b, out=less)
+            np.minimum(b, vol[i], out=b)
+            np.copyto(ridx[:, off:off + wr], i, where=less)
+        cols = np.arange(wr)[None, :] + (n_d - 1) - idx
+        back = np.take_along_axis(ridx, cols, axis=1)
+        return np.abs(back - idx) <= self.config.lr_tolerance_px
+
+
+@dataclass
+class _Job:
+    left: F32
+    right: F32
+    dmin: int
+    dmax: int
+    x0: int
+    x1: int
+    invalid_l: BoolArray | None
+    invalid_r: BoolArray | None
+
+
+def _check_range(min_disparity: int, max_disparity: int) -> tuple[int, int]:
+    try:
+        lo, hi = float(min_disparity), float(max_disparity)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"disparity range must be numbers, got {min_disparity!r}, "
+                         f"{max_disparity!r}") from exc
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        raise ValueError(f"disparity range must be finite, got [{lo}, {hi}]")
+    if lo > hi:
+        raise ValueError(f"min_disparity {min_disparity} > max_disparity {max_disparity}")
+    return int(np.floor(lo)), int(np.ceil(hi))
+
+
+def _dilate(bad: BoolArray | None, radius: int) -> BoolArray | None:
+    if bad is None:
+        return None
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    return cv2.dilate(bad.astype(np.uint8), k).astype(bool)
+
+
+def match(left: NDArray[Any], right: NDArray[Any], min_disparity: int, max_disparity: int,
+          mask: NDArray[np.bool_] | None = None, *, preset: str = DEFAULT_PRESET,
+          **options: Any) -> F32:
+    """Disparity map of a rectified pair: float32 (H, W), x_right = x_left - d, NaN = none.
+
+    One-shot form of :class:`FilterBankMatcher` (build one of those for a video stream).
+    ``preset``: one of :data:`PRESETS` (fast, balanced, accurate); ``options``: overrides of
+    :class:`MatcherConfig` / :class:`FilterBankConfig` fields, e.g. ``window_px=9``.
+    """
+    with FilterBankMatcher(make_config(preset, **options)) as m:
+        return m.match(left, right, min_disparity, max_disparity, mask)
