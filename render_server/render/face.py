@@ -1,0 +1,123 @@
+"""Relief textures: what one camera pair hands the renderer for one face of the bounding box.
+
+A ``FaceTexture`` is the rectified left image of a pair (colour + silhouette) plus its relief
+height map *in that camera's pixels* (perspective, not resampled): height01 = 1 on the face
+plane nearest the camera, 0 at the opposite face of the box, NaN where depth is unknown. The
+renderer marches every view ray in each camera's frustum (a world point X lies behind the
+surface seen by camera f when its own height is below the height stored at its projection),
+so no CPU resampling is needed; ``texel_heights`` packs silhouette and unknown depth into the
+one float texture the shader reads. ``face_from_points`` / ``face_from_depth`` build a face
+from ground-truth renders or estimated depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common.camera import PinholeCamera
+from common.errors import ConfigError
+from common.scene import FACE_NORMALS, BoxConfig
+
+#: outward normal of every box face the renderer accepts (the scene's five plus the floor side)
+RELIEF_FACE_NORMALS: dict[str, tuple[float, float, float]] = {
+    **FACE_NORMALS, "bottom": (0.0, -1.0, 0.0)}
+
+#: texel value: outside the silhouette (every point is free space)
+HEIGHT_EMPTY = -1.0
+#: texel value: inside the silhouette but no depth (the camera does not constrain the point)
+HEIGHT_UNKNOWN = 2.0
+
+
+@dataclass(frozen=True)
+class FaceTexture:
+    """One face's relief texture.
+
+    camera: rectified left camera of the pair (no distortion), ``width`` x ``height`` px.
+    colour: (H, W, 3) uint8 BGR. alpha: (H, W) bool or uint8 (nonzero = object).
+    height01: (H, W) float32 in [0, 1], NaN invalid (see module docstring).
+    face: one of ``RELIEF_FACE_NORMALS``; box: the scene's bounding box.
+    """
+
+    camera: PinholeCamera
+    colour: NDArray[np.uint8]
+    alpha: NDArray[np.bool_] | NDArray[np.uint8]
+    height01: NDArray[np.float32]
+    face: str
+    box: BoxConfig
+
+    def __post_init__(self) -> None:
+        h, w = self.camera.height, self.camera.width
+        if self.face not in RELIEF_FACE_NORMALS:
+            raise ConfigError(f"unknown face '{self.face}'",
+                              hint=f"use one of {', '.join(RELIEF_FACE_NORMALS)}")
+        checks = (("colour", self.colour, (h, w, 3), np.uint8),
+                  ("alpha", self.alpha, (h, w), None),
+                  ("height01", self.height01, (h, w), np.float32))
+        for name, arr, shape, dtype in checks:
+            if tuple(arr.shape) != shape:
+                raise ConfigError(f"face '{self.face}': {name} has shape {tuple(arr.shape)}, "
+                                  f"expected {shape} (camera {w}x{h})")
+            if dtype is not None and arr.dtype != dtype:
+                raise ConfigError(f"face '{self.face}': {name} is {arr.dtype}, expected "
+                                  f"{np.dtype(dtype).name}")
+
+    @property
+    def normal(self) -> NDArray[np.float64]:
+        return np.asarray(RELIEF_FACE_NORMALS[self.face], dtype=np.float64)
+
+    @property
+    def half_extent_m(self) -> float:
+        """e: half the box size along the face normal (m)."""
+        return float(np.abs(self.normal) @ np.asarray(self.box.size_m)) / 2
+
+    def texel_heights(self) -> NDArray[np.float32]:
+        """Height texture: height01 in the silhouette, ``HEIGHT_UNKNOWN`` where it is NaN
+        there, ``HEIGHT_EMPTY`` outside the silhouette."""
+        sil = np.asarray(self.alpha) != 0
+        h = np.asarray(self.height01, dtype=np.float32)
+        out = np.where(np.isfinite(h), h, np.float32(HEIGHT_UNKNOWN))
+        out[~sil] = HEIGHT_EMPTY
+        return out.astype(np.float32, copy=False)
+
+    def texel_colour(self) -> NDArray[np.uint8]:
+        """(H, W, 4) BGRA with the colour premultiplied by the silhouette, so bilinear
+        filtering never pulls blue screen into the object's edge."""
+        sil = np.asarray(self.alpha) != 0
+        out = np.zeros(self.colour.shape[:2] + (4,), np.uint8)
+        out[..., :3] = self.colour
+        out[~sil] = 0
+        out[..., 3] = np.where(sil, 255, 0).astype(np.uint8)
+        return out
+
+
+def height_of_points(points_m: NDArray[np.floating], box: BoxConfig,
+                     face: str) -> NDArray[np.float32]:
+    """Relief height (dot(X - c, n) + e) / (2 e) of world points (..., 3); NaN stays NaN."""
+    n = np.asarray(RELIEF_FACE_NORMALS[face], dtype=np.float64)
+    e = float(np.abs(n) @ np.asarray(box.size_m)) / 2
+    s = (np.asarray(points_m, dtype=np.float64) - np.asarray(box.centre_m)) @ n
+    with np.errstate(invalid="ignore"):
+        return np.clip((s + e) / (2 * e), 0.0, 1.0).astype(np.float32)
+
+
+def face_from_points(camera: PinholeCamera, colour: NDArray[np.uint8],
+                     silhouette: NDArray[np.bool_], points_m: NDArray[np.floating],
+                     face: str, box: BoxConfig) -> FaceTexture:
+    """A face from a render with per-pixel world points (H, W, 3; NaN where empty)."""
+    sil = np.asarray(silhouette, dtype=bool)
+    h = height_of_points(points_m, box, face)
+    h[~sil] = np.nan
+    return FaceTexture(camera=camera, colour=colour, alpha=sil, height01=h, face=face, box=box)
+
+
+def face_from_depth(camera: PinholeCamera, colour: NDArray[np.uint8],
+                    silhouette: NDArray[np.bool_], depth_m: NDArray[np.floating],
+                    face: str, box: BoxConfig) -> FaceTexture:
+    """A face from a camera-z depth map (m, NaN invalid) of ``camera``."""
+    hh, ww = depth_m.shape
+    u, v = np.meshgrid(np.arange(ww, dtype=np.float64), np.arange(hh, dtype=np.float64))
+    pts = camera.backproject(np.stack([u, v], axis=-1), np.asarray(depth_m, np.float64))
+    return face_from_points(camera, colour, silhouette, pts, face, box)

@@ -1,0 +1,139 @@
+#version 330 core
+// Per-pixel relief rendering in the input cameras' frusta (Policarpo et al. 2005, projective
+// form). The object is the set of box points that every active camera agrees lie at or
+// behind its visible surface: a point X projects to pixel p = K R X + K t of camera f and is
+// inside f's volume when its relief height h_f(X) = dot(X, hn) + hb is at most the stored
+// height at p. Along the view ray X(t) = o + t d both p and h_f are affine in t, so a step
+// costs one madd, one divide and one texel fetch per face. Linear search for the first
+// inside sample, then binary refinement; the hit's colour blends the faces that see it,
+// weighted by the angle between the view ray and each camera's ray.
+#define MAX_FACES 6
+
+in vec3 v_world;
+out vec4 f_colour;
+
+uniform vec3 u_eye;
+uniform vec3 u_box_min;
+uniform vec3 u_box_max;
+uniform mat4 u_view_proj;
+uniform int u_n_faces;
+uniform int u_layer[MAX_FACES];
+uniform mat3 u_M[MAX_FACES];        // K R
+uniform vec3 u_m[MAX_FACES];        // K t
+uniform vec3 u_hn[MAX_FACES];       // n / (2 e)
+uniform float u_hb[MAX_FACES];      // (e - dot(c, n)) / (2 e)
+uniform vec2 u_size_px[MAX_FACES];  // camera width, height
+uniform vec3 u_cam_centre[MAX_FACES];
+uniform vec2 u_inv_tex_size;        // 1 / texture array size (px)
+uniform sampler2DArray u_height;    // R32F: height01, -1 outside silhouette, 2 unknown
+uniform sampler2DArray u_colour;    // RGBA8: BGR premultiplied by silhouette, A = silhouette
+uniform float u_px_per_step;
+uniform int u_min_steps;
+uniform int u_max_steps;
+uniform int u_refine_steps;
+uniform float u_visible_eps;
+uniform float u_blend_power;
+
+vec3 g_p0[MAX_FACES];
+vec3 g_dp[MAX_FACES];
+float g_h0[MAX_FACES];
+float g_dh[MAX_FACES];
+
+// height stored at the projection of X(t) into face i; < -0.5 when the point is outside
+// the camera's image (the camera does not constrain it)
+float stored_height(int i, float t, out float own) {
+    vec3 p = g_p0[i] + t * g_dp[i];
+    own = g_h0[i] + t * g_dh[i];
+    if (p.z <= 0.0) return -9.0;
+    vec2 uv = p.xy / p.z;
+    ivec2 px = ivec2(floor(uv + 0.5));
+    if (px.x < 0 || px.y < 0 || px.x >= int(u_size_px[i].x) || px.y >= int(u_size_px[i].y))
+        return -9.0;
+    return texelFetch(u_height, ivec3(px, u_layer[i]), 0).r;
+}
+
+bool inside(float t) {
+    bool constrained = false;
+    for (int i = 0; i < u_n_faces; ++i) {
+        float own;
+        float hs = stored_height(i, t, own);
+        if (hs < -5.0) continue;
+        if (own > hs) return false;
+        constrained = true;
+    }
+    return constrained;
+}
+
+void main() {
+    vec3 d = v_world - u_eye;
+    float t_out = length(d);
+    d /= t_out;
+    vec3 inv_d = 1.0 / (d + vec3(equal(d, vec3(0.0))) * 1e-9);
+    vec3 ta = (u_box_min - u_eye) * inv_d;
+    vec3 tb = (u_box_max - u_eye) * inv_d;
+    vec3 tmin = min(ta, tb);
+    float t_in = max(max(max(tmin.x, tmin.y), tmin.z), 0.0);
+    if (t_in >= t_out) discard;
+
+    float max_len = 0.0;
+    for (int i = 0; i < u_n_faces; ++i) {
+        g_p0[i] = u_M[i] * u_eye + u_m[i];
+        g_dp[i] = u_M[i] * d;
+        g_h0[i] = dot(u_eye, u_hn[i]) + u_hb[i];
+        g_dh[i] = dot(d, u_hn[i]);
+        vec3 a = g_p0[i] + t_in * g_dp[i];
+        vec3 b = g_p0[i] + t_out * g_dp[i];
+        if (a.z > 0.0 && b.z > 0.0) max_len = max(max_len, length(a.xy / a.z - b.xy / b.z));
+    }
+    // step count from the view angle: as many steps as the ray's footprint in the input
+    // images needs (grazing views cover many texels, head-on views few)
+    int n_steps = clamp(int(ceil(max_len / u_px_per_step)), u_min_steps, u_max_steps);
+    float dt = (t_out - t_in) / float(n_steps);
+
+    float t_hit = -1.0;
+    if (inside(t_in)) {
+        t_hit = t_in;
+    } else {
+        float t = t_in;
+        for (int k = 0; k < n_steps; ++k) {
+            t += dt;
+            if (inside(t)) { t_hit = t; break; }
+        }
+        if (t_hit < 0.0) discard;
+        float lo = t_hit - dt;
+        float hi = t_hit;
+        for (int k = 0; k < u_refine_steps; ++k) {
+            float mid = 0.5 * (lo + hi);
+            if (inside(mid)) hi = mid; else lo = mid;
+        }
+        t_hit = hi;
+    }
+
+    vec3 X = u_eye + t_hit * d;
+    vec3 acc = vec3(0.0);
+    float wsum = 0.0;
+    vec3 fallback = vec3(0.0);
+    float best_gap = 1e9;
+    for (int i = 0; i < u_n_faces; ++i) {
+        float own;
+        float hs = stored_height(i, t_hit, own);
+        if (hs < -0.5 || hs > 1.5) continue;
+        vec3 p = g_p0[i] + t_hit * g_dp[i];
+        vec2 uv = p.xy / p.z;
+        vec4 s = texture(u_colour, vec3((uv + 0.5) * u_inv_tex_size, float(u_layer[i])));
+        if (s.a < 0.02) continue;
+        vec3 c = s.bgr / s.a;
+        float gap = hs - own;
+        if (gap < best_gap) { best_gap = gap; fallback = c; }
+        if (gap < u_visible_eps) {
+            float w = pow(max(dot(normalize(u_cam_centre[i] - X), -d), 1e-3), u_blend_power) * s.a;
+            acc += w * c;
+            wsum += w;
+        }
+    }
+    if (best_gap > 1e8) discard;
+    vec3 colour = wsum > 0.0 ? acc / wsum : fallback;
+    f_colour = vec4(colour, 1.0);
+    vec4 clip = u_view_proj * vec4(X, 1.0);
+    gl_FragDepth = clamp(0.5 * clip.z / clip.w + 0.5, 0.0, 1.0);
+}

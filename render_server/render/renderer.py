@@ -1,0 +1,413 @@
+"""The relief renderer: the server's pipeline step 9, drawing the object from any viewpoint.
+
+``ReliefRenderer`` keeps up to six relief faces in two GPU texture sets (one layer pair per
+face slot), uploads a new face into the set the shader is not reading through a pixel-buffer
+object that is orphaned first, and swaps the face in atomically (texture + camera) on the
+next ``render``. ``render(view_camera)`` draws into the bound framebuffer: the background
+(colour or plate image), an optional floor, then the back faces of the box as proxy geometry
+whose fragment shader (relief.frag) ray-marches the faces facing the viewer and writes true
+depth. Shaders are the .glsl files next to this module, loaded with importlib.resources.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+
+import moderngl
+import numpy as np
+from numpy.typing import NDArray
+
+from common.camera import PinholeCamera
+from common.errors import ConfigError
+from common.scene import BoxConfig
+from render_server.render.face import FaceTexture
+
+MAX_FACES = 6
+
+#: box corners as sign vectors; triangles wound counter-clockwise seen from outside
+_CUBE = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+_CUBE_TRIS = np.array([
+    [0, 1, 3], [0, 3, 2],   # -x
+    [4, 6, 7], [4, 7, 5],   # +x
+    [0, 4, 5], [0, 5, 1],   # -y
+    [2, 3, 7], [2, 7, 6],   # +y
+    [0, 2, 6], [0, 6, 4],   # -z
+    [1, 5, 7], [1, 7, 3],   # +z
+], dtype=np.int32)
+
+
+def load_shader(name: str) -> str:
+    """Text of a .glsl file shipped next to this module."""
+    return resources.files("render_server.render").joinpath(name).read_text(encoding="utf-8")
+
+
+def gl_projection(camera: PinholeCamera, near_m: float, far_m: float) -> NDArray[np.float64]:
+    """4x4 world -> clip matrix reproducing ``camera``'s pixels exactly (pixel centres at
+    integers, image row 0 at the top of the framebuffer after ``read_rgb``'s flip)."""
+    w, h = camera.width, camera.height
+    fx, fy, s = camera.K[0, 0], camera.K[1, 1], camera.K[0, 1]
+    cx, cy = camera.K[0, 2], camera.K[1, 2]
+    a = (far_m + near_m) / (far_m - near_m)
+    b = -2.0 * far_m * near_m / (far_m - near_m)
+    P = np.array([[2 * fx / w, 2 * s / w, 2 * (cx + 0.5) / w - 1, 0],
+                  [0, -2 * fy / h, 1 - 2 * (cy + 0.5) / h, 0],
+                  [0, 0, a, b],
+                  [0, 0, 1, 0]])
+    Rt = np.eye(4)
+    Rt[:3, :3] = camera.R
+    Rt[:3, 3] = camera.t
+    return P @ Rt
+
+
+def depth_buffer_to_z(depth01: NDArray[np.floating], near_m: float, far_m: float
+                      ) -> NDArray[np.float64]:
+    """Window depth in [0, 1] -> camera z (m); 1.0 (cleared) -> inf."""
+    ndc = 2.0 * np.asarray(depth01, np.float64) - 1.0
+    with np.errstate(divide="ignore"):
+        z = 2.0 * far_m * near_m / ((far_m + near_m) - ndc * (far_m - near_m))
+    return np.where(depth01 >= 1.0, np.inf, z)
+
+
+@dataclass(frozen=True)
+class ReliefConfig:
+    """Ray-march quality / speed knobs (defaults: the preset to use)."""
+
+    px_per_step: float = 6.0
+    min_steps: int = 8
+    max_steps: int = 64
+    refine_steps: int = 6
+    visible_eps: float = 0.03
+    blend_power: float = 4.0
+    #: faces whose camera is more than ~87 deg from the view direction are not marched
+    min_facing: float = 0.05
+    near_m: float = 0.05
+    far_m: float = 100.0
+    floor_bgr: tuple[int, int, int] | None = None
+    floor_tile_m: float = 0.5
+
+
+@dataclass
+class _Slot:
+    face: FaceTexture
+    front: int                      # which of the slot's two layers the shader reads
+    pending: FaceTexture | None = None
+    pbo_colour: moderngl.Buffer | None = None
+    pbo_height: moderngl.Buffer | None = None
+    uploads: int = 0
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+class ReliefRenderer:
+    """Relief-texture renderer for one output size.
+
+    ``background``: BGR colour tuple (0-255) or a BGR uint8 plate image (any size, stretched).
+    """
+
+    def __init__(self, ctx: moderngl.Context, width: int, height: int, box: BoxConfig,
+                 background: tuple[int, int, int] | NDArray[np.uint8] = (40, 40, 40),
+                 config: ReliefConfig | None = None) -> None:
+        if width <= 0 or height <= 0:
+            raise ConfigError(f"render size must be positive, got {width}x{height}")
+        self.ctx = ctx
+        self.width = width
+        self.height = height
+        self.box = box
+        self.config = config or ReliefConfig()
+        self._slots: list[_Slot] = []
+        self._tex_size = (0, 0)
+        self._colour_tex: moderngl.TextureArray | None = None
+        self._height_tex: moderngl.TextureArray | None = None
+        self.frames_rendered = 0
+
+        self._prog = ctx.program(vertex_shader=load_shader("relief.vert"),
+                                 fragment_shader=load_shader("relief.frag"))
+        c = np.asarray(box.centre_m, np.float64)
+        half = np.asarray(box.size_m, np.float64) / 2
+        verts = (c + _CUBE * half).astype("f4")
+        self._box_min = c - half
+        self._box_max = c + half
+        self._box_vbo = ctx.buffer(verts.tobytes())
+        self._box_ibo = ctx.buffer(_CUBE_TRIS.astype("i4").tobytes())
+        self._box_vao = ctx.vertex_array(self._prog, [(self._box_vbo, "3f", "in_pos")],
+                                         index_buffer=self._box_ibo)
+
+        self._plate_prog = ctx.program(vertex_shader=load_shader("plate.vert"),
+                                       fragment_shader=load_shader("plate.frag"))
+        self._plate_vao = ctx.vertex_array(self._plate_prog, [])
+        self._plate_tex: moderngl.Texture | None = None
+        self._bg_rgb = (0.0, 0.0, 0.0)
+        self.set_background(background)
+
+        self._floor_prog = ctx.program(vertex_shader=load_shader("floor.vert"),
+                                       fragment_shader=load_shader("floor.frag"))
+        y0 = c[1] - half[1]
+        r = 3.0 * float(max(half[0], half[2]))
+        quad = np.array([[c[0] - r, y0, c[2] - r], [c[0] + r, y0, c[2] - r],
+                         [c[0] - r, y0, c[2] + r], [c[0] + r, y0, c[2] + r]], "f4")
+        self._floor_vbo = ctx.buffer(quad.tobytes())
+        self._floor_vao = ctx.vertex_array(self._floor_prog,
+                                           [(self._floor_vbo, "3f", "in_pos")])
+
+    # ------------------------------------------------------------------ inputs
+    def set_background(self, background: tuple[int, int, int] | NDArray[np.uint8]) -> None:
+        """A BGR colour (0-255) or a BGR plate image that replaces the blue screen."""
+        if isinstance(background, np.ndarray):
+            img = np.ascontiguousarray(background, dtype=np.uint8)
+            if img.ndim != 3 or img.shape[2] != 3:
+                raise ConfigError(f"background plate must be (H, W, 3) BGR uint8, got shape "
+                                  f"{img.shape}")
+            if self._plate_tex is not None:
+                self._plate_tex.release()
+            self._plate_tex = self.ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes())
+            self._plate_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        else:
+            b, g, r = (float(v) / 255.0 for v in background)
+            self._bg_rgb = (r, g, b)
+            if self._plate_tex is not None:
+                self._plate_tex.release()
+                self._plate_tex = None
+
+    @property
+    def faces(self) -> list[FaceTexture]:
+        """The faces the next ``render`` shows (pending updates included)."""
+        return [s.pending or s.face for s in self._slots]
+
+    @property
+    def uploads(self) -> int:
+        return sum(s.uploads for s in self._slots)
+
+    def set_faces(self, faces: list[FaceTexture]) -> None:
+        """Replace the whole face set (1-6 faces, at most one per box face)."""
+        if not 1 <= len(faces) <= MAX_FACES:
+            raise ConfigError(f"the renderer takes 1-{MAX_FACES} faces, got {len(faces)}")
+        names = [f.face for f in faces]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"two relief textures for the same box face: {names}")
+        w = max(f.camera.width for f in faces)
+        h = max(f.camera.height for f in faces)
+        self._ensure_textures(w, h)
+        for s in self._slots:
+            for pbo in (s.pbo_colour, s.pbo_height):
+                if pbo is not None:
+                    pbo.release()
+        self._slots = [_Slot(face=f, front=1) for f in faces]
+        for i, f in enumerate(faces):
+            self._upload(i, f)
+
+    def update_face(self, face: FaceTexture) -> None:
+        """Upload a new frame for the slot of ``face.face``; shown from the next ``render``.
+
+        The upload goes to the slot's back layer through an orphaned PBO, so the texture the
+        current frame reads is never written (no stall, never a half-updated face)."""
+        for i, s in enumerate(self._slots):
+            if s.face.face == face.face:
+                if face.camera.width > self._tex_size[0] or \
+                        face.camera.height > self._tex_size[1]:
+                    self.set_faces([face if f.face == face.face else f for f in self.faces])
+                    return
+                self._upload(i, face)
+                return
+        if len(self._slots) >= MAX_FACES:
+            raise ConfigError(f"no slot for face '{face.face}': {MAX_FACES} faces already set")
+        self.set_faces([*self.faces, face])
+
+    def _ensure_textures(self, w: int, h: int) -> None:
+        if self._colour_tex is not None and self._tex_size[0] >= w and self._tex_size[1] >= h:
+            return
+        for t in (self._colour_tex, self._height_tex):
+            if t is not None:
+                t.release()
+        layers = 2 * MAX_FACES
+        self._colour_tex = self.ctx.texture_array((w, h, layers), 4, dtype="f1")
+        self._colour_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self._colour_tex.repeat_x = self._colour_tex.repeat_y = False
+        self._height_tex = self.ctx.texture_array((w, h, layers), 1, dtype="f4")
+        self._height_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self._tex_size = (w, h)
+
+    def _upload(self, slot_index: int, face: FaceTexture) -> None:
+        slot = self._slots[slot_index]
+        assert self._colour_tex is not None and self._height_tex is not None
+        back = 1 - slot.front  # the layer the shader does not read until the next swap
+        layer = 2 * slot_index + back
+        colour = np.ascontiguousarray(face.texel_colour())
+        height = np.ascontiguousarray(face.texel_heights())
+        w, h = face.camera.width, face.camera.height
+        if slot.pbo_colour is None or slot.pbo_colour.size != colour.nbytes:
+            slot.pbo_colour = self.ctx.buffer(reserve=colour.nbytes, dynamic=True)
+        if slot.pbo_height is None or slot.pbo_height.size != height.nbytes:
+            slot.pbo_height = self.ctx.buffer(reserve=height.nbytes, dynamic=True)
+        slot.pbo_colour.orphan(colour.nbytes)
+        slot.pbo_colour.write(colour)
+        slot.pbo_height.orphan(height.nbytes)
+        slot.pbo_height.write(height)
+        self._colour_tex.write(slot.pbo_colour, viewport=(0, 0, layer, w, h, 1))
+        self._height_tex.write(slot.pbo_height, viewport=(0, 0, layer, w, h, 1))
+        slot.pending = face
+        slot.uploads += 1
+
+    def _swap_pending(self) -> None:
+        for s in self._slots:
+            if s.pending is not None:
+                s.face = s.pending
+                s.pending = None
+                s.front ^= 1
+
+    # ------------------------------------------------------------------ drawing
+    def _set(self, prog: moderngl.Program, name: str, value: object) -> None:
+        if name in prog:
+            prog[name].value = value  # type: ignore[union-attr]
+
+    def _write(self, prog: moderngl.Program, name: str, data: NDArray[np.floating]) -> None:
+        if name in prog:
+            prog[name].write(np.ascontiguousarray(data, dtype="f4").tobytes())  # type: ignore[union-attr]
+
+    def active_faces(self, view_camera: PinholeCamera) -> list[int]:
+        """Slots whose camera looks at the box from the viewer's side (these get marched)."""
+        c = np.asarray(self.box.centre_m, np.float64)
+        v = view_camera.center_m - c
+        v /= max(np.linalg.norm(v), 1e-12)
+        out = []
+        for i, s in enumerate(self._slots):
+            d = s.face.camera.center_m - c
+            d /= max(np.linalg.norm(d), 1e-12)
+            if float(d @ v) > self.config.min_facing:
+                out.append(i)
+        return out
+
+    def render(self, view_camera: PinholeCamera) -> None:
+        """Draw the scene as ``view_camera`` sees it into the bound framebuffer (viewport =
+        the renderer's size); pending face uploads become visible now."""
+        self._swap_pending()
+        ctx = self.ctx
+        cfg = self.config
+        if (view_camera.width, view_camera.height) != (self.width, self.height):
+            raise ConfigError(f"view camera is {view_camera.width}x{view_camera.height}, the "
+                              f"renderer draws {self.width}x{self.height}")
+        ctx.viewport = (0, 0, self.width, self.height)
+        ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
+        ctx.depth_func = "<"
+        if self._plate_tex is None:
+            ctx.clear(*self._bg_rgb, 1.0, depth=1.0)
+        else:
+            ctx.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
+            ctx.disable(moderngl.DEPTH_TEST)
+            self._plate_tex.use(0)
+            self._set(self._plate_prog, "u_plate", 0)
+            self._plate_vao.render(moderngl.TRIANGLES, vertices=3)
+        ctx.enable(moderngl.DEPTH_TEST)
+        vp = gl_projection(view_camera, cfg.near_m, cfg.far_m)
+        vp_bytes = vp.T.astype("f4").tobytes()  # GLSL matrices are column-major
+        if cfg.floor_bgr is not None:
+            self._floor_prog["u_view_proj"].write(vp_bytes)
+            b, g, r = cfg.floor_bgr
+            self._set(self._floor_prog, "u_floor_rgb", (r / 255, g / 255, b / 255))
+            self._set(self._floor_prog, "u_tile_m", cfg.floor_tile_m)
+            self._floor_vao.render(moderngl.TRIANGLE_STRIP)
+        active = self.active_faces(view_camera)
+        if active:
+            self._draw_relief(view_camera, vp_bytes, active)
+        self.frames_rendered += 1
+
+    def _draw_relief(self, view: PinholeCamera, vp_bytes: bytes, active: list[int]) -> None:
+        prog = self._prog
+        cfg = self.config
+        n = len(active)
+        M = np.zeros((MAX_FACES, 3, 3))
+        m = np.zeros((MAX_FACES, 3))
+        hn = np.zeros((MAX_FACES, 3))
+        hb = np.zeros(MAX_FACES)
+        size = np.zeros((MAX_FACES, 2))
+        centre = np.zeros((MAX_FACES, 3))
+        layers = np.zeros(MAX_FACES, np.int32)
+        box_c = np.asarray(self.box.centre_m, np.float64)
+        for j, i in enumerate(active):
+            s = self._slots[i]
+            cam, f = s.face.camera, s.face
+            M[j] = cam.K @ cam.R
+            m[j] = cam.K @ cam.t
+            e = f.half_extent_m
+            hn[j] = f.normal / (2 * e)
+            hb[j] = (e - float(box_c @ f.normal)) / (2 * e)
+            size[j] = (cam.width, cam.height)
+            centre[j] = cam.center_m
+            layers[j] = 2 * i + s.front
+        prog["u_view_proj"].write(vp_bytes)  # type: ignore[union-attr]
+        self._set(prog, "u_eye", tuple(view.center_m))
+        self._set(prog, "u_box_min", tuple(self._box_min))
+        self._set(prog, "u_box_max", tuple(self._box_max))
+        self._set(prog, "u_n_faces", n)
+        if "u_layer" in prog:
+            prog["u_layer"].write(layers.astype("i4").tobytes())  # type: ignore[union-attr]
+        # mat3 uniforms are column-major: write each K R transposed
+        self._write(prog, "u_M", np.transpose(M, (0, 2, 1)))
+        self._write(prog, "u_m", m)
+        self._write(prog, "u_hn", hn)
+        self._write(prog, "u_hb", hb)
+        self._write(prog, "u_size_px", size)
+        self._write(prog, "u_cam_centre", centre)
+        self._set(prog, "u_inv_tex_size", (1.0 / self._tex_size[0], 1.0 / self._tex_size[1]))
+        self._set(prog, "u_px_per_step", float(cfg.px_per_step))
+        self._set(prog, "u_min_steps", int(cfg.min_steps))
+        self._set(prog, "u_max_steps", int(cfg.max_steps))
+        self._set(prog, "u_refine_steps", int(cfg.refine_steps))
+        self._set(prog, "u_visible_eps", float(cfg.visible_eps))
+        self._set(prog, "u_blend_power", float(cfg.blend_power))
+        assert self._colour_tex is not None and self._height_tex is not None
+        self._height_tex.use(0)
+        self._colour_tex.use(1)
+        self._set(prog, "u_height", 0)
+        self._set(prog, "u_colour", 1)
+        # keep only the box's back faces: one fragment per pixel, eye may be inside the box.
+        # OpenCV cameras flip both y and z against OpenGL's, so winding is preserved and the
+        # outward-CCW triangles stay CCW when they face the viewer.
+        self.ctx.front_face = "ccw"
+        self.ctx.cull_face = "front"
+        self.ctx.enable(moderngl.CULL_FACE)
+        self._box_vao.render(moderngl.TRIANGLES)
+        self.ctx.disable(moderngl.CULL_FACE)
+
+    # ------------------------------------------------------------------ read back
+    def read_rgb(self, fbo: moderngl.Framebuffer | None = None) -> NDArray[np.uint8]:
+        """(H, W, 3) uint8 RGB of the bound (or given) framebuffer, top row first."""
+        target = fbo or self.ctx.fbo
+        data = target.read(viewport=(0, 0, self.width, self.height), components=3)
+        img = np.frombuffer(data, np.uint8).reshape(self.height, self.width, 3)
+        return np.ascontiguousarray(img[::-1])
+
+    def read_depth_m(self, fbo: moderngl.Framebuffer | None = None) -> NDArray[np.float64]:
+        """(H, W) camera z (m) of the last render; inf where nothing was drawn."""
+        target = fbo or self.ctx.fbo
+        data = target.read(viewport=(0, 0, self.width, self.height), attachment=-1, components=1,
+                           dtype="f4")
+        d = np.frombuffer(data, np.float32).reshape(self.height, self.width)[::-1]
+        return depth_buffer_to_z(d, self.config.near_m, self.config.far_m)
+
+    def release(self) -> None:
+        for s in self._slots:
+            for pbo in (s.pbo_colour, s.pbo_height):
+                if pbo is not None:
+                    pbo.release()
+        for obj in (self._colour_tex, self._height_tex, self._plate_tex, self._box_vao,
+                    self._box_vbo, self._box_ibo, self._floor_vao, self._floor_vbo,
+                    self._plate_vao, self._prog, self._plate_prog, self._floor_prog):
+            if obj is not None:
+                obj.release()
+
+
+def offscreen_target(ctx: moderngl.Context, width: int, height: int) -> moderngl.Framebuffer:
+    """An RGBA8 + float depth framebuffer for headless rendering and tests."""
+    return ctx.framebuffer(color_attachments=[ctx.renderbuffer((width, height), 4)],
+                           depth_attachment=ctx.depth_renderbuffer((width, height)))
+
+
+def orbit_camera(box: BoxConfig, azimuth_deg: float, elevation_deg: float, distance_m: float,
+                 width: int, height: int, fov_deg: float) -> PinholeCamera:
+    """A view camera on a sphere around the box centre (azimuth 0 = +z side, 90 = +x)."""
+    c = np.asarray(box.centre_m, np.float64)
+    az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
+    eye = c + distance_m * np.array([math.sin(az) * math.cos(el), math.sin(el),
+                                     math.cos(az) * math.cos(el)])
+    return PinholeCamera.looking_at(eye, c, width, height, fov_deg)
