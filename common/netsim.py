@@ -306,8 +306,9 @@ class NetSpec:
                 continue
             if "=" not in token:
                 raise ConfigError(
-                    f"network spec item '{token}' is not 'field=value'; fields are "
-                    f"{', '.join(_FORMS)}", key=token, hint=f"in --net '{text}'")
+                    f"network spec item '{token}' is not 'field=value'; expected fields "
+                    f"{', '.join(_FORMS)}, e.g. 'rate=100mbit,delay=5ms,jitter=2ms,loss=0.1%'",
+                    key=token, hint=f"in --net '{text}'")
             name, value = (s.strip() for s in token.split("=", 1))
             name = name.lower()
             if name in _GE_KEYS and name not in _FORMS:
