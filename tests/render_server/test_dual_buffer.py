@@ -1,0 +1,198 @@
+"""Dual buffer: swap rules, drops, staleness, and a concurrent stress test."""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import threading
+import time
+
+import pytest
+
+from common.errors import ConfigError
+from render_server.dual_buffer import DualBuffer, FrameSet
+
+PAIRS = ("front", "right", "back", "left", "top")
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0
+
+    def __call__(self) -> int:
+        return self.now
+
+
+def test_swaps_when_every_pair_delivered_the_same_index() -> None:
+    clock = FakeClock()
+    buf = DualBuffer(PAIRS[:3], 0.05, clock_ns=clock)
+    assert buf.put("front", 1, "f1", 0)
+    assert buf.put("right", 1, "r1", 0)
+    assert buf.front() is None
+    assert buf.put("back", 1, "b1", 0)
+    fs = buf.front()
+    assert fs is not None and fs.complete and fs.trigger_index == 1 and fs.sequence == 0
+    assert {p: f.payload for p, f in fs.frames.items()} == {"front": "f1", "right": "r1",
+                                                            "back": "b1"}
+    with pytest.raises(TypeError):
+        fs.frames["front"] = fs.frames["right"]  # type: ignore[index]
+
+
+def test_deadline_keeps_late_pair_frame_and_flags_it_stale() -> None:
+    clock = FakeClock()
+    buf = DualBuffer(PAIRS[:2], 0.05, clock_ns=clock)
+    buf.put("front", 1, "f1", 0)
+    buf.put("right", 1, "r1", 0)
+    buf.put("front", 2, "f2", 0)
+    clock.now = 40_000_000
+    assert buf.front().trigger_index == 1  # type: ignore[union-attr]
+    clock.now = 51_000_000
+    fs = buf.front()
+    assert fs is not None and fs.trigger_index == 2 and fs.by_deadline
+    assert fs.stale == {"right"} and fs.frames["right"].payload == "r1"
+    assert fs.frames["front"].payload == "f2"
+    # the late frame of index 2 now arrives: dropped, never shown after the newer set
+    assert not buf.put("right", 2, "r2", 0)
+    assert buf.stats.pairs["right"].dropped_late == 1
+    assert buf.front().frames["right"].payload == "r1"  # type: ignore[union-attr]
+
+
+def test_newer_complete_set_supersedes_older_open_set() -> None:
+    clock = FakeClock()
+    buf = DualBuffer(PAIRS[:2], 1.0, clock_ns=clock)
+    buf.put("front", 5, "f5", 0)
+    buf.put("front", 6, "f6", 0)
+    buf.put("right", 6, "r6", 0)
+    fs = buf.front()
+    assert fs is not None and fs.trigger_index == 6 and fs.complete
+    assert buf.stats.pairs["front"].dropped_superseded == 1
+    assert buf.open_indices == []
+    assert not buf.put("right", 5, "r5", 0)
+    assert not buf.put("front", 6, "again", 0)
+
+
+def test_dead_pair_stops_being_waited_for_and_revives() -> None:
+    clock = FakeClock()
+    buf = DualBuffer(PAIRS[:2], 0.01, dead_after_misses=2, clock_ns=clock)
+    for k in range(1, 4):
+        buf.put("front", k, k, 0)
+        clock.now += 20_000_000
+        buf.front()
+    assert not buf.stats.pairs["right"].live
+    before = buf.stats.deadline_swaps
+    buf.put("front", 10, 10, 0)        # no wait: right is not live
+    fs = buf.front()
+    assert fs is not None and fs.trigger_index == 10 and not fs.by_deadline
+    assert buf.stats.deadline_swaps == before
+    assert fs.missing == frozenset()  # not live -> not missing
+    buf.put("right", 11, "r", 0)       # revives
+    assert buf.stats.pairs["right"].live
+    assert buf.front().trigger_index == 10  # type: ignore[union-attr]
+
+
+def test_bad_arguments_are_named() -> None:
+    with pytest.raises(ConfigError, match="duplicate"):
+        DualBuffer(["a", "a"], 0.1)
+    with pytest.raises(ConfigError, match="deadline"):
+        DualBuffer(["a"], 0)
+    with pytest.raises(ConfigError, match="unknown pair 'x'"):
+        DualBuffer(["a"], 0.1).put("x", 0, None, 0)
+
+
+def _check(fs: FrameSet, last: dict[str, int], last_seq: int, last_index: int) -> None:
+    assert fs.sequence > last_seq and fs.trigger_index > last_index
+    for p, f in fs.frames.items():
+        # payload is written by the producer as (pair, index): any tearing shows here
+        assert f.payload == (p, f.trigger_index)
+        if p in fs.stale:
+            assert f.trigger_index < fs.trigger_index
+        else:
+            assert f.trigger_index == fs.trigger_index
+        assert f.trigger_index >= last.get(p, -1), "an older frame shown after a newer one"
+        last[p] = f.trigger_index
+
+
+@pytest.mark.parametrize("deadline_s", [5.0, 0.002])
+def test_stress_concurrent_writers_never_expose_a_mixed_set(deadline_s: float) -> None:
+    buf = DualBuffer(PAIRS, deadline_s)
+    n_frames = 300
+    stop = threading.Event()
+    errors: list[BaseException] = []
+    seen: list[FrameSet] = []
+
+    def writer(pair: str, seed: int) -> None:
+        rng = random.Random(seed)
+        for k in range(n_frames):
+            if deadline_s < 1 and rng.random() < 0.1:
+                continue                     # a lost frame
+            buf.put(pair, k, (pair, k), time.monotonic_ns())
+            if rng.random() < 0.3:
+                time.sleep(rng.random() * 0.001)
+
+    def reader() -> None:
+        last: dict[str, int] = {}
+        last_seq, last_index = -1, -1
+        try:
+            while not stop.is_set():
+                fs = buf.front()
+                if fs is None or fs.sequence == last_seq:
+                    continue
+                _check(fs, last, last_seq, last_index)
+                if deadline_s > 1:
+                    assert fs.complete and set(fs.frames) == set(PAIRS)
+                last_seq, last_index = fs.sequence, fs.trigger_index
+                seen.append(fs)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=writer, args=(p, i)) for i, p in enumerate(PAIRS)]
+    readers = [threading.Thread(target=reader) for _ in range(2)]
+    for t in readers + threads:
+        t.start()
+    for t in threads:
+        t.join()
+    time.sleep(0.01)
+    stop.set()
+    for t in readers:
+        t.join()
+    assert not errors, errors[0]
+    assert len(seen) > 20
+    s = buf.stats
+    if deadline_s > 1:
+        assert s.deadline_swaps == 0 and s.swaps == n_frames
+        assert all(p.shown == n_frames for p in s.pairs.values())
+    else:
+        received = sum(p.received for p in s.pairs.values())
+        accounted = sum(p.shown + p.dropped_late + p.dropped_duplicate + p.dropped_superseded
+                        for p in s.pairs.values())
+        open_frames = sum(len(v) for v in buf._open.values())
+        assert received == accounted + open_frames
+
+
+def test_asyncio_reader_gets_each_new_set() -> None:
+    buf = DualBuffer(PAIRS[:2], 1.0)
+
+    async def main() -> list[int]:
+        loop = asyncio.get_running_loop()
+
+        def produce() -> None:
+            for k in range(5):
+                time.sleep(0.005)
+                buf.put("front", k, k, 0)
+                buf.put("right", k, k, 0)
+
+        task = loop.run_in_executor(None, produce)
+        got: list[int] = []
+        seq = -1
+        while len(got) < 5:
+            fs = await asyncio.wait_for(buf.wait_newer_async(seq), 2.0)
+            got.append(fs.trigger_index)
+            seq = fs.sequence
+            if fs.trigger_index == 4:
+                break
+        await task
+        return got
+
+    got = asyncio.run(main())
+    assert got == sorted(got) and got[-1] == 4
+    assert buf.wait_newer(buf.front().sequence, timeout_s=0.01) is None  # type: ignore[union-attr]
