@@ -350,8 +350,9 @@ class WalkerScene:
                 rgb[sel] = self._shade(part, pts[sel], view[sel], look)
             colour[ys, xs] = rgb * 255.0
         if noise and self.options.noise_sigma > 0:
-            colour += self._noise_rng(camera, time_s, hard_case).normal(
-                0.0, self.options.noise_sigma, size=colour.shape).astype(np.float32)
+            rng = self._noise_rng(camera, time_s, hard_case)
+            colour += np.float32(self.options.noise_sigma) * rng.standard_normal(
+                colour.shape, dtype=np.float32)
         out = np.clip(np.rint(colour), 0, 255).astype(np.uint8)
         return SynthView(colour=out, depth_m=depth, silhouette=silhouette, part_id=part_id,
                          points_m=points, time_s=float(time_s), hard_case=hard_case)
@@ -387,45 +388,60 @@ class WalkerScene:
         """Studio colour (H, W, 3) float32 0..255: backdrop above the horizon, floor below."""
         o = self.options
         h, w = camera.height, camera.width
-        d = _rect_rays(M, 0, w, 0, h).reshape(h, w, 3)
-        dn_y = (d[..., 1] / np.linalg.norm(d, axis=-1)).astype(np.float32)
+        # ray components as (H, 1) + (1, W) sums: no (H, W, 3) temporaries
+        u = np.arange(w, dtype=np.float32)[None, :]
+        v = np.arange(h, dtype=np.float32)[:, None]
+        m = M.astype(np.float32)
+        dx, dy, dz = (m[i, 0] * u + m[i, 1] * v + m[i, 2] for i in range(3))
+        norm = np.sqrt(dx * dx + dy * dy + dz * dz)
         backdrop = np.asarray(o.backdrop_bgr, dtype=np.float32)
-        colour = backdrop * (0.94 + 0.1 * dn_y)[..., None]
-        floor_y = self.floor_y_m
+        colour = backdrop * (0.94 + 0.1 * dy / norm)[..., None]
         with np.errstate(divide="ignore", invalid="ignore"):
-            t_f = (floor_y - eye[1]) / d[..., 1]
+            t_f = np.float32(self.floor_y_m - eye[1]) / dy
         on_floor = np.isfinite(t_f) & (t_f > 0)
         fy, fx = np.nonzero(on_floor)
         if not len(fy):
             return colour
-        f_pts = eye + t_f[fy, fx, None] * d[fy, fx]
+        t_sel = t_f[fy, fx]
+        px = eye[0] + t_sel * dx[fy, fx] - self.box_centre_m[0]
+        pz = eye[2] + t_sel * dz[fy, fx] - self.box_centre_m[2]
         span = float(np.linalg.norm(self.box_size_m[[0, 2]]))
-        r = np.hypot(f_pts[:, 0] - self.box_centre_m[0], f_pts[:, 2] - self.box_centre_m[2])
+        r = np.sqrt(px * px + pz * pz)
         shade = (0.97 - 0.12 * np.clip(r / (3.0 * span), 0.0, 1.0)).astype(np.float32)
         if parts and look.shadow_strength > 0:
-            lit = self._unshadowed(f_pts, parts, look.key_dir)
-            shade = np.where(lit, shade, shade * np.float32(1.0 - look.shadow_strength))
+            f_xz = np.stack([px + self.box_centre_m[0], pz + self.box_centre_m[2]], axis=1)
+            shadowed = self._shadowed(f_xz.astype(np.float64), parts, look.key_dir)
+            shade[shadowed] *= np.float32(1.0 - look.shadow_strength)
         colour[fy, fx] = np.asarray(o.floor_bgr, dtype=np.float32) * shade[:, None]
         return colour
 
-    def _unshadowed(self, f_pts: F64, parts: tuple[BodyPart, ...], light: F64) -> NDArray[np.bool_]:
-        """Which floor points see the key light (shadow ray hits no part)."""
-        lit = np.ones(len(f_pts), dtype=bool)
-        floor_y = self.floor_y_m
+    def _shadowed(self, f_xz: F64, parts: tuple[BodyPart, ...], light: F64) -> NDArray[np.intp]:
+        """Indices of the floor points (x, z) whose ray to the key light hits a part."""
         if light[1] <= 1e-3:
-            return lit
+            return np.zeros(0, dtype=np.intp)
+        floor_y = self.floor_y_m
+        # each part's shadow lies in a disc around its bounding sphere's shadowed centre
+        discs = []
         for part in parts:
             c, r = part.bounding_sphere()
-            # the part's shadow lies within this disc around the sphere's shadowed centre
             c_floor = c - (c[1] - floor_y) / light[1] * light
-            reach = r / light[1]
-            near = np.nonzero((f_pts[:, 0] - c_floor[0]) ** 2 + (f_pts[:, 2] - c_floor[2]) ** 2
-                              <= reach * reach)[0]
+            discs.append((c_floor[[0, 2]], r / light[1]))
+        lo = np.min([c - r for c, r in discs], axis=0)
+        hi = np.max([c + r for c, r in discs], axis=0)
+        cand = np.nonzero((f_xz[:, 0] >= lo[0]) & (f_xz[:, 0] <= hi[0])
+                          & (f_xz[:, 1] >= lo[1]) & (f_xz[:, 1] <= hi[1]))[0]
+        if not len(cand):
+            return cand
+        sub = f_xz[cand]
+        hit = np.zeros(len(cand), dtype=bool)
+        for part, (c_xz, reach) in zip(parts, discs, strict=True):
+            near = np.nonzero(~hit & (((sub - c_xz) ** 2).sum(axis=1) <= reach * reach))[0]
             if not len(near):
                 continue
-            t = _intersect(part, f_pts[near], light)
-            lit[near[np.isfinite(t)]] = False
-        return lit
+            origins = np.column_stack([sub[near, 0], np.full(len(near), floor_y),
+                                       sub[near, 1]])
+            hit[near[np.isfinite(_intersect(part, origins, light))]] = True
+        return cand[hit]
 
     def _noise_rng(self, camera: PinholeCamera, time_s: float,
                    hard_case: str | None) -> np.random.Generator:
