@@ -35,6 +35,17 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
 }
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """'720x576' -> (720, 576), for every ``--size`` option; a clear error otherwise."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ReliefError(f"--size must look like 720x576, got '{text}'") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise ReliefError(f"--size {w}x{h} is outside 16..8192 px")
+    return w, h
+
+
 def _usage() -> str:
     width = max(len(name) for name in SUBCOMMANDS)
     lines = ["usage: relief <command> [options]", "", "commands:"]

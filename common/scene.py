@@ -134,7 +134,9 @@ class SceneConfig:
     pairs: tuple[PairConfig, ...]
     source_path: Path | None = None
     seed: int = 0
-    extra: Mapping[str, Any] = field(default_factory=dict)
+    #: the ``[input]`` table (wheel / joystick / orbit / scripted path), validated by
+    #: render_server.input when the server starts
+    input: Mapping[str, Any] = field(default_factory=dict)
 
     def pair(self, face: str) -> PairConfig:
         for p in self.pairs:
@@ -351,10 +353,12 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
     if not 1 <= len(pairs) <= 5:
         raise ConfigError(f"a scene needs 1 to 5 camera pairs, found {len(pairs)}", file=file,
                           key="pairs", hint="add a [pairs.front] table with left/right sources")
+    # [input] belongs to the render server's input layer, which validates it by name
+    input_table = root.get("input", dict, {})
     root.finish()
     return SceneConfig(name=name, box=box, background=background, frames=frames, trigger=trigger,
                        server=server, pairs=tuple(pairs), source_path=Path(file) if file else None,
-                       seed=seed)
+                       seed=seed, input=input_table)
 
 
 def load_scene(path: str | Path) -> SceneConfig:

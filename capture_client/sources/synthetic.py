@@ -21,7 +21,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from capture_client.sources.base import Pacer, SourceConfig, SourceUri, ThreadedFrameSource
-from common.errors import ConfigError
+from capture_client.trigger_listener import TriggerTickListener
+from common.errors import ConfigError, SourceEnded
 from common.geometry import StereoRig
 from common.groundtruth import walker_for
 from common.scene import SceneConfig
@@ -114,7 +115,8 @@ class SyntheticSource(ThreadedFrameSource):
     trust_monotonic_timestamps = True
 
     def __init__(self, config: SourceConfig, cycle: SyntheticCycle, side: str, *,
-                 max_frames: int | None = None) -> None:
+                 max_frames: int | None = None,
+                 trigger: TriggerTickListener | None = None) -> None:
         super().__init__(config, backpressure=not config.pace)
         if side not in ("left", "right"):
             raise ConfigError(f"synthetic source side must be 'left' or 'right', got '{side}'",
@@ -123,12 +125,15 @@ class SyntheticSource(ThreadedFrameSource):
         self.side = side
         self.max_frames = max_frames
         self._index = 0
+        self._last_tick = -1
+        self._trigger = trigger
         self._pacer = Pacer(cycle.fps if config.pace else None)
 
     @classmethod
     def from_uri(cls, uri: str, scene: SceneConfig, *, cycle: SyntheticCycle | None = None,
                  pace: bool = True, max_frames: int | None = None,
-                 cycle_config: SyntheticCycleConfig | None = None) -> SyntheticSource:
+                 cycle_config: SyntheticCycleConfig | None = None,
+                 trigger: TriggerTickListener | None = None) -> SyntheticSource:
         """``synthetic://FACE/SIDE[?frames=N]``; pass the pair's shared ``cycle`` if made."""
         u = SourceUri.parse(uri)
         u.check_params({"frames"})
@@ -144,16 +149,27 @@ class SyntheticSource(ThreadedFrameSource):
             raise ConfigError(f"synthetic source '{uri}' is for pair '{face}', not "
                               f"'{cycle.face}'", key="source")
         return cls(SourceConfig(name=f"{face}.{side}", fps=scene.frames.fps, pace=pace),
-                   cycle, side or "left", max_frames=max_frames)
+                   cycle, side or "left", max_frames=max_frames, trigger=trigger)
 
     def open_device(self) -> None:
         self.cycle.frames()   # render (or load) before the first frame is due
 
     def read_frame(self) -> tuple[NDArray[np.uint8], int | None, int | None]:
-        from common.errors import SourceEnded
         if self.max_frames is not None and self._index >= self.max_frames:
             raise SourceEnded(f"source '{self.name}' delivered its {self.max_frames} frames")
         stack = self.cycle.frames()[0 if self.side == "left" else 1]
+        if self._trigger is not None:
+            # triggered by the server's clock: both cameras of every pair fire on each tick
+            while True:
+                tick = self._trigger.wait_after(self._last_tick, timeout_s=0.5)
+                if tick is not None:
+                    break
+                if self._stop_event.is_set():
+                    raise SourceEnded(f"source '{self.name}' was stopped")
+            self._last_tick = tick.frame_index
+            self._index += 1
+            image = np.ascontiguousarray(stack[tick.frame_index % len(stack)])
+            return image, None, tick.frame_index
         due = self._pacer.wait(self._index, self._stop_event)
         image = np.ascontiguousarray(stack[self._index % len(stack)])
         index = self._index

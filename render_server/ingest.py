@@ -1,0 +1,177 @@
+"""Ingest: receive every pair's stream on the server's bind address and decode off the loop.
+
+A ZeroMQ PULL socket (bound; clients PUSH-connect, so they stay stateless and reconnect by
+themselves) is read by one asyncio task. Headers are parsed on the loop (cheap, bounded by
+``common.wire`` limits); colour / mask / depth decoding runs in a thread pool (OpenCV and
+zstd release the GIL). A frame that is not newer than the last one accepted from its pair
+is dropped as late and counted — it is never shown after a newer one. Malformed or
+unknown-version messages are rejected, counted by reason and logged (rate-limited), and
+never stop the server. Decoded frames go to ``on_frame`` (the dual buffer's writer).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import zmq
+import zmq.asyncio
+
+from common import wire
+from common.codecs import DecodedFrame
+from common.errors import WireError
+from render_server.stats import ServerStats
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """Bind address, queue bounds and decode threads of the ingest."""
+
+    bind: str = "tcp://127.0.0.1:5555"
+    rcvhwm: int = 32
+    decode_threads: int = 2
+    rcvbuf_bytes: int = 4 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class IngestedFrame:
+    """A decoded pair-frame ready for the dual buffer."""
+
+    pair: str
+    trigger_index: int
+    capture_ns: int
+    receive_ns: int
+    calibration_id: str
+    image: DecodedFrame
+
+
+class ZmqFrameReceiver:
+    """Receives, validates, orders and decodes pair-frames; start/stop like any service."""
+
+    def __init__(self, config: IngestConfig, stats: ServerStats,
+                 on_frame: Callable[[IngestedFrame], None], *,
+                 context: zmq.asyncio.Context | None = None,
+                 expected_calibration: dict[str, str] | None = None) -> None:
+        self.config = config
+        self.stats = stats
+        self.on_frame = on_frame
+        self.expected_calibration = expected_calibration or {}
+        self._ctx = context or zmq.asyncio.Context.instance()
+        self._sock: zmq.asyncio.Socket | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._pool = ThreadPoolExecutor(max_workers=config.decode_threads,
+                                        thread_name_prefix="decode")
+        self._last_trigger: dict[str, int] = {}
+        self._last_log_s = 0.0
+        self._inflight: set[asyncio.Future[None]] = set()
+        self.clients: dict[str, wire.ClientHello] = {}
+        self.client_stats: dict[str, dict[str, int | float]] = {}
+        self.bound_endpoint: str | None = None
+
+    def _socket_options(self, sock: zmq.asyncio.Socket) -> None:
+        """Hook for subclasses (CURVE security) to configure the socket before bind."""
+
+    async def start(self) -> None:
+        if self._task is not None:
+            return
+        sock = self._ctx.socket(zmq.PULL)
+        sock.setsockopt(zmq.RCVHWM, self.config.rcvhwm)
+        sock.setsockopt(zmq.RCVBUF, self.config.rcvbuf_bytes)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.MAXMSGSIZE, wire.MAX_MESSAGE_BYTES)
+        self._socket_options(sock)
+        sock.bind(self.config.bind)
+        self.bound_endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self._sock = sock
+        self._task = asyncio.create_task(self._run(), name="ingest")
+
+    async def stop(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
+        if self._inflight:
+            await asyncio.gather(*self._inflight, return_exceptions=True)
+        if self._sock is not None:
+            self._sock.close(linger=0)
+            self._sock = None
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.stats.reject(reason)
+        now = time.monotonic()
+        if now - self._last_log_s > 1.0:   # a flood of garbage must not flood the log
+            self._last_log_s = now
+            log.warning("rejected message (%s): %s", reason, detail)
+
+    async def _run(self) -> None:
+        assert self._sock is not None
+        loop = asyncio.get_running_loop()
+        while True:
+            try:
+                parts = await self._sock.recv_multipart(copy=True)
+            except asyncio.CancelledError:
+                raise
+            except zmq.ZMQError as exc:
+                self._reject("socket", str(exc))
+                await asyncio.sleep(0.01)
+                continue
+            try:
+                msg = wire.parse(parts)
+            except WireError as exc:
+                text = str(exc)
+                reason = "version" if "protocol version" in text else "malformed"
+                self._reject(reason, text)
+                continue
+            if isinstance(msg, wire.FramePacket):
+                self._accept_frame(msg, loop)
+            elif isinstance(msg, wire.ClientHello):
+                self.clients[msg.pair] = msg
+                log.info("client %s for pair '%s' (%dx%d @ %.1f fps, calibration %s)",
+                         msg.client_id, msg.pair, msg.width, msg.height, msg.fps,
+                         msg.calibration_id)
+            elif isinstance(msg, wire.ClientStats):
+                self.client_stats[msg.pair] = dict(msg.counters)
+            else:
+                self._reject("unexpected", f"{type(msg).__name__} is not sent to the server")
+
+    def _accept_frame(self, pkt: wire.FramePacket, loop: asyncio.AbstractEventLoop) -> None:
+        expected = self.expected_calibration.get(pkt.pair)
+        if expected is not None and pkt.calibration_id != expected:
+            self._reject("calibration", f"pair '{pkt.pair}' sent calibration "
+                         f"'{pkt.calibration_id}', the scene has '{expected}'")
+            return
+        self.stats.received(pkt.pair, pkt.payload_bytes(), pkt.send_ns, pkt.trigger_index)
+        last = self._last_trigger.get(pkt.pair)
+        if last is not None and pkt.trigger_index <= last:
+            self.stats.dropped(pkt.pair, "late")
+            return
+        self._last_trigger[pkt.pair] = pkt.trigger_index
+        receive_ns = time.time_ns()
+        fut = loop.run_in_executor(self._pool, self._decode_and_deliver, pkt, receive_ns)
+        self._inflight.add(fut)
+        fut.add_done_callback(self._inflight.discard)
+
+    def _decode_and_deliver(self, pkt: wire.FramePacket, receive_ns: int) -> None:
+        try:
+            image = pkt.decode()
+        except WireError as exc:   # CodecError is a WireError
+            self._reject("codec", f"pair '{pkt.pair}' frame {pkt.trigger_index}: {exc}")
+            return
+        self.stats.decoded(pkt.pair)
+        try:
+            self.on_frame(IngestedFrame(pair=pkt.pair, trigger_index=pkt.trigger_index,
+                                        capture_ns=pkt.capture_ns, receive_ns=receive_ns,
+                                        calibration_id=pkt.calibration_id, image=image))
+        except Exception:  # the buffer's problem must not kill the decode pool
+            log.exception("delivering frame %d of pair '%s' failed", pkt.trigger_index,
+                          pkt.pair)
