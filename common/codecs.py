@@ -488,7 +488,7 @@ def _nibbles_encode(s: npt.NDArray[np.int64]) -> bytes:
     nnib = np.maximum(1, (nbits + 2) // 3)
     total = int(nnib.sum())
     owner = np.repeat(np.arange(s.size), nnib)
-    first = np.concatenate(([0], np.cumsum(nnib)[:-1]))
+    first = np.cumsum(nnib) - nnib
     k = np.arange(total) - np.repeat(first, nnib)
     nib = ((s[owner] >> (3 * k)) & 7).astype(np.uint8)
     nib |= np.where(k < nnib[owner] - 1, 8, 0).astype(np.uint8)

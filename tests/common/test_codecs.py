@@ -1,0 +1,271 @@
+"""Codecs: lossless depth round trips within the quantisation bound, mask and colour
+fidelity, and malformed / oversized / bomb payloads rejected before allocation."""
+
+from __future__ import annotations
+
+import struct
+
+import cv2
+import numpy as np
+import pytest
+import zstandard
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import codecs
+from common.codecs import DepthCodec
+from common.errors import CodecError
+
+DEPTH_CODECS = [DepthCodec(16, "none", "raw"), DepthCodec(16, "none", "zstd", 3),
+                DepthCodec(16, "left", "zstd", 1), DepthCodec(16, "grad", "zstd", 1),
+                DepthCodec(12, "grad", "zstd", 1), DepthCodec(16, "grad", "lz4"),
+                DepthCodec(16, "left", "rvl"), DepthCodec(12, "left", "rvl")]
+
+
+def blob(h: int = 60, w: int = 40, seed: int = 0, holes: bool = True):
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    r2 = ((xx - w / 2) / (0.4 * w)) ** 2 + ((yy - h / 2) / (0.45 * h)) ** 2
+    mask = r2 < 1
+    height = np.where(mask, 0.2 + 0.7 * np.sqrt(np.clip(1 - r2, 0, 1)), np.nan)
+    if holes:
+        height[rng.random((h, w)) < 0.02] = np.nan  # holes inside the silhouette
+    base = 120 + 60 * np.sin(xx / 5)[..., None] * np.cos(yy / 7)[..., None]
+    bgr = np.clip(base + [0, 20, -20], 0, 255).astype(np.uint8)
+    return bgr, mask, height.astype(np.float32)
+
+
+@pytest.mark.parametrize("codec", DEPTH_CODECS, ids=lambda c: c.name)
+def test_depth_round_trip_within_quantisation(codec: DepthCodec) -> None:
+    _, _, height = blob()
+    payload = codecs.encode_depth(height, codec)
+    back = codecs.decode_depth(payload)
+    assert back.dtype == np.float32 and back.shape == height.shape
+    np.testing.assert_array_equal(np.isnan(back), np.isnan(height))
+    bound = 0.5 / ((1 << codec.bits) - 2) + 1e-7
+    assert np.nanmax(np.abs(back - height)) <= bound
+    # lossless on the codes themselves
+    np.testing.assert_array_equal(codecs.decode_depth_codes(payload),
+                                  codecs.quantise_height(height, codec.bits))
+    assert codecs.peek(payload).codec == codec.name.rstrip("0123456789") or \
+        codecs.peek(payload).codec == f"q{codec.bits}-{codec.predictor}-{codec.coder}"
+
+
+@pytest.mark.parametrize("codec", DEPTH_CODECS, ids=lambda c: c.name)
+@pytest.mark.parametrize("shape", [(0, 0), (1, 1), (1, 7), (5, 1), (0, 9)])
+def test_depth_degenerate_shapes(codec: DepthCodec, shape: tuple[int, int]) -> None:
+    for fill in (np.nan, 0.0, 1.0):
+        h = np.full(shape, fill, np.float32)
+        back = codecs.decode_depth(codecs.encode_depth(h, codec))
+        assert back.shape == shape
+        np.testing.assert_array_equal(np.isnan(back), np.isnan(h))
+
+
+def test_quantise_edges_and_non_finite() -> None:
+    h = np.array([[0.0, 1.0, np.nan, np.inf, -np.inf, -0.5, 2.0, 0.5]], np.float32)
+    q = codecs.quantise_height(h, 16)
+    assert q.tolist() == [[1, 65535, 0, 0, 0, 1, 65535, 32768]]
+    assert codecs.quantise_height(h, 12).tolist() == [[1, 4095, 0, 0, 0, 1, 4095, 2048]]
+    back = codecs.dequantise_height(q, 16)
+    assert back[0, 0] == 0.0 and back[0, 1] == 1.0 and np.isnan(back[0, 2:5]).all()
+
+
+def test_grad_predictor_beats_raw_on_smooth_depth() -> None:
+    _, _, height = blob(200, 120, holes=False)  # as after error removal
+    raw = len(codecs.encode_depth(height, DepthCodec(16, "none", "zstd", 1)))
+    grad = len(codecs.encode_depth(height, DepthCodec(16, "grad", "zstd", 1)))
+    assert grad < 0.9 * raw
+
+
+@pytest.mark.parametrize("coder", ["zstd", "lz4", "raw"])
+@pytest.mark.parametrize("shape", [(60, 40), (3, 5), (0, 0), (1, 9)])
+def test_mask_round_trip(coder: str, shape: tuple[int, int]) -> None:
+    mask = np.random.default_rng(1).random(shape) < 0.5
+    back = codecs.decode_mask(codecs.encode_mask(mask, coder=coder))  # type: ignore[arg-type]
+    np.testing.assert_array_equal(back, mask)
+
+
+def psnr_in(mask: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    err = (a.astype(np.float64) - b.astype(np.float64))[mask]
+    return float(10 * np.log10(255.0 ** 2 / max(np.mean(err ** 2), 1e-12)))
+
+
+def test_colour_quality_and_background_cost() -> None:
+    bgr, mask, _ = blob(240, 160)
+    noisy_bg = bgr.copy()
+    noisy_bg[~mask] = np.random.default_rng(2).integers(0, 256, (int((~mask).sum()), 3))
+    filled = codecs.encode_color(noisy_bg, mask, 90)
+    unfilled = codecs.encode_color(noisy_bg, None, 90)
+    assert len(filled) < 0.5 * len(unfilled)  # background costs ~nothing once filled
+    back = codecs.decode_color(filled)
+    assert back.shape == bgr.shape
+    assert psnr_in(mask, back, bgr) >= 38.0
+
+
+@pytest.mark.parametrize("fill", ["smear", "mean", "none"])
+def test_fill_keeps_foreground(fill: str) -> None:
+    bgr, mask, _ = blob()
+    out = codecs.fill_background(bgr, mask, fill)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(out[mask], bgr[mask])
+    if fill != "none":
+        assert out[~mask].std(axis=0).max() < bgr[~mask].std(axis=0).max() + 1
+
+
+def test_colour_empty_and_bad_inputs() -> None:
+    empty = codecs.encode_color(np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), bool))
+    assert len(empty) == codecs.HEADER.size
+    assert codecs.decode_color(empty).shape == (0, 0, 3)
+    with pytest.raises(CodecError, match=r"colour must be uint8 \(H, W, 3\), got float32"):
+        codecs.encode_color(np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(CodecError, match=r"mask is \(3, 3\), expected \(4, 4\)"):
+        codecs.encode_color(np.zeros((4, 4, 3), np.uint8), np.zeros((3, 3), bool))
+    with pytest.raises(CodecError, match="quality 0 outside 1..100"):
+        codecs.encode_color(np.zeros((4, 4, 3), np.uint8), quality=0)
+
+
+def test_frame_round_trip_and_crop() -> None:
+    bgr, mask, height = blob(48, 64)
+    enc = codecs.encode_frame(bgr, mask, height, quality=95)
+    assert enc.crop == codecs.silhouette_crop(mask)
+    x, y, w, h = enc.crop
+    assert mask[y:y + h, x:x + w].sum() == mask.sum()
+    dec = codecs.decode_frame(enc, 64, 48)
+    np.testing.assert_array_equal(dec.mask, mask)
+    np.testing.assert_array_equal(np.isnan(dec.height01), np.isnan(height))
+    assert psnr_in(mask, dec.bgr, bgr) > 38
+    with pytest.raises(CodecError, match=r"crop .* does not fit a 10x10 frame"):
+        codecs.decode_frame(enc, 10, 10)
+
+
+# ----------------------------------------------------------------------------- malformed input
+
+def _depth_payload(codec: DepthCodec = codecs.DEFAULT_DEPTH_CODEC) -> bytes:
+    return codecs.encode_depth(blob()[2], codec)
+
+
+def test_header_errors() -> None:
+    good = _depth_payload()
+    with pytest.raises(CodecError, match="payload is 4 bytes, shorter than its 10-byte header"):
+        codecs.decode_depth(good[:4])
+    with pytest.raises(CodecError, match=r"payload magic is b'XX', expected b'RP'"):
+        codecs.decode_depth(b"XX" + good[2:])
+    with pytest.raises(CodecError, match="payload is a depth payload, expected colour"):
+        codecs.decode_color(good)
+    with pytest.raises(CodecError, match="depth payload has 13 bits per sample"):
+        codecs.decode_depth(good[:5] + b"\x0d" + good[6:])
+    with pytest.raises(CodecError, match="unknown coder id 9"):
+        codecs.decode_depth(good[:3] + b"\x09" + good[4:])
+
+
+def test_declared_dims_over_limit_rejected_before_allocation() -> None:
+    head = codecs.HEADER.pack(b"RP", b"D", codecs.CODER_ZSTD, codecs.PRED_GRAD, 16, 60000, 60000)
+    with pytest.raises(CodecError, match=r"depth payload declares 60000x60000 px, limit 4096x4096"):
+        codecs.decode_depth(head + b"\0" * 16)
+    small = codecs.CodecLimits(max_width_px=32, max_height_px=32)
+    with pytest.raises(CodecError, match="declares 40x60 px, limit 32x32"):
+        codecs.decode_depth(_depth_payload(), limits=small)
+
+
+def test_zstd_bomb_rejected() -> None:
+    head = codecs.HEADER.pack(b"RP", b"D", codecs.CODER_ZSTD, codecs.PRED_NONE, 16, 10, 10)
+    bomb = zstandard.ZstdCompressor(level=19).compress(b"\0" * 50_000_000)
+    with pytest.raises(CodecError, match="zstd frame declares 50000000 bytes, expected 200"):
+        codecs.decode_depth(head + bomb)
+    nosize = zstandard.ZstdCompressor(write_content_size=False).compress(b"\0" * 200)
+    with pytest.raises(CodecError, match="zstd frame declares unknown bytes, expected 200"):
+        codecs.decode_depth(head + nosize)
+    good = zstandard.ZstdCompressor().compress(b"\0" * 200)
+    with pytest.raises(CodecError, match="3 stray bytes after the zstd frame"):
+        codecs.decode_depth(head + good + b"abc")
+    with pytest.raises(CodecError, match="zstd"):
+        codecs.decode_depth(head + good[:-4])
+
+
+def test_lz4_oversize_rejected() -> None:
+    lz4_block = pytest.importorskip("lz4.block")
+    head = codecs.HEADER.pack(b"RP", b"M", codecs.CODER_LZ4, codecs.PRED_NONE, 1, 8, 8)
+    big = lz4_block.compress(b"\xff" * 100_000, store_size=False)
+    with pytest.raises(CodecError, match="lz4 data corrupt or larger than 8 bytes"):
+        codecs.decode_mask(head + big)
+
+
+def test_jpeg_dims_must_match_header() -> None:
+    bgr = np.zeros((16, 24, 3), np.uint8)
+    payload = codecs.encode_color(bgr)
+    assert codecs.jpeg_size(payload[codecs.HEADER.size:]) == (24, 16, 3)
+    lying = codecs.HEADER.pack(b"RP", b"C", codecs.CODER_JPEG, 0, 8, 24, 17) + \
+        payload[codecs.HEADER.size:]
+    with pytest.raises(CodecError, match="JPEG is 24x16 with 3 components, header says 24x17"):
+        codecs.decode_color(lying)
+    grey = cv2.imencode(".jpg", np.zeros((16, 24), np.uint8))[1].tobytes()
+    with pytest.raises(CodecError, match="1 components"):
+        codecs.decode_color(payload[:codecs.HEADER.size] + grey)
+    with pytest.raises(CodecError, match="not a JPEG"):
+        codecs.decode_color(payload[:codecs.HEADER.size] + b"GIF89a")
+
+
+def test_rvl_corruption_rejected() -> None:
+    payload = bytearray(_depth_payload(DepthCodec(16, "left", "rvl")))
+    body = codecs.HEADER.size
+    count, nsym = struct.unpack_from("<II", payload, body)
+    bad_count = payload.copy()
+    struct.pack_into("<I", bad_count, body, count + 1)
+    with pytest.raises(CodecError, match="RVL stream holds 2401 samples, expected 2400"):
+        codecs.decode_depth(bytes(bad_count))
+    bad_sym = payload.copy()
+    struct.pack_into("<I", bad_sym, body + 4, 10**9)
+    with pytest.raises(CodecError, match="RVL declares 1000000000 symbols"):
+        codecs.decode_depth(bytes(bad_sym))
+    with pytest.raises(CodecError, match="RVL"):
+        codecs.decode_depth(bytes(payload[:len(payload) // 2]))
+    with pytest.raises(CodecError, match="predictor 'left'"):
+        codecs.encode_depth(blob()[2], DepthCodec(16, "grad", "rvl"))
+
+
+def test_12_bit_code_above_range_rejected() -> None:
+    h = np.full((4, 4), 0.5, np.float32)
+    p = bytearray(codecs.encode_depth(h, DepthCodec(16, "none", "raw")))
+    p[5] = 12  # claim 12 bits: codes 32768 are out of range
+    with pytest.raises(CodecError, match="above the 12-bit maximum 4095"):
+        codecs.decode_depth(bytes(p))
+
+
+_PAYLOADS = [codecs.encode_color(blob()[0], blob()[1]), codecs.encode_mask(blob()[1]),
+             codecs.encode_mask(blob()[1], coder="raw")] + \
+    [_depth_payload(c) for c in DEPTH_CODECS]
+_DECODERS = {b"C": codecs.decode_color, b"M": codecs.decode_mask, b"D": codecs.decode_depth}
+
+
+@settings(max_examples=300, deadline=None)
+@given(idx=st.integers(0, len(_PAYLOADS) - 1), data=st.data())
+def test_fuzz_decoders_only_raise_codec_error(idx: int, data: st.DataObject) -> None:
+    payload = bytearray(_PAYLOADS[idx])
+    decoder = _DECODERS[bytes(payload[2:3])]
+    for _ in range(data.draw(st.integers(1, 4))):
+        action = data.draw(st.sampled_from(["flip", "cut", "append", "byte"]))
+        if action == "flip" and payload:
+            pos = data.draw(st.integers(0, len(payload) - 1))
+            payload[pos] ^= 1 << data.draw(st.integers(0, 7))
+        elif action == "byte" and payload:
+            pos = data.draw(st.integers(0, min(len(payload), 40) - 1))
+            payload[pos] = data.draw(st.integers(0, 255))
+        elif action == "cut":
+            payload = payload[:data.draw(st.integers(0, len(payload)))]
+        else:
+            payload += data.draw(st.binary(min_size=1, max_size=8))
+    try:
+        out = decoder(bytes(payload))
+    except CodecError:
+        return
+    assert out.shape[0] <= 4096 and out.shape[1] <= 4096
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.binary(max_size=200), st.sampled_from([b"C", b"M", b"D"]))
+def test_fuzz_random_bodies(body: bytes, kind: bytes) -> None:
+    head = codecs.HEADER.pack(b"RP", kind, 1 if kind != b"C" else 3, 0,
+                              {b"C": 8, b"M": 1, b"D": 16}[kind], 7, 5)
+    try:
+        _DECODERS[kind](head + body)
+    except CodecError:
+        pass
