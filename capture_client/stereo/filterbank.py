@@ -207,8 +207,17 @@ class SteerableFilterBank:
                                                   borderType=cv2.BORDER_REFLECT_101)
                 cv2.sepFilter2D(row_pass[a], cv2.CV_32F, one, ks[b], dst=basis[j],
                                 borderType=cv2.BORDER_REFLECT_101)
-        steered = self.steer.astype(np.float32) @ basis.reshape(len(self.basis), -1)
-        return steered.reshape(self.channels, h, w)
+        # steer with scaled in-place adds: a BLAS matmul here spins up OpenBLAS threads that
+        # fight the matcher's own workers (measured 2-4x slower on 2 cores)
+        steered = np.empty((self.channels, h, w), dtype=np.float32)
+        for r in range(self.channels):
+            out = steered[r]
+            terms = [(j, float(wt)) for j, wt in enumerate(self.steer[r]) if wt != 0.0]
+            j0, w0 = terms[0]
+            np.multiply(basis[j0], np.float32(w0), out=out)
+            for j, wt in terms[1:]:
+                cv2.scaleAdd(basis[j], wt, out, dst=out)
+        return steered
 
     def normalise(self, resp: F32) -> tuple[NDArray[np.uint8], F32]:
         """Contrast-normalised uint8 descriptor (C, H, W) and the local energy (H, W).

@@ -276,60 +276,73 @@ class FilterBankMatcher:
         c = bank.channels
         hf, wc = fb - fa, cx1 - cx0
         wr = job.x1 - job.x0
+        hh = yb - ya
         fl2 = fl.reshape(c * hf, wc)
         fr2 = fr.reshape(c * hf, wc)
-        big = np.uint16(255 * c)
-        n_d = job.dmax - job.dmin + 1
-        vol = np.empty((n_d, yb - ya, wr), dtype=np.float32)
-        plane = np.empty((hf, wr), dtype=np.uint16)
         wk = cfg.window_px
-        r0, r1 = ya - fa, ya - fa + (yb - ya)
+        n_d = job.dmax - job.dmin + 1
+        # costs are exact integers: a pixel with no partner gets `big`, more than any real cost
+        big = 255 * c * wk * wk + 1
+        # winner-take-all on packed keys cost * n_d + i: one min per plane instead of a
+        # compare/min/select triple (4x faster); exact while keys fit the float mantissa
+        key_t = np.float32 if (big + 1) * n_d < 2**24 else np.float64
+        vol_full = np.empty((n_d, hf, wr), dtype=np.float32)
+        plane = np.empty((hf, wr), dtype=np.uint16)
+        r0, r1 = ya - fa, ya - fa + hh
+        best = np.full((hh, wr), np.inf, dtype=key_t)
+        wrr = wr + n_d - 1          # right columns xr = x - d, stored at xr - (x0 - dmax)
+        rbest = np.full((hh, wrr), np.inf, dtype=key_t)
+        ddepth = cv2.CV_32F if key_t is np.float32 else cv2.CV_64F
         for i, d in enumerate(range(job.dmin, job.dmax + 1)):
             xa, xb = max(job.x0, d), min(job.x1, w + d)      # left columns with a partner
-            if xb <= xa:
-                vol[i] = np.inf
-                continue
-            la, lb = xa - cx0, xb - cx0
-            diff = cv2.absdiff(fl2[:, la:lb], fr2[:, la - d:lb - d])
-            s = np.add.reduce(diff.reshape(c, -1), axis=0, dtype=np.uint16)
-            pa, pb = xa - job.x0, xb - job.x0
+            pa, pb = max(0, xa - job.x0), min(wr, max(0, xb - job.x0))
+            if pb > pa:
+                la, lb = xa - cx0, xb - cx0
+                diff = cv2.absdiff(fl2[:, la:lb], fr2[:, la - d:lb - d])
+                np.add.reduce(diff.reshape(c, hf, lb - la), axis=0, dtype=np.uint16,
+                              out=plane[:, pa:pb])
+            plane[:, :pa] = min(big, 65535)
+            plane[:, pb:] = min(big, 65535)
+            agg = vol_full[i]
+            cv2.boxFilter(plane, cv2.CV_32F, (wk, wk), dst=agg, normalize=False,
+                          borderType=cv2.BORDER_REFLECT_101)
             if pa > 0 or pb < wr:
-                plane[:, :pa] = big
-                plane[:, pb:] = big
-            plane[:, pa:pb] = s.reshape(hf, lb - la)
-            agg = cv2.boxFilter(plane, cv2.CV_32F, (wk, wk), normalize=False,
-                                borderType=cv2.BORDER_REFLECT_101)
-            vol[i] = agg[r0:r1]
-            if pa > 0 or pb < wr:
-                vol[i, :, :pa] = np.inf
-                vol[i, :, pb:] = np.inf
+                agg[:, :pa] = big
+                agg[:, pb:] = big
+            key = cv2.addWeighted(agg[r0:r1], float(n_d), agg[r0:r1], 0.0, float(i),
+                                  dtype=ddepth)
+            cv2.min(best, key, dst=best)
+            off = n_d - 1 - i
+            rb = rbest[:, off:off + wr]
+            np.minimum(rb, key, out=rb)
         t2 = time.perf_counter()
 
-        disp, conf = self._select(vol, job, ya, yb, energies[0][r0:r1, job.x0 - cx0:job.x1 - cx0])
+        vol = vol_full[:, r0:r1]
+        disp, conf = self._select(vol, best, rbest, big, job, ya, yb,
+                                  energies[0][r0:r1, job.x0 - cx0:job.x1 - cx0])
         t3 = time.perf_counter()
         ms = {"filters": (t1 - t0) * 1e3, "cost": (t2 - t1) * 1e3, "select": (t3 - t2) * 1e3}
         return disp, conf, ms
 
-    def _select(self, vol: F32, job: _Job, ya: int, yb: int,
-                energy: F32) -> tuple[F32, F32]:
+    def _select(self, vol: F32, best: NDArray[np.floating], rbest: NDArray[np.floating],
+                big: int, job: _Job, ya: int, yb: int, energy: F32) -> tuple[F32, F32]:
         cfg = self.config
         n_d, hh, wr = vol.shape
-        # winner-take-all with running minima (argmin over axis 0 is ~15x slower)
-        best = vol[0].copy()
-        idx = np.zeros((hh, wr), dtype=np.int32)
-        less = np.empty((hh, wr), dtype=bool)
-        for i in range(1, n_d):
-            np.less(vol[i], best, out=less)
-            np.minimum(best, vol[i], out=best)
-            np.copyto(idx, i, where=less)
-        rows = np.arange(hh)[:, None]
-        cols = np.arange(wr)[None, :]
+        k = best.astype(np.int64)
+        idx = k % n_d
+        c0 = (k // n_d).astype(np.float32)
+        plane_px = hh * wr
+        lin = np.arange(plane_px).reshape(hh, wr)
+        flat = vol.reshape(n_d, -1) if vol.flags["C_CONTIGUOUS"] else None
         im = np.clip(idx - 1, 0, n_d - 1)
         ip = np.clip(idx + 1, 0, n_d - 1)
-        c0 = best
-        cm = vol[im, rows, cols]
-        cp = vol[ip, rows, cols]
-        interior = (idx > 0) & (idx < n_d - 1) & np.isfinite(cm) & np.isfinite(cp)
+        if flat is not None:
+            cm = flat.reshape(-1).take(im * plane_px + lin)
+            cp = flat.reshape(-1).take(ip * plane_px + lin)
+        else:
+            cm = np.take_along_axis(vol, im[None], axis=0)[0]
+            cp = np.take_along_axis(vol, ip[None], axis=0)[0]
+        interior = (idx > 0) & (idx < n_d - 1) & (cm < big) & (cp < big)
         with np.errstate(divide="ignore", invalid="ignore"):
             if cfg.subpixel == "equiangular":
                 den = 2.0 * (np.maximum(cm, cp) - c0)
@@ -341,9 +354,12 @@ class FilterBankMatcher:
                 off = np.zeros_like(c0)
         off = np.where(interior, np.clip(off, -0.5, 0.5), 0.0)
         disp = (idx + job.dmin).astype(np.float32) + off.astype(np.float32)
-        valid = np.isfinite(c0)
+        valid = c0 < big
         if cfg.lr_check and n_d > 1:
-            valid &= self._lr_consistent(vol, idx, job)
+            ridx = rbest.astype(np.int64) % n_d
+            cols = np.arange(wr)[None, :] + (n_d - 1) - idx
+            back = np.take_along_axis(ridx, cols, axis=1)
+            valid &= np.abs(back - idx) <= cfg.lr_tolerance_px
         if cfg.min_texture > 0:
             valid &= energy >= cfg.min_texture
         # confidence: curvature of the cost at the winner relative to its level
@@ -358,32 +374,16 @@ class FilterBankMatcher:
             with np.errstate(divide="ignore", invalid="ignore"):
                 margin = np.where(np.isfinite(second), (second - c0) / second, 1.0)
             valid &= margin >= cfg.uniqueness
+        rows = np.arange(hh)[:, None]
         if job.invalid_l is not None:
             valid &= ~job.invalid_l[ya:yb, job.x0:job.x1]
         if job.invalid_r is not None:
-            xr = np.clip(job.x0 + cols - (idx + job.dmin), 0, job.right.shape[1] - 1)
+            xr = np.clip(job.x0 + np.arange(wr)[None, :] - (idx + job.dmin), 0,
+                         job.right.shape[1] - 1)
             valid &= ~job.invalid_r[ya + rows, xr]
         disp[~valid] = np.nan
         conf = np.where(valid, conf, 0.0).astype(np.float32)
         return disp, conf
-
-    def _lr_consistent(self, vol: F32, idx: NDArray[np.int32], job: _Job) -> BoolArray:
-        """Right-view winner per right column (same costs, sheared), checked against idx."""
-        n_d, hh, wr = vol.shape
-        # right column xr = x - d, stored at xr - (x0 - dmax) in [0, wr + n_d - 1)
-        wrr = wr + n_d - 1
-        best = np.full((hh, wrr), np.inf, dtype=np.float32)
-        ridx = np.zeros((hh, wrr), dtype=np.int32)
-        less = np.empty((hh, wr), dtype=bool)
-        for i in range(n_d):
-            off = n_d - 1 - i                     # (x - d) - (x0 - dmax) with x = x0
-            b = best[:, off:off + wr]
-            np.less(vol[i], b, out=less)
-            np.minimum(b, vol[i], out=b)
-            np.copyto(ridx[:, off:off + wr], i, where=less)
-        cols = np.arange(wr)[None, :] + (n_d - 1) - idx
-        back = np.take_along_axis(ridx, cols, axis=1)
-        return np.abs(back - idx) <= self.config.lr_tolerance_px
 
 
 @dataclass

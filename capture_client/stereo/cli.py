@@ -1,0 +1,96 @@
+"""``relief depth``: disparity map of an already rectified image pair, written as .npy.
+
+The command-line face of the stereo core for one pair of files (no calibration needed: the
+images must already be rectified, epipolar lines = rows). Output: float32 (H, W) in
+left-image coordinates, x_right = x_left - d, NaN where there is no estimate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from common.errors import ConfigError, RecordingError
+
+
+def _read(path: str, what: str) -> np.ndarray:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} image not found", file=str(p),
+                          hint="give the path of a rectified image file")
+    if p.suffix == ".npy":
+        return np.load(p, allow_pickle=False)
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ConfigError(f"{what} image cannot be decoded", file=str(p),
+                          hint="use PNG / JPEG / TIFF / .npy")
+    if img.dtype == np.uint16:
+        img = (img / 257.0).astype(np.float32)
+    return img
+
+
+def main(argv: Sequence[str]) -> int:
+    from capture_client.stereo.matcher import DEFAULT_PRESET, PRESETS, FilterBankMatcher
+    from capture_client.stereo.postprocess import DisparityPostprocessor
+
+    ap = argparse.ArgumentParser(prog="relief depth", description=__doc__.split("\n")[0])
+    ap.add_argument("--left", required=True, help="rectified left image (PNG/JPEG/.npy)")
+    ap.add_argument("--right", required=True, help="rectified right image")
+    ap.add_argument("--min-disparity", type=int, required=True, help="inclusive, may be < 0")
+    ap.add_argument("--max-disparity", type=int, required=True, help="inclusive")
+    ap.add_argument("--out", required=True, help="output .npy (float32, NaN = no estimate)")
+    ap.add_argument("--preset", default=DEFAULT_PRESET, choices=list(PRESETS),
+                    help=f"speed/accuracy preset (default {DEFAULT_PRESET})")
+    ap.add_argument("--mask", help="optional silhouette image (non-zero = object)")
+    ap.add_argument("--postprocess", action="store_true",
+                    help="remove specks/spikes, fill holes, smooth inside the mask")
+    ap.add_argument("--preview", help="optional colour-mapped PNG of the disparity")
+    args = ap.parse_args(list(argv))
+
+    left = _read(args.left, "left")
+    right = _read(args.right, "right")
+    if left.shape[:2] != right.shape[:2]:
+        raise ConfigError(f"left {left.shape[:2]} and right {right.shape[:2]} images differ "
+                          "in size", file=args.right, hint="rectify both with the same maps")
+    if args.min_disparity > args.max_disparity:
+        raise ConfigError(f"--min-disparity {args.min_disparity} > --max-disparity "
+                          f"{args.max_disparity}", key="--min-disparity")
+    mask = None
+    if args.mask:
+        m = _read(args.mask, "mask")
+        mask = (m if m.ndim == 2 else m[..., 0]) > 0
+        if mask.shape != left.shape[:2]:
+            raise ConfigError(f"mask {mask.shape} does not match the images {left.shape[:2]}",
+                              file=args.mask)
+    t0 = time.perf_counter()
+    with FilterBankMatcher(args.preset) as matcher:
+        disp = matcher.match(left, right, args.min_disparity, args.max_disparity, mask)
+    if args.postprocess:
+        disp = DisparityPostprocessor()(disp, mask).disparity
+    ms = (time.perf_counter() - t0) * 1e3
+    out = Path(args.out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        np.save(out, disp.astype(np.float32), allow_pickle=False)
+    except OSError as exc:
+        raise RecordingError(f"cannot write {out}: {exc}") from exc
+    valid = np.isfinite(disp)
+    if args.preview:
+        span = max(1, args.max_disparity - args.min_disparity)
+        v = np.where(valid, (disp - args.min_disparity) * (255.0 / span), 0)
+        img = cv2.applyColorMap(np.clip(v, 0, 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+        img[~valid] = 0
+        cv2.imwrite(args.preview, img)
+    print(f"{out}: {disp.shape[1]}x{disp.shape[0]} float32, {100 * valid.mean():.1f}% valid, "
+          f"{ms:.1f} ms ({args.preset})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,274 @@
+"""Disparity error removal, silhouette-bounded smoothing, cropping and relief conversion.
+
+Stage 6 of the client pipeline (thesis 4.4.5-4.4.7), between the matcher and the encoder.
+Each step is a small pure function on a float32 disparity map (NaN = invalid) and can be
+switched off in :class:`PostprocessConfig`; :class:`DisparityPostprocessor` runs the enabled
+steps in order and times each one: crop to the silhouette, remove specks (small connected
+islands of similar disparity), remove spikes (pixels far from their neighbourhood median,
+typical at occlusion edges), fill holes inside the silhouette from valid neighbours, and an
+edge-preserving smoothing that never mixes in pixels outside the silhouette. Disparity ->
+depth -> relief height goes through the rig geometry (common.geometry.StereoRig).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+F32 = NDArray[np.float32]
+BoolArray = NDArray[np.bool_]
+
+#: steps in the order they run (each switchable by the PostprocessConfig field of that name)
+STEPS = ("crop", "remove_specks", "remove_spikes", "fill_holes", "smooth")
+
+
+@dataclass(frozen=True)
+class PostprocessConfig:
+    """Which post-processing steps run, and their parameters (px = disparity pixels).
+
+    ``speck_max_px``: islands up to this many pixels whose disparities differ from their
+    surroundings by more than ``speck_diff_px`` are removed. ``spike_threshold_px``: a pixel
+    more than this from its 5x5 valid-neighbour median is removed. ``fill_max_iters``: hole
+    filling grows valid values inward one pixel per iteration (holes wider than twice this
+    stay NaN: explicit 'invalid' rather than invented depth). ``smooth_sigma_px``: spatial
+    sigma of the bilateral smoothing, ``smooth_range_px``: its disparity sigma (keeps depth
+    edges inside the silhouette).
+    """
+
+    crop: bool = True
+    remove_specks: bool = True
+    speck_max_px: int = 40
+    speck_diff_px: float = 1.0
+    remove_spikes: bool = True
+    spike_threshold_px: float = 2.0
+    fill_holes: bool = True
+    fill_max_iters: int = 24
+    smooth: bool = True
+    smooth_sigma_px: float = 1.5
+    smooth_range_px: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.speck_max_px < 0 or self.fill_max_iters < 0:
+            raise ValueError("PostprocessConfig: speck_max_px and fill_max_iters must be >= 0")
+        if self.smooth_sigma_px <= 0 or self.smooth_range_px <= 0:
+            raise ValueError("PostprocessConfig: smoothing sigmas must be > 0")
+
+
+@dataclass
+class PostprocessResult:
+    disparity: F32
+    stage_ms: dict[str, float] = field(default_factory=dict)
+
+
+def _as_disp(disparity: NDArray[Any]) -> F32:
+    d = np.asarray(disparity)
+    if d.ndim != 2:
+        raise ValueError(f"disparity must be (H, W), got shape {d.shape}")
+    out = d.astype(np.float32, copy=True)
+    out[~np.isfinite(out)] = np.nan
+    return out
+
+
+def _as_mask(mask: NDArray[Any] | None, shape: tuple[int, ...]) -> BoolArray | None:
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.shape != shape:
+        raise ValueError(f"silhouette shape {m.shape} does not match the disparity {shape}")
+    return m.astype(bool, copy=False)
+
+
+def crop_to_silhouette(disparity: F32, silhouette: BoolArray | None) -> F32:
+    """NaN outside the silhouette (a copy)."""
+    out = _as_disp(disparity)
+    if silhouette is not None:
+        out[~_as_mask(silhouette, out.shape)] = np.nan  # type: ignore[operator]
+    return out
+
+
+def remove_specks(disparity: F32, max_size_px: int = 40, max_diff_px: float = 1.0) -> F32:
+    """Remove connected islands of <= ``max_size_px`` pixels (neighbours within
+    ``max_diff_px`` are connected) — isolated false matches. Uses cv2.filterSpeckles on a
+    1/16 px fixed-point copy."""
+    out = _as_disp(disparity)
+    if out.size == 0 or max_size_px <= 0:
+        return out
+    valid = np.isfinite(out)
+    if not valid.any():
+        return out
+    lo = float(np.min(out[valid]))
+    hi = float(np.max(out[valid]))
+    # fixed point relative to the minimum keeps any range inside int16 (clip absurd ones)
+    scale = 16.0 if (hi - lo) * 16.0 < 32000 else 32000.0 / max(hi - lo, 1e-6)
+    fixed = np.where(valid, np.rint((out - lo) * scale), -1).astype(np.int16)
+    cv2.filterSpeckles(fixed, -1, int(max_size_px), max(1, int(round(max_diff_px * scale))))
+    out[fixed < 0] = np.nan
+    return out
+
+
+def _valid_median5(d: F32) -> F32:
+    """Median of the valid values in each 5x5 window (NaN where none), via medianBlur on a
+    copy whose holes hold their neighbours' mean (median is robust to those few values)."""
+    filled = fill_holes(d, None, max_iters=2)
+    filled = np.where(np.isfinite(filled), filled, 0.0).astype(np.float32)
+    return cv2.medianBlur(filled, 5)
+
+
+def remove_spikes(disparity: F32, threshold_px: float = 2.0) -> F32:
+    """Remove pixels farther than ``threshold_px`` from the median of their 5x5 neighbourhood
+    (spikes at occlusion edges and lone outliers that touch a valid region)."""
+    out = _as_disp(disparity)
+    if out.size == 0 or min(out.shape) < 5:
+        return out
+    valid = np.isfinite(out)
+    if not valid.any():
+        return out
+    med = _valid_median5(out)
+    with np.errstate(invalid="ignore"):
+        spike = valid & (np.abs(out - med) > threshold_px)
+    out[spike] = np.nan
+    return out
+
+
+def fill_holes(disparity: F32, silhouette: BoolArray | None = None, max_iters: int = 24) -> F32:
+    """Fill invalid pixels inside the silhouette (everywhere if None) from valid neighbours:
+    each iteration gives every hole pixel touching valid ones the mean of its valid 3x3
+    neighbours. Values never come from outside the silhouette."""
+    out = _as_disp(disparity)
+    if out.size == 0:
+        return out
+    sil = _as_mask(silhouette, out.shape)
+    known = np.isfinite(out)
+    if sil is not None:
+        known &= sil
+        out[~sil] = np.nan
+    target = ~known if sil is None else (sil & ~known)
+    if not target.any() or not known.any():
+        return out
+    vals = np.where(known, out, 0.0).astype(np.float32)
+    w = known.astype(np.float32)
+    for _ in range(max_iters):
+        num = cv2.boxFilter(vals, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(w, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        grow = target & (den > 0.5)
+        if not grow.any():
+            break
+        vals[grow] = num[grow] / den[grow]
+        w[grow] = 1.0
+        target &= ~grow
+        if not target.any():
+            break
+    res = np.where(w > 0, vals, np.nan).astype(np.float32)
+    if sil is not None:
+        res[~sil] = np.nan
+    return res
+
+
+def smooth_within(disparity: F32, silhouette: BoolArray | None = None, sigma_px: float = 1.5,
+                  range_px: float = 1.0) -> F32:
+    """Bilateral smoothing of the valid pixels (inside the silhouette if given): neighbours
+    outside the silhouette, invalid ones, and ones across a depth edge (>> ``range_px``) get
+    ~zero weight, so nothing bleeds over the silhouette. Invalid pixels stay NaN."""
+    out = _as_disp(disparity)
+    sil = _as_mask(silhouette, out.shape)
+    valid = np.isfinite(out)
+    if sil is not None:
+        valid &= sil
+    if out.size == 0 or not valid.any():
+        out[~valid] = np.nan
+        return out
+    lo = float(np.min(out[valid]))
+    # sentinel far below every valid value (in range-sigmas) but close enough that OpenCV's
+    # range lookup table keeps a fine resolution over the valid values
+    sentinel = lo - 12.0 * range_px
+    src = np.where(valid, out, sentinel).astype(np.float32)
+    radius = max(1, int(np.ceil(2 * sigma_px)))
+    sm = cv2.bilateralFilter(src, 2 * radius + 1, float(range_px), float(sigma_px),
+                             borderType=cv2.BORDER_REFLECT_101)
+    res = np.where(valid, sm, np.nan).astype(np.float32)
+    return res
+
+
+class DisparityPostprocessor:
+    """Runs the enabled steps of a :class:`PostprocessConfig` and times each (ms)."""
+
+    def __init__(self, config: PostprocessConfig | None = None, **options: Any) -> None:
+        base = config or PostprocessConfig()
+        if options:
+            import dataclasses
+            valid = {f.name for f in dataclasses.fields(PostprocessConfig)}
+            bad = sorted(set(options) - valid)
+            if bad:
+                raise ValueError(f"Invalid post-processing option {bad[0]!r}; valid: "
+                                 f"{', '.join(sorted(valid))}")
+            base = dataclasses.replace(base, **options)
+        self.config = base
+
+    def __call__(self, disparity: NDArray[Any], silhouette: NDArray[Any] | None = None
+                 ) -> PostprocessResult:
+        cfg = self.config
+        d = _as_disp(disparity)
+        sil = _as_mask(silhouette, d.shape)
+        ms: dict[str, float] = {}
+        # crop works only inside the silhouette's bounding box: the rest is NaN anyway
+        box = None
+        if sil is not None and cfg.crop:
+            rows = np.flatnonzero(sil.any(axis=1))
+            if rows.size == 0:
+                return PostprocessResult(np.full_like(d, np.nan), {s: 0.0 for s in STEPS})
+            cols = np.flatnonzero(sil.any(axis=0))
+            m = 4
+            box = (max(0, int(rows[0]) - m), min(d.shape[0], int(rows[-1]) + 1 + m),
+                   max(0, int(cols[0]) - m), min(d.shape[1], int(cols[-1]) + 1 + m))
+        y0, y1, x0, x1 = box if box is not None else (0, d.shape[0], 0, d.shape[1])
+        sub = d[y0:y1, x0:x1]
+        ssub = None if sil is None else sil[y0:y1, x0:x1]
+        steps = [
+            ("crop", cfg.crop, lambda x: crop_to_silhouette(x, ssub)),
+            ("remove_specks", cfg.remove_specks,
+             lambda x: remove_specks(x, cfg.speck_max_px, cfg.speck_diff_px)),
+            ("remove_spikes", cfg.remove_spikes,
+             lambda x: remove_spikes(x, cfg.spike_threshold_px)),
+            ("fill_holes", cfg.fill_holes, lambda x: fill_holes(x, ssub, cfg.fill_max_iters)),
+            ("smooth", cfg.smooth,
+             lambda x: smooth_within(x, ssub, cfg.smooth_sigma_px, cfg.smooth_range_px)),
+        ]
+        for name, enabled, fn in steps:
+            if not enabled:
+                continue
+            t0 = time.perf_counter()
+            sub = fn(sub)
+            ms[name] = (time.perf_counter() - t0) * 1e3
+        if box is not None:
+            out = np.full_like(d, np.nan)
+            out[y0:y1, x0:x1] = sub
+        else:
+            out = sub
+        return PostprocessResult(out.astype(np.float32, copy=False), ms)
+
+
+def postprocess(disparity: NDArray[Any], silhouette: NDArray[Any] | None = None,
+                **options: Any) -> F32:
+    """One-shot :class:`DisparityPostprocessor` with default steps (``options`` override)."""
+    return DisparityPostprocessor(**options)(disparity, silhouette).disparity
+
+
+def disparity_to_depth_mm(disparity: NDArray[Any], rig: Any) -> F32:
+    """Rectified-left depth (mm) of a disparity map via ``rig.disparity_to_depth`` (a
+    common.geometry.StereoRig); NaN where the disparity is invalid or at/after infinity."""
+    d = _as_disp(disparity)
+    z = np.asarray(rig.disparity_to_depth(d), dtype=np.float64) * 1e3
+    return np.where(np.isfinite(z), z, np.nan).astype(np.float32)
+
+
+def disparity_to_height(disparity: NDArray[Any], rig: Any) -> F32:
+    """Relief height in [0, 1] for the rig's face (1 on the face plane); NaN where invalid."""
+    d = _as_disp(disparity)
+    h = np.asarray(rig.disparity_to_height(d), dtype=np.float32)
+    h[~np.isfinite(d)] = np.nan
+    return h
