@@ -68,7 +68,7 @@ def test_missing_joystick_axis_and_disconnect() -> None:
     with pytest.raises(DeviceError, match=r"slot 0.*2: Fake Wheel"):
         GlfwJoystick(WHEEL, api=api)
     js = GlfwJoystick(JoystickConfig(joystick_id=2), api=api)
-    with pytest.raises(DeviceError, match=r"has 1 axes.*input\.joystick\.brake\.index is 4"):
+    with pytest.raises(DeviceError, match=r"has 1 axes.*input\.joystick\.elevation\.index is 3"):
         js.poll()
     api.connected = False
     with pytest.raises(DeviceError, match="disconnected"):
