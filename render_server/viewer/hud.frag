@@ -1,0 +1,5 @@
+#version 330 core
+in vec2 v_uv;
+out vec4 f_colour;
+uniform sampler2D u_tex;
+void main() { f_colour = texture(u_tex, v_uv); }
