@@ -137,3 +137,18 @@ def test_config_from_mapping_reads_values() -> None:
     cfg = OrbitConfig.from_mapping({"steering_mode": "angle", "home_radius_m": 5,
                                     "fov_deg": 55.5})
     assert (cfg.steering_mode, cfg.home_radius_m, cfg.fov_deg) == ("angle", 5.0, 55.5)
+
+
+@pytest.mark.parametrize("face_az_el", [(0.0, 0.0), (90.0, 0.0), (180.0, 0.0), (270.0, 15.0)])
+def test_orbit_pose_reproduces_the_pair_camera_at_its_azimuth(face_az_el) -> None:
+    from common.geometry import simple_rig_cameras
+    from common.scene import BoxConfig, SimpleRig
+
+    az, el = face_az_el
+    box = BoxConfig()
+    rig = SimpleRig(distance_m=3.5, azimuth_deg=az, elevation_deg=el, fov_deg=50.0)
+    left, _ = simple_rig_cameras(rig, box, 64, 48)
+    cam = OrbitPose(az, el, 3.5).camera(box.centre_m, 64, 48, 50.0)
+    np.testing.assert_allclose(cam.center_m, left.center_m, atol=1e-9)
+    np.testing.assert_allclose(cam.R, left.R, atol=1e-9)
+    np.testing.assert_allclose(cam.K, left.K, atol=1e-9)
