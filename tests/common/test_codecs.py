@@ -269,3 +269,25 @@ def test_fuzz_random_bodies(body: bytes, kind: bytes) -> None:
         _DECODERS[kind](head + body)
     except CodecError:
         pass
+
+
+def test_codec_bench_writes_contract_records(tmp_path) -> None:
+    import json
+
+    from common import codec_bench
+
+    out = tmp_path / "codec.json"
+    assert codec_bench.main(["--quick", "--sizes", "96x80", "--repeats", "1", "--frames", "1",
+                             "--json", str(out), "--no-progress"]) == 0
+    report = json.loads(out.read_text())
+    assert {"commit", "machine", "versions", "results"} <= set(report)
+    rows = report["results"]
+    assert len(rows) == len(codec_bench.depth_variants(True)) + 4
+    for r in rows:
+        for key in ("width", "height", "bytes_color", "bytes_depth", "bytes_total", "encode_ms",
+                    "decode_ms", "depth_max_err_px", "color_psnr_db"):
+            assert key in r, key
+        assert (r["width"], r["height"]) == (96, 80)
+        assert r["bytes_total"] > r["bytes_color"] + r["bytes_depth"]
+        bits = 16 if r["codec_depth"].startswith("q16") else 12
+        assert r["depth_max_err_px"] <= 30.0 * (0.5 / ((1 << bits) - 2)) + 1e-5
