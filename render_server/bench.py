@@ -1,0 +1,248 @@
+"""``relief bench render``: relief renderer speed and novel-view quality against ground truth.
+
+Speed: median ms per frame (after a warm-up, ctx.finish() included) at 256x256 and 720x576
+with 1, 4 and 5 faces of the five-pair scene, on whatever GL the EGL context gets (Mesa
+llvmpipe on a CPU machine). Quality: PSNR and SSIM over the object's bounding region of
+novel views at azimuths on and between the four pairs, against the synthetic walker's
+exact render of the same virtual camera composited on the same plate, with ground-truth
+relief (depth='gt') and with relief from the stereo core (depth='estimated', when
+capture_client.stereo is importable). Writes the bench JSON, a plot, and a picture grid
+(ground truth | ours | error x4) a person can look at.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import moderngl
+import numpy as np
+from numpy.typing import NDArray
+
+from common.bench import format_table, time_call, write_report
+from common.geometry import StereoRig, scene_rigs
+from common.scene import SceneConfig, load_scene
+from render_server.render import (
+    FaceTexture,
+    ReliefRenderer,
+    face_from_points,
+    offscreen_target,
+    orbit_camera,
+)
+
+log = logging.getLogger(__name__)
+
+SCENES = Path(__file__).resolve().parents[1] / "common" / "scenes"
+
+
+def ground_truth_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
+                       ) -> list[FaceTexture]:
+    """One face per pair from exact renders through each pair's rectified left camera."""
+    from common.groundtruth import walker_for
+    walker = walker_for(scene)
+    faces = []
+    for rig in scene_rigs(scene, size=size):
+        v = walker.render(rig.rect_left, time_s, noise=False)
+        faces.append(face_from_points(rig.rect_left, v.colour, v.silhouette, v.points_m,
+                                      rig.face, scene.box))
+    return faces
+
+
+def estimated_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
+                    ) -> list[FaceTexture] | None:
+    """Faces whose relief comes from the stereo core on the rendered pairs (None if absent)."""
+    try:
+        from capture_client.stereo import match
+        from common.groundtruth import stereo_sample
+    except ImportError as exc:
+        log.warning("estimated depth skipped: %s", exc)
+        return None
+    faces = []
+    for pair in scene.pairs:
+        s = stereo_sample(scene, pair.face, time_s, size=size, noise=True)
+        d = match(s.left, s.right, s.min_disparity, s.max_disparity, mask=s.silhouette)
+        rig: StereoRig = s.rig
+        h = rig.disparity_to_height(d)
+        h[~s.silhouette] = np.nan
+        faces.append(FaceTexture(camera=rig.rect_left, colour=s.left, alpha=s.silhouette,
+                                 height01=h, face=pair.face, box=scene.box))
+    return faces
+
+
+def _ssim(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
+    """Mean SSIM (Wang et al. 2004, Gaussian 11x11, sigma 1.5) of two grey images 0-255."""
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    blur = lambda x: cv2.GaussianBlur(x, (11, 11), 1.5)  # noqa: E731
+    mu_a, mu_b = blur(a), blur(b)
+    saa = blur(a * a) - mu_a ** 2
+    sbb = blur(b * b) - mu_b ** 2
+    sab = blur(a * b) - mu_a * mu_b
+    num = (2 * mu_a * mu_b + c1) * (2 * sab + c2)
+    den = (mu_a ** 2 + mu_b ** 2 + c1) * (saa + sbb + c2)
+    return float(np.mean(num / den))
+
+
+def view_quality(ours_bgr: NDArray[np.uint8], gt_bgr: NDArray[np.uint8],
+                 region: NDArray[np.bool_]) -> tuple[float, float]:
+    """(PSNR dB, SSIM) over the bounding rectangle of ``region`` (8 px margin)."""
+    ys, xs = np.nonzero(region)
+    if len(ys) == 0:
+        return float("nan"), float("nan")
+    m = 8
+    y0, y1 = max(0, ys.min() - m), min(region.shape[0], ys.max() + m + 1)
+    x0, x1 = max(0, xs.min() - m), min(region.shape[1], xs.max() + m + 1)
+    a = ours_bgr[y0:y1, x0:x1].astype(np.float64)
+    b = gt_bgr[y0:y1, x0:x1].astype(np.float64)
+    mse = float(np.mean((a - b) ** 2))
+    psnr = 99.0 if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
+    ga = cv2.cvtColor(ours_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float64)
+    gb = cv2.cvtColor(gt_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float64)
+    return psnr, _ssim(ga, gb)
+
+
+def _render(renderer: ReliefRenderer, view: Any) -> NDArray[np.uint8]:
+    renderer.render(view)
+    return renderer.read_rgb()[..., ::-1].copy()
+
+
+def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int, int],
+                  sizes: list[tuple[int, int]], counts: list[int], repeats: int
+                  ) -> list[dict[str, Any]]:
+    faces = ground_truth_faces(scene5, in_size, 0.5)
+    out = []
+    for w, h in sizes:
+        fbo = offscreen_target(ctx, w, h)
+        fbo.use()
+        r = ReliefRenderer(ctx, w, h, scene5.box, background=scene5.background.plate_bgr)
+        # 30 deg azimuth, 20 deg up: front, right and (with 5 faces) top are marched
+        view = orbit_camera(scene5.box, 30.0, 20.0, 3.5, w, h, 50.0)
+        for n in counts:
+            r.set_faces(faces[:n])
+
+            def frame(r: ReliefRenderer = r, view: Any = view) -> None:
+                r.render(view)
+                ctx.finish()
+
+            ms, spread = time_call(frame, repeats=repeats, warmup=2)
+            t0 = time.perf_counter()
+            r.update_face(faces[0])
+            upload_ms = (time.perf_counter() - t0) * 1e3
+            out.append({"kind": "speed", "width": w, "height": h, "faces": n,
+                        "active_faces": len(r.active_faces(view)), "ms_median": ms,
+                        "ms_spread": spread, "fps": 1e3 / ms, "upload_ms_per_face": upload_ms,
+                        "gl_renderer": ctx.info["GL_RENDERER"]})
+        r.release()
+        fbo.release()
+    return out
+
+
+def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int, int],
+                    azimuths: list[float], time_s: float, estimated: bool
+                    ) -> tuple[list[dict[str, Any]], list[NDArray[np.uint8]]]:
+    from common.groundtruth import walker_for
+    w, h = size
+    walker = walker_for(scene4)
+    plate = np.array(scene4.background.plate_bgr, np.uint8)
+    fbo = offscreen_target(ctx, w, h)
+    fbo.use()
+    r = ReliefRenderer(ctx, w, h, scene4.box, background=scene4.background.plate_bgr)
+    sets = [("gt", ground_truth_faces(scene4, size, time_s))]
+    if estimated:
+        est = estimated_faces(scene4, size, time_s)
+        if est is not None:
+            sets.append(("estimated", est))
+    records, rows = [], []
+    for depth, faces in sets:
+        r.set_faces(faces)
+        for az in azimuths:
+            view = orbit_camera(scene4.box, az, 0.0, 3.5, w, h, 50.0)
+            truth = walker.render(view, time_s, noise=False)
+            gt = np.where(truth.silhouette[..., None], truth.colour, plate).astype(np.uint8)
+            ours = _render(r, view)
+            covered = np.isfinite(r.read_depth_m())
+            psnr, ssim = view_quality(ours, gt, truth.silhouette | covered)
+            ms, _ = time_call(lambda v=view: (r.render(v), ctx.finish()), repeats=3)
+            records.append({"kind": "quality", "width": w, "height": h, "faces": len(faces),
+                            "azimuth_deg": az, "depth": depth, "psnr_db": psnr, "ssim": ssim,
+                            "ms_median": ms, "fps": 1e3 / ms,
+                            "coverage_iou": float((truth.silhouette & covered).sum() /
+                                                  max(1, (truth.silhouette | covered).sum()))})
+            err = np.clip(np.abs(ours.astype(int) - gt.astype(int)) * 4, 0, 255).astype(np.uint8)
+            row = np.concatenate([gt, ours, err], axis=1)
+            cv2.putText(row, f"{depth} az {az:g}: {psnr:.1f} dB", (6, 18),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+            rows.append(row)
+    r.release()
+    fbo.release()
+    return records, rows
+
+
+def _plot(path: Path, results: list[dict[str, Any]]) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    speed = [x for x in results if x["kind"] == "speed"]
+    labels = [f"{x['width']}x{x['height']}\n{x['faces']} faces" for x in speed]
+    a.bar(range(len(speed)), [x["fps"] for x in speed])
+    a.axhline(25, color="r", ls="--", label="25 fps target")
+    a.set_xticks(range(len(speed)), labels, fontsize=7)
+    a.set_ylabel("fps")
+    a.set_title(f"render speed ({speed[0]['gl_renderer'][:24] if speed else ''})")
+    a.legend()
+    for depth in ("gt", "estimated"):
+        q = [x for x in results if x["kind"] == "quality" and x["depth"] == depth]
+        if q:
+            b.plot([x["azimuth_deg"] for x in q], [x["psnr_db"] for x in q], "o-",
+                   label=f"{depth} relief")
+    b.axhline(30, color="r", ls="--", label="30 dB target")
+    b.set_xlabel("view azimuth (deg; pairs at 0 and 90)")
+    b.set_ylabel("PSNR over object region (dB)")
+    b.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str]) -> int:
+    ap = argparse.ArgumentParser(prog="relief bench render", description=__doc__.split("\n")[0])
+    ap.add_argument("--json", type=Path, help="write results here")
+    ap.add_argument("--plot", type=Path, help="figure: fps per size / faces, PSNR by azimuth")
+    ap.add_argument("--grid", type=Path, help="picture grid (default: next to --json)")
+    ap.add_argument("--quick", action="store_true", help="smaller inputs, fewer repeats/views")
+    ap.add_argument("--no-estimated", action="store_true", help="skip stereo-estimated relief")
+    args = ap.parse_args(list(argv))
+
+    ctx = moderngl.create_standalone_context(backend="egl")
+    scene5 = load_scene(SCENES / "five_pairs.toml")
+    scene4 = load_scene(SCENES / "four_pairs.toml")
+    in_size = (360, 288) if args.quick else (720, 576)
+    repeats = 5 if args.quick else 15
+    results = speed_records(ctx, scene5, in_size, [(256, 256), (720, 576)], [1, 4, 5], repeats)
+    azimuths = [0.0, 45.0] if args.quick else [0.0, 22.5, 45.0, 67.5, 90.0]
+    q, rows = quality_records(ctx, scene4, (360, 288) if args.quick else (720, 576), azimuths,
+                              0.5, not args.no_estimated)
+    results += q
+    print(format_table([x for x in results if x["kind"] == "speed"],
+                       ["width", "height", "faces", "active_faces", "ms_median", "fps",
+                        "upload_ms_per_face"]))
+    print()
+    print(format_table(q, ["width", "height", "depth", "azimuth_deg", "psnr_db", "ssim",
+                           "coverage_iou", "fps"]))
+    write_report(args.json, results, bench="render", gl_renderer=ctx.info["GL_RENDERER"],
+                 quick=args.quick)
+    grid_path = args.grid or (args.json.with_name(args.json.stem + "_grid.png")
+                              if args.json else None)
+    if grid_path is not None and rows:
+        grid_path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(grid_path), np.concatenate(rows, axis=0))
+    if args.plot:
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        _plot(args.plot, results)
+    ctx.release()
+    return 0
