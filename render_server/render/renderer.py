@@ -74,9 +74,9 @@ def depth_buffer_to_z(depth01: NDArray[np.floating], near_m: float, far_m: float
 class ReliefConfig:
     """Ray-march quality / speed knobs (defaults: the preset to use)."""
 
-    px_per_step: float = 6.0
+    px_per_step: float = 8.0
     min_steps: int = 8
-    max_steps: int = 64
+    max_steps: int = 48
     refine_steps: int = 6
     visible_eps: float = 0.03
     blend_power: float = 4.0
