@@ -166,3 +166,18 @@ def test_docker_compose_config(compose: str, env: str) -> None:
                            str(COMPOSE / compose), "config", "--quiet"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_readme_names_every_deploy_file_and_the_real_commands() -> None:
+    readme = (ROOT / "deploy" / "README.md").read_text()
+    for folder in ("systemd", "compose"):
+        for path in (ROOT / "deploy" / folder).iterdir():
+            assert path.name in readme, f"deploy/README.md does not mention {folder}/{path.name}"
+    assert "env/client-{front,right,back,left,top}.env" in readme and "env/server.env" in readme
+    assert "99-relief-cameras.rules" in readme
+    for pair in PAIRS:
+        assert f"relief-client@{pair}" in readme
+    # every --net example in the README parses
+    from common.netsim import NetSpec
+    for spec in re.findall(r'--net "([^"]+)"', readme):
+        NetSpec.parse(spec)
