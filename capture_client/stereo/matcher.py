@@ -40,7 +40,11 @@ class MatcherConfig:
     pixel only if the right view's winner points back to within ``lr_tolerance_px``.
     ``uniqueness``: minimum relative margin (second best - best) / second best, second best
     taken more than 1 px from the winner; 0 disables. ``min_texture``: local filter energy
-    (grey levels^2) below which a pixel is declared textureless (NaN). ``threads``: worker
+    (grey levels^2) below which a pixel is declared textureless (NaN).
+    ``masked_aggregation``: with a mask, only mask pixels enter a window's cost sum, so
+    the textureless blue screen next to the silhouette cannot drag the object's edges
+    (zeroing costs outside changes every candidate's sum by the same per-pixel factor, so
+    no renormalisation is needed for the winner or the subpixel fit). ``threads``: worker
     threads splitting the rows (1 = run inline).
     """
 
@@ -51,6 +55,7 @@ class MatcherConfig:
     lr_tolerance_px: int = 1
     uniqueness: float = 0.0
     min_texture: float = 1.0
+    masked_aggregation: bool = True
     threads: int = 2
 
     def __post_init__(self) -> None:
@@ -75,6 +80,8 @@ PRESETS: dict[str, MatcherConfig] = {
                               uniqueness=0.02),
 }
 DEFAULT_PRESET = "balanced"
+#: scene TOMLs say ``stereo_preset = "default"``
+PRESET_ALIASES = {"default": DEFAULT_PRESET}
 
 _FILTER_KEYS = {f.name for f in dataclasses.fields(FilterBankConfig)}
 _MATCHER_KEYS = {f.name for f in dataclasses.fields(MatcherConfig)} - {"filters"}
@@ -85,6 +92,7 @@ def make_config(preset: str = DEFAULT_PRESET, **options: Any) -> MatcherConfig:
 
     Unknown names are rejected by name (``ValueError``), e.g. ``Invalid option 'windw_px'``.
     """
+    preset = PRESET_ALIASES.get(preset, preset)
     if preset not in PRESETS:
         raise ValueError(f"unknown stereo preset {preset!r}; choose one of {', '.join(PRESETS)}")
     base = PRESETS[preset]
@@ -133,7 +141,28 @@ def to_grey(img: NDArray[Any], name: str) -> tuple[F32, BoolArray | None]:
         f = a.astype(np.float32)
     if f.ndim == 3:
         f = cv2.cvtColor(f, cv2.COLOR_BGR2GRAY if f.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    if bad is not None:
+        f = _fill_nonfinite(f, bad)
     return np.ascontiguousarray(f), bad
+
+
+def _fill_nonfinite(f: F32, bad: BoolArray) -> F32:
+    """Give non-finite pixels the mean of their finite neighbours (growing inward), so one
+    bad pixel spoils only itself rather than every filter window around it."""
+    known = (~bad).astype(np.float32)
+    vals = np.where(bad, 0.0, f).astype(np.float32)
+    todo = bad.copy()
+    for _ in range(64):
+        if not todo.any() or not known.any():
+            break
+        num = cv2.boxFilter(vals, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(known, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        grow = todo & (den > 0.5)
+        vals[grow] = num[grow] / den[grow]
+        known[grow] = 1.0
+        todo &= ~grow
+    vals[todo] = 0.0
+    return vals
 
 
 class FilterBankMatcher:
@@ -218,9 +247,10 @@ class FilterBankMatcher:
         if dmin_e > dmax_e:
             stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
             return MatchResult(disp, conf, stage_ms)
-        invalid_l = _dilate(bad_l, self.bank.radius_px)
-        invalid_r = _dilate(bad_r, self.bank.radius_px)
-        job = _Job(gl, gr, dmin_e, dmax_e, x0, x1, invalid_l, invalid_r)
+        invalid_l = _dilate(bad_l, 1)
+        invalid_r = _dilate(bad_r, 1)
+        agg_mask = m if (m is not None and self.config.masked_aggregation) else None
+        job = _Job(gl, gr, dmin_e, dmax_e, x0, x1, invalid_l, invalid_r, agg_mask)
         chunks = self._split_rows(y0, y1)
         stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
         if len(chunks) == 1:
@@ -293,6 +323,18 @@ class FilterBankMatcher:
         wrr = wr + n_d - 1          # right columns xr = x - d, stored at xr - (x0 - dmax)
         rbest = np.full((hh, wrr), np.inf, dtype=key_t)
         ddepth = cv2.CV_32F if key_t is np.float32 else cv2.CV_64F
+        keep = None
+        if job.mask is not None:
+            mwin = job.mask[fa:fb, job.x0:job.x1]
+            keep = np.where(mwin, np.uint16(0xFFFF), np.uint16(0))
+            # masked sums differ in pixel count between pixels; the right-view winner compares
+            # different left pixels, so rescale to a full window (rounded: keys stay exact)
+            count = cv2.boxFilter(mwin.astype(np.float32), cv2.CV_32F, (wk, wk),
+                                  normalize=False, borderType=cv2.BORDER_REFLECT_101)[r0:r1]
+            inside = mwin[r0:r1] & (count > 0.5)
+            scale = np.where(inside, np.float32(wk * wk) / np.maximum(count, 1.0),
+                             0.0).astype(np.float32)
+            floor = np.where(inside, 0.0, np.float32(big)).astype(np.float32)
         for i, d in enumerate(range(job.dmin, job.dmax + 1)):
             xa, xb = max(job.x0, d), min(job.x1, w + d)      # left columns with a partner
             pa, pb = max(0, xa - job.x0), min(wr, max(0, xb - job.x0))
@@ -303,12 +345,20 @@ class FilterBankMatcher:
                               out=plane[:, pa:pb])
             plane[:, :pa] = min(big, 65535)
             plane[:, pb:] = min(big, 65535)
+            if keep is not None:
+                cv2.bitwise_and(plane, keep, dst=plane)
             agg = vol_full[i]
             cv2.boxFilter(plane, cv2.CV_32F, (wk, wk), dst=agg, normalize=False,
                           borderType=cv2.BORDER_REFLECT_101)
             if pa > 0 or pb < wr:
                 agg[:, :pa] = big
                 agg[:, pb:] = big
+            if keep is not None:
+                a_out = agg[r0:r1]
+                cv2.multiply(a_out, scale, dst=a_out)
+                np.rint(a_out, out=a_out)
+                np.minimum(a_out, np.float32(big), out=a_out)
+                cv2.max(a_out, floor, dst=a_out)
             key = cv2.addWeighted(agg[r0:r1], float(n_d), agg[r0:r1], 0.0, float(i),
                                   dtype=ddepth)
             cv2.min(best, key, dst=best)
@@ -396,6 +446,7 @@ class _Job:
     x1: int
     invalid_l: BoolArray | None
     invalid_r: BoolArray | None
+    mask: BoolArray | None = None
 
 
 def _check_range(min_disparity: int, max_disparity: int) -> tuple[int, int]:

@@ -43,21 +43,21 @@ def texture(height: int, width: int, seed: int = 0, blur_px: float = 1.2,
     return np.clip(t + 128.0, 0, 255).astype(np.float32)
 
 
-def _right_rows(tex: F32, disp: F32, s0: float) -> tuple[F32, F32]:
-    """Right-view rows of a surface (tex sampled at s = s0 + column) with disparity disp(s):
-    returns the right image and, per right pixel, the surface coordinate seen (NaN = none)."""
+def _right_rows(tex: F32, disp: F32, s0: float, out_width: int) -> tuple[F32, F32]:
+    """Right-view rows of a surface whose column j is the surface coordinate s = s0 + j, with
+    disparity disp[:, j] there: the right image (columns 0..out_width-1) and, per right
+    pixel, the surface coordinate it sees (NaN = none)."""
     h, n = tex.shape
-    w = disp.shape[1]
-    right = np.zeros((h, w), np.float32)
-    seen = np.full((h, w), np.nan, np.float32)
+    right = np.zeros((h, out_width), np.float32)
+    seen = np.full((h, out_width), np.nan, np.float32)
     s = s0 + np.arange(n, dtype=np.float64)
-    xr_cols = np.arange(w, dtype=np.float64)
+    xr_cols = np.arange(out_width, dtype=np.float64)
+    cols = np.arange(n, dtype=np.float64)
     for y in range(h):
-        d = np.interp(s, np.arange(w), disp[y].astype(np.float64))
-        xr = s - d                                  # increasing when |dd/ds| < 1
+        xr = s - disp[y].astype(np.float64)          # increasing when |dd/ds| < 1
         s_at = np.interp(xr_cols, xr, s, left=np.nan, right=np.nan)
         ok = np.isfinite(s_at)
-        right[y, ok] = np.interp(s_at[ok] - s0, np.arange(n), tex[y].astype(np.float64))
+        right[y, ok] = np.interp(s_at[ok] - s0, cols, tex[y].astype(np.float64))
         seen[y] = s_at
     return right, seen
 
@@ -72,9 +72,8 @@ def plane_pair(width: int, height: int, shift_px: float, *, slant: float = 0.0,
     # the texture spans s in [-pad, W + pad)
     dext = np.concatenate([np.full((height, pad), disp[0, 0]), disp,
                            np.full((height, pad), disp[0, -1])], axis=1).astype(np.float32)
-    right_ext, _ = _right_rows(tex, dext, -pad)
+    right, _ = _right_rows(tex, dext, -pad, width)
     left = tex[:, pad:pad + width]
-    right = right_ext[:, pad:pad + width]
     rng = np.random.default_rng(seed + 1)
     if noise > 0:
         left = left + rng.normal(0, noise, left.shape).astype(np.float32)
@@ -111,7 +110,7 @@ def walker_pair(width: int, height: int, t: float, *, seed: int = 0, noise: floa
     left = np.where(sil, tex, 90.0).astype(np.float32)
     disp = np.where(sil, obj_d, bg_d).astype(np.float32)
     # right view: object where the right pixel sees the object, else shifted background
-    _, seen = _right_rows(np.where(sil, 1.0, 0.0).astype(np.float32), disp, 0.0)
+    _, seen = _right_rows(np.where(sil, 1.0, 0.0).astype(np.float32), disp, 0.0, width)
     right = np.full((height, width), 90.0, np.float32)
     right_obj = np.zeros((height, width), bool)
     for y in range(height):
