@@ -74,11 +74,13 @@ def _smoothstep(e0: float, e1: float, x: F32) -> F32:
 
 
 def albedo(noise: SolidNoise, local_m: F64, colour_a: F64, colour_b: F64,
-           style: TextureStyle, cell_m: float) -> F32:
+           style: TextureStyle, cell_m: float, octaves: int = 2,
+           contrast: float = 2.6) -> F32:
     """Reflectance (N, 3) BGR in [0, 1] at body-coordinate points ``local_m`` (N, 3), metres.
 
-    natural: two cloth colours mixed by coarse noise, times three octaves of fine noise
-    with the finest lattice ``cell_m / 4``; flat: ``colour_a`` only (textureless);
+    natural: two cloth colours mixed by coarse noise, times ``octaves`` octaves of fine
+    noise (lattices ``cell_m``, ``cell_m / 2`` ...) scaled by ``contrast``;
+    flat: ``colour_a`` only (textureless);
     repetitive: a periodic checker of period ``2 * cell_m`` in the body's horizontal plane
     (constant along the limb, so image rows repeat); grey: the luminance of ``colour_a``
     (R = G = B exactly, hue undefined) with mild fine noise.
@@ -93,11 +95,12 @@ def albedo(noise: SolidNoise, local_m: F64, colour_a: F64, colour_b: F64,
         s = np.sin(w * local_m[:, 0]) * np.sin(w * local_m[:, 2] + 0.7)
         m = (0.5 + 0.5 * np.tanh(2.5 * s)).astype(np.float32)[:, None]
         return a + m * (b - a)
-    detail = noise.fbm(local_m / cell_m, 3)
-    shade = (0.45 + 1.1 * (detail - 0.5))[:, None]
+    # fine detail: ~ +/-30 % of the albedo, most energy at 2-8 px for typical studio framing
+    detail = noise.fbm(local_m / cell_m, octaves, gain=0.6)
+    shade = np.clip(1.0 + contrast * (detail - 0.5), 0.35, 1.7)[:, None]
     if style == "grey":
         g = np.float32(0.114 * a[0] + 0.587 * a[1] + 0.299 * a[2])
         lum = np.clip(g * (0.85 + 0.5 * (detail - 0.5)), 0.0, 1.0)
         return np.repeat(lum[:, None], 3, axis=1)
     mix = _smoothstep(0.38, 0.62, noise.fbm(local_m / (4.0 * cell_m) + 31.0, 2))[:, None]
-    return np.clip((a + mix * (b - a)) * (0.55 + shade), 0.0, 1.0)
+    return np.clip((a + mix * (b - a)) * shade, 0.0, 1.0)

@@ -60,7 +60,9 @@ class SceneOptions:
     specular: float = 0.0                      # Blinn-Phong strength (view-dependent)
     shininess: float = 40.0
     spill: float = 0.0                         # key-coloured rim light (view-dependent)
-    texture_cell_m: float = 0.03               # coarsest fine-noise lattice; finest is /4
+    texture_cell_m: float = 0.035              # fine-noise lattice (m): ~4-8 px at 720x576
+    texture_octaves: int = 1                   # fine-noise octaves (cell, cell/2, ...)
+    texture_contrast: float = 2.6              # fine-noise amplitude (albedo factor per unit)
     texture: TextureStyle = "natural"
     figure_height_m: float | None = None       # None: sized to the box
     limb_scale: float = 1.0                    # radius factor of arms, legs and neck
@@ -70,7 +72,9 @@ class SceneOptions:
         for name in nonneg:
             if not float(getattr(self, name)) >= 0.0:
                 raise ConfigError(f"must be >= 0, got {getattr(self, name)!r}", key=name)
-        for name in ("shininess", "texture_cell_m", "limb_scale"):
+        if not 1 <= int(self.texture_octaves) <= 8:
+            raise ConfigError(f"must be 1-8, got {self.texture_octaves!r}", key="texture_octaves")
+        for name in ("shininess", "texture_cell_m", "limb_scale", "texture_contrast"):
             if not float(getattr(self, name)) > 0.0:
                 raise ConfigError(f"must be > 0, got {getattr(self, name)!r}", key=name)
         if not 0.0 <= self.shadow_strength <= 1.0:
@@ -191,7 +195,10 @@ class WalkerScene:
         for material, choices in (("shirt", _SHIRTS), ("trousers", _TROUSERS),
                                   ("skin", _SKINS), ("shoes", _SHOES)):
             a = np.asarray(choices[int(rng.integers(len(choices)))], dtype=np.float64)
-            b = np.clip(a * 0.45 + 0.08, 0.0, 1.0) if material != "skin" else a * 0.8
+            # second cloth colour: darker for light cloth, lighter for dark cloth (contrast)
+            lum = float(a @ [0.114, 0.587, 0.299])
+            b = a * 0.8 if material == "skin" else (
+                a * 0.45 + 0.08 if lum > 0.35 else a + (1.0 - a) * 0.3)
             self._palette[material] = (a, b)
         self._part_offsets = rng.uniform(-40.0, 40.0, size=(len(PART_NAMES), 3))
 
@@ -289,7 +296,7 @@ class WalkerScene:
             shadow = max(shadow, 0.65)
         return _Look(style=style,
                      specular=max(o.specular, 0.7) if hard_case == "specular" else o.specular,
-                     spill=max(o.spill, 0.8) if hard_case == "blue_spill" else o.spill,
+                     spill=max(o.spill, 0.5) if hard_case == "blue_spill" else o.spill,
                      shadow_strength=shadow, key_dir=key_dir)
 
     # -- rendering --------------------------------------------------------------------
@@ -367,7 +374,8 @@ class WalkerScene:
             ca = cb = np.array([g, g, g])
         else:
             ca, cb = self._palette[part.material]
-        alb = albedo(self._noise, local, ca, cb, look.style, o.texture_cell_m)
+        alb = albedo(self._noise, local, ca, cb, look.style, o.texture_cell_m,
+                     o.texture_octaves, o.texture_contrast)
         light = (o.ambient + o.key_light * np.clip(n @ look.key_dir, 0.0, None)
                  + o.fill_light * np.clip(n @ _unit(o.fill_light_dir), 0.0, None))
         rgb = alb * light.astype(np.float32)[:, None]

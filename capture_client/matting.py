@@ -1,0 +1,248 @@
+"""Blue-screen matting of the reference (left) camera: silhouette and object-only frame.
+
+Stage 4 of the per-pair pipeline. A pixel is background when its HSV colour lies in a
+band around the key colour (thesis: the median of the first frame +/- a band): hue within
+``hue_band_deg`` of the key's hue, saturation and value above fractions of the key's.
+Hue is meaningless for grey, black and white pixels (max == min), so a pixel below an
+absolute saturation or value floor is *never* background, whatever its hue says; shadows
+on the blue floor are darker but keep the key's hue and saturation, so the value band
+reaches down to ``value_min_frac`` of the key. The raw key is cleaned by connected
+components (specks below ``speck_area_px`` removed, enclosed holes below ``hole_area_px``
+filled; both keep one-pixel-wide limbs, which an opening would erase), optionally by
+morphology, and the key colour spilled onto the object's rim is removed in a thin band
+along the silhouette edge. Empty frames give an all-false silhouette and an all-zero
+object frame; all-foreground frames give an all-true silhouette and the frame itself.
+Everything is OpenCV LUT / inRange / connected-component work: a few ms at 720 x 576.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from common.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+U8 = NDArray[np.uint8]
+
+#: key used when 'auto' finds no saturated colour in the first frame (a chroma blue)
+DEFAULT_KEY_BGR: tuple[int, int, int] = (185, 80, 25)
+
+
+@dataclass(frozen=True)
+class MatteConfig:
+    """Blue-screen key parameters (HSV: hue in degrees, saturation and value 0-255).
+
+    key_bgr: the background colour, or 'auto' (median of the first frame's border, or the
+    whole frame, over its saturated pixels). A pixel is background when its hue is within
+    ``hue_band_deg`` of the key's, S >= max(sat_floor, sat_min_frac * S_key) and
+    V >= max(value_floor, value_min_frac * V_key).
+    """
+
+    key_bgr: tuple[int, int, int] | Literal["auto"] = "auto"
+    auto_region: Literal["border", "frame"] = "border"
+    border_frac: float = 0.08
+    hue_band_deg: float = 24.0
+    sat_min_frac: float = 0.4
+    sat_floor: int = 60
+    value_min_frac: float = 0.22
+    value_floor: int = 30
+    speck_area_px: int = 16
+    hole_area_px: int = 64
+    open_px: int = 0
+    close_px: int = 0
+    despill_px: int = 2
+
+    def __post_init__(self) -> None:
+        if self.key_bgr != "auto":
+            key = self.key_bgr
+            if (not isinstance(key, tuple | list) or len(key) != 3
+                    or not all(isinstance(c, int | np.integer) and 0 <= c <= 255 for c in key)):
+                raise ConfigError(f"must be 'auto' or three integers 0-255 (B, G, R), got "
+                                  f"{key!r}", key="key_bgr")
+        if self.auto_region not in ("border", "frame"):
+            raise ConfigError(f"must be 'border' or 'frame', got {self.auto_region!r}",
+                              key="auto_region")
+        if not 0.0 < self.border_frac <= 0.5:
+            raise ConfigError(f"must be in (0, 0.5], got {self.border_frac!r}", key="border_frac")
+        if not 0.0 < self.hue_band_deg <= 180.0:
+            raise ConfigError(f"must be in (0, 180] degrees, got {self.hue_band_deg!r}",
+                              key="hue_band_deg")
+        for name in ("sat_min_frac", "value_min_frac"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise ConfigError(f"must be in [0, 1], got {getattr(self, name)!r}", key=name)
+        for name in ("sat_floor", "value_floor"):
+            if not 0 <= int(getattr(self, name)) <= 255:
+                raise ConfigError(f"must be in 0-255, got {getattr(self, name)!r}", key=name)
+        for name in ("speck_area_px", "hole_area_px", "open_px", "close_px", "despill_px"):
+            if int(getattr(self, name)) < 0:
+                raise ConfigError(f"must be >= 0, got {getattr(self, name)!r}", key=name)
+
+    @classmethod
+    def from_background(cls, background: Any, **overrides: Any) -> MatteConfig:
+        """From the scene's ``BackgroundConfig`` (key, hue_band_deg, min_saturation, min_value)."""
+        key = background.key
+        return cls(key_bgr="auto" if key == "auto" else tuple(int(c) for c in key),
+                   hue_band_deg=float(background.hue_band_deg),
+                   sat_floor=int(background.min_saturation),
+                   value_floor=int(background.min_value), **overrides)
+
+
+@dataclass(frozen=True)
+class MatteResult:
+    """silhouette: (H, W) bool object pixels; object_bgr: (H, W, 3) uint8, background zeroed
+    and the edge despilled; alpha: (H, W) uint8, 255 on the object, 0 elsewhere."""
+
+    silhouette: NDArray[np.bool_]
+    object_bgr: U8
+    alpha: U8
+
+
+def _check_frame(frame: NDArray[Any]) -> U8:
+    if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3:
+        shape = getattr(frame, "shape", None)
+        raise ValueError(f"matting needs a BGR frame of shape (H, W, 3), got {shape}")
+    if frame.dtype != np.uint8:
+        raise ValueError(f"matting needs a uint8 frame, got {frame.dtype}")
+    return np.ascontiguousarray(frame)
+
+
+def key_from_frame(frame: U8, config: MatteConfig = MatteConfig()) -> tuple[int, int, int]:
+    """The 'auto' key: per-channel median of the saturated, not-dark pixels of the frame's
+    border strip (``auto_region='border'``) or whole frame, BGR.
+
+    Unsaturated and dark pixels are left out so the black margins of a rectified frame and
+    grey clothes do not pull the median. Falls back from the border to the whole frame, and
+    to ``DEFAULT_KEY_BGR`` (with a warning) when the frame has no saturated colour at all.
+    """
+    frame = _check_frame(frame)
+    h, w = frame.shape[:2]
+    regions: list[U8] = []
+    if config.auto_region == "border" and h > 2 and w > 2:
+        b = max(1, int(round(config.border_frac * min(h, w))))
+        regions.append(np.concatenate([frame[:b].reshape(-1, 3), frame[-b:].reshape(-1, 3),
+                                       frame[b:-b, :b].reshape(-1, 3),
+                                       frame[b:-b, -b:].reshape(-1, 3)]))
+    regions.append(frame.reshape(-1, 3))
+    for pixels in regions:
+        if not len(pixels):
+            continue
+        hsv = cv2.cvtColor(pixels.reshape(-1, 1, 3), cv2.COLOR_BGR2HSV).reshape(-1, 3)
+        good = (hsv[:, 1] >= max(config.sat_floor, 60)) & (hsv[:, 2] >= max(config.value_floor,
+                                                                             40))
+        if good.sum() >= max(16, 0.05 * len(pixels)):
+            med = np.median(pixels[good], axis=0)
+            return int(med[0]), int(med[1]), int(med[2])
+    log.warning("no saturated background colour in the frame for the 'auto' key; using "
+                "%s (set the scene's background.key explicitly)", DEFAULT_KEY_BGR)
+    return DEFAULT_KEY_BGR
+
+
+def _luts(key_bgr: tuple[int, int, int], config: MatteConfig) -> tuple[U8, U8, U8]:
+    """256-entry tables marking background hue, saturation and value (255 = background)."""
+    key_hsv = cv2.cvtColor(np.array([[key_bgr]], dtype=np.uint8), cv2.COLOR_BGR2HSV)[0, 0]
+    kh, ks, kv = int(key_hsv[0]), int(key_hsv[1]), int(key_hsv[2])
+    levels = np.arange(256)
+    dh = np.abs(levels - kh) % 180
+    dh = np.minimum(dh, 180 - dh)
+    hue = np.where((levels < 180) & (dh * 2.0 <= config.hue_band_deg), 255, 0)
+    sat = np.where(levels >= max(config.sat_floor, config.sat_min_frac * ks), 255, 0)
+    val = np.where(levels >= max(config.value_floor, config.value_min_frac * kv), 255, 0)
+    return hue.astype(np.uint8), sat.astype(np.uint8), val.astype(np.uint8)
+
+
+def _remove_small(mask: U8, min_area: int, *, keep_border: bool, connectivity: int) -> U8:
+    """``mask`` without its components smaller than ``min_area`` (except, if
+    ``keep_border``, those touching the image border)."""
+    if min_area <= 1 or not mask.any():
+        return mask
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=connectivity)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
+    if keep_border:
+        h, w = mask.shape
+        x, y = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
+        bw, bh = stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]
+        keep |= (x == 0) | (y == 0) | (x + bw == w) | (y + bh == h)
+    keep[0] = False
+    if keep[1:].all():
+        return mask
+    return np.where(keep[labels], 255, 0).astype(np.uint8)
+
+
+def _despill(frame: U8, fg: U8, key_bgr: tuple[int, int, int], width_px: int) -> U8:
+    """Frame with the key's dominant channel limited to the other two's max on the rim
+    (the ``width_px`` outermost object pixels), where the screen's light spills."""
+    key = np.asarray(key_bgr, dtype=np.int32)
+    c = int(np.argmax(key))
+    others = [i for i in range(3) if i != c]
+    if width_px <= 0 or key[c] - key[others].max() < 20:
+        return frame
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * width_px + 1, 2 * width_px + 1))
+    inner = cv2.erode(fg, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=255)
+    rim = cv2.subtract(fg, inner)
+    chans = list(cv2.split(frame))
+    limited = cv2.min(chans[c], cv2.max(chans[others[0]], chans[others[1]]))
+    chans[c] = cv2.copyTo(limited, rim, chans[c].copy())
+    return cv2.merge(chans)
+
+
+def matte_frame(frame: U8, key_bgr: tuple[int, int, int],
+                config: MatteConfig = MatteConfig()) -> MatteResult:
+    """Key ``frame`` (H, W, 3) uint8 BGR against ``key_bgr``: silhouette, object, alpha."""
+    frame = _check_frame(frame)
+    h, w = frame.shape[:2]
+    if h == 0 or w == 0:
+        return MatteResult(silhouette=np.zeros((h, w), dtype=bool), object_bgr=frame.copy(),
+                           alpha=np.zeros((h, w), dtype=np.uint8))
+    hue_lut, sat_lut, val_lut = _luts(key_bgr, config)
+    hc, sc, vc = cv2.split(cv2.cvtColor(frame, cv2.COLOR_BGR2HSV))
+    bg = cv2.bitwise_and(cv2.bitwise_and(cv2.LUT(hc, hue_lut), cv2.LUT(sc, sat_lut)),
+                         cv2.LUT(vc, val_lut))
+    fg = cv2.bitwise_not(bg)
+    if config.open_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.open_px, config.open_px))
+        fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, k)
+    if config.close_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close_px, config.close_px))
+        fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, k)
+    fg = _remove_small(fg, config.speck_area_px, keep_border=False, connectivity=8)
+    # holes: background pieces enclosed by the object (touching the border = real background)
+    fg = cv2.bitwise_not(_remove_small(cv2.bitwise_not(fg), config.hole_area_px,
+                                       keep_border=True, connectivity=4))
+    despilled = _despill(frame, fg, key_bgr, config.despill_px)
+    object_bgr = cv2.bitwise_and(despilled, despilled, mask=fg)
+    return MatteResult(silhouette=fg > 0, object_bgr=object_bgr, alpha=fg)
+
+
+class BlueScreenMatte:
+    """Stateful wrapper: fits the key once (explicit, or 'auto' from the first frame).
+
+    ``apply`` before ``fit`` fits on the frame it is given (the thesis' "first frame").
+    """
+
+    def __init__(self, config: MatteConfig | None = None) -> None:
+        self.config = config if config is not None else MatteConfig()
+        self.key_bgr: tuple[int, int, int] | None = (
+            None if self.config.key_bgr == "auto" else tuple(self.config.key_bgr))  # type: ignore[assignment]
+
+    def fit(self, first_frame: U8) -> tuple[int, int, int]:
+        """Fix the key colour (BGR) from ``first_frame`` when the config says 'auto'."""
+        if self.config.key_bgr == "auto":
+            self.key_bgr = key_from_frame(first_frame, self.config)
+        else:
+            _check_frame(first_frame)
+        assert self.key_bgr is not None
+        return self.key_bgr
+
+    def apply(self, frame: U8) -> MatteResult:
+        """Silhouette, object-only frame and alpha of ``frame`` (H, W, 3) uint8 BGR."""
+        if self.key_bgr is None:
+            self.fit(frame)
+        assert self.key_bgr is not None
+        return matte_frame(frame, self.key_bgr, self.config)
