@@ -58,7 +58,9 @@ class SourceConfig:
     name: label carried by every frame. width/height/fps: the requested mode (None = the
     device default). queue_frames: depth of the hand-over queue (live sources drop the oldest
     frame beyond it). pace: replayed sources (files, DV files) deliver at ``fps`` when True,
-    as fast as the consumer takes them when False.
+    as fast as the consumer takes them when False. epoch_ns: replayed sources only, the
+    CLOCK_MONOTONIC instant of media time 0; give both sources of a pair the same value so
+    their timestamps compare (otherwise each is rebased at its own first frame).
     """
 
     name: str = "camera"
@@ -67,6 +69,7 @@ class SourceConfig:
     fps: float | None = None
     queue_frames: int = 4
     pace: bool = True
+    epoch_ns: int | None = None
 
     def __post_init__(self) -> None:
         if self.queue_frames < 1:
@@ -160,11 +163,11 @@ class MonotonicRebaser:
     frames keep the driver's exact spacing. A missing timestamp (None) becomes ``now_ns()``.
     """
 
-    def __init__(self, *, trust_monotonic: bool = True,
-                 now_ns: Any = time.monotonic_ns) -> None:
+    def __init__(self, *, trust_monotonic: bool = True, now_ns: Any = time.monotonic_ns,
+                 offset_ns: int | None = None) -> None:
         self._trust = trust_monotonic
         self._now_ns = now_ns
-        self._offset_ns: int | None = None
+        self._offset_ns: int | None = offset_ns
 
     @property
     def offset_ns(self) -> int | None:
@@ -188,9 +191,9 @@ class Pacer:
     Deadlines are absolute (start + i / fps), so a slow frame does not shift every later one.
     """
 
-    def __init__(self, fps: float | None) -> None:
+    def __init__(self, fps: float | None, start_ns: int | None = None) -> None:
         self.period_ns = None if not fps else int(round(1e9 / fps))
-        self._start_ns: int | None = None
+        self._start_ns: int | None = start_ns
 
     def deadline_ns(self, index: int) -> int:
         if self._start_ns is None:
@@ -277,7 +280,9 @@ class ThreadedFrameSource(FrameSource):
         self._space = threading.Semaphore(config.queue_frames)
         self._opened = threading.Event()
         self._open_error: BaseException | None = None
-        self._rebase = MonotonicRebaser(trust_monotonic=self.trust_monotonic_timestamps)
+        self._rebase = MonotonicRebaser(
+            trust_monotonic=self.trust_monotonic_timestamps,
+            offset_ns=None if self.trust_monotonic_timestamps else config.epoch_ns)
         self._captured = 0
         self._delivered = 0
         self._dropped = 0

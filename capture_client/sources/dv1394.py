@@ -151,7 +151,8 @@ class DvFirewireSource(ThreadedFrameSource):
         if self._grabber is not None and self._grabber.stdout is not None:
             self._grabber.stdout.close()  # the decoder holds it now; lets dvgrab see SIGPIPE
         self._pacer = Pacer((self.config.fps or fps)
-                            if self.file is not None and self.config.pace else None)
+                            if self.file is not None and self.config.pace else None,
+                            self.config.epoch_ns)
         self._fps = self.config.fps or fps
 
     def _start_grabber(self, ffmpeg: str) -> IO[bytes]:

@@ -91,7 +91,7 @@ class FileSource(ThreadedFrameSource):
                 self._fps = file_fps if 0 < file_fps < 1000 else None
         if self._fps is None:
             self._fps = DEFAULT_FPS
-        self._pacer = Pacer(self._fps if self.config.pace else None)
+        self._pacer = Pacer(self._fps if self.config.pace else None, self.config.epoch_ns)
 
     def read_frame(self) -> tuple[NDArray[np.uint8], int | None, int | None]:
         assert self._pacer is not None and self._fps is not None
