@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from capture_client.matting import BlueScreenMatte
 from capture_client.stereo import FilterBankMatcher, make_config
-from capture_client.stereo.postprocess import PostprocessConfig, postprocess
+from capture_client.stereo.postprocess import DisparityPostprocessor, PostprocessConfig
 from common import wire
 from common.geometry import StereoRig
 
@@ -61,6 +61,7 @@ class PairProcessor:
         self.matte = matte or BlueScreenMatte()
         self._fitted = False
         self.matcher = FilterBankMatcher(make_config(config.preset, threads=1))
+        self.postprocessor = DisparityPostprocessor(config.postprocess)
         self.dmin, self.dmax = rig.disparity_range_px(config.disparity_margin_px)
 
     def close(self) -> None:
@@ -87,8 +88,7 @@ class PairProcessor:
         lap("matte")
         result = self.matcher.match_full(left, right, self.dmin, self.dmax, mask=sil)
         lap("stereo")
-        disparity = postprocess(result.disparity, sil, self.config.postprocess,
-                                confidence=result.confidence)
+        disparity = self.postprocessor(result.disparity, sil).disparity
         lap("postprocess")
         height = self.rig.disparity_to_height(disparity)
         height[~sil] = np.nan

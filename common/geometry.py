@@ -273,7 +273,19 @@ class StereoRig:
         return points_to_height(points_m, self.box, self.face)
 
     def disparity_to_height(self, disparity_px: NDArray[np.floating]) -> F32:
-        return self.points_to_height(self.disparity_to_points(disparity_px))
+        """Relief height map of a rectified-left disparity map (NaN where invalid).
+
+        Only the finite pixels are converted: on a silhouette that is a small part of the
+        frame, so this costs a fraction of a full-frame back-projection."""
+        d = np.asarray(disparity_px)
+        out = np.full(d.shape, np.nan, dtype=np.float32)
+        ys, xs = np.nonzero(np.isfinite(d))
+        if ys.size == 0:
+            return out
+        z = self.disparity_to_depth(d[ys, xs])
+        uv = np.stack([xs, ys], axis=-1).astype(np.float64)
+        out[ys, xs] = self.points_to_height(self.rect_left.backproject(uv, z))
+        return out
 
     def height_to_depth(self, height01: NDArray[np.floating]) -> F64:
         """Rectified-left camera depth (m) of a relief height map in this pair's image."""

@@ -14,16 +14,18 @@ import argparse
 import asyncio
 import json
 import logging
+import math
 import signal
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-import cv2
 import numpy as np
 
+from common.camera import PinholeCamera
 from common.cli import parse_size
 from common.errors import ConfigError, ReliefError
 from common.geometry import StereoRig
@@ -33,6 +35,7 @@ from render_server.ingest import IngestConfig, IngestedFrame, ZmqFrameReceiver
 from render_server.render import FaceTexture, ReliefRenderer
 from render_server.stats import ServerStats
 from render_server.trigger import TriggerClock
+from render_server.viewer.hud import HudState
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +55,8 @@ class ServerOptions:
     save_every: int
     orbit_deg_per_s: float
     trigger: bool
+    control: str = "scripted"
+    video: bool = True
 
 
 class ServerServices:
@@ -122,37 +127,75 @@ class FaceCache:
                            height01=height, face=frame.pair, box=self.scene.box)
 
 
-def draw_hud(rgb: np.ndarray, fs: FrameSet | None, stats: ServerStats, fps: float) -> None:
-    """Overlay fps, per-pair latency / drops and sync state (in place, RGB uint8)."""
+def _hud_state(fs: FrameSet | None, stats: ServerStats, fps: float) -> HudState:
     snap = stats.snapshot()
-    lines = [f"{fps:5.1f} fps  sets {snap['frame_sets_displayed']}  rejects {snap['rejects']}"]
-    for name, p in snap["pairs"].items():
-        lat = p["latency_ms"]["p50"]
-        state = "ok"
-        if fs is not None and name in fs.stale:
-            state = "STALE"
-        elif fs is not None and name in fs.missing:
-            state = "missing"
-        lat_txt = "   -  " if lat is None else f"{lat:5.1f}"
-        lines.append(f"{name:>5} {lat_txt} ms  drop {p['dropped_late'] + p['dropped_superseded']}"
-                     f"  {state}")
-    if fs is not None:
-        lines.append(f"trigger {fs.trigger_index}" + ("  (deadline)" if fs.by_deadline else ""))
-    scale = max(0.35, rgb.shape[0] / 1000)
-    for i, text in enumerate(lines):
-        y = int(18 * scale / 0.5 * (i + 1))
-        cv2.putText(rgb, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3,
-                    cv2.LINE_AA)
-        cv2.putText(rgb, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 160), 1,
-                    cv2.LINE_AA)
+    latency = {name: p["latency_ms"]["p50"] for name, p in snap["pairs"].items()
+               if p["latency_ms"]["p50"] is not None}
+    drops = {name: p["dropped_late"] + p["dropped_superseded"]
+             for name, p in snap["pairs"].items()}
+    if fs is None:
+        sync = "waiting"
+    elif fs.by_deadline:
+        sync = "deadline"
+    else:
+        sync = "locked" if fs.complete else "partial"
+    extra = (f"rejects {snap['rejects']}",) if snap["rejects"] else ()
+    return HudState(fps=fps, latency_ms=latency, drops=drops,
+                    stale=fs.stale | fs.missing if fs is not None else frozenset(),
+                    sync=sync, trigger_index=None if fs is None else fs.trigger_index,
+                    extra=extra)
+
+
+class ViewControl:
+    """Where the virtual camera is: scripted orbit (headless, demos) or live inputs."""
+
+    def __init__(self, scene: SceneConfig, opts: ServerOptions, window: Any = None) -> None:
+        from render_server.input import CombinedInput, open_input
+        from render_server.input.orbit import OrbitConfig, OrbitController, OrbitPose
+        self.scene = scene
+        self.opts = opts
+        self._pose_cls = OrbitPose
+        azimuths = []
+        for p in scene.pairs:
+            if p.rig is not None and p.rig.elevation_deg < 80:
+                azimuths.append(p.rig.azimuth_deg)
+        self.home_az = azimuths[0] if azimuths else 0.0
+        # pairs all around: orbit; one or two pairs: swing in front of them
+        self.full_orbit = len(azimuths) >= 3
+        self.inputs = None
+        self.orbit = None
+        if opts.control != "scripted":
+            table = dict(scene.input)
+            orbit_cfg = OrbitConfig.from_mapping(table.get("orbit", {}))
+            self.orbit = OrbitController(orbit_cfg, target_m=scene.box.centre_m,
+                                         width=opts.width, height=opts.height)
+            sources = []
+            for kind in opts.control.split("+"):
+                try:
+                    sources.append(open_input(kind, table.get(kind, {}), window=window))
+                except ReliefError as exc:   # a missing wheel must not stop the show
+                    log.warning("input '%s' unavailable: %s", kind, exc)
+            self.inputs = CombinedInput(sources) if sources else None
+
+    def camera(self, t_s: float, dt_s: float) -> PinholeCamera:
+        if self.orbit is not None and self.inputs is not None:
+            return self.orbit.update(self.inputs.poll(), dt_s)
+        if self.full_orbit:
+            az = self.home_az + self.opts.orbit_deg_per_s * t_s
+        else:
+            az = self.home_az + 35.0 * math.sin(2 * math.pi * t_s * self.opts.orbit_deg_per_s
+                                                / 360.0)
+        pose = self._pose_cls(azimuth_deg=az, elevation_deg=10.0, radius_m=4.0)
+        return pose.camera(self.scene.box.centre_m, self.opts.width, self.opts.height, 45.0)
+
+    def close(self) -> None:
+        if self.inputs is not None:
+            self.inputs.close()
 
 
 def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     """Run until ``frames`` sets were displayed, ``duration_s`` passed, or interrupted."""
-    import moderngl
-
-    from render_server.input.scripted import ScriptedPath, ScriptedPathConfig
-    from render_server.render import offscreen_target
+    from render_server.viewer import ViewerConfig, open_viewer
 
     pairs = [p.face for p in scene.pairs]
     stats = ServerStats(pairs)
@@ -161,16 +204,14 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     faces = FaceCache(scene)
     if opts.out is not None:
         opts.out.mkdir(parents=True, exist_ok=True)
-
-    if not opts.headless:
-        raise ReliefError("the window viewer is not wired in yet: run with --headless")
-    ctx = moderngl.create_standalone_context(backend="egl")
-    fbo = offscreen_target(ctx, opts.width, opts.height)
-    renderer = ReliefRenderer(ctx, opts.width, opts.height, scene.box,
+    viewer = open_viewer(ViewerConfig(width=opts.width, height=opts.height,
+                                      title=f"relief - {scene.name}", out_dir=opts.out,
+                                      png_every=opts.save_every if opts.out else 0,
+                                      video=opts.video, video_fps=scene.frames.fps),
+                         headless=opts.headless)
+    renderer = ReliefRenderer(viewer.ctx, opts.width, opts.height, scene.box,
                               background=scene.background.plate_bgr)
-    path = ScriptedPath(ScriptedPathConfig(azimuth_speed_deg_s=opts.orbit_deg_per_s,
-                                           elevation_deg=10.0, radius_m=4.0, fov_deg=45.0),
-                        target_m=scene.box.centre_m)
+    control = ViewControl(scene, opts, window=getattr(viewer, "glfw_window", None))
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -181,24 +222,23 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     seq = -1
     shown: dict[str, int] = {}
     sets_displayed = 0
-    saved = 0
     have_faces = False
     period = 1.0 / opts.display_fps
     fps_ema = 0.0
     last_t = time.monotonic()
+    fs: FrameSet | None = None
     try:
-        while not stop.is_set():
+        while not stop.is_set() and not viewer.should_close:
             now = time.monotonic()
             if opts.duration_s is not None and now - t_start >= opts.duration_s:
                 break
             if opts.frames is not None and sets_displayed >= opts.frames:
                 break
-            fs = buffer.wait_newer(seq, timeout_s=period)
-            new_set = fs is not None
-            if fs is None:
-                fs = buffer.front()
+            newer = buffer.wait_newer(seq, timeout_s=max(0.0, period - (now - last_t)))
+            now = time.monotonic()
             newly: list[tuple[str, int]] = []
-            if new_set and fs is not None:
+            if newer is not None:
+                fs = newer
                 seq = fs.sequence
                 for name, pf in fs.frames.items():
                     if shown.get(name) != pf.trigger_index:
@@ -207,43 +247,44 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                         if name not in fs.stale:
                             newly.append((name, pf.capture_ns))
                 have_faces = True
-            t0 = time.perf_counter()
-            fbo.use()
-            view = path.camera_at(now - t_start, opts.width, opts.height)
-            if have_faces:
-                renderer.render(view)
-            else:
-                ctx.clear(*(c / 255 for c in scene.background.plate_bgr[::-1]), 1.0)
-            rgb = renderer.read_rgb(fbo)
-            display_ns = time.time_ns()
-            render_ms = (time.perf_counter() - t0) * 1e3
-            stats.rendered(render_ms, new_set)
-            for name, cap_ns in newly:
-                stats.displayed(name, cap_ns, display_ns, stale=False)
-            if new_set and fs is not None:
-                for name in fs.stale:
-                    stats.displayed(name, 0, display_ns, stale=True)
-                sets_displayed += 1
+            elif fs is None:
+                fs = buffer.front()
             dt = now - last_t
             last_t = now
             if dt > 0:
-                fps_ema = 1 / dt if fps_ema == 0 else 0.9 * fps_ema + 0.1 / dt
-            if opts.out is not None and new_set and sets_displayed % opts.save_every == 0:
-                draw_hud(rgb, fs, stats, fps_ema)
-                cv2.imwrite(str(opts.out / f"frame_{saved:05d}.png"),
-                            cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-                saved += 1
+                fps_ema = 1 / dt if fps_ema == 0 else 0.95 * fps_ema + 0.05 / dt
+            view = control.camera(now - t_start, dt)
+            t0 = time.perf_counter()
+            if have_faces:
+                viewer.show(lambda v=view: renderer.render(v), hud=_hud_state(fs, stats, fps_ema))
+            else:
+                viewer.show(lambda: viewer.ctx.clear(*(c / 255 for c in
+                                                       scene.background.plate_bgr[::-1])),
+                            hud=_hud_state(fs, stats, fps_ema))
+            display_ns = time.time_ns()
+            stats.rendered((time.perf_counter() - t0) * 1e3, newer is not None)
+            for name, cap_ns in newly:
+                stats.displayed(name, cap_ns, display_ns, stale=False)
+            if newer is not None:
+                for name in newer.stale:
+                    stats.displayed(name, 0, display_ns, stale=True)
+                sets_displayed += 1
+            for event in viewer.poll_events():
+                if event.kind == "close":
+                    stop.set()
     finally:
         services.stop()
+        control.close()
         renderer.release()
-        ctx.release()
+        viewer_stats = viewer.stats()
+        viewer.close()
     snap = stats.snapshot()
     snap["dual_buffer"] = buffer.stats.as_dict()
-    snap["frames_saved"] = saved
     snap["frame_sets"] = sets_displayed
+    snap["viewer"] = viewer_stats
     snap["client_stats"] = services.receiver.client_stats
     if opts.out is not None:
-        (opts.out / "stats.json").write_text(json.dumps(snap, indent=2))
+        (opts.out / "stats.json").write_text(json.dumps(snap, indent=2, default=str))
         (opts.out / "timeline.json").write_text(json.dumps(stats.timelines()))
     return snap
 
@@ -265,6 +306,11 @@ def main(argv: Sequence[str]) -> int:
                         help="scripted orbit speed when no wheel / keyboard drives the view")
     parser.add_argument("--no-trigger", action="store_true",
                         help="do not publish software trigger ticks")
+    parser.add_argument("--control", default=None,
+                        help="view control: scripted, or inputs joined by '+' (keyboard, wheel, "
+                             "joystick); default: keyboard+wheel in a window, scripted headless")
+    parser.add_argument("--no-video", action="store_true",
+                        help="headless: PNG frames only, no video file")
     args = parser.parse_args(list(argv))
     scene = load_scene(args.scene)
     if args.out is None and args.headless:
@@ -274,7 +320,10 @@ def main(argv: Sequence[str]) -> int:
                          out=Path(args.out) if args.out else None, frames=args.frames,
                          duration_s=args.duration, width=w, height=h,
                          display_fps=args.display_fps, save_every=max(1, args.save_every),
-                         orbit_deg_per_s=args.orbit_deg_per_s, trigger=not args.no_trigger)
+                         orbit_deg_per_s=args.orbit_deg_per_s, trigger=not args.no_trigger,
+                         control=args.control or ("scripted" if args.headless
+                                                  else "keyboard+wheel"),
+                         video=not args.no_video)
     snap = run_server(scene, opts)
     print(json.dumps({k: snap[k] for k in ("frames_received", "frames_displayed", "drops",
                                            "rejects", "render_fps")}))

@@ -1,0 +1,245 @@
+"""``relief client``: the capture client of one camera pair (one process per pair).
+
+capture (two sources) -> trigger sync (pairer + gate) -> PairProcessor on worker threads
+(rectify, matte, stereo, post-process, relief, encode) -> ZeroMQ PUSH to the server. The
+client only knows the server's address (from the scene, or ``--server`` e.g. a network
+simulator in between); it sends a hello on start and its counters every second, and on
+SIGTERM / SIGINT / end of the sources it drains what is in flight and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import socket
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from capture_client.pipeline import PairProcessor, PipelineConfig, PipelineRunner, ProcessedPair
+from capture_client.sender import SenderConfig, ZmqFrameSender
+from capture_client.sources import FrameSource, SourceConfig, SourceUri, open_source
+from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig, SyntheticSource
+from capture_client.sync import StereoCapture, SyncGate, TriggerPairer
+from capture_client.trigger_listener import TriggerTickListener
+from common import wire
+from common.cli import parse_size
+from common.errors import ConfigError, SourceEnded
+from common.geometry import StereoRig
+from common.scene import PairConfig, SceneConfig, load_scene
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ClientOptions:
+    """Command-line options of one client run."""
+
+    server: str
+    frames: int | None
+    size: tuple[int, int] | None
+    preset: str
+    workers: int
+    record: Path | None
+    stats_out: Path | None
+    cache_dir: Path | None
+    synthetic_frames: int
+
+
+class _TickAdapter:
+    """Lets the software-mode pairer look up ticks from the listener (wall clock -> index)."""
+
+    def __init__(self, listener: TriggerTickListener) -> None:
+        self.listener = listener
+        self._offset_ns = time.time_ns() - time.monotonic_ns()
+
+    def index_for(self, timestamp_ns: int, slop_ns: int) -> int | None:
+        tick = self.listener.nearest(timestamp_ns + self._offset_ns, slop_ns)
+        return None if tick is None else tick.frame_index
+
+
+def _open_pair(scene: SceneConfig, pair: PairConfig, opts: ClientOptions,
+               listener: TriggerTickListener | None) -> tuple[FrameSource, FrameSource, str]:
+    """The pair's two sources and the sync mode their frames need."""
+    schemes = {SourceUri.parse(pair.left).scheme, SourceUri.parse(pair.right).scheme}
+    if schemes == {"synthetic"}:
+        # both synthetic cameras share one rendered cycle; they carry the trigger id
+        w, h = opts.size or (None, None)
+        cycle = SyntheticCycle(scene, pair.face, SyntheticCycleConfig(
+            frames=opts.synthetic_frames, width=w, height=h, cache_dir=opts.cache_dir))
+        sources = [SyntheticSource.from_uri(uri, scene, cycle=cycle, trigger=listener,
+                                            max_frames=opts.frames)
+                   for uri in (pair.left, pair.right)]
+        return sources[0], sources[1], "hardware"
+    if "synthetic" in schemes:
+        raise ConfigError("a pair cannot mix synthetic and real cameras",
+                          key=f"pairs.{pair.face}")
+    left = open_source(pair.left, SourceConfig(name=f"{pair.face}.left", fps=scene.frames.fps))
+    right = open_source(pair.right, SourceConfig(name=f"{pair.face}.right",
+                                                 fps=scene.frames.fps))
+    return left, right, scene.trigger.mode
+
+
+class CaptureClient:
+    """One pair's whole client; ``run()`` until stopped or the sources end."""
+
+    def __init__(self, scene: SceneConfig, face: str, opts: ClientOptions) -> None:
+        self.scene = scene
+        self.pair = scene.pair(face)
+        self.opts = opts
+        self.rig = StereoRig.from_pair(self.pair, scene, size=opts.size)
+        self.listener: TriggerTickListener | None = None
+        if scene.trigger.mode == "software":
+            self.listener = TriggerTickListener(scene.server.trigger_address)
+        self.sender = ZmqFrameSender(SenderConfig(server=opts.server))
+        cfg = PipelineConfig(preset=opts.preset, workers=opts.workers)
+        self.runner = PipelineRunner([PairProcessor(self.rig, cfg) for _ in range(opts.workers)],
+                                     self._send)
+        self.client_id = f"{socket.gethostname()}-{face}-{uuid.uuid4().hex[:6]}"
+        self._stop = asyncio.Event()
+        self._recorder: Any = None
+        self.capture: StereoCapture | None = None
+
+    async def _send(self, out: ProcessedPair) -> None:
+        if self._recorder is not None:
+            self._recorder.write(out.packet.serialize())
+        await self.sender.send(out.packet)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def counters(self) -> dict[str, int | float]:
+        r = self.runner.stats
+        c: dict[str, int | float] = {
+            "pairs_in": r.pairs_in, "processed": r.processed, "dropped_busy": r.dropped_busy,
+            "dropped_stale": r.dropped_stale, "errors": r.errors,
+            "sent": self.sender.stats.sent, "send_dropped": self.sender.stats.dropped_busy,
+            "bytes_sent": self.sender.stats.bytes_sent}
+        for k, v in r.stage_ms.items():
+            c[f"ms_{k}"] = round(v, 3)
+        if self.capture is not None:
+            s = self.capture.stats.sync
+            c.update(sync_pairs=s.pairs, unpaired_left=s.unpaired_left,
+                     unpaired_right=s.unpaired_right,
+                     dropped_pairs=self.capture.stats.dropped_pairs)
+        return c
+
+    async def _report(self) -> None:
+        while True:
+            await asyncio.sleep(1.0)
+            msg = wire.ClientStats(pair=self.pair.face, sent_ns=time.time_ns(),
+                                   counters=self.counters())
+            await self.sender.send_parts(msg.serialize())
+
+    async def run(self) -> dict[str, Any]:
+        if self.listener is not None:
+            self.listener.start()
+        left, right, mode = _open_pair(self.scene, self.pair, self.opts, self.listener)
+        ticks = _TickAdapter(self.listener) if (mode == "software" and self.listener) else None
+        pairer = TriggerPairer(mode, int(self.scene.trigger.slop_ms * 1e6), ticks=ticks)
+        gate = SyncGate(pairer, stable_pairs=3)
+        self.capture = StereoCapture(left, right, pairer, gate=gate)
+        self.sender.start()
+        if self.opts.record is not None:
+            from common.recording import RecordingWriter
+            self._recorder = RecordingWriter(self.opts.record)
+        hello = wire.ClientHello(pair=self.pair.face, client_id=self.client_id,
+                                 calibration_id=self.rig.calibration_id,
+                                 width=self.rig.left.width, height=self.rig.left.height,
+                                 fps=float(self.scene.frames.fps), software="relief")
+        await self.sender.send_parts(hello.serialize())
+        reporter = asyncio.create_task(self._report())
+        wall_offset = time.time_ns() - time.monotonic_ns()
+        log.info("client '%s' streaming to %s (range %d..%d px, preset %s)", self.pair.face,
+                 self.opts.server, self.runner.processors[0].dmin,
+                 self.runner.processors[0].dmax, self.opts.preset)
+        try:
+            await self.capture.start()
+            stop_wait = asyncio.create_task(self._stop.wait())
+            while not self._stop.is_set():
+                recv = asyncio.create_task(self.capture.recv())
+                done, _ = await asyncio.wait({recv, stop_wait},
+                                             return_when=asyncio.FIRST_COMPLETED)
+                if recv not in done:
+                    recv.cancel()
+                    break
+                try:
+                    pair = recv.result()
+                except SourceEnded:
+                    break
+                self.runner.submit(pair.left.image, pair.right.image, pair.trigger_index,
+                                   pair.left.timestamp_ns + wall_offset)
+            stop_wait.cancel()
+            await self.runner.drain()
+        finally:
+            reporter.cancel()
+            await asyncio.gather(reporter, return_exceptions=True)
+            await self.capture.stop()
+            try:
+                msg = wire.ClientStats(pair=self.pair.face, sent_ns=time.time_ns(),
+                                       counters=self.counters())
+                await self.sender.send_parts(msg.serialize())
+                await asyncio.sleep(0.05)
+            finally:
+                self.sender.stop()
+                self.runner.close()
+                if self.listener is not None:
+                    self.listener.stop()
+                if self._recorder is not None:
+                    self._recorder.close()
+        out = {"pair": self.pair.face, "client_id": self.client_id, **self.counters(),
+               "sync": asdict(self.capture.stats.sync)}
+        return out
+
+
+async def _main_async(scene: SceneConfig, face: str, opts: ClientOptions) -> dict[str, Any]:
+    client = CaptureClient(scene, face, opts)
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, client.stop)
+        except (NotImplementedError, RuntimeError):  # not the main thread
+            pass
+    return await client.run()
+
+
+def main(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="relief client", description=__doc__.split("\n")[0])
+    parser.add_argument("--scene", required=True, help="scene TOML")
+    parser.add_argument("--pair", required=True, help="which camera pair (box face) this is")
+    parser.add_argument("--server", default=None,
+                        help="server (or network simulator) address; default: the scene's")
+    parser.add_argument("--frames", type=int, default=None, help="stop after N frames")
+    parser.add_argument("--size", type=parse_size, default=None,
+                        help="synthetic sources: render at WxH instead of the scene's size")
+    parser.add_argument("--preset", default=None, help="stereo preset (default: the pair's)")
+    parser.add_argument("--workers", type=int, default=2, help="pairs processed in parallel")
+    parser.add_argument("--record", default=None, help="also record the stream to this file")
+    parser.add_argument("--stats", default=None, help="write the client's counters here")
+    parser.add_argument("--cache-dir", default=None,
+                        help="synthetic sources: where rendered cycles are cached")
+    parser.add_argument("--synthetic-frames", type=int, default=50,
+                        help="synthetic sources: frames in the rendered walking loop")
+    args = parser.parse_args(list(argv))
+    scene = load_scene(args.scene)
+    pair = scene.pair(args.pair)
+    preset = args.preset or (pair.stereo_preset if pair.stereo_preset != "default" else "fast")
+    from capture_client.sources.synthetic import default_cache_dir
+    opts = ClientOptions(server=args.server or scene.server.address, frames=args.frames,
+                         size=args.size, preset=preset, workers=max(1, args.workers),
+                         record=Path(args.record) if args.record else None,
+                         stats_out=Path(args.stats) if args.stats else None,
+                         cache_dir=Path(args.cache_dir) if args.cache_dir else default_cache_dir(),
+                         synthetic_frames=args.synthetic_frames)
+    result = asyncio.run(_main_async(scene, args.pair, opts))
+    if opts.stats_out is not None:
+        opts.stats_out.parent.mkdir(parents=True, exist_ok=True)
+        opts.stats_out.write_text(json.dumps(result, indent=2, default=str))
+    print(json.dumps({k: result[k] for k in ("pair", "processed", "sent", "dropped_busy")}))
+    return 0
