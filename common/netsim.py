@@ -323,7 +323,7 @@ class NetSpec:
                 raise ConfigError(
                     f"unknown network spec field '{name}'; expected one of "
                     f"{', '.join(_FORMS)} (e.g. 'rate=100mbit,delay=5ms,jitter=2ms,loss=0.1%')",
-                    key=name, hint=f"in --net '{text}'")
+                    key=name or token, hint=f"in --net '{text}'")
             if name == "partition":
                 partitions.extend(_parse_partitions(value, text))
                 continue

@@ -23,6 +23,8 @@ from pathlib import Path
 import pytest
 import zmq
 import zmq.asyncio
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.errors import ConfigError, SourceEnded
 from common.netsim import (
@@ -116,6 +118,24 @@ def test_bad_spec_names_the_field_and_the_form(text: str, field: str, words: str
     msg = str(info.value)
     assert words in msg
     assert "expected" in msg  # says what form is wanted
+
+
+_SPEC_ALPHABET = "ratedlyjiuosqpbgmkKBMiG0123456789.%=,:;-_/ esn"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(alphabet=_SPEC_ALPHABET, max_size=40)
+       | st.lists(st.sampled_from(["rate=", "delay=", "jitter=", "loss=ge:", "p=", "r=",
+                                   "queue=", "partition=", "reorder=", "burst=", "1", "0.5",
+                                   "ms", "mbit", "%", "kB", "s-", ",", ":normal", ";"]),
+                  max_size=12).map("".join))
+def test_any_spec_string_parses_or_raises_config_error(text: str) -> None:
+    try:
+        spec = NetSpec.parse(text)
+    except ConfigError as exc:
+        assert exc.key  # always names the offending field
+    else:
+        assert NetSpec.parse(str(spec)) == spec
 
 
 def test_trace_file_parse_and_errors(tmp_path: Path) -> None:
@@ -340,6 +360,25 @@ def test_manual_partition_and_heal() -> None:
     assert link.stats.dropped_partition == 2
 
 
+def test_partitioning_one_pair_leaves_the_others_alone() -> None:
+    v = VirtualScheduler()
+    got: dict[str, list[float]] = {"a": [], "b": []}
+    _, links = star_network("rate=100mbit,delay=1ms", ["a", "b"], scheduler=v,
+                            on_deliver=lambda n: (lambda p: got[n].append(v.now())))
+    for k in range(100):
+        for link in links.values():
+            v.call_at(k * 0.02, link.send_nowait, [b"f" * 10_000])
+    v.call_at(0.5, links["a"].set_partitioned, True)
+    v.call_at(1.0, links["a"].set_partitioned, False)
+    v.run()
+    assert len(got["b"]) == 100 and links["b"].stats.dropped == 0
+    assert not any(0.5 <= t < 1.0 for t in got["a"])
+    # resumes with the first frame sent after healing, no stale backlog
+    assert min(t for t in got["a"] if t >= 1.0) < 1.0 + 0.02 + 0.002
+    # 25 sent during the cut + the one sent at 0.5 s (just before it), on the wire at the cut
+    assert links["a"].stats.dropped_partition == 26
+
+
 def test_five_pairs_at_25fps_cost_little() -> None:
     # one simulated minute of the studio load: 5 x 25 fps x 100 kB through a 100 Mbit/s switch
     v = VirtualScheduler()
@@ -440,17 +479,31 @@ async def _proxy_forwards_multipart_with_the_simulated_delay(actx: zmq.asyncio.C
     client.setsockopt(zmq.LINGER, 0)
     client.connect(proxy.listen_endpoint)
     loop = asyncio.get_running_loop()
-    await asyncio.sleep(0.1)  # let both connections come up
     try:
-        for i in range(20):
-            await client.send_multipart([struct.pack("<dI", loop.time(), i), b"c" * 1000,
-                                         b"d" * 500])
-            await asyncio.sleep(0.005)
-        got = []
-        for _ in range(20):
-            parts = await asyncio.wait_for(server.recv_multipart(), 3)
-            sent, i = struct.unpack("<dI", parts[0])
-            got.append((i, loop.time() - sent, [len(p) for p in parts[1:]]))
+        # wait until both hops are connected (the proxy drops frames for an absent server)
+        warmups = 0
+        while True:
+            await client.send_multipart([b"warm-up"])
+            warmups += 1
+            if await server.poll(100):
+                break
+        while await server.poll(100):
+            await server.recv_multipart()
+        got: list[tuple[int, float, list[int]]] = []
+
+        async def send() -> None:
+            for i in range(20):
+                await client.send_multipart([struct.pack("<dI", loop.time(), i), b"c" * 1000,
+                                             b"d" * 500])
+                await asyncio.sleep(0.005)
+
+        async def receive() -> None:  # concurrently, so arrival times are read on arrival
+            for _ in range(20):
+                parts = await asyncio.wait_for(server.recv_multipart(), 3)
+                sent, i = struct.unpack("<dI", parts[0])
+                got.append((i, loop.time() - sent, [len(p) for p in parts[1:]]))
+
+        await asyncio.gather(send(), receive())
     finally:
         stats = await proxy.stop()
         client.close()
@@ -460,9 +513,10 @@ async def _proxy_forwards_multipart_with_the_simulated_delay(actx: zmq.asyncio.C
     delays = [d for _, d, _ in got]
     assert min(delays) >= 0.040 - 1e-3
     assert statistics.median(delays) < 0.040 + 0.030
-    assert stats.received == stats.forwarded == 20
-    assert stats.received_bytes == 20 * (12 + 1500)
-    assert stats.link["delivered"] == 20 and stats.dropped_forward == 0
+    assert stats.received == 20 + warmups
+    assert stats.forwarded + stats.dropped_forward == stats.received
+    assert stats.received_bytes == 20 * (12 + 1500) + warmups * len(b"warm-up")
+    assert stats.link["delivered"] == 20 + warmups
 
 
 def test_proxy_drops_instead_of_queueing_for_an_absent_server() -> None:
