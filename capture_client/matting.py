@@ -9,8 +9,10 @@ on the blue floor are darker but keep the key's hue and saturation, so the value
 reaches down to ``value_min_frac`` of the key. The raw key is cleaned by connected
 components (specks below ``speck_area_px`` removed, enclosed holes below ``hole_area_px``
 filled; both keep one-pixel-wide limbs, which an opening would erase), optionally by
-morphology, and the key colour spilled onto the object's rim is removed in a thin band
-along the silhouette edge. Empty frames give an all-false silhouette and an all-zero
+morphology. Blue spill: keyed-out pixels touching the object whose chromaticity is off the
+key's (a shadow keeps it) are taken back, and the key colour spilled onto the object's rim
+is removed in a thin band along the silhouette edge. Objects smaller than
+``speck_area_px`` count as specks. Empty frames give an all-false silhouette and an all-zero
 object frame; all-foreground frames give an all-true silhouette and the frame itself.
 Everything is OpenCV LUT / inRange / connected-component work: a few ms at 720 x 576.
 """
@@ -58,6 +60,7 @@ class MatteConfig:
     open_px: int = 0
     close_px: int = 0
     despill_px: int = 2
+    edge_chroma_dist: float = 0.07
 
     def __post_init__(self) -> None:
         if self.key_bgr != "auto":
@@ -74,6 +77,9 @@ class MatteConfig:
         if not 0.0 < self.hue_band_deg <= 180.0:
             raise ConfigError(f"must be in (0, 180] degrees, got {self.hue_band_deg!r}",
                               key="hue_band_deg")
+        if not 0.0 <= self.edge_chroma_dist <= 1.0:
+            raise ConfigError(f"must be in [0, 1] (0 disables), got {self.edge_chroma_dist!r}",
+                              key="edge_chroma_dist")
         for name in ("sat_min_frac", "value_min_frac"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ConfigError(f"must be in [0, 1], got {getattr(self, name)!r}", key=name)
@@ -157,6 +163,30 @@ def _luts(key_bgr: tuple[int, int, int], config: MatteConfig) -> tuple[U8, U8, U
     return hue.astype(np.uint8), sat.astype(np.uint8), val.astype(np.uint8)
 
 
+def _grow_spilled_edge(frame: U8, fg: U8, key_bgr: tuple[int, int, int],
+                       min_dist: float) -> U8:
+    """``fg`` plus the keyed-out pixels next to it whose chromaticity is off the key's.
+
+    An object rim lit by the screen mixes object and key colour and can pass the HSV test;
+    a shadow on the screen keeps the key's chromaticity b:g:r (it is only darker), so the
+    chromaticity distance tells the two apart where the hue band cannot.
+    """
+    if min_dist <= 0 or not fg.any():
+        return fg
+    ring = cv2.subtract(cv2.dilate(fg, np.ones((3, 3), np.uint8)), fg)
+    ys, xs = np.nonzero(ring)
+    if not len(ys):
+        return fg
+    px = frame[ys, xs].astype(np.float32) + 1.0
+    chroma = px / px.sum(axis=1, keepdims=True)
+    key = np.asarray(key_bgr, dtype=np.float32) + 1.0
+    dist = np.abs(chroma - key / key.sum()).sum(axis=1)
+    grow = dist > min_dist
+    out = fg.copy()
+    out[ys[grow], xs[grow]] = 255
+    return out
+
+
 def _remove_small(mask: U8, min_area: int, *, keep_border: bool, connectivity: int) -> U8:
     """``mask`` without its components smaller than ``min_area`` (except, if
     ``keep_border``, those touching the image border)."""
@@ -211,6 +241,7 @@ def matte_frame(frame: U8, key_bgr: tuple[int, int, int],
     if config.close_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close_px, config.close_px))
         fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, k)
+    fg = _grow_spilled_edge(frame, fg, key_bgr, config.edge_chroma_dist)
     fg = _remove_small(fg, config.speck_area_px, keep_border=False, connectivity=8)
     # holes: background pieces enclosed by the object (touching the border = real background)
     fg = cv2.bitwise_not(_remove_small(cv2.bitwise_not(fg), config.hole_area_px,

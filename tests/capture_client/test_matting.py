@@ -1,0 +1,187 @@
+"""Blue-screen matting against the synthetic ground-truth silhouettes, and its edge cases."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from capture_client.matting import (
+    DEFAULT_KEY_BGR,
+    BlueScreenMatte,
+    MatteConfig,
+    key_from_frame,
+    matte_frame,
+)
+from common.camera import PinholeCamera
+from common.errors import ConfigError
+from common.synthetic import WalkerScene
+
+BOX_CENTRE = np.array([0.0, 1.0, 0.0])
+
+
+def _camera(azimuth_deg: float, elevation_deg: float = 10.0, width: int = 360,
+            height: int = 288) -> PinholeCamera:
+    a, e = np.radians(azimuth_deg), np.radians(elevation_deg)
+    eye = BOX_CENTRE + 4.0 * np.array([np.sin(a) * np.cos(e), np.sin(e), np.cos(a) * np.cos(e)])
+    return PinholeCamera.looking_at(eye, BOX_CENTRE, width, height, 48.0)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+@pytest.fixture(scope="module")
+def walker() -> WalkerScene:
+    return WalkerScene(BOX_CENTRE, [1.4, 2.0, 1.4], seed=1)
+
+
+@pytest.fixture(scope="module")
+def matte(walker) -> BlueScreenMatte:
+    m = BlueScreenMatte()
+    m.fit(walker.render(_camera(0.0), 0.0).colour)       # 'auto': the first frame's median
+    return m
+
+
+@pytest.mark.parametrize(("azimuth", "elevation", "t"),
+                         [(0, 10, 0.3), (90, 10, 1.1), (180, 5, 2.0), (270, 25, 2.9),
+                          (30, 80, 0.7)])
+def test_iou_on_normal_frames(walker, matte, azimuth, elevation, t):
+    v = walker.render(_camera(azimuth, elevation), t)
+    r = matte.apply(v.colour)
+    assert _iou(r.silhouette, v.silhouette) >= 0.98
+    # the object frame is the frame on the object and zero elsewhere
+    assert not r.object_bgr[~r.silhouette].any()
+    assert np.array_equal(r.alpha > 0, r.silhouette) and r.alpha.dtype == np.uint8
+    inner = cv2.erode(r.silhouette.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    assert np.array_equal(r.object_bgr[inner], v.colour[inner])
+
+
+@pytest.mark.parametrize("case", ["grey_black_white_clothes", "shadows", "thin_limbs",
+                                  "touching_border", "textureless", "specular"])
+def test_iou_on_hard_render_cases(walker, matte, case):
+    cam = _camera(40.0)
+    v = walker.render(cam, 0.8, hard_case=case)
+    assert _iou(matte.apply(v.colour).silhouette, v.silhouette) >= 0.98
+
+
+def test_empty_and_all_foreground_frames(walker, matte):
+    cam = _camera(120.0)
+    empty = matte.apply(walker.render(cam, 0.5, hard_case="empty").colour)
+    assert not empty.silhouette.any() and not empty.object_bgr.any() and not empty.alpha.any()
+    full_frame = walker.render(cam, 0.5, hard_case="all_foreground").colour
+    full = matte.apply(full_frame)
+    assert full.silhouette.all()
+    np.testing.assert_array_equal(full.object_bgr, full_frame)
+    # degenerate sizes never crash
+    assert matte.apply(np.zeros((0, 5, 3), np.uint8)).silhouette.shape == (0, 5)
+    assert not matte.apply(np.full((1, 1, 3), 200, np.uint8)).silhouette.any()   # a speck
+    tiny = matte_frame(np.full((1, 1, 3), 200, np.uint8), (185, 80, 25),
+                       MatteConfig(speck_area_px=0))
+    assert tiny.silhouette.all()
+
+
+def test_one_pixel_silhouette_survives_cleanup(walker, matte):
+    cam = _camera(0.0)
+    v = walker.render(cam, 0.2, hard_case="one_pixel_silhouette")
+    r = matte.apply(v.colour)
+    assert v.silhouette.sum() > 100
+    assert _iou(r.silhouette, v.silhouette) >= 0.9
+
+
+def test_blue_spill_is_keyed_sanely_and_despilled(walker, matte):
+    cam = _camera(60.0)
+    v = walker.render(cam, 1.3, hard_case="blue_spill")
+    r = matte.apply(v.colour)
+    # rim pixels up to half key colour: the chromaticity check takes most of them back
+    assert _iou(r.silhouette, v.silhouette) >= 0.97
+    assert not (r.silhouette & ~v.silhouette).sum() > 0.01 * v.silhouette.sum()
+    rim = r.silhouette & ~(cv2.erode(r.silhouette.astype(np.uint8), np.ones((5, 5), np.uint8))
+                           > 0)
+    before = v.colour[rim].astype(int)
+    after = r.object_bgr[rim].astype(int)
+    assert (after[:, 0] <= np.maximum(after[:, 1], after[:, 2])).all()   # no blue excess
+    assert (before[:, 0] - before[:, 2]).mean() > (after[:, 0] - after[:, 2]).mean() + 5
+
+
+def test_grey_pixels_are_never_background_by_hue():
+    key = (185, 80, 25)
+    frame = np.zeros((60, 60, 3), np.uint8)
+    frame[:] = key
+    frame[20:40, 10:20] = 128              # grey: hue undefined (OpenCV reports 0)
+    frame[20:40, 20:30] = (40, 38, 36)     # nearly black, faint blue hue
+    frame[20:40, 30:40] = (250, 250, 252)  # white
+    frame[20:40, 40:50] = (110, 50, 15)    # key in shadow: background
+    r = matte_frame(frame, key)
+    assert r.silhouette[20:40, 10:40].all()
+    assert not r.silhouette[20:40, 40:50].any()
+    assert r.silhouette.sum() == 20 * 30
+
+
+def test_specks_removed_and_holes_filled():
+    key = (185, 80, 25)
+    frame = np.full((80, 80, 3), key, np.uint8)
+    frame[10:60, 10:60] = (30, 90, 200)
+    frame[30:34, 30:34] = key              # 16 px hole inside the object: filled
+    frame[70:72, 70:72] = (30, 90, 200)    # 4 px speck on the screen: removed
+    frame[0:3, 20:23] = key                # background touching the border stays
+    r = matte_frame(frame, key, MatteConfig(speck_area_px=10, hole_area_px=40))
+    assert r.silhouette[10:60, 10:60].all()
+    assert not r.silhouette[70:72, 70:72].any()
+    assert r.silhouette.sum() == 50 * 50
+
+
+def test_auto_key_ignores_rectification_margins_and_falls_back():
+    frame = np.full((100, 120, 3), (180, 70, 20), np.uint8)
+    frame[:, :15] = 0                      # black margin of a rectified frame
+    frame[40:80, 50:70] = (20, 120, 220)
+    assert key_from_frame(frame) == (180, 70, 20)
+    grey = np.full((50, 50, 3), 128, np.uint8)
+    assert key_from_frame(grey) == DEFAULT_KEY_BGR
+    m = BlueScreenMatte(MatteConfig(key_bgr=(180, 70, 20)))
+    assert m.fit(grey) == (180, 70, 20)      # explicit keys are not refitted
+
+
+def test_class_matches_pure_function_and_autofits_on_first_apply(walker):
+    frame = walker.render(_camera(200.0), 1.0).colour
+    m = BlueScreenMatte()
+    r = m.apply(frame)                        # fits on this first frame
+    assert m.key_bgr == key_from_frame(frame)
+    r2 = matte_frame(frame, m.key_bgr)
+    np.testing.assert_array_equal(r.silhouette, r2.silhouette)
+    np.testing.assert_array_equal(r.object_bgr, r2.object_bgr)
+
+
+def test_bad_config_and_inputs():
+    with pytest.raises(ConfigError, match="key_bgr"):
+        MatteConfig(key_bgr=(300, 0, 0))
+    with pytest.raises(ConfigError, match="hue_band_deg"):
+        MatteConfig(hue_band_deg=0.0)
+    with pytest.raises(ConfigError, match="speck_area_px"):
+        MatteConfig(speck_area_px=-1)
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        matte_frame(np.zeros((10, 10), np.uint8), (185, 80, 25))
+    with pytest.raises(ValueError, match="uint8"):
+        matte_frame(np.zeros((10, 10, 3), np.float32), (185, 80, 25))
+
+
+def test_from_scene_background_config():
+    from common.scene import BackgroundConfig
+    cfg = MatteConfig.from_background(BackgroundConfig(key=(170, 60, 10), hue_band_deg=30.0,
+                                                       min_saturation=70, min_value=35))
+    assert cfg.key_bgr == (170, 60, 10) and cfg.hue_band_deg == 30.0
+    assert cfg.sat_floor == 70 and cfg.value_floor == 35
+    assert MatteConfig.from_background(BackgroundConfig()).key_bgr == "auto"
+
+
+def test_fast_at_full_size(walker, matte):
+    frame = walker.render(_camera(0.0, width=720, height=576), 0.4).colour
+    matte.apply(frame)
+    times = []
+    for _ in range(7):
+        t0 = time.perf_counter()
+        matte.apply(frame)
+        times.append(time.perf_counter() - t0)
+    assert np.median(times) < 0.04          # a few ms normally; loose for a shared machine
