@@ -1,0 +1,121 @@
+"""``relief demo``: the whole system on one machine, no hardware, one command.
+
+Starts the render server, the network simulator (``--net``) and one real capture-client
+process per synthetic camera pair; each client renders the ground-truth walker through its
+two cameras, rectifies, mattes, matches and streams; the server assembles frame sets and
+renders the novel view on a scripted orbit — in a window when a display exists, otherwise
+headless into ``--out`` (PNG frames, a video and ``stats.json``). It stops after
+``--frames`` displayed frame sets (or ``--duration`` seconds) and says how it went.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from common.cli import parse_size
+from common.errors import ConfigError
+from common.launch import ProcessGroup, free_port, write_run_scene
+
+
+def main(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="relief demo", description=__doc__.split("\n")[0])
+    parser.add_argument("--pairs", type=int, default=4, help="camera pairs (1-5, default 4)")
+    parser.add_argument("--fps", type=float, default=10.0,
+                        help="capture rate (default 10: four live pairs on a 2-core machine)")
+    parser.add_argument("--size", default="256x256", help="camera frame size (default 256x256)")
+    parser.add_argument("--view-size", default="720x576", help="rendered view size")
+    parser.add_argument("--headless", action="store_true", help="no window even with a display")
+    parser.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    parser.add_argument("--frames", type=int, default=100,
+                        help="stop after this many displayed frame sets (default 100)")
+    parser.add_argument("--duration", type=float, default=None, help="or after seconds")
+    parser.add_argument("--net", default=None,
+                        help="simulated network, e.g. 'rate=100mbit,delay=5ms,jitter=2ms'")
+    parser.add_argument("--loop-frames", type=int, default=30,
+                        help="frames in each client's rendered walking loop (default 30)")
+    parser.add_argument("--preset", default="fast", help="stereo preset of the clients")
+    parser.add_argument("--timeout", type=float, default=600.0,
+                        help="give up after this many seconds (default 600)")
+    args = parser.parse_args(list(argv))
+    size = parse_size(args.size)
+    view = parse_size(args.view_size)
+    if args.frames < 1:
+        raise ConfigError(f"must be at least 1, got {args.frames}", key="--frames")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    headless = args.headless or not os.environ.get("DISPLAY")
+
+    server_port, trigger_port = free_port(), free_port()
+    scene_path = out / "scene.toml"
+    scene = write_run_scene(scene_path, pairs=args.pairs, fps=args.fps, size=size,
+                            server_port=server_port, trigger_port=trigger_port)
+    group = ProcessGroup(out / "logs")
+    server_args = ["server", "--scene", str(scene_path), "--out", str(out / "server"),
+                   "--frames", str(args.frames), "--size", f"{view[0]}x{view[1]}",
+                   "--save-every", "1"]
+    if headless:
+        server_args.append("--headless")
+    if args.duration is not None:
+        server_args += ["--duration", str(args.duration)]
+    group.start("server", *server_args)
+    client_target = scene.server.address
+    if args.net:
+        proxy_port = free_port()
+        client_target = f"tcp://127.0.0.1:{proxy_port}"
+        group.start("netsim", "netsim", "--listen", client_target, "--forward",
+                    scene.server.address, "--net", args.net, "--stats",
+                    str(out / "netsim.json"))
+    cache = out / "cache"
+    for p in scene.pairs:
+        group.start(f"client-{p.face}", "client", "--scene", str(scene_path), "--pair", p.face,
+                    "--server", client_target, "--preset", args.preset,
+                    "--stats", str(out / "clients" / f"{p.face}.json"),
+                    "--synthetic-frames", str(args.loop_frames), "--cache-dir", str(cache))
+    print(f"relief demo: {len(scene.pairs)} pairs at {size[0]}x{size[1]} {args.fps:g} fps, "
+          f"view {view[0]}x{view[1]}, {'headless into ' + str(out) if headless else 'window'}"
+          f"{', net ' + args.net if args.net else ''}", flush=True)
+    t0 = time.monotonic()
+    rc = None
+    try:
+        while rc is None and time.monotonic() - t0 < args.timeout:
+            rc = group.wait("server", 1.0)
+            for name, proc in group.procs.items():
+                if name.startswith("client") and proc.poll() not in (None, 0):
+                    print(f"relief demo: {name} exited with {proc.returncode}:\n"
+                          f"{group.tail(name)}", file=sys.stderr)
+                    group.stop()
+                    return 1
+    finally:
+        codes = group.stop()
+    if rc is None:
+        print(f"relief demo: the server did not finish within {args.timeout:g} s:\n"
+              f"{group.tail('server')}", file=sys.stderr)
+        return 1
+    if rc != 0:
+        print(f"relief demo: the server failed ({rc}):\n{group.tail('server')}", file=sys.stderr)
+        return 1
+    stats_path = out / "server" / "stats.json"
+    stats = json.loads(stats_path.read_text())
+    pairs = stats.get("pairs", {})
+    summary = {"pairs": len(scene.pairs), "frame_sets": stats.get("frame_sets"),
+               "frames_received": stats["frames_received"],
+               "frames_displayed": stats["frames_displayed"], "drops": stats["drops"],
+               "rejects": stats["rejects"], "latency_ms_p50": stats["latency_ms"]["p50"],
+               "latency_ms_p95": stats["latency_ms"]["p95"], "render_fps": stats["render_fps"],
+               "displayed_per_pair": {k: v["displayed"] for k, v in pairs.items()},
+               "exit_codes": codes, "seconds": round(time.monotonic() - t0, 1)}
+    (out / "stats.json").write_text(json.dumps({"summary": summary, "server": stats},
+                                               indent=2))
+    print(json.dumps(summary, indent=2))
+    missing = [p.face for p in scene.pairs if pairs.get(p.face, {}).get("displayed", 0) == 0]
+    if missing:
+        print(f"relief demo: no frame of pair(s) {', '.join(missing)} was displayed",
+              file=sys.stderr)
+        return 1
+    return 0
