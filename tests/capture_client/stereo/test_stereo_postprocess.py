@@ -1,0 +1,125 @@
+"""Post-processing: each step on its own (specks, spikes, holes, smoothing, crop), the
+switches, and the disparity -> depth -> relief conversion through the rig geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from capture_client.stereo.postprocess import (
+    STEPS,
+    DisparityPostprocessor,
+    crop_to_silhouette,
+    disparity_to_depth_mm,
+    disparity_to_height,
+    fill_holes,
+    remove_specks,
+    remove_spikes,
+    smooth_within,
+)
+
+
+def _ramp(h: int = 40, w: int = 50) -> np.ndarray:
+    return np.tile(np.linspace(-5, 5, w, dtype=np.float32), (h, 1))
+
+
+def test_remove_specks_drops_small_islands_only() -> None:
+    d = _ramp()
+    d[10:13, 10:13] = 30.0                 # 9-pixel island far from its surroundings
+    d[25:35, 25:40] = 20.0                 # 150-pixel region: a real surface, kept
+    out = remove_specks(d, max_size_px=40, max_diff_px=1.0)
+    assert np.all(np.isnan(out[10:13, 10:13]))
+    assert np.all(out[25:35, 25:40] == 20.0)
+    assert np.isfinite(out).sum() == d.size - 9
+    assert np.allclose(out[0], d[0], atol=1e-3)   # the ramp itself is untouched
+
+
+def test_remove_spikes() -> None:
+    d = _ramp()
+    d[20, 20] += 6.0
+    d[5, 30] -= 3.0
+    out = remove_spikes(d, threshold_px=2.0)
+    assert np.isnan(out[20, 20]) and np.isnan(out[5, 30])
+    assert np.isfinite(out).sum() == d.size - 2
+
+
+def test_fill_holes_inside_silhouette_only() -> None:
+    d = _ramp()
+    sil = np.zeros(d.shape, bool)
+    sil[5:35, 5:45] = True
+    holey = d.copy()
+    holey[15:20, 15:25] = np.nan
+    holey[~sil] = np.nan
+    out = fill_holes(holey, sil, max_iters=24)
+    assert np.all(np.isfinite(out[sil])) and np.all(np.isnan(out[~sil]))
+    assert np.max(np.abs(out[15:20, 15:25] - d[15:20, 15:25])) < 0.6
+    # a hole wider than the iteration budget stays invalid, not invented
+    big = d.copy()
+    big[:, 10:40] = np.nan
+    out2 = fill_holes(big, None, max_iters=3)
+    assert np.isnan(out2[:, 25]).all() and np.isfinite(out2[:, 12]).all()
+
+
+def test_smoothing_does_not_bleed_over_the_silhouette() -> None:
+    rng = np.random.default_rng(0)
+    d = np.full((40, 40), 10.0, np.float32) + rng.normal(0, 0.2, (40, 40)).astype(np.float32)
+    sil = np.zeros((40, 40), bool)
+    sil[:, :20] = True
+    d[:, 20:] = -30.0                        # outside: would pull the edge down if mixed
+    out = smooth_within(d, sil, sigma_px=1.5, range_px=1.0)
+    assert np.all(np.isnan(out[:, 20:]))
+    assert np.nanmin(out[:, :20]) > 9.0
+    assert np.nanstd(out[:, 2:18]) < 0.6 * np.std(d[:, 2:18])     # it does smooth
+    # a depth edge inside the silhouette is kept
+    e = np.where(np.arange(40)[None, :] < 10, 5.0, 15.0).astype(np.float32) * np.ones((40, 1))
+    out = smooth_within(e.astype(np.float32), None, 1.5, 1.0)
+    assert np.abs(out - e).max() < 0.05
+
+
+def test_crop() -> None:
+    d = _ramp()
+    sil = np.zeros(d.shape, bool)
+    sil[3:7, 3:9] = True
+    out = crop_to_silhouette(d, sil)
+    assert np.isfinite(out).sum() == sil.sum() and np.all(out[sil] == d[sil])
+
+
+def test_pipeline_switches_and_timings() -> None:
+    d = _ramp()
+    d[5, 5] = np.nan
+    d[20, 20] += 8
+    sil = np.ones(d.shape, bool)
+    res = DisparityPostprocessor()(d, sil)
+    assert set(res.stage_ms) == set(STEPS)
+    assert np.all(np.isfinite(res.disparity))
+    off = DisparityPostprocessor(crop=False, remove_specks=False, remove_spikes=False,
+                                 fill_holes=False, smooth=False)(d, sil)
+    assert off.stage_ms == {}
+    np.testing.assert_array_equal(off.disparity, d)
+    only_fill = DisparityPostprocessor(remove_specks=False, remove_spikes=False, smooth=False)
+    r = only_fill(d, sil)
+    assert set(r.stage_ms) == {"crop", "fill_holes"} and np.isfinite(r.disparity[5, 5])
+    assert r.disparity[20, 20] == d[20, 20]
+    with pytest.raises(ValueError, match="smoth"):
+        DisparityPostprocessor(smoth=False)
+
+
+def test_all_nan_and_empty_silhouette() -> None:
+    d = np.full((10, 12), np.nan, np.float32)
+    for sil in (None, np.zeros((10, 12), bool), np.ones((10, 12), bool)):
+        out = DisparityPostprocessor()(d, sil).disparity
+        assert out.shape == (10, 12) and np.all(np.isnan(out))
+
+
+def test_depth_and_relief_through_the_rig(four_pair_scene) -> None:  # type: ignore[no-untyped-def]
+    from common.geometry import StereoRig
+    rig = StereoRig.from_pair(four_pair_scene.pair("front"), four_pair_scene, size=(128, 96))
+    lo, hi = rig.disparity_range_px()
+    d = np.full((96, 128), (lo + hi) / 2.0, np.float32)
+    d[0, 0] = np.nan
+    z = disparity_to_depth_mm(d, rig)
+    assert np.isnan(z[0, 0])
+    want = float(rig.disparity_to_depth((lo + hi) / 2.0)) * 1e3
+    assert abs(float(z[5, 5]) - want) < 1e-3 and 500 < want < 10000
+    h = disparity_to_height(d, rig)
+    assert np.isnan(h[0, 0]) and np.nanmin(h) >= 0.0 and np.nanmax(h) <= 1.0
