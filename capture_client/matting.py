@@ -14,7 +14,8 @@ key's (a shadow keeps it) are taken back, and the key colour spilled onto the ob
 is removed in a thin band along the silhouette edge. Objects smaller than
 ``speck_area_px`` count as specks. Empty frames give an all-false silhouette and an all-zero
 object frame; all-foreground frames give an all-true silhouette and the frame itself.
-Everything is OpenCV LUT / inRange / connected-component work: a few ms at 720 x 576.
+Everything is OpenCV inRange / connected-component work on the object's rectangle: a few
+ms at 720 x 576.
 """
 
 from __future__ import annotations
@@ -150,17 +151,23 @@ def key_from_frame(frame: U8, config: MatteConfig = MatteConfig()) -> tuple[int,
     return DEFAULT_KEY_BGR
 
 
-def _luts(key_bgr: tuple[int, int, int], config: MatteConfig) -> tuple[U8, U8, U8]:
-    """256-entry tables marking background hue, saturation and value (255 = background)."""
+def _hsv_ranges(key_bgr: tuple[int, int, int],
+                config: MatteConfig) -> list[tuple[tuple[int, int, int], tuple[int, int, int]]]:
+    """``cv2.inRange`` (low, high) HSV bounds of the background (two when the hue wraps)."""
     key_hsv = cv2.cvtColor(np.array([[key_bgr]], dtype=np.uint8), cv2.COLOR_BGR2HSV)[0, 0]
     kh, ks, kv = int(key_hsv[0]), int(key_hsv[1]), int(key_hsv[2])
-    levels = np.arange(256)
-    dh = np.abs(levels - kh) % 180
-    dh = np.minimum(dh, 180 - dh)
-    hue = np.where((levels < 180) & (dh * 2.0 <= config.hue_band_deg), 255, 0)
-    sat = np.where(levels >= max(config.sat_floor, config.sat_min_frac * ks), 255, 0)
-    val = np.where(levels >= max(config.value_floor, config.value_min_frac * kv), 255, 0)
-    return hue.astype(np.uint8), sat.astype(np.uint8), val.astype(np.uint8)
+    s_lo = int(np.ceil(max(config.sat_floor, config.sat_min_frac * ks)))
+    v_lo = int(np.ceil(max(config.value_floor, config.value_min_frac * kv)))
+    half = int(np.floor(config.hue_band_deg / 2.0 + 1e-9))     # OpenCV hue is degrees / 2
+    if 2 * half + 1 >= 180:
+        hues = [(0, 179)]
+    elif kh - half < 0:
+        hues = [(0, kh + half), (180 + kh - half, 179)]
+    elif kh + half > 179:
+        hues = [(kh - half, 179), (0, kh + half - 180)]
+    else:
+        hues = [(kh - half, kh + half)]
+    return [((lo, s_lo, v_lo), (hi, 255, 255)) for lo, hi in hues]
 
 
 def _grow_spilled_edge(frame: U8, fg: U8, key_bgr: tuple[int, int, int],
@@ -230,25 +237,38 @@ def matte_frame(frame: U8, key_bgr: tuple[int, int, int],
     if h == 0 or w == 0:
         return MatteResult(silhouette=np.zeros((h, w), dtype=bool), object_bgr=frame.copy(),
                            alpha=np.zeros((h, w), dtype=np.uint8))
-    hue_lut, sat_lut, val_lut = _luts(key_bgr, config)
-    hc, sc, vc = cv2.split(cv2.cvtColor(frame, cv2.COLOR_BGR2HSV))
-    bg = cv2.bitwise_and(cv2.bitwise_and(cv2.LUT(hc, hue_lut), cv2.LUT(sc, sat_lut)),
-                         cv2.LUT(vc, val_lut))
-    fg = cv2.bitwise_not(bg)
+    hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
+    ranges = _hsv_ranges(key_bgr, config)
+    bg = cv2.inRange(hsv, ranges[0][0], ranges[0][1])
+    for lo, hi in ranges[1:]:
+        bg = cv2.bitwise_or(bg, cv2.inRange(hsv, lo, hi))
+    fg_full = cv2.bitwise_not(bg)
     if config.open_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.open_px, config.open_px))
-        fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, k)
+        fg_full = cv2.morphologyEx(fg_full, cv2.MORPH_OPEN, k)
     if config.close_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close_px, config.close_px))
-        fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, k)
-    fg = _grow_spilled_edge(frame, fg, key_bgr, config.edge_chroma_dist)
+        fg_full = cv2.morphologyEx(fg_full, cv2.MORPH_CLOSE, k)
+    # the rest works on the object's bounding rectangle (+ a margin for the edge steps):
+    # everything outside it is background, and a background piece touching the rectangle's
+    # edge reaches the outside, so it is not a hole
+    x, y, bw, bh = cv2.boundingRect(fg_full)
+    alpha = np.zeros((h, w), dtype=np.uint8)
+    object_bgr = np.zeros_like(frame)
+    if bw == 0 or bh == 0:
+        return MatteResult(silhouette=alpha > 0, object_bgr=object_bgr, alpha=alpha)
+    x0, y0 = max(0, x - 2), max(0, y - 2)
+    x1, y1 = min(w, x + bw + 2), min(h, y + bh + 2)
+    roi = frame[y0:y1, x0:x1]
+    fg = fg_full[y0:y1, x0:x1]
+    fg = _grow_spilled_edge(roi, fg, key_bgr, config.edge_chroma_dist)
     fg = _remove_small(fg, config.speck_area_px, keep_border=False, connectivity=8)
-    # holes: background pieces enclosed by the object (touching the border = real background)
     fg = cv2.bitwise_not(_remove_small(cv2.bitwise_not(fg), config.hole_area_px,
                                        keep_border=True, connectivity=4))
-    despilled = _despill(frame, fg, key_bgr, config.despill_px)
-    object_bgr = cv2.bitwise_and(despilled, despilled, mask=fg)
-    return MatteResult(silhouette=fg > 0, object_bgr=object_bgr, alpha=fg)
+    despilled = _despill(roi, fg, key_bgr, config.despill_px)
+    alpha[y0:y1, x0:x1] = fg
+    object_bgr[y0:y1, x0:x1] = cv2.bitwise_and(despilled, despilled, mask=fg)
+    return MatteResult(silhouette=alpha > 0, object_bgr=object_bgr, alpha=alpha)
 
 
 class BlueScreenMatte:
