@@ -774,8 +774,7 @@ class StereoCapture:
             log.exception("stereo capture: %s source failed", side)
             self._queue.put_nowait(exc)
             return
-        self._done_at[side] = self._last_ns.get(side, -1) if side not in self._done_at \
-            else self._done_at[side]
+        self._done_at.setdefault(side, self._last_ns.get(side, -1))
         if other in self._done_at or self._last_ns.get(other, -1) > \
                 self._done_at[side] + self.pairer.slop_ns:
             self._offer(self.pairer.flush())
