@@ -228,6 +228,8 @@ class DvFirewireSource(ThreadedFrameSource):
         for proc in (self._grabber, self._decoder):
             if proc is None:
                 continue
+            if proc.stdout is not None:
+                proc.stdout.close()  # first: a process blocked writing to us gets EPIPE
             if proc.poll() is None:
                 proc.terminate()
                 try:
@@ -235,8 +237,6 @@ class DvFirewireSource(ThreadedFrameSource):
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait(timeout=3)
-            if proc.stdout is not None:
-                proc.stdout.close()
         if self._input is not None and self.file is not None:
             self._input.close()
         for err in self._stderr:
