@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from common.bench import format_table, write_report
 
 SCENE_DEFAULT = "common/scenes/four_pairs.toml"
-OUR_PRESETS = ("fast", "balanced", "accurate")
+OUR_PRESETS = ("fast", "balanced", "thesis", "accurate")
 
 
 @dataclass

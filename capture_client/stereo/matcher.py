@@ -45,7 +45,10 @@ class MatcherConfig:
     the textureless blue screen next to the silhouette cannot drag the object's edges
     (zeroing costs outside changes every candidate's sum by the same per-pixel factor, so
     no renormalisation is needed for the winner or the subpixel fit). ``threads``: worker
-    threads splitting the rows (1 = run inline).
+    threads splitting the rows (1 = run inline). ``coarse_to_fine``: ``"auto"`` (wide range
+    over a large area, e.g. a general pair without silhouette), ``"on"`` or ``"off"``: match
+    at half resolution first, then full-resolution tiles of ``tile_px`` (rows, cols) search
+    only the disparities seen nearby at the coarse level.
     """
 
     filters: FilterBankConfig = field(default_factory=FilterBankConfig)
@@ -56,6 +59,8 @@ class MatcherConfig:
     uniqueness: float = 0.0
     min_texture: float = 1.0
     masked_aggregation: bool = True
+    coarse_to_fine: str = "off"
+    tile_px: tuple[int, int] = (96, 180)
     threads: int = 2
 
     def __post_init__(self) -> None:
@@ -64,6 +69,9 @@ class MatcherConfig:
         if self.subpixel not in ("equiangular", "parabola", "none"):
             raise ValueError(f"MatcherConfig.subpixel must be 'equiangular', 'parabola' or "
                              f"'none', got {self.subpixel!r}")
+        if self.coarse_to_fine not in ("auto", "on", "off"):
+            raise ValueError(f"MatcherConfig.coarse_to_fine must be 'auto', 'on' or 'off', "
+                             f"got {self.coarse_to_fine!r}")
         if self.threads < 1:
             raise ValueError(f"MatcherConfig.threads must be >= 1, got {self.threads}")
         if not 0.0 <= self.uniqueness < 1.0:
@@ -75,7 +83,10 @@ PRESETS: dict[str, MatcherConfig] = {
     "fast": MatcherConfig(filters=FilterBankConfig(
         orders=(1, 2), orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))),
         window_px=5, uniqueness=0.0),
-    "balanced": MatcherConfig(),
+    # sigma 1.5 (9x9 taps) and a 5x5 window beat the thesis' sigma 2 / 11x11 on the walker
+    # (bad-2 after post-processing 0.76 vs 0.91 % at 720x576, 0.26 vs 0.31 % at 256x256)
+    "balanced": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), window_px=5),
+    "thesis": MatcherConfig(),
     "accurate": MatcherConfig(filters=FilterBankConfig(sigmas_px=(2.0, 1.0)), window_px=9,
                               uniqueness=0.02),
 }
@@ -180,9 +191,13 @@ class FilterBankMatcher:
         self.config = config
         self.bank = SteerableFilterBank(config.filters)
         self._pool: ThreadPoolExecutor | None = None
+        self._coarse: FilterBankMatcher | None = None
 
     def close(self) -> None:
         """Stop the worker threads (idempotent)."""
+        if self._coarse is not None:
+            self._coarse.close()
+            self._coarse = None
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
@@ -251,25 +266,90 @@ class FilterBankMatcher:
         invalid_r = _dilate(bad_r, 1)
         agg_mask = m if (m is not None and self.config.masked_aggregation) else None
         job = _Job(gl, gr, dmin_e, dmax_e, x0, x1, invalid_l, invalid_r, agg_mask)
-        chunks = self._split_rows(y0, y1)
         stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
-        if len(chunks) == 1:
-            outs = [self._match_rows(job, *chunks[0])]
+        tasks: list[tuple[_Job, int, int]]
+        if self._use_coarse_to_fine(y1 - y0, x1 - x0, dmax_e - dmin_e + 1):
+            t_c = time.perf_counter()
+            tasks = self._tiles_from_coarse(job, y0, y1)
+            stage_ms["coarse"] = (time.perf_counter() - t_c) * 1e3
         else:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(self.config.threads,
-                                                thread_name_prefix="stereo")
-            futs = [self._pool.submit(self._match_rows, job, a, b) for a, b in chunks]
-            outs = [f.result() for f in futs]
-        for (a, b), (d_chunk, c_chunk, ms) in zip(chunks, outs, strict=True):
-            disp[a:b, x0:x1] = d_chunk
-            conf[a:b, x0:x1] = c_chunk
+            tasks = [(job, a, b) for a, b in self._split_rows(y0, y1)]
+        outs = self._run(tasks)
+        n_workers = max(1, min(self.config.threads, len(tasks)))
+        for (tj, a, b), (d_chunk, c_chunk, ms) in zip(tasks, outs, strict=True):
+            disp[a:b, tj.x0:tj.x1] = d_chunk
+            conf[a:b, tj.x0:tj.x1] = c_chunk
             for k, v in ms.items():
-                stage_ms[k] = max(stage_ms[k], v)
+                # one chunk per worker: the slowest; many tiles: their share of the wall
+                stage_ms[k] = (max(stage_ms[k], v) if len(tasks) <= n_workers
+                               else stage_ms[k] + v / n_workers)
         if m is not None:
             disp[~m] = np.nan
             conf[~m] = 0.0
         return MatchResult(disp, conf, stage_ms)
+
+    def _run(self, tasks: list[tuple[_Job, int, int]]
+             ) -> list[tuple[F32, F32, dict[str, float]]]:
+        if len(tasks) == 1 or self.config.threads == 1:
+            return [self._match_rows(j, a, b) for j, a, b in tasks]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.config.threads, thread_name_prefix="stereo")
+        futs = [self._pool.submit(self._match_rows, j, a, b) for j, a, b in tasks]
+        return [f.result() for f in futs]
+
+    def _use_coarse_to_fine(self, rows: int, cols: int, n_d: int) -> bool:
+        mode = self.config.coarse_to_fine
+        if mode == "off":
+            return False
+        big_enough = rows >= 64 and cols >= 64 and n_d >= 8
+        if mode == "on":
+            return big_enough
+        # auto: a wide range over a large area (a general pair); a silhouette ROI with the
+        # scene's range is cheaper matched directly (measured in the bench)
+        return big_enough and n_d >= 48 and rows * cols >= 150_000
+
+    def _tiles_from_coarse(self, job: _Job, y0: int, y1: int) -> list[tuple[_Job, int, int]]:
+        """Half-resolution match over the whole range, then full-resolution tiles each
+        searching only the disparities the coarse map saw nearby (+-3 px)."""
+        if self._coarse is None:
+            self._coarse = FilterBankMatcher(dataclasses.replace(
+                self.config, coarse_to_fine="off", uniqueness=0.0, window_px=5))
+        sl, sr = cv2.pyrDown(job.left), cv2.pyrDown(job.right)
+        lo_c = int(np.floor(job.dmin / 2.0)) - 1
+        hi_c = int(np.ceil(job.dmax / 2.0)) + 1
+        cmask = None
+        if job.mask is not None:
+            cmask = cv2.resize(job.mask.astype(np.uint8), (sl.shape[1], sl.shape[0]),
+                               interpolation=cv2.INTER_NEAREST).astype(bool)
+            cmask = cv2.dilate(cmask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        dc = self._coarse.match(sl, sr, lo_c, hi_c, cmask)
+        h, w = job.left.shape
+        th, tw = self.config.tile_px
+        # per coarse tile: min / max of the coarse estimates in the tile and a margin around
+        pad_c = 4
+        tasks: list[tuple[_Job, int, int]] = []
+        lo_map = np.where(np.isfinite(dc), dc, np.inf).astype(np.float32)
+        hi_map = np.where(np.isfinite(dc), dc, -np.inf).astype(np.float32)
+        for ty in range(y0, y1, th):
+            ty1 = min(y1, ty + th)
+            for tx in range(job.x0, job.x1, tw):
+                tx1 = min(job.x1, tx + tw)
+                cy0, cy1 = max(0, ty // 2 - pad_c), min(dc.shape[0], (ty1 + 1) // 2 + pad_c)
+                cx0, cx1 = max(0, tx // 2 - pad_c), min(dc.shape[1], (tx1 + 1) // 2 + pad_c)
+                lo_v = float(lo_map[cy0:cy1, cx0:cx1].min()) if cy1 > cy0 and cx1 > cx0 \
+                    else np.inf
+                hi_v = float(hi_map[cy0:cy1, cx0:cx1].max()) if cy1 > cy0 and cx1 > cx0 \
+                    else -np.inf
+                if np.isfinite(lo_v) and np.isfinite(hi_v):
+                    lo = max(job.dmin, int(np.floor(2 * lo_v)) - 3)
+                    hi = min(job.dmax, int(np.ceil(2 * hi_v)) + 3)
+                    if lo > hi:
+                        lo, hi = job.dmin, job.dmax
+                else:
+                    lo, hi = job.dmin, job.dmax
+                tasks.append((dataclasses.replace(job, dmin=lo, dmax=hi, x0=tx, x1=tx1),
+                              ty, ty1))
+        return tasks
 
     # ------------------------------------------------------------------ internals
     def _split_rows(self, y0: int, y1: int) -> list[tuple[int, int]]:

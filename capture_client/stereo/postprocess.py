@@ -42,7 +42,7 @@ class PostprocessConfig:
 
     crop: bool = True
     remove_specks: bool = True
-    speck_max_px: int = 40
+    speck_max_px: int = 100
     speck_diff_px: float = 1.0
     remove_spikes: bool = True
     spike_threshold_px: float = 2.0
@@ -91,7 +91,7 @@ def crop_to_silhouette(disparity: F32, silhouette: BoolArray | None) -> F32:
     return out
 
 
-def remove_specks(disparity: F32, max_size_px: int = 40, max_diff_px: float = 1.0) -> F32:
+def remove_specks(disparity: F32, max_size_px: int = 100, max_diff_px: float = 1.0) -> F32:
     """Remove connected islands of <= ``max_size_px`` pixels (neighbours within
     ``max_diff_px`` are connected) — isolated false matches. Uses cv2.filterSpeckles on a
     1/16 px fixed-point copy."""
