@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 class ClientOptions:
     """Command-line options of one client run."""
 
-    server: str
+    server: str | None
     frames: int | None
     size: tuple[int, int] | None
     preset: str
@@ -50,6 +50,7 @@ class ClientOptions:
     stats_out: Path | None
     cache_dir: Path | None
     synthetic_frames: int
+    local_clock: bool = False   # ignore the server's trigger ticks (recording alone)
 
 
 class _TickAdapter:
@@ -95,9 +96,9 @@ class CaptureClient:
         self.opts = opts
         self.rig = StereoRig.from_pair(self.pair, scene, size=opts.size)
         self.listener: TriggerTickListener | None = None
-        if scene.trigger.mode == "software":
+        if scene.trigger.mode == "software" and not opts.local_clock:
             self.listener = TriggerTickListener(scene.server.trigger_address)
-        self.sender = ZmqFrameSender(SenderConfig(server=opts.server))
+        self.sender = ZmqFrameSender(SenderConfig(server=opts.server)) if opts.server else None
         cfg = PipelineConfig(preset=opts.preset, workers=opts.workers)
         self.runner = PipelineRunner([PairProcessor(self.rig, cfg) for _ in range(opts.workers)],
                                      self._send)
@@ -109,7 +110,12 @@ class CaptureClient:
     async def _send(self, out: ProcessedPair) -> None:
         if self._recorder is not None:
             self._recorder.write(out.packet.serialize())
-        await self.sender.send(out.packet)
+        if self.sender is not None:
+            await self.sender.send(out.packet)
+
+    async def _send_parts(self, parts: list[bytes]) -> None:
+        if self.sender is not None:
+            await self.sender.send_parts(parts)
 
     def stop(self) -> None:
         self._stop.set()
@@ -119,8 +125,9 @@ class CaptureClient:
         c: dict[str, int | float] = {
             "pairs_in": r.pairs_in, "processed": r.processed, "dropped_busy": r.dropped_busy,
             "dropped_stale": r.dropped_stale, "errors": r.errors,
-            "sent": self.sender.stats.sent, "send_dropped": self.sender.stats.dropped_busy,
-            "bytes_sent": self.sender.stats.bytes_sent}
+            "sent": self.sender.stats.sent if self.sender else 0,
+            "send_dropped": self.sender.stats.dropped_busy if self.sender else 0,
+            "bytes_sent": self.sender.stats.bytes_sent if self.sender else 0}
         for k, v in r.stage_ms.items():
             c[f"ms_{k}"] = round(v, 3)
         if self.capture is not None:
@@ -135,7 +142,7 @@ class CaptureClient:
             await asyncio.sleep(1.0)
             msg = wire.ClientStats(pair=self.pair.face, sent_ns=time.time_ns(),
                                    counters=self.counters())
-            await self.sender.send_parts(msg.serialize())
+            await self._send_parts(msg.serialize())
 
     async def run(self) -> dict[str, Any]:
         if self.listener is not None:
@@ -145,19 +152,21 @@ class CaptureClient:
         pairer = TriggerPairer(mode, int(self.scene.trigger.slop_ms * 1e6), ticks=ticks)
         gate = SyncGate(pairer, stable_pairs=3)
         self.capture = StereoCapture(left, right, pairer, gate=gate)
-        self.sender.start()
+        if self.sender is not None:
+            self.sender.start()
         if self.opts.record is not None:
             from common.recording import RecordingWriter
-            self._recorder = RecordingWriter(self.opts.record)
+            self._recorder = RecordingWriter(self.opts.record, scene=self.scene.name,
+                                             pairs=[self.pair.face], overwrite=True)
         hello = wire.ClientHello(pair=self.pair.face, client_id=self.client_id,
                                  calibration_id=self.rig.calibration_id,
                                  width=self.rig.left.width, height=self.rig.left.height,
                                  fps=float(self.scene.frames.fps), software="relief")
-        await self.sender.send_parts(hello.serialize())
+        await self._send_parts(hello.serialize())
         reporter = asyncio.create_task(self._report())
         wall_offset = time.time_ns() - time.monotonic_ns()
         log.info("client '%s' streaming to %s (range %d..%d px, preset %s)", self.pair.face,
-                 self.opts.server, self.runner.processors[0].dmin,
+                 self.opts.server or "nowhere (recording only)", self.runner.processors[0].dmin,
                  self.runner.processors[0].dmax, self.opts.preset)
         try:
             await self.capture.start()
@@ -184,10 +193,11 @@ class CaptureClient:
             try:
                 msg = wire.ClientStats(pair=self.pair.face, sent_ns=time.time_ns(),
                                        counters=self.counters())
-                await self.sender.send_parts(msg.serialize())
+                await self._send_parts(msg.serialize())
                 await asyncio.sleep(0.05)
             finally:
-                self.sender.stop()
+                if self.sender is not None:
+                    self.sender.stop()
                 self.runner.close()
                 if self.listener is not None:
                     self.listener.stop()

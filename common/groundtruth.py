@@ -71,8 +71,12 @@ def stereo_sample(scene: SceneConfig, pair_name: str, time_s: float, *,
     rig = StereoRig.from_pair(scene.pair(pair_name), scene, size=size)
     walker = walker_for(scene, seed)
     render_case = None if hard_case in IMAGE_CASES else hard_case
-    lv = walker.render(rig.rect_left, time_s, hard_case=render_case, noise=noise)
-    rv = walker.render(rig.rect_right, time_s, hard_case=render_case, noise=noise)
+    # camera-relative cases (touching_border, ...) place the figure for the left camera;
+    # both views must see that same figure
+    lv = walker.render(rig.rect_left, time_s, hard_case=render_case, noise=noise,
+                       anchor_camera=rig.rect_left)
+    rv = walker.render(rig.rect_right, time_s, hard_case=render_case, noise=noise,
+                       anchor_camera=rig.rect_left)
 
     sil = np.asarray(lv.silhouette, dtype=bool)
     pts = np.asarray(lv.points_m, dtype=np.float64)

@@ -122,9 +122,9 @@ class FaceCache:
         img = frame.image
         h, w = img.mask.shape
         rig = self.rig(frame.pair, w, h)
-        height = np.where(np.isfinite(img.height01), img.height01, np.nan).astype(np.float32)
+        height = img.height01.astype(np.float32, copy=False)
         return FaceTexture(camera=rig.rect_left, colour=img.bgr, alpha=img.mask,
-                           height01=height, face=frame.pair, box=self.scene.box)
+                           height01=height, face=frame.pair, box=self.scene.box, crop=img.crop)
 
 
 def _hud_state(fs: FrameSet | None, stats: ServerStats, fps: float) -> HudState:

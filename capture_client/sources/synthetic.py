@@ -94,7 +94,8 @@ class SyntheticCycle:
         for i in range(n):
             t = i / self.fps
             for side, cam in enumerate((self.rig.left, self.rig.right)):
-                out[side, i] = walker.render(cam, t, hard_case=self.config.hard_case).colour
+                out[side, i] = walker.render(cam, t, hard_case=self.config.hard_case,
+                                             anchor_camera=self.rig.left).colour
             if (i + 1) % 10 == 0 or i + 1 == n:
                 log.info("pair '%s': rendered %d/%d synthetic frames", self.face, i + 1, n)
         if path is not None:

@@ -47,6 +47,9 @@ class FaceTexture:
     height01: NDArray[np.float32]
     face: str
     box: BoxConfig
+    #: (x, y, w, h) outside which the face is known to be empty (the silhouette's bounding
+    #: box, as the wire carries it); None = the whole image. Lets uploads touch only it.
+    crop: tuple[int, int, int, int] | None = None
 
     def __post_init__(self) -> None:
         h, w = self.camera.height, self.camera.width
@@ -73,24 +76,49 @@ class FaceTexture:
         """e: half the box size along the face normal (m)."""
         return float(np.abs(self.normal) @ np.asarray(self.box.size_m)) / 2
 
-    def texel_heights(self) -> NDArray[np.float32]:
+    def texel_heights(self, region: tuple[int, int, int, int] | None = None
+                      ) -> NDArray[np.float32]:
         """Height texture: height01 in the silhouette, ``HEIGHT_UNKNOWN`` where it is NaN
-        there, ``HEIGHT_EMPTY`` outside the silhouette."""
-        sil = np.asarray(self.alpha) != 0
-        h = np.asarray(self.height01, dtype=np.float32)
+        there, ``HEIGHT_EMPTY`` outside the silhouette (of ``region`` (x, y, w, h) only)."""
+        ys, xs = _region_slices(region)
+        sil = np.asarray(self.alpha)[ys, xs] != 0
+        h = np.asarray(self.height01, dtype=np.float32)[ys, xs]
         out = np.where(np.isfinite(h), h, np.float32(HEIGHT_UNKNOWN))
         out[~sil] = HEIGHT_EMPTY
         return out.astype(np.float32, copy=False)
 
-    def texel_colour(self) -> NDArray[np.uint8]:
+    def texel_colour(self, region: tuple[int, int, int, int] | None = None
+                     ) -> NDArray[np.uint8]:
         """(H, W, 4) BGRA with the colour premultiplied by the silhouette, so bilinear
-        filtering never pulls blue screen into the object's edge."""
-        sil = np.asarray(self.alpha) != 0
-        out = np.zeros(self.colour.shape[:2] + (4,), np.uint8)
-        out[..., :3] = self.colour
+        filtering never pulls blue screen into the object's edge (of ``region`` only)."""
+        ys, xs = _region_slices(region)
+        sil = np.asarray(self.alpha)[ys, xs] != 0
+        colour = self.colour[ys, xs]
+        out = np.zeros(colour.shape[:2] + (4,), np.uint8)
+        out[..., :3] = colour
         out[~sil] = 0
         out[..., 3] = np.where(sil, 255, 0).astype(np.uint8)
         return out
+
+
+def _region_slices(region: tuple[int, int, int, int] | None) -> tuple[slice, slice]:
+    if region is None:
+        return slice(None), slice(None)
+    x, y, w, h = region
+    return slice(y, y + h), slice(x, x + w)
+
+
+def union_rect(a: tuple[int, int, int, int] | None, b: tuple[int, int, int, int] | None
+               ) -> tuple[int, int, int, int] | None:
+    """Smallest (x, y, w, h) covering both; empty rects (w or h 0) are ignored."""
+    rects = [r for r in (a, b) if r is not None and r[2] > 0 and r[3] > 0]
+    if not rects:
+        return None
+    x0 = min(r[0] for r in rects)
+    y0 = min(r[1] for r in rects)
+    x1 = max(r[0] + r[2] for r in rects)
+    y1 = max(r[1] + r[3] for r in rects)
+    return (x0, y0, x1 - x0, y1 - y0)
 
 
 def height_of_points(points_m: NDArray[np.floating], box: BoxConfig,

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from common.camera import PinholeCamera
 from common.errors import ConfigError
 from common.scene import BoxConfig
-from render_server.render.face import FaceTexture
+from render_server.render.face import FaceTexture, union_rect
 
 MAX_FACES = 6
 
@@ -97,6 +97,8 @@ class _Slot:
     pbo_height: moderngl.Buffer | None = None
     uploads: int = 0
     extra: dict[str, float] = field(default_factory=dict)
+    #: per layer: the region that may hold content (None = the whole layer may)
+    dirty: list[tuple[int, int, int, int] | None] = field(default_factory=lambda: [None, None])
 
 
 class ReliefRenderer:
@@ -232,19 +234,30 @@ class ReliefRenderer:
         assert self._colour_tex is not None and self._height_tex is not None
         back = 1 - slot.front  # the layer the shader does not read until the next swap
         layer = 2 * slot_index + back
-        colour = np.ascontiguousarray(face.texel_colour())
-        height = np.ascontiguousarray(face.texel_heights())
         w, h = face.camera.width, face.camera.height
-        if slot.pbo_colour is None or slot.pbo_colour.size != colour.nbytes:
-            slot.pbo_colour = self.ctx.buffer(reserve=colour.nbytes, dynamic=True)
-        if slot.pbo_height is None or slot.pbo_height.size != height.nbytes:
-            slot.pbo_height = self.ctx.buffer(reserve=height.nbytes, dynamic=True)
-        slot.pbo_colour.orphan(colour.nbytes)
+        # only what can differ from the layer's old content: old and new object regions
+        region: tuple[int, int, int, int] | None = (0, 0, w, h)
+        old = slot.dirty[back]
+        if face.crop is not None and old is not None:
+            region = union_rect(old, face.crop)
+        slot.dirty[back] = face.crop if face.crop is not None else (0, 0, w, h)
+        if region is None:   # empty before and after: nothing to write
+            slot.pending = face
+            slot.uploads += 1
+            return
+        colour = np.ascontiguousarray(face.texel_colour(region))
+        height = np.ascontiguousarray(face.texel_heights(region))
+        rx, ry, rw, rh = region
+        if slot.pbo_colour is None or slot.pbo_colour.size < colour.nbytes:
+            slot.pbo_colour = self.ctx.buffer(reserve=w * h * 4, dynamic=True)
+        if slot.pbo_height is None or slot.pbo_height.size < height.nbytes:
+            slot.pbo_height = self.ctx.buffer(reserve=w * h * 4, dynamic=True)
+        slot.pbo_colour.orphan()
         slot.pbo_colour.write(colour)
-        slot.pbo_height.orphan(height.nbytes)
+        slot.pbo_height.orphan()
         slot.pbo_height.write(height)
-        self._colour_tex.write(slot.pbo_colour, viewport=(0, 0, layer, w, h, 1))
-        self._height_tex.write(slot.pbo_height, viewport=(0, 0, layer, w, h, 1))
+        self._colour_tex.write(slot.pbo_colour, viewport=(rx, ry, layer, rw, rh, 1))
+        self._height_tex.write(slot.pbo_height, viewport=(rx, ry, layer, rw, rh, 1))
         slot.pending = face
         slot.uploads += 1
 
