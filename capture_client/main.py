@@ -137,9 +137,13 @@ class CaptureClient:
                      dropped_pairs=self.capture.stats.dropped_pairs)
         return c
 
-    async def _report(self) -> None:
+    async def _report(self, hello: wire.ClientHello) -> None:
+        ticks = 0
         while True:
             await asyncio.sleep(1.0)
+            ticks += 1
+            if ticks % 10 == 0 and self.sender is not None:   # a restarted server learns us
+                await self.sender.send_parts(hello.serialize())
             msg = wire.ClientStats(pair=self.pair.face, sent_ns=time.time_ns(),
                                    counters=self.counters())
             await self._send_parts(msg.serialize())
@@ -162,8 +166,9 @@ class CaptureClient:
                                  calibration_id=self.rig.calibration_id,
                                  width=self.rig.left.width, height=self.rig.left.height,
                                  fps=float(self.scene.frames.fps), software="relief")
-        await self._send_parts(hello.serialize())
-        reporter = asyncio.create_task(self._report())
+        if self.sender is not None:
+            await self.sender.send_when_connected(hello.serialize())
+        reporter = asyncio.create_task(self._report(hello))
         wall_offset = time.time_ns() - time.monotonic_ns()
         log.info("client '%s' streaming to %s (range %d..%d px, preset %s)", self.pair.face,
                  self.opts.server or "nowhere (recording only)", self.runner.processors[0].dmin,

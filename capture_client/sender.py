@@ -86,6 +86,15 @@ class ZmqFrameSender:
         self.stats.bytes_sent += sum(len(p) for p in parts)
         return True
 
+    async def send_when_connected(self, parts: list[bytes], timeout_s: float = 2.0) -> bool:
+        """Send once the server is reachable (hello messages), waiting up to ``timeout_s``."""
+        if self._sock is None:
+            self.start()
+        assert self._sock is not None
+        if await self._sock.poll(int(timeout_s * 1000), zmq.POLLOUT):
+            return await self.send_parts(parts)
+        return False
+
     async def send(self, packet: wire.FramePacket) -> bool:
         """Re-stamp ``send_ns`` now and send; the header is re-serialised, payloads are not."""
         stamped = dataclasses.replace(packet, send_ns=time.time_ns())
