@@ -122,8 +122,9 @@ def test_grey_and_colour_inputs() -> None:
 
 
 def test_walker_bad2_regression_guard(four_pair_scene) -> None:  # type: ignore[no-untyped-def]
-    """Guard set from `relief bench stereo` (walk256, balanced: ~1.6 % bad-2 raw, ~1.3 %
-    with post-processing; SGBM_3WAY ~0.9-1.1 % on the same frames): fail above 3 % / 2.5 %."""
+    """Guard set from `relief bench stereo` (walk256, 4 pairs x 20 frames: balanced 0.68 %
+    bad-2 raw, 0.35 % with post-processing; SGBM_3WAY 0.39 %). On these two frames the
+    matcher measured 0.08 % raw and 0.0 % post-processed; fail above 1.5 % / 1.0 %."""
     from capture_client.stereo.postprocess import postprocess
     from common.groundtruth import stereo_sample
 
@@ -138,5 +139,5 @@ def test_walker_bad2_regression_guard(four_pair_scene) -> None:  # type: ignore[
             bad_post += int(np.sum(~(np.abs(dp[v] - s.disparity_gt[v]) <= 2.0)))
             n += int(v.sum())
     assert n > 1000
-    assert 100.0 * bad / n < 3.0
-    assert 100.0 * bad_post / n < 2.5
+    assert 100.0 * bad / n < 1.5
+    assert 100.0 * bad_post / n < 1.0
