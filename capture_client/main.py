@@ -26,8 +26,7 @@ from capture_client.pipeline import PairProcessor, PipelineConfig, PipelineRunne
 from capture_client.sender import SenderConfig, ZmqFrameSender
 from capture_client.sources import FrameSource, SourceConfig, SourceUri, open_source
 from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig, SyntheticSource
-from capture_client.sync import StereoCapture, SyncGate, TriggerPairer
-from capture_client.trigger_listener import TriggerTickListener
+from capture_client.sync import StereoCapture, SyncGate, TriggerPairer, TriggerTickListener
 from common import wire
 from common.cli import parse_size
 from common.errors import ConfigError, SourceEnded
@@ -51,18 +50,6 @@ class ClientOptions:
     cache_dir: Path | None
     synthetic_frames: int
     local_clock: bool = False   # ignore the server's trigger ticks (recording alone)
-
-
-class _TickAdapter:
-    """Lets the software-mode pairer look up ticks from the listener (wall clock -> index)."""
-
-    def __init__(self, listener: TriggerTickListener) -> None:
-        self.listener = listener
-        self._offset_ns = time.time_ns() - time.monotonic_ns()
-
-    def index_for(self, timestamp_ns: int, slop_ns: int) -> int | None:
-        tick = self.listener.nearest(timestamp_ns + self._offset_ns, slop_ns)
-        return None if tick is None else tick.frame_index
 
 
 def _open_pair(scene: SceneConfig, pair: PairConfig, opts: ClientOptions,
@@ -152,7 +139,7 @@ class CaptureClient:
         if self.listener is not None:
             self.listener.start()
         left, right, mode = _open_pair(self.scene, self.pair, self.opts, self.listener)
-        ticks = _TickAdapter(self.listener) if (mode == "software" and self.listener) else None
+        ticks = self.listener if mode == "software" else None
         pairer = TriggerPairer(mode, int(self.scene.trigger.slop_ms * 1e6), ticks=ticks)
         gate = SyncGate(pairer, stable_pairs=3)
         self.capture = StereoCapture(left, right, pairer, gate=gate)

@@ -34,18 +34,16 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
-import msgpack
 import zmq
 
 from capture_client.sources.base import Frame, FrameSource
+from common import wire
 from common.errors import ConfigError, SourceEnded, WireError
 
 log = logging.getLogger(__name__)
 
 Side = Literal["left", "right"]
 #: version of the trigger-tick message (see TriggerTickPublisher / parse_tick)
-TICK_PROTOCOL_VERSION = 1
-TICK_TOPIC = b"tick"
 
 
 class SyncMode(enum.StrEnum):
@@ -525,31 +523,16 @@ class Tick:
 
 
 def serialize_tick(index: int, server_ns: int) -> list[bytes]:
-    """The PUB message of one tick: [topic, msgpack {v, index, server_ns}]."""
-    body = msgpack.packb({"v": TICK_PROTOCOL_VERSION, "index": int(index),
-                          "server_ns": int(server_ns)})
-    return [TICK_TOPIC, body]
+    """The PUB message of one tick: a ``common.wire.TriggerTick`` (the one wire format)."""
+    return wire.TriggerTick(frame_index=int(index), server_ns=int(server_ns)).serialize()
 
 
 def parse_tick(parts: list[bytes]) -> tuple[int, int]:
     """(index, server_ns) of a tick message; WireError naming what is malformed."""
-    if len(parts) != 2 or parts[0] != TICK_TOPIC:
-        raise WireError(f"trigger tick must be 2 frames [b'tick', body], got {len(parts)}")
-    if len(parts[1]) > 256:
-        raise WireError(f"trigger tick body is {len(parts[1])} bytes (max 256)")
-    try:
-        body = msgpack.unpackb(parts[1], raw=False)
-    except Exception as exc:
-        raise WireError(f"trigger tick body is not msgpack: {exc}") from None
-    if not isinstance(body, dict):
-        raise WireError("trigger tick body is not a map")
-    if body.get("v") != TICK_PROTOCOL_VERSION:
-        raise WireError(f"trigger tick version {body.get('v')!r} is not "
-                        f"{TICK_PROTOCOL_VERSION}")
-    index, server_ns = body.get("index"), body.get("server_ns")
-    if not isinstance(index, int) or not isinstance(server_ns, int):
-        raise WireError("trigger tick needs integer 'index' and 'server_ns'")
-    return index, server_ns
+    msg = wire.parse(parts)
+    if not isinstance(msg, wire.TriggerTick):
+        raise WireError(f"expected a trigger tick, got a '{type(msg).__name__}' message")
+    return msg.frame_index, msg.server_ns
 
 
 class TriggerTickPublisher:
@@ -588,6 +571,8 @@ class TriggerTickListener:
         self._timeline = TickTimeline()
         self._delays: deque[int] = deque(maxlen=window)
         self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._recent: deque[Tick] = deque(maxlen=8)
         self._offset_ns: int | None = None
         self._latest: Tick | None = None
         self._stop = threading.Event()
@@ -622,7 +607,7 @@ class TriggerTickListener:
         sock = self._context.socket(zmq.SUB)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.RCVHWM, 64)
-        sock.setsockopt(zmq.SUBSCRIBE, TICK_TOPIC)
+        sock.setsockopt(zmq.SUBSCRIBE, b"")
         sock.connect(self.endpoint)
         ready.set()
         poller = zmq.Poller()
@@ -653,8 +638,12 @@ class TriggerTickListener:
             self._delays.append(received_ns - server_ns)
             self._offset_ns = min(self._delays)
             self._timeline.add(index, server_ns)
+            if self._latest is not None and index < self._latest.index:
+                self._recent.clear()   # the server restarted: a new numbering
             self._latest = Tick(index=index, server_ns=server_ns,
                                 local_ns=server_ns + self._offset_ns)
+            self._recent.append(self._latest)
+            self._cond.notify_all()
 
     @property
     def offset_ns(self) -> int | None:
@@ -665,6 +654,22 @@ class TriggerTickListener:
         """The latest tick (None before the first)."""
         with self._lock:
             return self._latest
+
+    def wait_after(self, index: int, timeout_s: float = 1.0) -> Tick | None:
+        """The oldest recent tick with an index above ``index`` (a triggered camera fires on
+        each tick), or the newest one if we fell more than a few ticks behind; None on
+        timeout or stop."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not self._stop.is_set():
+                newer = [t for t in self._recent if t.index > index]
+                if newer:
+                    return newer[0] if newer[-1].index - newer[0].index < 3 else newer[-1]
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(min(left, 0.1))
+        return None
 
     def wait_for_tick(self, timeout_s: float = 5.0) -> Tick | None:
         deadline = time.monotonic() + timeout_s

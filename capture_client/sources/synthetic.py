@@ -16,13 +16,16 @@ import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from capture_client.sources.base import Pacer, SourceConfig, SourceUri, ThreadedFrameSource
-from capture_client.trigger_listener import TriggerTickListener
 from common.errors import ConfigError, SourceEnded
+
+if TYPE_CHECKING:
+    from capture_client.sync import TriggerTickListener
 from common.geometry import StereoRig
 from common.groundtruth import walker_for
 from common.scene import SceneConfig
@@ -167,10 +170,10 @@ class SyntheticSource(ThreadedFrameSource):
                     break
                 if self._stop_event.is_set():
                     raise SourceEnded(f"source '{self.name}' was stopped")
-            self._last_tick = tick.frame_index
+            self._last_tick = tick.index
             self._index += 1
-            image = np.ascontiguousarray(stack[tick.frame_index % len(stack)])
-            return image, None, tick.frame_index
+            image = np.ascontiguousarray(stack[tick.index % len(stack)])
+            return image, tick.local_ns, tick.index
         due = self._pacer.wait(self._index, self._stop_event)
         image = np.ascontiguousarray(stack[self._index % len(stack)])
         index = self._index

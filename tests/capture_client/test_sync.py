@@ -23,6 +23,7 @@ from capture_client.sync import (
     parse_tick,
     serialize_tick,
 )
+from common import wire
 from common.errors import ConfigError, SourceEnded, WireError
 
 PERIOD_NS = 40_000_000  # 25 fps
@@ -215,14 +216,20 @@ def test_tick_timeline_extrapolates_and_refuses_between_ticks() -> None:
 
 
 def test_tick_messages_round_trip_and_reject_malformed() -> None:
+    # ticks are common.wire TriggerTick messages: one format, one set of checks
     assert parse_tick(serialize_tick(42, 123456789)) == (42, 123456789)
-    with pytest.raises(WireError, match="2 frames"):
+    with pytest.raises(WireError, match="msgpack"):
         parse_tick([b"tick"])
-    with pytest.raises(WireError, match="not msgpack"):
-        parse_tick([b"tick", b"\xc1"])
-    with pytest.raises(WireError, match="version 99"):
-        import msgpack
-        parse_tick([b"tick", msgpack.packb({"v": 99, "index": 1, "server_ns": 1})])
+    with pytest.raises(WireError, match="tick message has 2 parts"):
+        parse_tick([serialize_tick(1, 2)[0], b"extra"])
+    import msgpack
+    with pytest.raises(WireError, match="protocol version 99"):
+        parse_tick([msgpack.packb({"v": [99, 0], "type": "tick", "frame_index": 1,
+                                   "server_ns": 1})])
+    hello = wire.ClientHello(pair="front", client_id="c", calibration_id="x", width=8,
+                             height=8, fps=25.0)
+    with pytest.raises(WireError, match="expected a trigger tick"):
+        parse_tick(hello.serialize())
 
 
 def test_tick_listener_over_real_zmq_pub_sub() -> None:
