@@ -106,7 +106,21 @@ def stereo_sample(scene: SceneConfig, pair_name: str, time_s: float, *,
     if hard_case in IMAGE_CASES:
         rng = np.random.default_rng([seed, int(round(time_s * 1000))])
         left, right = apply_image_case(left, right, hard_case, rng)
+    if left.shape[:2] != sil.shape:
+        # 'tiny' crops both images identically (the centre): crop the truth the same way;
+        # disparities are unchanged because both views lose the same columns
+        th, tw = left.shape[:2]
+        y0, x0 = max(0, (h - th) // 2), max(0, (w - tw) // 2)
+        win = (slice(y0, y0 + th), slice(x0, x0 + tw))
+        disparity, sil, occluded = disparity[win], sil[win], occluded[win]
+        depth_mm, height = depth_mm[win], height[win]
     dmin, dmax = rig.disparity_range_px()
+    if np.isfinite(disparity).any():
+        # a case that takes the object out of the box (a ball filling the frame in front of
+        # the camera) needs the range of where it really is: a matcher given the box's range
+        # could not find it, and the case is about a frame full of object, not about range
+        dmin = min(dmin, int(np.floor(np.nanmin(disparity))) - 1)
+        dmax = max(dmax, int(np.ceil(np.nanmax(disparity))) + 1)
     return StereoSample(left=left, right=right, disparity_gt=disparity, silhouette=sil,
                         occluded=occluded, depth_mm=depth_mm, height01=height,
                         min_disparity=dmin, max_disparity=dmax, rig=rig, time_s=time_s,
