@@ -23,6 +23,14 @@ from common.camera import PinholeCamera
 from common.errors import ConfigError
 from common.scene import BoxConfig
 from render_server.render.face import FaceTexture, union_rect
+from render_server.render.proxy import (
+    FaceBounds,
+    box_corners,
+    box_planes,
+    face_bounds,
+    face_planes,
+    polytope_triangles,
+)
 
 MAX_FACES = 6
 
@@ -86,6 +94,16 @@ class ReliefConfig:
     far_m: float = 100.0
     floor_bgr: tuple[int, int, int] | None = None
     floor_tile_m: float = 0.5
+    #: proxy geometry: "tight" = the box cut to the faces' crop frusta and height ranges
+    #: (proxy.py), "box" = the whole bounding box (the reference; same image, slower)
+    proxy: str = "tight"
+    #: let faces that are not marched cut the proxy with their crop frustum too (they see
+    #: the object inside it; removes phantom volume the marched faces cannot carve)
+    carve_inactive: bool = True
+
+    def __post_init__(self) -> None:
+        if self.proxy not in ("tight", "box"):
+            raise ConfigError(f"ReliefConfig.proxy is '{self.proxy}'", hint="use 'tight' or 'box'")
 
 
 @dataclass
@@ -93,6 +111,8 @@ class _Slot:
     face: FaceTexture
     front: int                      # which of the slot's two layers the shader reads
     pending: FaceTexture | None = None
+    bounds: FaceBounds | None = None
+    pending_bounds: FaceBounds | None = None
     pbo_colour: moderngl.Buffer | None = None
     pbo_height: moderngl.Buffer | None = None
     uploads: int = 0
@@ -134,6 +154,15 @@ class ReliefRenderer:
         self._box_ibo = ctx.buffer(_CUBE_TRIS.astype("i4").tobytes())
         self._box_vao = ctx.vertex_array(self._prog, [(self._box_vbo, "3f", "in_pos")],
                                          index_buffer=self._box_ibo)
+        self._box_planes = box_planes(self._box_min, self._box_max)
+        self._box_corners = box_corners(self._box_min, self._box_max)
+        # tight proxy (proxy.py): rebuilt when the shown faces or the marched set change
+        self._proxy_key: tuple[object, ...] | None = None
+        self._proxy_tris = 0
+        self._proxy_min = self._box_min
+        self._proxy_max = self._box_max
+        self._proxy_vbo = ctx.buffer(reserve=256 * 36, dynamic=True)
+        self._proxy_vao = ctx.vertex_array(self._prog, [(self._proxy_vbo, "3f", "in_pos")])
 
         self._plate_prog = ctx.program(vertex_shader=load_shader("plate.vert"),
                                        fragment_shader=load_shader("plate.frag"))
@@ -243,11 +272,14 @@ class ReliefRenderer:
         slot.dirty[back] = face.crop if face.crop is not None else (0, 0, w, h)
         if region is None:   # empty before and after: nothing to write
             slot.pending = face
+            slot.pending_bounds = FaceBounds(crop=None, height_max=0.0)
             slot.uploads += 1
             return
         colour = np.ascontiguousarray(face.texel_colour(region))
         height = np.ascontiguousarray(face.texel_heights(region))
         rx, ry, rw, rh = region
+        # the layer holds exactly `height` inside region and empty texels outside it
+        slot.pending_bounds = face_bounds(height, (rx, ry))
         if slot.pbo_colour is None or slot.pbo_colour.size < colour.nbytes:
             slot.pbo_colour = self.ctx.buffer(reserve=w * h * 4, dynamic=True)
         if slot.pbo_height is None or slot.pbo_height.size < height.nbytes:
@@ -265,8 +297,11 @@ class ReliefRenderer:
         for s in self._slots:
             if s.pending is not None:
                 s.face = s.pending
+                s.bounds = s.pending_bounds
                 s.pending = None
+                s.pending_bounds = None
                 s.front ^= 1
+                self._proxy_key = None
 
     # ------------------------------------------------------------------ drawing
     def _set(self, prog: moderngl.Program, name: str, value: object) -> None:
@@ -289,6 +324,42 @@ class ReliefRenderer:
             if float(d @ v) > self.config.min_facing:
                 out.append(i)
         return out
+
+    def proxy_triangles(self, active: list[int]) -> NDArray[np.float32]:
+        """(T, 3, 3) world triangles of the tight proxy for the shown faces with ``active``
+        marched (outward CCW; empty when the faces prove there is no object)."""
+        planes = [self._box_planes]
+        for i, s in enumerate(self._slots):
+            marched = i in active
+            if s.bounds is None or not (marched or self.config.carve_inactive):
+                continue
+            f = s.face
+            e = f.half_extent_m
+            hn = f.normal / (2 * e)
+            hb = (e - float(np.asarray(self.box.centre_m, np.float64) @ f.normal)) / (2 * e)
+            rows = face_planes(f.camera, s.bounds, hn, hb, self._box_corners, use_height=marched)
+            if rows is None:
+                return np.zeros((0, 3, 3), np.float32)
+            planes.append(rows)
+        return polytope_triangles(np.concatenate(planes, axis=0))
+
+    def _update_proxy(self, active: list[int]) -> None:
+        key = (tuple(id(s.face) for s in self._slots), tuple(active))
+        if key == self._proxy_key:
+            return
+        self._proxy_key = key
+        tris = self.proxy_triangles(active)
+        self._proxy_tris = len(tris)
+        if len(tris) == 0:
+            return
+        data = tris.tobytes()
+        if self._proxy_vbo.size < len(data):
+            self._proxy_vbo.orphan(len(data))
+        self._proxy_vbo.write(data)
+        flat = tris.reshape(-1, 3).astype(np.float64)
+        pad = 1e-4
+        self._proxy_min = np.maximum(flat.min(axis=0) - pad, self._box_min)
+        self._proxy_max = np.minimum(flat.max(axis=0) + pad, self._box_max)
 
     def render(self, view_camera: PinholeCamera) -> None:
         """Draw the scene as ``view_camera`` sees it into the bound framebuffer (viewport =
@@ -349,8 +420,13 @@ class ReliefRenderer:
             layers[j] = 2 * i + s.front
         prog["u_view_proj"].write(vp_bytes)  # type: ignore[union-attr]
         self._set(prog, "u_eye", tuple(view.center_m))
-        self._set(prog, "u_box_min", tuple(self._box_min))
-        self._set(prog, "u_box_max", tuple(self._box_max))
+        tight = cfg.proxy == "tight"
+        if tight:
+            self._update_proxy(active)
+            if self._proxy_tris == 0:
+                return
+        self._set(prog, "u_box_min", tuple(self._proxy_min if tight else self._box_min))
+        self._set(prog, "u_box_max", tuple(self._proxy_max if tight else self._box_max))
         self._set(prog, "u_n_faces", n)
         if "u_layer" in prog:
             prog["u_layer"].write(layers.astype("i4").tobytes())  # type: ignore[union-attr]
@@ -379,7 +455,10 @@ class ReliefRenderer:
         self.ctx.front_face = "ccw"
         self.ctx.cull_face = "front"
         self.ctx.enable(moderngl.CULL_FACE)
-        self._box_vao.render(moderngl.TRIANGLES)
+        if tight:
+            self._proxy_vao.render(moderngl.TRIANGLES, vertices=3 * self._proxy_tris)
+        else:
+            self._box_vao.render(moderngl.TRIANGLES)
         self.ctx.disable(moderngl.CULL_FACE)
 
     # ------------------------------------------------------------------ read back
@@ -404,8 +483,9 @@ class ReliefRenderer:
                 if pbo is not None:
                     pbo.release()
         for obj in (self._colour_tex, self._height_tex, self._plate_tex, self._box_vao,
-                    self._box_vbo, self._box_ibo, self._floor_vao, self._floor_vbo,
-                    self._plate_vao, self._prog, self._plate_prog, self._floor_prog):
+                    self._box_vbo, self._proxy_vao, self._proxy_vbo, self._box_ibo,
+                    self._floor_vao, self._floor_vbo, self._plate_vao, self._prog,
+                    self._plate_prog, self._floor_prog):
             if obj is not None:
                 obj.release()
 

@@ -1,0 +1,175 @@
+"""Tight proxy geometry for the relief renderer: the convex region that can hold the object.
+
+Every view ray the renderer marches costs a texel fetch per face and step, so it pays to
+march only where the object can be. A camera whose image contains the whole box sees the
+object inside its silhouette's bounding box (the wire's *crop*), so the object lies inside
+that crop's frustum, and no object point is higher (nearer that face) than the highest
+relief height the face stores. Intersecting these half-spaces with the box gives a convex
+polytope, usually a small fraction of the box on screen; the renderer draws its back faces
+as the proxy and starts each ray at its bounding box. Everything here is conservative: a
+constraint is only used where the shader's own inside test implies it, so the image is the
+one the whole box would give, minus the empty rays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common.camera import PinholeCamera
+
+#: a half-space n . X <= d as a row (nx, ny, nz, d)
+Planes = NDArray[np.float64]
+
+#: nearest-texel lookup: pixel i covers u in [i - 0.5, i + 0.5); one more pixel for safety
+CROP_MARGIN_PX = 1.5
+#: relief heights are normalised to [0, 1] across the box; slack for float rounding
+HEIGHT_MARGIN = 2e-3
+
+
+@dataclass(frozen=True)
+class FaceBounds:
+    """What bounds one face's object: its silhouette's bounding box and highest relief.
+
+    crop: (x, y, w, h) px of the silhouette's bounding box, None when the silhouette is
+    empty. height_max: the largest stored height01 in it (1.0 when some depth is unknown:
+    such texels leave the face's whole depth range open).
+    """
+
+    crop: tuple[int, int, int, int] | None
+    height_max: float
+
+
+def face_bounds(texel_heights: NDArray[np.float32], origin: tuple[int, int] = (0, 0)
+                ) -> FaceBounds:
+    """Bounds of a height texture region (``texel_heights`` as FaceTexture packs it:
+    -1 outside the silhouette, 2 unknown); ``origin`` = (x, y) of the region's corner."""
+    sil = texel_heights > -0.5
+    rows = np.flatnonzero(sil.any(axis=1))
+    if len(rows) == 0:
+        return FaceBounds(crop=None, height_max=0.0)
+    cols = np.flatnonzero(sil.any(axis=0))
+    vals = texel_heights[sil]
+    hmax = 1.0 if bool(np.any(vals > 1.5)) else float(vals.max())
+    x0, y0 = origin
+    return FaceBounds(crop=(x0 + int(cols[0]), y0 + int(rows[0]), int(cols[-1] - cols[0] + 1),
+                            int(rows[-1] - rows[0] + 1)), height_max=hmax)
+
+
+def box_planes(box_min: NDArray[np.floating], box_max: NDArray[np.floating]) -> Planes:
+    """The six half-spaces of an axis-aligned box."""
+    rows = []
+    for a in range(3):
+        n = np.zeros(3)
+        n[a] = 1.0
+        rows.append([*n, float(box_max[a])])
+        rows.append([*(-n), -float(box_min[a])])
+    return np.array(rows, np.float64)
+
+
+def box_corners(box_min: NDArray[np.floating], box_max: NDArray[np.floating]
+                ) -> NDArray[np.float64]:
+    lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
+    return np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
+                     for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+
+def face_planes(camera: PinholeCamera, bounds: FaceBounds, height_normal: NDArray[np.floating],
+                height_offset: float, corners_m: NDArray[np.floating],
+                use_height: bool) -> Planes | None:
+    """Half-spaces face ``camera`` imposes on the object inside the box with ``corners_m``.
+
+    A crop edge is used only where the box does not reach past the image border beyond it
+    (points outside the image are not constrained by this camera); the height slab
+    (own height dot(X, hn) + hb <= height_max) only when the box is wholly in the image and
+    ``use_height`` (the shader tests this face's heights). Returns None when the face
+    proves the object empty (an empty silhouette of a camera that sees the whole box).
+    """
+    M = camera.K @ camera.R
+    m = camera.K @ camera.t
+    p = corners_m @ M.T + m
+    if np.any(p[:, 2] <= 1e-9):
+        return np.zeros((0, 4))
+    uv = p[:, :2] / p[:, 2:3]
+    lo_img = np.array([-0.5, -0.5])
+    hi_img = np.array([camera.width - 0.5, camera.height - 0.5])
+    inside_lo = uv.min(axis=0) >= lo_img
+    inside_hi = uv.max(axis=0) <= hi_img
+    whole = bool(np.all(inside_lo) and np.all(inside_hi))
+    if bounds.crop is None:
+        return None if whole else np.zeros((0, 4))
+    x, y, w, h = bounds.crop
+    lo = np.array([x, y], np.float64) - CROP_MARGIN_PX
+    hi = np.array([x + w - 1, y + h - 1], np.float64) + CROP_MARGIN_PX
+    rows = []
+    for a in range(2):
+        # u_a >= lo_a  <=>  (lo_a M_2 - M_a) . X <= m_a - lo_a m_2   (in front of the camera)
+        if inside_lo[a]:
+            rows.append([*(lo[a] * M[2] - M[a]), m[a] - lo[a] * m[2]])
+        if inside_hi[a]:
+            rows.append([*(M[a] - hi[a] * M[2]), hi[a] * m[2] - m[a]])
+    if whole and use_height and bounds.height_max < 1.0:
+        rows.append([*np.asarray(height_normal, np.float64),
+                     bounds.height_max + HEIGHT_MARGIN - height_offset])
+    return np.array(rows, np.float64).reshape(-1, 4)
+
+
+def polytope_vertices(planes: Planes, eps: float = 1e-7) -> NDArray[np.float64]:
+    """Vertices of the bounded convex polytope {X : n . X <= d for every row}; (0, 3) if
+    empty. Brute force over plane triples (a few dozen planes: ~1 ms)."""
+    k = len(planes)
+    if k < 4:
+        return np.zeros((0, 3))
+    idx = np.array(list(combinations(range(k), 3)))
+    A = planes[idx, :3]
+    b = planes[idx, 3]
+    det = np.linalg.det(A)
+    ok = np.abs(det) > 1e-12
+    if not np.any(ok):
+        return np.zeros((0, 3))
+    X = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
+    scale = 1.0 + np.abs(planes[:, 3]).max()
+    feasible = np.all(X @ planes[:, :3].T <= planes[:, 3] + eps * scale, axis=1)
+    X = X[feasible]
+    if len(X) == 0:
+        return X
+    _, keep = np.unique(np.round(X / 1e-6).astype(np.int64), axis=0, return_index=True)
+    return X[np.sort(keep)]
+
+
+def polytope_triangles(planes: Planes, eps: float = 1e-6) -> NDArray[np.float32]:
+    """(T, 3, 3) float32 triangles of the polytope's boundary, counter-clockwise seen from
+    outside (the winding the renderer culls by); (0, 3, 3) when the polytope is empty or
+    flat."""
+    V = polytope_vertices(planes)
+    if len(V) < 4:
+        return np.zeros((0, 3, 3), np.float32)
+    extent = float(np.ptp(V, axis=0).max())
+    if extent <= 1e-9:
+        return np.zeros((0, 3, 3), np.float32)
+    tris = []
+    dist = V @ planes[:, :3].T - planes[:, 3]
+    seen: set[tuple[int, ...]] = set()
+    for j in range(len(planes)):
+        n = planes[j, :3]
+        on = np.flatnonzero(np.abs(dist[:, j]) <= eps * (1.0 + np.abs(planes[j, 3])) + 1e-9)
+        key = tuple(on.tolist())
+        if len(on) < 3 or key in seen:  # coincident planes share a face: draw it once
+            continue
+        seen.add(key)
+        P = V[on]
+        c = P.mean(axis=0)
+        nn = n / np.linalg.norm(n)
+        u = P[0] - c
+        if np.linalg.norm(u) < 1e-12:
+            u = P[1] - c
+        u /= np.linalg.norm(u)
+        v = np.cross(nn, u)
+        ang = np.arctan2((P - c) @ v, (P - c) @ u)
+        ring = P[np.argsort(ang)]     # counter-clockwise about the outward normal
+        for i in range(1, len(ring) - 1):
+            tris.append([ring[0], ring[i], ring[i + 1]])
+    return np.array(tris, np.float32).reshape(-1, 3, 3)
