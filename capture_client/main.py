@@ -32,6 +32,7 @@ from common.cli import parse_size
 from common.errors import ConfigError, SourceEnded
 from common.geometry import StereoRig
 from common.scene import PairConfig, SceneConfig, load_scene
+from common.security import SecurityConfig
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +86,9 @@ class CaptureClient:
         self.listener: TriggerTickListener | None = None
         if scene.trigger.mode == "software" and not opts.local_clock:
             self.listener = TriggerTickListener(scene.server.trigger_address)
-        self.sender = ZmqFrameSender(SenderConfig(server=opts.server)) if opts.server else None
+        self.sender = ZmqFrameSender(SenderConfig(
+            server=opts.server, security=SecurityConfig.from_scene(scene), key_name=face)) \
+            if opts.server else None
         cfg = PipelineConfig(preset=opts.preset, workers=opts.workers)
         self.runner = PipelineRunner([PairProcessor(self.rig, cfg) for _ in range(opts.workers)],
                                      self._send)

@@ -18,6 +18,7 @@ import zmq
 import zmq.asyncio
 
 from common import wire
+from common.security import SecurityConfig, configure_client_socket
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +32,9 @@ class SenderConfig:
     sndbuf_bytes: int = 1024 * 1024
     reconnect_ms: int = 100
     reconnect_max_ms: int = 2000
+    security: SecurityConfig = SecurityConfig()
+    #: CURVE key of this client (the pair's name): keys_dir/clients/NAME.key_secret
+    key_name: str = ""
 
 
 @dataclass
@@ -51,7 +55,8 @@ class ZmqFrameSender:
         self._sock: zmq.asyncio.Socket | None = None
 
     def _socket_options(self, sock: zmq.asyncio.Socket) -> None:
-        """Hook for CURVE security."""
+        """CURVE client keys when the scene asks for them (``common.security``)."""
+        configure_client_socket(sock, self.config.security, self.config.key_name)
 
     def start(self) -> None:
         if self._sock is not None:

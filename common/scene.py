@@ -96,6 +96,8 @@ class ServerConfig:
     trigger_address: str = "tcp://127.0.0.1:5556"
     security: str = "plain"
     swap_deadline_ms: float = 60.0
+    #: folder of CURVE keys (``relief keys``); required when security = "curve"
+    keys_dir: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -257,6 +259,13 @@ def _rig(sec: _Section, face: str) -> SimpleRig:
     return rig
 
 
+def _keys_dir(raw: str | None, base_dir: Path | None) -> Path | None:
+    if raw is None:
+        return None
+    path = Path(raw)
+    return base_dir / path if not path.is_absolute() and base_dir is not None else path
+
+
 def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
                 base_dir: Path | None = None) -> SceneConfig:
     """Validate a parsed TOML mapping into a :class:`SceneConfig` (raises ConfigError)."""
@@ -311,7 +320,8 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
         security=_choice(sv_s.get("security", str, "plain"), SECURITY_MODES, file,
                          "server.security"),
         swap_deadline_ms=_positive(sv_s.get("swap_deadline_ms", float, 60.0), file,
-                                   "server.swap_deadline_ms"))
+                                   "server.swap_deadline_ms"),
+        keys_dir=_keys_dir(sv_s.get("keys_dir", str, None), base_dir))
     for k in ("address", "trigger_address"):
         if "://" not in getattr(server, k):
             raise ConfigError(f"must be a ZeroMQ endpoint like tcp://HOST:PORT, got "

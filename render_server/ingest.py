@@ -24,6 +24,7 @@ import zmq.asyncio
 from common import wire
 from common.codecs import DecodedFrame
 from common.errors import WireError
+from common.security import CurveServerGuard, SecurityConfig
 from render_server.stats import ServerStats
 
 log = logging.getLogger(__name__)
@@ -37,6 +38,7 @@ class IngestConfig:
     rcvhwm: int = 32
     decode_threads: int = 2
     rcvbuf_bytes: int = 4 * 1024 * 1024
+    security: SecurityConfig = SecurityConfig()
 
 
 @dataclass(frozen=True)
@@ -73,9 +75,17 @@ class ZmqFrameReceiver:
         self.clients: dict[str, wire.ClientHello] = {}
         self.client_stats: dict[str, dict[str, int | float]] = {}
         self.bound_endpoint: str | None = None
+        self._guard: CurveServerGuard | None = None
 
     def _socket_options(self, sock: zmq.asyncio.Socket) -> None:
-        """Hook for subclasses (CURVE security) to configure the socket before bind."""
+        """CURVE server + allowlist when the scene asks for it; handshake failures counted."""
+        self._guard = CurveServerGuard(self.config.security, self._ctx,
+                                       on_reject=self._reject_peer)
+        self._guard.configure(sock)
+
+    def _reject_peer(self, reason: str, peer: str) -> None:
+        self.stats.reject(reason, peer)
+        self._log_reject(reason, f"peer {peer}")
 
     async def start(self) -> None:
         if self._task is not None:
@@ -101,6 +111,9 @@ class ZmqFrameReceiver:
                 pass
         if self._inflight:
             await asyncio.gather(*self._inflight, return_exceptions=True)
+        if self._guard is not None:
+            await self._guard.stop()
+            self._guard = None
         if self._sock is not None:
             self._sock.close(linger=0)
             self._sock = None
@@ -108,6 +121,9 @@ class ZmqFrameReceiver:
 
     def _reject(self, reason: str, detail: str) -> None:
         self.stats.reject(reason)
+        self._log_reject(reason, detail)
+
+    def _log_reject(self, reason: str, detail: str) -> None:
         now = time.monotonic()
         if now - self._last_log_s > 1.0:   # a flood of garbage must not flood the log
             self._last_log_s = now

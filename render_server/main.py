@@ -30,6 +30,7 @@ from common.cli import parse_size
 from common.errors import ConfigError, ReliefError
 from common.geometry import StereoRig
 from common.scene import SceneConfig, load_scene
+from common.security import SecurityConfig
 from render_server.dual_buffer import DualBuffer, FrameSet
 from render_server.ingest import IngestConfig, IngestedFrame, ZmqFrameReceiver
 from render_server.render import FaceTexture, ReliefRenderer
@@ -71,7 +72,9 @@ class ServerServices:
         self.loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self.loop.run_forever, name="server-loop",
                                         daemon=True)
-        self.receiver = ZmqFrameReceiver(IngestConfig(bind=opts.bind), stats, self._on_frame)
+        self.receiver = ZmqFrameReceiver(
+            IngestConfig(bind=opts.bind, security=SecurityConfig.from_scene(scene)), stats,
+            self._on_frame)
         self.clock = TriggerClock(scene.server.trigger_address, scene.frames.fps) \
             if opts.trigger else None
         self.started = threading.Event()
