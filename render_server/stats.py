@@ -45,6 +45,8 @@ class PairStats:
     latency_ns: deque[int] = field(default_factory=lambda: deque(maxlen=20000))
     transit_ns: deque[int] = field(default_factory=lambda: deque(maxlen=20000))
     timeline: deque[tuple[float, float, int]] = field(default_factory=lambda: deque(maxlen=20000))
+    latency_timeline: deque[tuple[float, float]] = field(
+        default_factory=lambda: deque(maxlen=20000))
 
     def fps(self) -> float:
         if self.first_receive_ns is None or self.last_receive_ns is None or self.received < 2:
@@ -111,6 +113,8 @@ class ServerStats:
                 return
             s.displayed += 1
             s.latency_ns.append(display_ns - capture_ns)
+            s.latency_timeline.append(((display_ns - self.started_ns) / 1e9,
+                                       (display_ns - capture_ns) / 1e6))
 
     def rendered(self, ms: float, new_set: bool) -> None:
         now = time.time_ns()
@@ -160,9 +164,12 @@ class ServerStats:
                 "pairs": pairs,
             }
 
-    def timelines(self) -> dict[str, list[tuple[float, float, int]]]:
+    def timelines(self) -> dict[str, dict[str, list[tuple[float, ...]]]]:
+        """Per pair: 'received' (t_s, Mbit of the message, trigger) and 'latency'
+        (t_s displayed, capture -> display ms), t from the server's start."""
         with self._lock:
-            return {k: list(v.timeline) for k, v in self.pairs.items()}
+            return {k: {"received": list(v.timeline), "latency": list(v.latency_timeline)}
+                    for k, v in self.pairs.items()}
 
     def write(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
