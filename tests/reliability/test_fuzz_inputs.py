@@ -361,7 +361,7 @@ def test_calibration_mutations_only_config_error(data: st.DataObject) -> None:
                                   ("frames", "fps"), ("pairs", "front", "rig", "distance_m")])
 def test_scene_rejects_non_finite_numbers(path: tuple[Any, ...]) -> None:
     with pytest.raises(ConfigError):
-        parse_scene(_replace(VALID_SCENE, path, math.inf if len(path) % 2 else math.nan))
+        parse_scene(_replace(VALID_SCENE, path, math.nan if path[1] == "centre_m" else math.inf))
 
 
 @pytest.mark.xfail(strict=True, reason="common/geometry.py load_calibration (lead) accepts "
