@@ -140,17 +140,20 @@ def polytope_vertices(planes: Planes, eps: float = 1e-7) -> NDArray[np.float64]:
     return X[np.sort(keep)]
 
 
-def polytope_triangles(planes: Planes, eps: float = 1e-6) -> NDArray[np.float32]:
-    """(T, 3, 3) float32 triangles of the polytope's boundary, counter-clockwise seen from
-    outside (the winding the renderer culls by); (0, 3, 3) when the polytope is empty or
-    flat."""
+def polytope_triangles(planes: Planes, eps: float = 1e-6
+                       ) -> tuple[NDArray[np.float32], Planes]:
+    """The polytope's boundary as (T, 3, 3) float32 triangles, counter-clockwise seen from
+    outside (the winding the renderer culls by), and the planes that carry a face (the
+    others are redundant); no triangles when the polytope is empty or flat."""
+    none = (np.zeros((0, 3, 3), np.float32), np.zeros((0, 4)))
     V = polytope_vertices(planes)
     if len(V) < 4:
-        return np.zeros((0, 3, 3), np.float32)
+        return none
     extent = float(np.ptp(V, axis=0).max())
     if extent <= 1e-9:
-        return np.zeros((0, 3, 3), np.float32)
+        return none
     tris = []
+    used = []
     dist = V @ planes[:, :3].T - planes[:, 3]
     seen: set[tuple[int, ...]] = set()
     for j in range(len(planes)):
@@ -160,6 +163,7 @@ def polytope_triangles(planes: Planes, eps: float = 1e-6) -> NDArray[np.float32]
         if len(on) < 3 or key in seen:  # coincident planes share a face: draw it once
             continue
         seen.add(key)
+        used.append(j)
         P = V[on]
         c = P.mean(axis=0)
         nn = n / np.linalg.norm(n)
@@ -172,4 +176,4 @@ def polytope_triangles(planes: Planes, eps: float = 1e-6) -> NDArray[np.float32]
         ring = P[np.argsort(ang)]     # counter-clockwise about the outward normal
         for i in range(1, len(ring) - 1):
             tris.append([ring[0], ring[i], ring[i + 1]])
-    return np.array(tris, np.float32).reshape(-1, 3, 3)
+    return np.array(tris, np.float32).reshape(-1, 3, 3), planes[used]

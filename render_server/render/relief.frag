@@ -8,6 +8,7 @@
 // inside sample, then binary refinement; the hit's colour blends the faces that see it,
 // weighted by the angle between the view ray and each camera's ray.
 #define MAX_FACES 6
+#define MAX_PLANES 36
 
 in vec3 v_world;
 out vec4 f_colour;
@@ -15,8 +16,11 @@ out vec4 f_colour;
 uniform vec3 u_eye;
 uniform vec3 u_box_min;
 uniform vec3 u_box_max;
+uniform int u_n_planes;             // the proxy polytope: dot(n, X) <= d for every plane
+uniform vec4 u_planes[MAX_PLANES];
 uniform mat4 u_view_proj;
-uniform int u_n_faces;
+// N_FACES (the number of marched faces) is #defined by the renderer, one program per
+// count: constant loop bounds let the shader compiler unroll the per-face loops
 uniform int u_layer[MAX_FACES];
 uniform mat3 u_M[MAX_FACES];        // K R
 uniform vec3 u_m[MAX_FACES];        // K t
@@ -54,7 +58,7 @@ float stored_height(int i, float t, out float own) {
 
 bool inside(float t) {
     bool constrained = false;
-    for (int i = 0; i < u_n_faces; ++i) {
+    for (int i = 0; i < N_FACES; ++i) {
         float own;
         float hs = stored_height(i, t, own);
         if (hs < -5.0) continue;
@@ -73,10 +77,15 @@ void main() {
     vec3 tb = (u_box_max - u_eye) * inv_d;
     vec3 tmin = min(ta, tb);
     float t_in = max(max(max(tmin.x, tmin.y), tmin.z), 0.0);
+    // the ray enters the proxy where it crosses the last plane it enters through
+    for (int j = 0; j < u_n_planes; ++j) {
+        float nd = dot(u_planes[j].xyz, d);
+        if (nd < 0.0) t_in = max(t_in, (u_planes[j].w - dot(u_planes[j].xyz, u_eye)) / nd);
+    }
     if (t_in >= t_out) discard;
 
     float max_len = 0.0;
-    for (int i = 0; i < u_n_faces; ++i) {
+    for (int i = 0; i < N_FACES; ++i) {
         g_p0[i] = u_M[i] * u_eye + u_m[i];
         g_dp[i] = u_M[i] * d;
         g_h0[i] = dot(u_eye, u_hn[i]) + u_hb[i];
@@ -114,7 +123,7 @@ void main() {
     float wsum = 0.0;
     vec3 fallback = vec3(0.0);
     float best_gap = 1e9;
-    for (int i = 0; i < u_n_faces; ++i) {
+    for (int i = 0; i < N_FACES; ++i) {
         float own;
         float hs = stored_height(i, t_hit, own);
         if (hs < -0.5 || hs > 1.5) continue;

@@ -33,6 +33,8 @@ from render_server.render.proxy import (
 )
 
 MAX_FACES = 6
+#: proxy planes the shader clips rays with (box + 5 per face)
+MAX_PLANES = 6 + 5 * MAX_FACES
 
 #: box corners as sign vectors; triangles wound counter-clockwise seen from outside
 _CUBE = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
@@ -83,7 +85,8 @@ class ReliefConfig:
     """Ray-march quality / speed knobs (defaults: the preset to use)."""
 
     px_per_step: float = 8.0
-    min_steps: int = 8
+    #: 12: thin corners of a short (tight-proxy) segment are still sampled (GL test at 25 deg)
+    min_steps: int = 12
     max_steps: int = 48
     refine_steps: int = 6
     visible_eps: float = 0.03
@@ -143,8 +146,10 @@ class ReliefRenderer:
         self._height_tex: moderngl.TextureArray | None = None
         self.frames_rendered = 0
 
-        self._prog = ctx.program(vertex_shader=load_shader("relief.vert"),
-                                 fragment_shader=load_shader("relief.frag"))
+        # one relief program per marched-face count (N_FACES is a compile-time constant)
+        self._relief_src = (load_shader("relief.vert"), load_shader("relief.frag"))
+        self._progs: dict[int, tuple[moderngl.Program, moderngl.VertexArray,
+                                     moderngl.VertexArray]] = {}
         c = np.asarray(box.centre_m, np.float64)
         half = np.asarray(box.size_m, np.float64) / 2
         verts = (c + _CUBE * half).astype("f4")
@@ -152,17 +157,15 @@ class ReliefRenderer:
         self._box_max = c + half
         self._box_vbo = ctx.buffer(verts.tobytes())
         self._box_ibo = ctx.buffer(_CUBE_TRIS.astype("i4").tobytes())
-        self._box_vao = ctx.vertex_array(self._prog, [(self._box_vbo, "3f", "in_pos")],
-                                         index_buffer=self._box_ibo)
         self._box_planes = box_planes(self._box_min, self._box_max)
         self._box_corners = box_corners(self._box_min, self._box_max)
         # tight proxy (proxy.py): rebuilt when the shown faces or the marched set change
         self._proxy_key: tuple[object, ...] | None = None
         self._proxy_tris = 0
+        self._proxy_planes = np.zeros((0, 4))
         self._proxy_min = self._box_min
         self._proxy_max = self._box_max
         self._proxy_vbo = ctx.buffer(reserve=256 * 36, dynamic=True)
-        self._proxy_vao = ctx.vertex_array(self._prog, [(self._proxy_vbo, "3f", "in_pos")])
 
         self._plate_prog = ctx.program(vertex_shader=load_shader("plate.vert"),
                                        fragment_shader=load_shader("plate.frag"))
@@ -325,9 +328,10 @@ class ReliefRenderer:
                 out.append(i)
         return out
 
-    def proxy_triangles(self, active: list[int]) -> NDArray[np.float32]:
+    def proxy_triangles(self, active: list[int]) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
         """(T, 3, 3) world triangles of the tight proxy for the shown faces with ``active``
-        marched (outward CCW; empty when the faces prove there is no object)."""
+        marched (outward CCW; empty when the faces prove there is no object) and its
+        (P, 4) face planes n . X <= d."""
         planes = [self._box_planes]
         for i, s in enumerate(self._slots):
             marched = i in active
@@ -339,7 +343,7 @@ class ReliefRenderer:
             hb = (e - float(np.asarray(self.box.centre_m, np.float64) @ f.normal)) / (2 * e)
             rows = face_planes(f.camera, s.bounds, hn, hb, self._box_corners, use_height=marched)
             if rows is None:
-                return np.zeros((0, 3, 3), np.float32)
+                return np.zeros((0, 3, 3), np.float32), np.zeros((0, 4))
             planes.append(rows)
         return polytope_triangles(np.concatenate(planes, axis=0))
 
@@ -348,8 +352,9 @@ class ReliefRenderer:
         if key == self._proxy_key:
             return
         self._proxy_key = key
-        tris = self.proxy_triangles(active)
+        tris, planes = self.proxy_triangles(active)
         self._proxy_tris = len(tris)
+        self._proxy_planes = planes[:MAX_PLANES]
         if len(tris) == 0:
             return
         data = tris.tobytes()
@@ -395,10 +400,23 @@ class ReliefRenderer:
             self._draw_relief(view_camera, vp_bytes, active)
         self.frames_rendered += 1
 
+    def _relief_program(self, n_faces: int) -> tuple[moderngl.Program, moderngl.VertexArray,
+                                                     moderngl.VertexArray]:
+        if n_faces not in self._progs:
+            vert, frag = self._relief_src
+            head, _, body = frag.partition("\n")   # the #version line stays first
+            prog = self.ctx.program(vertex_shader=vert,
+                                    fragment_shader=f"{head}\n#define N_FACES {n_faces}\n{body}")
+            box = self.ctx.vertex_array(prog, [(self._box_vbo, "3f", "in_pos")],
+                                        index_buffer=self._box_ibo)
+            proxy = self.ctx.vertex_array(prog, [(self._proxy_vbo, "3f", "in_pos")])
+            self._progs[n_faces] = (prog, box, proxy)
+        return self._progs[n_faces]
+
     def _draw_relief(self, view: PinholeCamera, vp_bytes: bytes, active: list[int]) -> None:
-        prog = self._prog
         cfg = self.config
         n = len(active)
+        prog, box_vao, proxy_vao = self._relief_program(n)
         M = np.zeros((MAX_FACES, 3, 3))
         m = np.zeros((MAX_FACES, 3))
         hn = np.zeros((MAX_FACES, 3))
@@ -425,9 +443,11 @@ class ReliefRenderer:
             self._update_proxy(active)
             if self._proxy_tris == 0:
                 return
+        planes = self._proxy_planes if tight else self._box_planes
+        self._set(prog, "u_n_planes", len(planes))
+        self._write(prog, "u_planes", np.resize(planes, (MAX_PLANES, 4)))
         self._set(prog, "u_box_min", tuple(self._proxy_min if tight else self._box_min))
         self._set(prog, "u_box_max", tuple(self._proxy_max if tight else self._box_max))
-        self._set(prog, "u_n_faces", n)
         if "u_layer" in prog:
             prog["u_layer"].write(layers.astype("i4").tobytes())  # type: ignore[union-attr]
         # mat3 uniforms are column-major: write each K R transposed
@@ -456,9 +476,9 @@ class ReliefRenderer:
         self.ctx.cull_face = "front"
         self.ctx.enable(moderngl.CULL_FACE)
         if tight:
-            self._proxy_vao.render(moderngl.TRIANGLES, vertices=3 * self._proxy_tris)
+            proxy_vao.render(moderngl.TRIANGLES, vertices=3 * self._proxy_tris)
         else:
-            self._box_vao.render(moderngl.TRIANGLES)
+            box_vao.render(moderngl.TRIANGLES)
         self.ctx.disable(moderngl.CULL_FACE)
 
     # ------------------------------------------------------------------ read back
@@ -482,10 +502,13 @@ class ReliefRenderer:
             for pbo in (s.pbo_colour, s.pbo_height):
                 if pbo is not None:
                     pbo.release()
-        for obj in (self._colour_tex, self._height_tex, self._plate_tex, self._box_vao,
-                    self._box_vbo, self._proxy_vao, self._proxy_vbo, self._box_ibo,
-                    self._floor_vao, self._floor_vbo, self._plate_vao, self._prog,
-                    self._plate_prog, self._floor_prog):
+        for prog, box_vao, proxy_vao in self._progs.values():
+            for obj in (box_vao, proxy_vao, prog):
+                obj.release()
+        self._progs.clear()
+        for obj in (self._colour_tex, self._height_tex, self._plate_tex, self._box_vbo,
+                    self._proxy_vbo, self._box_ibo, self._floor_vao, self._floor_vbo,
+                    self._plate_vao, self._plate_prog, self._floor_prog):
             if obj is not None:
                 obj.release()
 
