@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -26,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from capture_client.stereo.filterbank import FilterBankConfig, SteerableFilterBank
+from capture_client.stereo.pyramid import PyramidParams, pyramid_match
 
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
@@ -60,7 +62,10 @@ class MatcherConfig:
     min_texture: float = 1.0
     masked_aggregation: bool = True
     coarse_to_fine: str = "off"
-    tile_px: tuple[int, int] = (96, 180)
+    coarse_levels: int = 2
+    coarse_window_px: int = 5
+    refine_radius_px: int = 2
+    fine_level: int = 0
     threads: int = 2
 
     def __post_init__(self) -> None:
@@ -72,6 +77,14 @@ class MatcherConfig:
         if self.coarse_to_fine not in ("auto", "on", "off"):
             raise ValueError(f"MatcherConfig.coarse_to_fine must be 'auto', 'on' or 'off', "
                              f"got {self.coarse_to_fine!r}")
+        if self.coarse_levels < 1 or self.refine_radius_px < 1:
+            raise ValueError(f"MatcherConfig.coarse_levels and refine_radius_px must be >= 1, "
+                             f"got {self.coarse_levels}, {self.refine_radius_px}")
+        if self.coarse_window_px < 1 or self.coarse_window_px % 2 == 0:
+            raise ValueError(f"MatcherConfig.coarse_window_px must be odd and >= 1, got "
+                             f"{self.coarse_window_px}")
+        if not 0 <= self.fine_level <= 2:
+            raise ValueError(f"MatcherConfig.fine_level must be 0, 1 or 2, got {self.fine_level}")
         if self.threads < 1:
             raise ValueError(f"MatcherConfig.threads must be >= 1, got {self.threads}")
         if not 0.0 <= self.uniqueness < 1.0:
@@ -82,13 +95,16 @@ class MatcherConfig:
 PRESETS: dict[str, MatcherConfig] = {
     "fast": MatcherConfig(filters=FilterBankConfig(
         orders=(1, 2), orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))),
-        window_px=5, uniqueness=0.0),
+        window_px=5, uniqueness=0.0, coarse_to_fine="auto", fine_level=1),
     # sigma 1.5 (9x9 taps) and a 5x5 window beat the thesis' sigma 2 / 11x11 on the walker
-    # (bad-2 after post-processing 0.76 vs 0.91 % at 720x576, 0.26 vs 0.31 % at 256x256)
-    "balanced": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), window_px=5),
+    # (bad-2 after post-processing 0.76 vs 0.91 % at 720x576, 0.26 vs 0.31 % at 256x256).
+    # A general pair (no silhouette, range 0..64, 720x576) goes coarse-to-fine at half
+    # resolution: 22 ms vs SGBM_3WAY 57 ms, bad-2 0.009 vs 3.8 % (full resolution: 75 ms)
+    "balanced": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), window_px=5,
+                              coarse_to_fine="auto", fine_level=1),
     "thesis": MatcherConfig(),
     "accurate": MatcherConfig(filters=FilterBankConfig(sigmas_px=(2.0, 1.0)), window_px=9,
-                              uniqueness=0.02),
+                              uniqueness=0.02, coarse_to_fine="auto"),
 }
 DEFAULT_PRESET = "balanced"
 #: scene TOMLs say ``stereo_preset = "default"``
@@ -191,13 +207,9 @@ class FilterBankMatcher:
         self.config = config
         self.bank = SteerableFilterBank(config.filters)
         self._pool: ThreadPoolExecutor | None = None
-        self._coarse: FilterBankMatcher | None = None
 
     def close(self) -> None:
         """Stop the worker threads (idempotent)."""
-        if self._coarse is not None:
-            self._coarse.close()
-            self._coarse = None
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
@@ -267,13 +279,9 @@ class FilterBankMatcher:
         agg_mask = m if (m is not None and self.config.masked_aggregation) else None
         job = _Job(gl, gr, dmin_e, dmax_e, x0, x1, invalid_l, invalid_r, agg_mask)
         stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
-        tasks: list[tuple[_Job, int, int]]
-        if self._use_coarse_to_fine(y1 - y0, x1 - x0, dmax_e - dmin_e + 1):
-            t_c = time.perf_counter()
-            tasks = self._tiles_from_coarse(job, y0, y1)
-            stage_ms["coarse"] = (time.perf_counter() - t_c) * 1e3
-        else:
-            tasks = [(job, a, b) for a, b in self._split_rows(y0, y1)]
+        if self._use_coarse_to_fine(y1 - y0, x1 - x0, dmax_e - dmin_e + 1, m is not None):
+            return self._match_pyramid(job, m, stage_ms)
+        tasks = [(job, a, b) for a, b in self._split_rows(y0, y1)]
         outs = self._run(tasks)
         n_workers = max(1, min(self.config.threads, len(tasks)))
         for (tj, a, b), (d_chunk, c_chunk, ms) in zip(tasks, outs, strict=True):
@@ -297,59 +305,72 @@ class FilterBankMatcher:
         futs = [self._pool.submit(self._match_rows, j, a, b) for j, a, b in tasks]
         return [f.result() for f in futs]
 
-    def _use_coarse_to_fine(self, rows: int, cols: int, n_d: int) -> bool:
+    def _use_coarse_to_fine(self, rows: int, cols: int, n_d: int, masked: bool) -> bool:
         mode = self.config.coarse_to_fine
         if mode == "off":
             return False
-        big_enough = rows >= 64 and cols >= 64 and n_d >= 8
+        s = 2 ** self.config.coarse_levels
+        big_enough = rows >= 16 * s and cols >= 16 * s and n_d >= 4 * s
         if mode == "on":
             return big_enough
-        # auto: a wide range over a large area (a general pair); a silhouette ROI with the
-        # scene's range is cheaper matched directly (measured in the bench)
-        return big_enough and n_d >= 48 and rows * cols >= 150_000
+        # auto: a wide range over a large area without a silhouette (a general pair); a
+        # silhouette ROI with the scene's range is cheaper matched directly (bench)
+        return big_enough and not masked and n_d >= 48 and rows * cols >= 150_000
 
-    def _tiles_from_coarse(self, job: _Job, y0: int, y1: int) -> list[tuple[_Job, int, int]]:
-        """Half-resolution match over the whole range, then full-resolution tiles each
-        searching only the disparities the coarse map saw nearby (+-3 px)."""
-        if self._coarse is None:
-            self._coarse = FilterBankMatcher(dataclasses.replace(
-                self.config, coarse_to_fine="off", uniqueness=0.0, window_px=5))
-        sl, sr = cv2.pyrDown(job.left), cv2.pyrDown(job.right)
-        lo_c = int(np.floor(job.dmin / 2.0)) - 1
-        hi_c = int(np.ceil(job.dmax / 2.0)) + 1
-        cmask = None
-        if job.mask is not None:
-            cmask = cv2.resize(job.mask.astype(np.uint8), (sl.shape[1], sl.shape[0]),
-                               interpolation=cv2.INTER_NEAREST).astype(bool)
-            cmask = cv2.dilate(cmask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        dc = self._coarse.match(sl, sr, lo_c, hi_c, cmask)
+    def _match_pyramid(self, job: _Job, m: BoolArray | None, stage_ms: dict[str, float]
+                       ) -> MatchResult:
+        """The whole frame coarse-to-fine (pyramid.py); the mask only crops the output."""
+        cfg = self.config
+        h = job.left.shape[0]
+        params = PyramidParams(cfg.window_px, cfg.coarse_window_px, cfg.coarse_levels,
+                               cfg.refine_radius_px, cfg.lr_tolerance_px, cfg.min_texture)
+        if cfg.fine_level == 0:
+            disp, conf, ms = pyramid_match(self.bank, params, job.left, job.right, job.dmin,
+                                           job.dmax, job.invalid_l, job.invalid_r,
+                                           self._split_rows(0, h), self._map_bands)
+        else:
+            disp, conf, ms = self._match_reduced(job, params)
+        stage_ms.update(ms)
+        if m is not None:
+            disp[~m] = np.nan
+            conf[~m] = 0.0
+        return MatchResult(disp, conf, stage_ms)
+
+    def _match_reduced(self, job: _Job, params: PyramidParams
+                       ) -> tuple[F32, F32, dict[str, float]]:
+        """Coarse-to-fine on the images reduced ``fine_level`` times, the disparity scaled
+        back and spread to full resolution (each output pixel takes the estimate of the
+        reduced pixel that covers it: no mixing across depth edges or holes)."""
+        t0 = time.perf_counter()
         h, w = job.left.shape
-        th, tw = self.config.tile_px
-        # per coarse tile: min / max of the coarse estimates in the tile and a margin around
-        pad_c = 4
-        tasks: list[tuple[_Job, int, int]] = []
-        lo_map = np.where(np.isfinite(dc), dc, np.inf).astype(np.float32)
-        hi_map = np.where(np.isfinite(dc), dc, -np.inf).astype(np.float32)
-        for ty in range(y0, y1, th):
-            ty1 = min(y1, ty + th)
-            for tx in range(job.x0, job.x1, tw):
-                tx1 = min(job.x1, tx + tw)
-                cy0, cy1 = max(0, ty // 2 - pad_c), min(dc.shape[0], (ty1 + 1) // 2 + pad_c)
-                cx0, cx1 = max(0, tx // 2 - pad_c), min(dc.shape[1], (tx1 + 1) // 2 + pad_c)
-                lo_v = float(lo_map[cy0:cy1, cx0:cx1].min()) if cy1 > cy0 and cx1 > cx0 \
-                    else np.inf
-                hi_v = float(hi_map[cy0:cy1, cx0:cx1].max()) if cy1 > cy0 and cx1 > cx0 \
-                    else -np.inf
-                if np.isfinite(lo_v) and np.isfinite(hi_v):
-                    lo = max(job.dmin, int(np.floor(2 * lo_v)) - 3)
-                    hi = min(job.dmax, int(np.ceil(2 * hi_v)) + 3)
-                    if lo > hi:
-                        lo, hi = job.dmin, job.dmax
-                else:
-                    lo, hi = job.dmin, job.dmax
-                tasks.append((dataclasses.replace(job, dmin=lo, dmax=hi, x0=tx, x1=tx1),
-                              ty, ty1))
-        return tasks
+        s = 2 ** self.config.fine_level
+        gl, gr = job.left, job.right
+        for _ in range(self.config.fine_level):
+            gl, gr = cv2.pyrDown(gl), cv2.pyrDown(gr)
+        inv_l = _reduce_mask(job.invalid_l, gl.shape)
+        inv_r = _reduce_mask(job.invalid_r, gr.shape)
+        lo, hi = int(np.floor(job.dmin / s)), int(np.ceil(job.dmax / s))
+        t_prep = (time.perf_counter() - t0) * 1e3
+        d_s, c_s, ms = pyramid_match(self.bank, params, gl, gr, lo, hi, inv_l, inv_r,
+                                     self._split_rows(0, gl.shape[0]), self._map_bands)
+        t1 = time.perf_counter()
+        disp = cv2.resize(d_s * np.float32(s), (w, h), interpolation=cv2.INTER_NEAREST)
+        conf = cv2.resize(c_s, (w, h), interpolation=cv2.INTER_NEAREST)
+        outside = (disp < job.dmin) | (disp > job.dmax)
+        disp[outside] = np.nan
+        conf[outside] = 0.0
+        ms["select"] += (time.perf_counter() - t1) * 1e3
+        ms["filters"] += t_prep
+        return disp, conf, ms
+
+    def _map_bands(self, fn: Callable[[int, int], Any], bands: Sequence[tuple[int, int]]
+                   ) -> list[Any]:
+        if len(bands) == 1 or self.config.threads == 1:
+            return [fn(a, b) for a, b in bands]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.config.threads, thread_name_prefix="stereo")
+        futs = [self._pool.submit(fn, a, b) for a, b in bands]
+        return [f.result() for f in futs]
 
     # ------------------------------------------------------------------ internals
     def _split_rows(self, y0: int, y1: int) -> list[tuple[int, int]]:
@@ -540,6 +561,18 @@ def _check_range(min_disparity: int, max_disparity: int) -> tuple[int, int]:
     if lo > hi:
         raise ValueError(f"min_disparity {min_disparity} > max_disparity {max_disparity}")
     return int(np.floor(lo)), int(np.ceil(hi))
+
+
+def _reduce_mask(bad: BoolArray | None, shape: tuple[int, ...]) -> BoolArray | None:
+    """A full-resolution invalid mask on a reduced grid: a reduced pixel is invalid when any
+    full-resolution pixel it covers is."""
+    if bad is None:
+        return None
+    s = bad.shape[0] // shape[0] if shape[0] else 1
+    grown = _dilate(bad, max(1, s // 2))
+    assert grown is not None
+    return cv2.resize(grown.astype(np.uint8), (shape[1], shape[0]),
+                      interpolation=cv2.INTER_NEAREST).astype(bool)
 
 
 def _dilate(bad: BoolArray | None, radius: int) -> BoolArray | None:
