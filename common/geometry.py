@@ -97,9 +97,25 @@ def load_calibration(path: Path, width: int, height: int) -> tuple[PinholeCamera
         pose = data.get("world_from_left", {"R": np.eye(3).tolist(), "t": [0, 0, 0]})
         R_w = np.asarray(pose["R"], float).reshape(3, 3)
         t_w = np.asarray(pose["t"], float).reshape(3)
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ConfigError(f"calibration is missing or has a malformed field ({exc})",
                           file=str(path), hint="regenerate it with 'relief calibrate'") from None
+    for name, arr in (("left.K", K_l), ("right.K", K_r), ("left.dist", d_l),
+                      ("right.dist", d_r), ("R", R), ("T", T), ("world_from_left.R", R_w),
+                      ("world_from_left.t", t_w)):
+        if not np.all(np.isfinite(arr)):
+            raise ConfigError("holds NaN or infinity", file=str(path), key=name,
+                              hint="regenerate it with 'relief calibrate'")
+    for name, K in (("left.K", K_l), ("right.K", K_r)):
+        if not (K[0, 0] > 0 and K[1, 1] > 0 and abs(np.linalg.det(K)) > 1e-9):
+            raise ConfigError("is not a camera matrix (focal lengths must be positive)",
+                              file=str(path), key=name)
+    for name, rot in (("R", R), ("world_from_left.R", R_w)):
+        if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4):
+            raise ConfigError("is not a rotation matrix", file=str(path), key=name)
+    if not float(np.linalg.norm(T)) > 0:
+        raise ConfigError("baseline is zero: the two cameras are at the same place",
+                          file=str(path), key="T")
     if (w, h) != (width, height):
         raise ConfigError(f"calibration is for {w}x{h} images but the scene's frames are "
                           f"{width}x{height}", file=str(path), key="image_size")

@@ -29,6 +29,7 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
+import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -191,14 +192,18 @@ class _Section:
         if not isinstance(value, kinds):
             raise ConfigError(f"must be {_kind_name(kinds)}, got {type(value).__name__} "
                               f"{value!r}", file=self.file, key=self._key(name))
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"must be a finite number, got {value!r}", file=self.file,
+                              key=self._key(name))
         return value
 
     def vector(self, name: str, n: int, default: tuple[float, ...], *,
                positive: bool = False) -> tuple[float, ...]:
         value = self.get(name, list, list(default))
         if len(value) != n or not all(isinstance(v, int | float) and not isinstance(v, bool)
-                                      for v in value):
-            raise ConfigError(f"must be a list of {n} numbers, got {value!r}", file=self.file,
+                                      and math.isfinite(v) for v in value):
+            raise ConfigError(f"must be a list of {n} finite numbers, got {value!r}",
+                              file=self.file,
                               key=self._key(name))
         if positive and any(v <= 0 for v in value):
             raise ConfigError(f"must be positive, got {value!r}", file=self.file,

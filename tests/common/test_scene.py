@@ -48,7 +48,7 @@ def _with(path: tuple[str, ...], value: object) -> dict:
 @pytest.mark.parametrize(("data", "key", "fragment"), [
     (_with(("frames", "fpss"), 25), "frames.fpss", "did you mean 'fps'"),
     (_with(("frames", "width"), "720"), "frames.width", "must be an integer"),
-    (_with(("box", "size_m"), [1, 2]), "box.size_m", "list of 3 numbers"),
+    (_with(("box", "size_m"), [1, 2]), "box.size_m", "list of 3 finite numbers"),
     (_with(("box", "size_m"), [1, -2, 1]), "box.size_m", "positive"),
     (_with(("trigger", "mode"), "sometimes"), "trigger.mode", "hardware, software, free"),
     (_with(("pairs", "frnt"), {"left": "a://", "right": "b://"}), "pairs.frnt", "front"),

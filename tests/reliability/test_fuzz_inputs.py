@@ -355,8 +355,6 @@ def test_calibration_mutations_only_config_error(data: st.DataObject) -> None:
 # Findings of the fuzzing above, kept as strict xfails so that the fix turns them red and
 # they are then made plain tests (TOML has nan / inf literals; JSON from other tools too).
 
-@pytest.mark.xfail(strict=True, reason="common/scene.py (lead) accepts nan/inf numbers: "
-                   "_Section.get / vector check the type and sign, not finiteness")
 @pytest.mark.parametrize("path", [("box", "size_m", 0), ("box", "centre_m", 1),
                                   ("frames", "fps"), ("pairs", "front", "rig", "distance_m")])
 def test_scene_rejects_non_finite_numbers(path: tuple[Any, ...]) -> None:
@@ -364,8 +362,6 @@ def test_scene_rejects_non_finite_numbers(path: tuple[Any, ...]) -> None:
         parse_scene(_replace(VALID_SCENE, path, math.nan if path[1] == "centre_m" else math.inf))
 
 
-@pytest.mark.xfail(strict=True, reason="common/geometry.py load_calibration (lead) accepts "
-                   "nan/inf in R / T / K and a singular K")
 @pytest.mark.parametrize("path,value", [(("T", 0), math.nan), (("R", 0, 0), math.inf),
                                         (("left", "K", 0, 0), 0.0)])
 def test_calibration_rejects_non_finite_or_singular(tmp_path: Path, path: tuple[Any, ...],
