@@ -352,8 +352,8 @@ def test_calibration_mutations_only_config_error(data: st.DataObject) -> None:
             pass
 
 
-# Findings of the fuzzing above, kept as strict xfails so that the fix turns them red and
-# they are then made plain tests (TOML has nan / inf literals; JSON from other tools too).
+# Findings of the fuzzing above (TOML has nan / inf literals, JSON from other tools too),
+# fixed in common/scene.py and common/geometry.py: kept as regression tests.
 
 @pytest.mark.parametrize("path", [("box", "size_m", 0), ("box", "centre_m", 1),
                                   ("frames", "fps"), ("pairs", "front", "rig", "distance_m")])
