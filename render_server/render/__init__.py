@@ -8,6 +8,7 @@ from render_server.render.face import (
     face_from_depth,
     face_from_points,
     height_of_points,
+    orthographic_face,
 )
 from render_server.render.renderer import (
     MAX_FACES,
@@ -22,4 +23,4 @@ from render_server.render.renderer import (
 __all__ = ["HEIGHT_EMPTY", "HEIGHT_UNKNOWN", "MAX_FACES", "RELIEF_FACE_NORMALS", "FaceTexture",
            "ReliefConfig", "ReliefRenderer", "depth_buffer_to_z", "face_from_depth",
            "face_from_points", "gl_projection", "height_of_points", "offscreen_target",
-           "orbit_camera"]
+           "orbit_camera", "orthographic_face"]

@@ -50,6 +50,10 @@ class FaceTexture:
     #: (x, y, w, h) outside which the face is known to be empty (the silhouette's bounding
     #: box, as the wire carries it); None = the whole image. Lets uploads touch only it.
     crop: tuple[int, int, int, int] | None = None
+    #: 3x4 world -> texel matrix (homogeneous) when the texture is not in ``camera``'s
+    #: pixels: an orthographic height field (``orthographic_face``) has its last row
+    #: (0, 0, 0, 1). None = the camera's own projection K [R | t].
+    projection: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         h, w = self.camera.height, self.camera.width
@@ -66,6 +70,14 @@ class FaceTexture:
             if dtype is not None and arr.dtype != dtype:
                 raise ConfigError(f"face '{self.face}': {name} is {arr.dtype}, expected "
                                   f"{np.dtype(dtype).name}")
+
+    @property
+    def texel_projection(self) -> NDArray[np.float64]:
+        """3x4 matrix P with texel (u, v) = (P X)[:2] / (P X)[2] for world points X."""
+        if self.projection is not None:
+            return np.asarray(self.projection, np.float64)
+        cam = self.camera
+        return cam.K @ np.concatenate([cam.R, cam.t.reshape(3, 1)], axis=1)
 
     @property
     def normal(self) -> NDArray[np.float64]:
@@ -149,3 +161,76 @@ def face_from_depth(camera: PinholeCamera, colour: NDArray[np.uint8],
     u, v = np.meshgrid(np.arange(ww, dtype=np.float64), np.arange(hh, dtype=np.float64))
     pts = camera.backproject(np.stack([u, v], axis=-1), np.asarray(depth_m, np.float64))
     return face_from_points(camera, colour, silhouette, pts, face, box)
+
+
+def orthographic_face(face: FaceTexture) -> FaceTexture:
+    """The same relief resampled to an orthographic height field over the box face.
+
+    The classic relief-texture form (Oliveira et al. 2000): texels on a regular grid of the
+    face plane (the camera's size, square texels covering the face), height along the face
+    normal. Every silhouette pixel is lifted to its 3D point (camera ray meets its height
+    plane) and splatted to the nearest texel, the highest (the one the face direction sees)
+    winning; one-texel holes left by oblique surfaces are closed from their neighbours.
+    The camera stays for view-dependent blending. Costs a few ms per face on the CPU.
+    """
+    import cv2
+
+    cam, n = face.camera, face.normal
+    w, h = cam.width, cam.height
+    c = np.asarray(face.box.centre_m, np.float64)
+    size = np.asarray(face.box.size_m, np.float64)
+    e = face.half_extent_m
+    # texel axes: the camera's image axes flattened onto the face plane
+    ax_u = cam.R[0] - (cam.R[0] @ n) * n
+    ax_u /= np.linalg.norm(ax_u)
+    ax_v = np.cross(n, ax_u)
+    if ax_v @ cam.R[1] < 0:
+        ax_v = -ax_v
+    ext_u = float(np.abs(ax_u) @ size)
+    ext_v = float(np.abs(ax_v) @ size)
+    s = max(ext_u / w, ext_v / h)
+    P = np.zeros((3, 4))
+    P[0, :3], P[0, 3] = ax_u / s, (w - 1) / 2 - (c @ ax_u) / s
+    P[1, :3], P[1, 3] = ax_v / s, (h - 1) / 2 - (c @ ax_v) / s
+    P[2, 3] = 1.0
+
+    sil = np.asarray(face.alpha) != 0
+    hgt = np.asarray(face.height01, np.float32)
+    ok = sil & np.isfinite(hgt)
+    ys, xs = np.nonzero(ok)
+    hv = hgt[ys, xs].astype(np.float64)
+    rays = np.stack([xs, ys, np.ones_like(xs)], axis=-1).astype(np.float64) @ \
+        np.linalg.inv(cam.K).T @ cam.R
+    C = cam.center_m
+    hn = n / (2 * e)
+    hb = (e - c @ n) / (2 * e)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (hv - hb - C @ hn) / (rays @ hn)
+    X = C + t[:, None] * rays
+    uo = np.floor(X @ P[0, :3] + P[0, 3] + 0.5).astype(np.int64)
+    vo = np.floor(X @ P[1, :3] + P[1, 3] + 0.5).astype(np.int64)
+    keep = np.isfinite(t) & (uo >= 0) & (vo >= 0) & (uo < w) & (vo < h)
+    uo, vo, hv, ys, xs = uo[keep], vo[keep], hv[keep], ys[keep], xs[keep]
+    order = np.argsort(hv, kind="stable")       # ascending: the highest is written last
+    uo, vo, hv, ys, xs = uo[order], vo[order], hv[order], ys[order], xs[order]
+    out_h = np.full((h, w), -1.0, np.float32)
+    out_c = np.zeros((h, w, 3), np.uint8)
+    out_h[vo, uo] = hv
+    out_c[vo, uo] = face.colour[ys, xs]
+    hit = out_h >= 0
+    kernel = np.ones((3, 3), np.uint8)
+    filled = cv2.morphologyEx(hit.astype(np.uint8), cv2.MORPH_CLOSE, kernel).astype(bool)
+    holes = filled & ~hit
+    if holes.any():
+        out_h[holes] = cv2.dilate(out_h, kernel)[holes]
+        grown = cv2.dilate(out_c, kernel)
+        out_c[holes] = grown[holes]
+    # unknown depth inside the camera's silhouette has no place on the grid: it is dropped
+    height01 = np.where(filled, out_h, np.nan).astype(np.float32)
+    crop = None
+    if filled.any():
+        x0, y0, cw, ch = cv2.boundingRect(filled.astype(np.uint8))
+        crop = (int(x0), int(y0), int(cw), int(ch))
+    return FaceTexture(camera=cam, colour=out_c, alpha=filled, height01=height01,
+                       face=face.face, box=face.box, crop=crop if crop else (0, 0, 0, 0),
+                       projection=P)

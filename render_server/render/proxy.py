@@ -19,8 +19,6 @@ from itertools import combinations
 import numpy as np
 from numpy.typing import NDArray
 
-from common.camera import PinholeCamera
-
 #: a half-space n . X <= d as a row (nx, ny, nz, d)
 Planes = NDArray[np.float64]
 
@@ -77,10 +75,13 @@ def box_corners(box_min: NDArray[np.floating], box_max: NDArray[np.floating]
                      for i in (0, 1) for j in (0, 1) for k in (0, 1)])
 
 
-def face_planes(camera: PinholeCamera, bounds: FaceBounds, height_normal: NDArray[np.floating],
-                height_offset: float, corners_m: NDArray[np.floating],
-                use_height: bool) -> Planes | None:
-    """Half-spaces face ``camera`` imposes on the object inside the box with ``corners_m``.
+def face_planes(projection: NDArray[np.floating], size_px: tuple[int, int],
+                bounds: FaceBounds, height_normal: NDArray[np.floating], height_offset: float,
+                corners_m: NDArray[np.floating], use_height: bool) -> Planes | None:
+    """Half-spaces a face imposes on the object inside the box with ``corners_m``.
+
+    ``projection``: the face's 3x4 world -> texel matrix (FaceTexture.texel_projection),
+    ``size_px``: its texture's (width, height).
 
     A crop edge is used only where the box does not reach past the image border beyond it
     (points outside the image are not constrained by this camera); the height slab
@@ -88,14 +89,14 @@ def face_planes(camera: PinholeCamera, bounds: FaceBounds, height_normal: NDArra
     ``use_height`` (the shader tests this face's heights). Returns None when the face
     proves the object empty (an empty silhouette of a camera that sees the whole box).
     """
-    M = camera.K @ camera.R
-    m = camera.K @ camera.t
+    P = np.asarray(projection, np.float64)
+    M, m = P[:, :3], P[:, 3]
     p = corners_m @ M.T + m
     if np.any(p[:, 2] <= 1e-9):
         return np.zeros((0, 4))
     uv = p[:, :2] / p[:, 2:3]
     lo_img = np.array([-0.5, -0.5])
-    hi_img = np.array([camera.width - 0.5, camera.height - 0.5])
+    hi_img = np.array([size_px[0] - 0.5, size_px[1] - 0.5])
     inside_lo = uv.min(axis=0) >= lo_img
     inside_hi = uv.max(axis=0) <= hi_img
     whole = bool(np.all(inside_lo) and np.all(inside_hi))

@@ -341,7 +341,8 @@ class ReliefRenderer:
             e = f.half_extent_m
             hn = f.normal / (2 * e)
             hb = (e - float(np.asarray(self.box.centre_m, np.float64) @ f.normal)) / (2 * e)
-            rows = face_planes(f.camera, s.bounds, hn, hb, self._box_corners, use_height=marched)
+            rows = face_planes(f.texel_projection, (f.camera.width, f.camera.height), s.bounds,
+                               hn, hb, self._box_corners, use_height=marched)
             if rows is None:
                 return np.zeros((0, 3, 3), np.float32), np.zeros((0, 4))
             planes.append(rows)
@@ -428,8 +429,9 @@ class ReliefRenderer:
         for j, i in enumerate(active):
             s = self._slots[i]
             cam, f = s.face.camera, s.face
-            M[j] = cam.K @ cam.R
-            m[j] = cam.K @ cam.t
+            P = f.texel_projection
+            M[j] = P[:, :3]
+            m[j] = P[:, 3]
             e = f.half_extent_m
             hn[j] = f.normal / (2 * e)
             hb[j] = (e - float(box_c @ f.normal)) / (2 * e)
