@@ -28,6 +28,7 @@ BENCHES: dict[str, str] = {
     "codec": "common.codec_bench",
     "render": "render_server.bench",
     "e2e": "common.e2e_bench",
+    "transport": "common.transport_bench",
 }
 
 _VERSIONED = ("numpy", "opencv-contrib-python-headless", "pyzmq", "msgpack", "moderngl",
