@@ -1,18 +1,24 @@
 """``relief bench render``: relief renderer speed and novel-view quality against ground truth.
 
 Speed: median ms per frame (after a warm-up, ctx.finish() included) at 256x256 and 720x576
-with 1, 4 and 5 faces of the five-pair scene, on whatever GL the EGL context gets (Mesa
-llvmpipe on a CPU machine). Quality: PSNR and SSIM over the object's bounding region of
-novel views at azimuths on and between the four pairs, against the synthetic walker's
-exact render of the same virtual camera composited on the same plate, with ground-truth
-relief (depth='gt') and with relief from the stereo core (depth='estimated', when
-capture_client.stereo is importable). Writes the bench JSON, a plot, and a picture grid
-(ground truth | ours | error x4) a person can look at.
+with 1, 4 and 5 faces of the five-pair scene (faces carry their silhouette crop, as the
+server's do), on whatever GL the EGL context gets (Mesa llvmpipe on a CPU machine), with
+the in-run baseline of the whole-box proxy (proxy='box') beside the tight proxy, and the
+process CPU time per frame (less sensitive to a shared machine than wall time). Quality:
+PSNR and SSIM over the object's bounding region of novel views at azimuths on and between
+the four pairs, against the synthetic walker's exact render of the same virtual camera on
+the same plate, with ground-truth relief (depth='gt') and with relief estimated by the
+client's chain (matte, stereo core, post-processing, wire codecs; depth='estimated'), each
+marched in the input cameras' frusta (projection='frustum', the renderer's way) and, for
+ground truth, also as orthographic height fields per face (projection='ortho', DESIGN.md
+step 9's alternative). Writes the bench JSON, a plot, and a picture grid (ground truth |
+ours | error x4) a person can look at.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import time
 from collections.abc import Sequence
@@ -24,16 +30,20 @@ import moderngl
 import numpy as np
 from numpy.typing import NDArray
 
+from common import wire
 from common.bench import format_table, time_call, write_report
 from common.geometry import StereoRig, scene_rigs
 from common.scene import SceneConfig, load_scene
 from render_server.render import (
     FaceTexture,
+    ReliefConfig,
     ReliefRenderer,
     face_from_points,
     offscreen_target,
     orbit_camera,
+    orthographic_face,
 )
+from render_server.render.proxy import face_bounds
 
 log = logging.getLogger(__name__)
 
@@ -48,16 +58,21 @@ def ground_truth_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
     faces = []
     for rig in scene_rigs(scene, size=size):
         v = walker.render(rig.rect_left, time_s, noise=False)
-        faces.append(face_from_points(rig.rect_left, v.colour, v.silhouette, v.points_m,
-                                      rig.face, scene.box))
+        f = face_from_points(rig.rect_left, v.colour, v.silhouette, v.points_m, rig.face,
+                             scene.box)
+        faces.append(dataclasses.replace(f, crop=face_bounds(f.texel_heights()).crop))
     return faces
 
 
 def estimated_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
                     ) -> list[FaceTexture] | None:
-    """Faces whose relief comes from the stereo core on the rendered pairs (None if absent)."""
+    """Faces as the server gets them from the clients: each pair's rendered, rectified
+    stereo frame (with sensor noise) through the client's chain — blue-screen matte,
+    filter-bank stereo, post-processing, relief height, wire packet — decoded the way the
+    ingest does. None when the capture client is not installed. (The bench may use the
+    client package; the server itself never imports it.)"""
     try:
-        from capture_client.stereo import match
+        from capture_client.pipeline import PairProcessor, PipelineConfig
         from common.groundtruth import stereo_sample
     except ImportError as exc:
         log.warning("estimated depth skipped: %s", exc)
@@ -65,12 +80,27 @@ def estimated_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
     faces = []
     for pair in scene.pairs:
         s = stereo_sample(scene, pair.face, time_s, size=size, noise=True)
-        d = match(s.left, s.right, s.min_disparity, s.max_disparity, mask=s.silhouette)
         rig: StereoRig = s.rig
-        h = rig.disparity_to_height(d)
-        h[~s.silhouette] = np.nan
-        faces.append(FaceTexture(camera=rig.rect_left, colour=s.left, alpha=s.silhouette,
-                                 height01=h, face=pair.face, box=scene.box))
+        proc = PairProcessor(rig, PipelineConfig())
+        try:
+            # PairProcessor.process minus rectification (the sample is rectified already)
+            proc.matte.fit(s.left)
+            matte = proc.matte.apply(s.left)
+            sil = np.asarray(matte.silhouette, dtype=bool)
+            res = proc.matcher.match_full(s.left, s.right, proc.dmin, proc.dmax, mask=sil)
+            disparity = proc.postprocessor(res.disparity, sil).disparity
+        finally:
+            proc.close()
+        h = rig.disparity_to_height(disparity)
+        h[~sil] = np.nan
+        pkt = wire.FramePacket.from_images(
+            pair=pair.face, trigger_index=0, capture_ns=0, send_ns=0,
+            calibration_id=rig.calibration_id, bgr=np.ascontiguousarray(matte.object_bgr),
+            mask=sil, height01=h, quality=proc.config.jpeg_quality)
+        img = wire.parse(pkt.serialize()).decode()  # type: ignore[union-attr]
+        faces.append(FaceTexture(camera=rig.rect_left, colour=img.bgr, alpha=img.mask,
+                                 height01=img.height01.astype(np.float32, copy=False),
+                                 face=pair.face, box=scene.box, crop=img.crop))
     return faces
 
 
@@ -110,39 +140,65 @@ def _render(renderer: ReliefRenderer, view: Any) -> NDArray[np.uint8]:
     return renderer.read_rgb()[..., ::-1].copy()
 
 
+def _frame_times(ctx: moderngl.Context, r: ReliefRenderer, view: Any, repeats: int
+                 ) -> tuple[float, float, float]:
+    """(median wall ms, spread ms, median process-CPU ms) of one rendered frame."""
+    def frame() -> None:
+        r.render(view)
+        ctx.finish()
+
+    ms, spread = time_call(frame, repeats=repeats, warmup=2)
+    cpu = []
+    for _ in range(max(1, repeats // 2)):
+        c0 = time.process_time()
+        frame()
+        cpu.append((time.process_time() - c0) * 1e3)
+    return ms, spread, float(np.median(cpu))
+
+
 def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int, int],
-                  sizes: list[tuple[int, int]], counts: list[int], repeats: int
-                  ) -> list[dict[str, Any]]:
-    faces = ground_truth_faces(scene5, in_size, 0.5)
+                  sizes: list[tuple[int, int]], counts: list[int], repeats: int,
+                  time_s: float = 0.5) -> list[dict[str, Any]]:
+    from common.groundtruth import walker_for
+    faces = ground_truth_faces(scene5, in_size, time_s)
+    walker = walker_for(scene5)
+    plate = np.array(scene5.background.plate_bgr, np.uint8)
+    az, el = 30.0, 20.0
     out = []
     for w, h in sizes:
         fbo = offscreen_target(ctx, w, h)
         fbo.use()
-        r = ReliefRenderer(ctx, w, h, scene5.box, background=scene5.background.plate_bgr)
         # 30 deg azimuth, 20 deg up: front, right and (with 5 faces) top are marched
-        view = orbit_camera(scene5.box, 30.0, 20.0, 3.5, w, h, 50.0)
-        for n in counts:
-            r.set_faces(faces[:n])
-
-            def frame(r: ReliefRenderer = r, view: Any = view) -> None:
-                r.render(view)
-                ctx.finish()
-
-            ms, spread = time_call(frame, repeats=repeats, warmup=2)
-            t0 = time.perf_counter()
-            r.update_face(faces[0])
-            upload_ms = (time.perf_counter() - t0) * 1e3
-            out.append({"kind": "speed", "width": w, "height": h, "faces": n,
-                        "active_faces": len(r.active_faces(view)), "ms_median": ms,
-                        "ms_spread": spread, "fps": 1e3 / ms, "upload_ms_per_face": upload_ms,
-                        "gl_renderer": ctx.info["GL_RENDERER"]})
-        r.release()
+        view = orbit_camera(scene5.box, az, el, 3.5, w, h, 50.0)
+        truth = walker.render(view, time_s, noise=False)
+        gt = np.where(truth.silhouette[..., None], truth.colour, plate).astype(np.uint8)
+        proxies = ["tight", "box"] if (w, h) == max(sizes) else ["tight"]
+        for proxy in proxies:
+            r = ReliefRenderer(ctx, w, h, scene5.box, background=scene5.background.plate_bgr,
+                               config=ReliefConfig(proxy=proxy))
+            for n in counts:
+                r.set_faces(faces[:n])
+                ours = _render(r, view)
+                psnr, ssim = view_quality(ours, gt, truth.silhouette |
+                                          np.isfinite(r.read_depth_m()))
+                ms, spread, cpu_ms = _frame_times(ctx, r, view, repeats)
+                t0 = time.perf_counter()
+                r.update_face(faces[0])
+                upload_ms = (time.perf_counter() - t0) * 1e3
+                out.append({"kind": "speed", "width": w, "height": h, "faces": n,
+                            "active_faces": len(r.active_faces(view)), "proxy": proxy,
+                            "projection": "frustum", "azimuth_deg": az, "elevation_deg": el,
+                            "depth": "gt", "psnr_db": psnr, "ssim": ssim, "ms_median": ms,
+                            "ms_spread": spread, "cpu_ms_median": cpu_ms, "fps": 1e3 / ms,
+                            "upload_ms_per_face": upload_ms,
+                            "gl_renderer": ctx.info["GL_RENDERER"]})
+            r.release()
         fbo.release()
     return out
 
 
 def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int, int],
-                    azimuths: list[float], time_s: float, estimated: bool
+                    azimuths: list[float], time_s: float, estimated: bool, repeats: int = 3
                     ) -> tuple[list[dict[str, Any]], list[NDArray[np.uint8]]]:
     from common.groundtruth import walker_for
     w, h = size
@@ -151,31 +207,45 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
     fbo = offscreen_target(ctx, w, h)
     fbo.use()
     r = ReliefRenderer(ctx, w, h, scene4.box, background=scene4.background.plate_bgr)
-    sets = [("gt", ground_truth_faces(scene4, size, time_s))]
+    gt_faces = ground_truth_faces(scene4, size, time_s)
+    t0 = time.perf_counter()
+    ortho = [orthographic_face(f) for f in gt_faces]
+    ortho_ms = (time.perf_counter() - t0) * 1e3 / len(gt_faces)
+    sets: list[tuple[str, str, list[FaceTexture]]] = [("gt", "frustum", gt_faces),
+                                                       ("gt", "ortho", ortho)]
     if estimated:
         est = estimated_faces(scene4, size, time_s)
         if est is not None:
-            sets.append(("estimated", est))
+            sets.append(("estimated", "frustum", est))
+    truths = {}
+    for az in azimuths:
+        view = orbit_camera(scene4.box, az, 0.0, 3.5, w, h, 50.0)
+        truth = walker.render(view, time_s, noise=False)
+        truths[az] = (view, truth.silhouette,
+                      np.where(truth.silhouette[..., None], truth.colour, plate).astype(np.uint8))
     records, rows = [], []
-    for depth, faces in sets:
+    for depth, projection, faces in sets:
         r.set_faces(faces)
         for az in azimuths:
-            view = orbit_camera(scene4.box, az, 0.0, 3.5, w, h, 50.0)
-            truth = walker.render(view, time_s, noise=False)
-            gt = np.where(truth.silhouette[..., None], truth.colour, plate).astype(np.uint8)
+            view, sil, gt = truths[az]
             ours = _render(r, view)
             covered = np.isfinite(r.read_depth_m())
-            psnr, ssim = view_quality(ours, gt, truth.silhouette | covered)
-            ms, _ = time_call(lambda v=view: (r.render(v), ctx.finish()), repeats=3)
+            psnr, ssim = view_quality(ours, gt, sil | covered)
+            ms, _, cpu_ms = _frame_times(ctx, r, view, repeats)
             records.append({"kind": "quality", "width": w, "height": h, "faces": len(faces),
-                            "azimuth_deg": az, "depth": depth, "psnr_db": psnr, "ssim": ssim,
-                            "ms_median": ms, "fps": 1e3 / ms,
-                            "coverage_iou": float((truth.silhouette & covered).sum() /
-                                                  max(1, (truth.silhouette | covered).sum()))})
+                            "active_faces": len(r.active_faces(view)), "proxy": "tight",
+                            "projection": projection, "azimuth_deg": az, "depth": depth,
+                            "psnr_db": psnr, "ssim": ssim, "ms_median": ms,
+                            "cpu_ms_median": cpu_ms, "fps": 1e3 / ms,
+                            "convert_ms_per_face": ortho_ms if projection == "ortho" else 0.0,
+                            "coverage_iou": float((sil & covered).sum() /
+                                                  max(1, (sil | covered).sum()))})
             err = np.clip(np.abs(ours.astype(int) - gt.astype(int)) * 4, 0, 255).astype(np.uint8)
             row = np.concatenate([gt, ours, err], axis=1)
-            cv2.putText(row, f"{depth} az {az:g}: {psnr:.1f} dB", (6, 18),
+            cv2.putText(row, f"{depth} {projection} az {az:g}: {psnr:.1f} dB", (6, 18),
                         cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+            cv2.putText(row, "ground truth | ours | error x4", (6, h - 8),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.4, (200, 200, 200), 1, cv2.LINE_AA)
             rows.append(row)
     r.release()
     fbo.release()
@@ -188,18 +258,20 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
     import matplotlib.pyplot as plt
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     speed = [x for x in results if x["kind"] == "speed"]
-    labels = [f"{x['width']}x{x['height']}\n{x['faces']} faces" for x in speed]
-    a.bar(range(len(speed)), [x["fps"] for x in speed])
+    labels = [f"{x['width']}x{x['height']}\n{x['faces']} f {x['proxy']}" for x in speed]
+    a.bar(range(len(speed)), [x["fps"] for x in speed],
+          color=["C0" if x["proxy"] == "tight" else "C7" for x in speed])
     a.axhline(25, color="r", ls="--", label="25 fps target")
     a.set_xticks(range(len(speed)), labels, fontsize=7)
     a.set_ylabel("fps")
     a.set_title(f"render speed ({speed[0]['gl_renderer'][:24] if speed else ''})")
     a.legend()
-    for depth in ("gt", "estimated"):
-        q = [x for x in results if x["kind"] == "quality" and x["depth"] == depth]
+    for depth, projection in (("gt", "frustum"), ("gt", "ortho"), ("estimated", "frustum")):
+        q = [x for x in results if x["kind"] == "quality" and x["depth"] == depth
+             and x["projection"] == projection]
         if q:
             b.plot([x["azimuth_deg"] for x in q], [x["psnr_db"] for x in q], "o-",
-                   label=f"{depth} relief")
+                   label=f"{depth} relief, {projection}")
     b.axhline(30, color="r", ls="--", label="30 dB target")
     b.set_xlabel("view azimuth (deg; pairs at 0 and 90)")
     b.set_ylabel("PSNR over object region (dB)")
@@ -226,14 +298,14 @@ def main(argv: Sequence[str]) -> int:
     results = speed_records(ctx, scene5, in_size, [(256, 256), (720, 576)], [1, 4, 5], repeats)
     azimuths = [0.0, 45.0] if args.quick else [0.0, 22.5, 45.0, 67.5, 90.0]
     q, rows = quality_records(ctx, scene4, (360, 288) if args.quick else (720, 576), azimuths,
-                              0.5, not args.no_estimated)
+                              0.5, not args.no_estimated, repeats=3 if args.quick else 7)
     results += q
     print(format_table([x for x in results if x["kind"] == "speed"],
-                       ["width", "height", "faces", "active_faces", "ms_median", "fps",
-                        "upload_ms_per_face"]))
+                       ["width", "height", "faces", "active_faces", "proxy", "ms_median",
+                        "cpu_ms_median", "fps", "psnr_db", "upload_ms_per_face"]))
     print()
-    print(format_table(q, ["width", "height", "depth", "azimuth_deg", "psnr_db", "ssim",
-                           "coverage_iou", "fps"]))
+    print(format_table(q, ["width", "height", "depth", "projection", "azimuth_deg", "psnr_db",
+                           "ssim", "coverage_iou", "ms_median", "convert_ms_per_face"]))
     write_report(args.json, results, bench="render", gl_renderer=ctx.info["GL_RENDERER"],
                  quick=args.quick)
     grid_path = args.grid or (args.json.with_name(args.json.stem + "_grid.png")
