@@ -134,31 +134,61 @@ class ZmqFrameReceiver:
         loop = asyncio.get_running_loop()
         while True:
             try:
-                parts = await self._sock.recv_multipart(copy=True)
+                batch = [await self._sock.recv_multipart(copy=True)]
+                # whatever else is already waiting: after a stall only the newest frame of
+                # each pair is worth decoding (latest wins; the others are counted)
+                while len(batch) < 64:
+                    try:
+                        batch.append(self._sock.recv_multipart(flags=zmq.NOBLOCK, copy=True)
+                                     .result())
+                    except zmq.Again:
+                        break
             except asyncio.CancelledError:
                 raise
             except zmq.ZMQError as exc:
                 self._reject("socket", str(exc))
                 await asyncio.sleep(0.01)
                 continue
-            try:
-                msg = wire.parse(parts)
-            except WireError as exc:
-                text = str(exc)
-                reason = "version" if "protocol version" in text else "malformed"
-                self._reject(reason, text)
-                continue
-            if isinstance(msg, wire.FramePacket):
-                self._accept_frame(msg, loop)
-            elif isinstance(msg, wire.ClientHello):
-                self.clients[msg.pair] = msg
-                log.info("client %s for pair '%s' (%dx%d @ %.1f fps, calibration %s)",
-                         msg.client_id, msg.pair, msg.width, msg.height, msg.fps,
-                         msg.calibration_id)
-            elif isinstance(msg, wire.ClientStats):
-                self.client_stats[msg.pair] = dict(msg.counters)
-            else:
-                self._reject("unexpected", f"{type(msg).__name__} is not sent to the server")
+            newest: dict[str, wire.FramePacket] = {}
+            for parts in batch:
+                msg = self._parse(parts)
+                if isinstance(msg, wire.FramePacket):
+                    older = newest.get(msg.pair)
+                    if older is not None and older.trigger_index < msg.trigger_index:
+                        self.stats.received(older.pair, older.payload_bytes(), older.send_ns,
+                                            older.trigger_index)
+                        self.stats.dropped(older.pair, "superseded")
+                        newest[msg.pair] = msg
+                    elif older is None:
+                        newest[msg.pair] = msg
+                    else:
+                        self.stats.received(msg.pair, msg.payload_bytes(), msg.send_ns,
+                                            msg.trigger_index)
+                        self.stats.dropped(msg.pair, "late")
+                elif msg is not None:
+                    self._control(msg)
+            for pkt in newest.values():
+                self._accept_frame(pkt, loop)
+
+    def _parse(self, parts: list[bytes]) -> wire.Message | None:
+        try:
+            return wire.parse(parts)
+        except WireError as exc:
+            text = str(exc)
+            reason = "version" if "protocol version" in text else "malformed"
+            self._reject(reason, text)
+            return None
+
+    def _control(self, msg: wire.Message) -> None:
+        if isinstance(msg, wire.ClientHello):
+            self.clients[msg.pair] = msg
+            log.info("client %s for pair '%s' (%dx%d @ %.1f fps, calibration %s)",
+                     msg.client_id, msg.pair, msg.width, msg.height, msg.fps,
+                     msg.calibration_id)
+        elif isinstance(msg, wire.ClientStats):
+            self.client_stats[msg.pair] = dict(msg.counters)
+        else:
+            self._reject("unexpected", f"{type(msg).__name__} is not sent to the server")
 
     def _accept_frame(self, pkt: wire.FramePacket, loop: asyncio.AbstractEventLoop) -> None:
         expected = self.expected_calibration.get(pkt.pair)
