@@ -130,6 +130,23 @@ class FaceCache:
                            height01=height, face=frame.pair, box=self.scene.box, crop=img.crop)
 
 
+class HudFeed:
+    """HUD lines from the stats, refreshed a few times a second (percentiles are not free)."""
+
+    def __init__(self, stats: ServerStats, refresh_s: float = 0.3) -> None:
+        self.stats = stats
+        self.refresh_s = refresh_s
+        self._at = -1e9
+        self._state = HudState()
+
+    def state(self, fs: FrameSet | None, fps: float) -> HudState:
+        now = time.monotonic()
+        if now - self._at >= self.refresh_s:
+            self._state = _hud_state(fs, self.stats, fps)
+            self._at = now
+        return self._state
+
+
 def _hud_state(fs: FrameSet | None, stats: ServerStats, fps: float) -> HudState:
     snap = stats.snapshot()
     latency = {name: p["latency_ms"]["p50"] for name, p in snap["pairs"].items()
@@ -215,6 +232,7 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     renderer = ReliefRenderer(viewer.ctx, opts.width, opts.height, scene.box,
                               background=scene.background.plate_bgr)
     control = ViewControl(scene, opts, window=getattr(viewer, "glfw_window", None))
+    hud = HudFeed(stats)
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -259,11 +277,12 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
             view = control.camera(now - t_start, dt)
             t0 = time.perf_counter()
             if have_faces:
-                viewer.show(lambda v=view: renderer.render(v), hud=_hud_state(fs, stats, fps_ema))
+                viewer.show(lambda v=view: renderer.render(v), hud=hud.state(fs, fps_ema))
             else:
                 viewer.show(lambda: viewer.ctx.clear(*(c / 255 for c in
                                                        scene.background.plate_bgr[::-1])),
-                            hud=_hud_state(fs, stats, fps_ema))
+                            hud=hud.state(fs, fps_ema))
+            viewer.ctx.finish()   # latency ends when the image is done, not when it is queued
             display_ns = time.time_ns()
             stats.rendered((time.perf_counter() - t0) * 1e3, newer is not None)
             for name, cap_ns in newly:
