@@ -127,3 +127,38 @@ def test_demo_headless_real_processes(tmp_path: Path) -> None:
     assert len(list((out / "server" / "frames").glob("*.png"))) >= 8
     summary = json.loads((out / "stats.json").read_text())["summary"]
     assert summary["exit_codes"]["server"] == 0
+
+
+def test_server_window_mode_under_xvfb_shows_replayed_frames(tmp_path: Path) -> None:
+    import os
+    import shutil
+    if shutil.which("Xvfb") is None:
+        pytest.skip("Xvfb is not installed (apt install xvfb)")
+    display = f":{50 + free_port() % 40}"
+    xvfb = subprocess.Popen(["Xvfb", display, "-screen", "0", "800x600x24", "-nolisten", "tcp"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        port = free_port()
+        scene_path = tmp_path / "scene.toml"
+        write_run_scene(scene_path, pairs=1, fps=25, size=(128, 96), server_port=port,
+                        trigger_port=free_port(), trigger_mode="hardware")
+        rec = tmp_path / "front.relrec"
+        subprocess.run([sys.executable, "-m", "common.cli", "record", "--scene",
+                        str(scene_path), "--pair", "front", "--out", str(rec), "--frames", "10",
+                        "--depth", "gt"], check=True, capture_output=True, timeout=120)
+        env = dict(os.environ, DISPLAY=display)
+        server = _relief("server", "--scene", str(scene_path), "--out", str(tmp_path / "win"),
+                         "--duration", "5", "--size", "256x192", "--control", "keyboard",
+                         "--no-trigger", env=env)
+        time.sleep(2.0)
+        replay = _relief("replay", str(rec), "--server", f"tcp://127.0.0.1:{port}", "--loop",
+                         "--duration", "2")
+        assert replay.wait(30) == 0
+        assert server.wait(30) == 0, server.stdout.read().decode() if server.stdout else ""
+    finally:
+        xvfb.terminate()
+        xvfb.wait(5)
+    stats = json.loads((tmp_path / "win" / "stats.json").read_text())
+    assert stats["pairs"]["front"]["displayed"] > 10
+    assert stats["render_fps"] > 5
