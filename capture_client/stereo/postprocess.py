@@ -101,6 +101,10 @@ def remove_specks(disparity: F32, max_size_px: int = 100, max_diff_px: float = 1
     valid = np.isfinite(out)
     if not valid.any():
         return out
+    # an island of a quarter of all estimates is no speck (tiny images, small silhouettes)
+    max_size_px = min(int(max_size_px), int(valid.sum()) // 4)
+    if max_size_px <= 0:
+        return out
     lo = float(np.min(out[valid]))
     hi = float(np.max(out[valid]))
     # fixed point relative to the minimum keeps any range inside int16 (clip absurd ones)
@@ -152,15 +156,21 @@ def fill_holes(disparity: F32, silhouette: BoolArray | None = None, max_iters: i
         return out
     vals = np.where(known, out, 0.0).astype(np.float32)
     w = known.astype(np.float32)
+    hh, ww = out.shape
     for _ in range(max_iters):
-        num = cv2.boxFilter(vals, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        den = cv2.boxFilter(w, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        grow = target & (den > 0.5)
+        # only the 3x3 neighbours of remaining holes are ever read: work on their box
+        rows, cols = np.flatnonzero(target.any(axis=1)), np.flatnonzero(target.any(axis=0))
+        y0, y1 = max(0, int(rows[0]) - 1), min(hh, int(rows[-1]) + 2)
+        x0, x1 = max(0, int(cols[0]) - 1), min(ww, int(cols[-1]) + 2)
+        v_c, w_c, t_c = vals[y0:y1, x0:x1], w[y0:y1, x0:x1], target[y0:y1, x0:x1]
+        num = cv2.boxFilter(v_c, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(w_c, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        grow = t_c & (den > 0.5)
         if not grow.any():
             break
-        vals[grow] = num[grow] / den[grow]
-        w[grow] = 1.0
-        target &= ~grow
+        v_c[grow] = num[grow] / den[grow]
+        w_c[grow] = 1.0
+        t_c &= ~grow
         if not target.any():
             break
     res = np.where(w > 0, vals, np.nan).astype(np.float32)
