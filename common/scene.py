@@ -29,13 +29,13 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
-import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common.config_table import ConfigTable
 from common.errors import ConfigError
 
 FACES: tuple[str, ...] = ("front", "right", "back", "left", "top")
@@ -161,74 +161,6 @@ class SceneConfig:
 
 # --------------------------------------------------------------------------- validation
 
-class _Section:
-    """Reads one TOML table, type-checks each key and rejects the ones it was not asked for."""
-
-    def __init__(self, data: Any, where: str, file: str | None) -> None:
-        if not isinstance(data, dict):
-            raise ConfigError(f"must be a table, got {type(data).__name__}", file=file, key=where)
-        self.data = data
-        self.where = where
-        self.file = file
-        self.used: set[str] = set()
-
-    def _key(self, name: str) -> str:
-        return f"{self.where}.{name}" if self.where else name
-
-    def get(self, name: str, kind: type | tuple[type, ...], default: Any = None, *,
-            required: bool = False) -> Any:
-        self.used.add(name)
-        if name not in self.data:
-            if required:
-                raise ConfigError("is required", file=self.file, key=self._key(name))
-            return default
-        value = self.data[name]
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if isinstance(value, bool) and bool not in kinds:
-            raise ConfigError(f"must be {_kind_name(kinds)}, got a boolean", file=self.file,
-                              key=self._key(name))
-        if not isinstance(value, kinds):
-            raise ConfigError(f"must be {_kind_name(kinds)}, got {type(value).__name__} "
-                              f"{value!r}", file=self.file, key=self._key(name))
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ConfigError(f"must be a finite number, got {value!r}", file=self.file,
-                              key=self._key(name))
-        return value
-
-    def vector(self, name: str, n: int, default: tuple[float, ...], *,
-               positive: bool = False) -> tuple[float, ...]:
-        value = self.get(name, list, list(default))
-        if len(value) != n or not all(isinstance(v, int | float) and not isinstance(v, bool)
-                                      and math.isfinite(v) for v in value):
-            raise ConfigError(f"must be a list of {n} finite numbers, got {value!r}",
-                              file=self.file,
-                              key=self._key(name))
-        if positive and any(v <= 0 for v in value):
-            raise ConfigError(f"must be positive, got {value!r}", file=self.file,
-                              key=self._key(name))
-        return tuple(float(v) for v in value)
-
-    def section(self, name: str) -> _Section:
-        self.used.add(name)
-        return _Section(self.data.get(name, {}), self._key(name), self.file)
-
-    def finish(self) -> None:
-        for key in self.data:
-            if key not in self.used:
-                close = difflib.get_close_matches(key, sorted(self.used), n=1)
-                hint = f"did you mean '{close[0]}'?" if close else \
-                    f"known keys here: {', '.join(sorted(self.used)) or '(none)'}"
-                raise ConfigError("unknown key", file=self.file, key=self._key(key), hint=hint)
-
-
-def _kind_name(kinds: tuple[type, ...]) -> str:
-    names = {int: "an integer", float: "a number", str: "a string", list: "a list",
-             bool: "true/false", dict: "a table"}
-    return " or ".join(names.get(k, k.__name__) for k in kinds)
-
-
 def _choice(value: str, choices: tuple[str, ...], file: str | None, key: str) -> str:
     if value not in choices:
         raise ConfigError(f"must be one of {', '.join(choices)}, got '{value}'", file=file,
@@ -242,10 +174,10 @@ def _positive(value: float, file: str | None, key: str) -> float:
     return value
 
 
-def _rig(sec: _Section, face: str) -> SimpleRig:
+def _rig(sec: ConfigTable, face: str) -> SimpleRig:
     az0, el0 = FACE_DEFAULT_ANGLES_DEG[face]
     rig = SimpleRig(
-        distance_m=_positive(sec.get("distance_m", float, 3.5), sec.file, sec._key("distance_m")),
+        distance_m=_positive(sec.get("distance_m", float, 3.5), sec.file, sec.key("distance_m")),
         azimuth_deg=sec.get("azimuth_deg", float, az0),
         elevation_deg=sec.get("elevation_deg", float, el0),
         verge_deg=sec.get("verge_deg", float, 6.0),
@@ -253,13 +185,13 @@ def _rig(sec: _Section, face: str) -> SimpleRig:
     )
     if not 0.5 <= abs(rig.verge_deg) <= 45:
         raise ConfigError(f"verge angle {rig.verge_deg} deg is outside 0.5..45 deg", file=sec.file,
-                          key=sec._key("verge_deg"), hint="the thesis rig uses 6 deg")
+                          key=sec.key("verge_deg"), hint="the thesis rig uses 6 deg")
     if not 5 <= rig.fov_deg <= 150:
         raise ConfigError(f"field of view {rig.fov_deg} deg is outside 5..150", file=sec.file,
-                          key=sec._key("fov_deg"))
+                          key=sec.key("fov_deg"))
     if not -90 <= rig.elevation_deg <= 90:
         raise ConfigError("must be within -90..90 deg", file=sec.file,
-                          key=sec._key("elevation_deg"))
+                          key=sec.key("elevation_deg"))
     sec.finish()
     return rig
 
@@ -274,16 +206,16 @@ def _keys_dir(raw: str | None, base_dir: Path | None) -> Path | None:
 def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
                 base_dir: Path | None = None) -> SceneConfig:
     """Validate a parsed TOML mapping into a :class:`SceneConfig` (raises ConfigError)."""
-    root = _Section(dict(data), "", file)
+    root = ConfigTable(dict(data), "", file)
     name = root.get("name", str, Path(file).stem if file else "scene")
     seed = root.get("seed", int, 0)
 
-    box_s = root.section("box")
+    box_s = root.table("box")
     box = BoxConfig(centre_m=box_s.vector("centre_m", 3, (0.0, 1.0, 0.0)),  # type: ignore[arg-type]
                     size_m=box_s.vector("size_m", 3, (1.2, 2.0, 1.2), positive=True))  # type: ignore[arg-type]
     box_s.finish()
 
-    bg_s = root.section("background")
+    bg_s = root.table("background")
     key_raw = bg_s.get("key", (str, list), "auto")
     if isinstance(key_raw, str):
         if key_raw != "auto":
@@ -303,7 +235,7 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
         plate_bgr=(int(plate[0]), int(plate[1]), int(plate[2])))
     bg_s.finish()
 
-    fr_s = root.section("frames")
+    fr_s = root.table("frames")
     frames = FramesConfig(width=fr_s.get("width", int, 720), height=fr_s.get("height", int, 576),
                           fps=_positive(fr_s.get("fps", float, 25.0), file, "frames.fps"))
     for k in ("width", "height"):
@@ -312,13 +244,13 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
             raise ConfigError(f"must be within 16..8192 px, got {v}", file=file, key=f"frames.{k}")
     fr_s.finish()
 
-    tr_s = root.section("trigger")
+    tr_s = root.table("trigger")
     trigger = TriggerConfig(
         mode=_choice(tr_s.get("mode", str, "software"), TRIGGER_MODES, file, "trigger.mode"),
         slop_ms=_positive(tr_s.get("slop_ms", float, 10.0), file, "trigger.slop_ms"))
     tr_s.finish()
 
-    sv_s = root.section("server")
+    sv_s = root.table("server")
     server = ServerConfig(
         address=sv_s.get("address", str, "tcp://127.0.0.1:5555"),
         trigger_address=sv_s.get("trigger_address", str, "tcp://127.0.0.1:5556"),
@@ -333,7 +265,7 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
                               f"'{getattr(server, k)}'", file=file, key=f"server.{k}")
     sv_s.finish()
 
-    pairs_s = root.section("pairs")
+    pairs_s = root.table("pairs")
     pairs: list[PairConfig] = []
     for face in pairs_s.data:
         where = f"pairs.{face}"
@@ -342,7 +274,7 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
             raise ConfigError("is not a box face", file=file, key=where,
                               hint=f"did you mean '{close[0]}'?" if close else
                               f"faces are {', '.join(FACES)}")
-        p_s = pairs_s.section(face)
+        p_s = pairs_s.table(face)
         left = p_s.get("left", str, required=True)
         right = p_s.get("right", str, required=True)
         for k, uri in (("left", left), ("right", right)):
@@ -360,7 +292,7 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
             if not calibration.is_absolute() and base_dir is not None:
                 calibration = base_dir / calibration
         else:
-            rig = _rig(p_s.section("rig"), face)
+            rig = _rig(p_s.table("rig"), face)
         preset = p_s.get("stereo_preset", str, "default")
         p_s.finish()
         pairs.append(PairConfig(face=face, left=left, right=right, rig=rig,

@@ -7,20 +7,20 @@ joystick, the keyboard and mouse or a scripted demo path: each backend is an
 since the previous poll), and :class:`render_server.input.orbit.OrbitController` turns those
 into a virtual camera. ``poll`` never blocks for more than about a millisecond, so the render
 loop calls it once per frame; :meth:`InputSource.poll_async` is the same for asyncio callers.
-This module also holds the small config-table reader the input configs share, so every
-``[input.*]`` key is type-checked and unknown keys are rejected by name.
+Input configs read their ``[input.*]`` tables with ``common.config_table.ConfigTable`` (the
+scene loader's reader), so every key is type-checked and unknown keys are rejected by name.
 """
 
 from __future__ import annotations
 
 import abc
-import difflib
 import enum
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
+# the config-table reader is shared with the scene loader; re-exported for input configs
+from common.config_table import ConfigTable as ConfigTable
 from common.errors import ConfigError
 
 
@@ -167,75 +167,3 @@ class CombinedInput(InputSource):
     def close(self) -> None:
         for s in self.sources:
             s.close()
-
-
-# --------------------------------------------------------------------------- config tables
-
-class ConfigTable:
-    """Reads one TOML table for an input config: type-checks each key, names the full key
-    path in errors and rejects keys nobody asked for (with a did-you-mean hint)."""
-
-    def __init__(self, data: Any, where: str, file: str | None = None) -> None:
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"must be a table, got {type(data).__name__}", file=file,
-                              key=where or None)
-        self.data = dict(data)
-        self.where = where
-        self.file = file
-        self.used: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self.where}.{name}" if self.where else name
-
-    def error(self, name: str, message: str, hint: str | None = None) -> ConfigError:
-        return ConfigError(message, file=self.file, key=self.key(name), hint=hint)
-
-    def has(self, name: str) -> bool:
-        return name in self.data
-
-    def get(self, name: str, kind: type | tuple[type, ...], default: Any = None) -> Any:
-        self.used.add(name)
-        if name not in self.data:
-            return default
-        value = self.data[name]
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if isinstance(value, bool) and bool not in kinds:
-            raise self.error(name, f"must be {_kind_name(kinds)}, got a boolean")
-        if not isinstance(value, kinds):
-            raise self.error(name, f"must be {_kind_name(kinds)}, got "
-                                   f"{type(value).__name__} {value!r}")
-        return value
-
-    def number(self, name: str, default: float, lo: float | None = None,
-               hi: float | None = None) -> float:
-        v = float(self.get(name, float, default))
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise self.error(name, f"must be within {lo}..{hi}, got {v}")
-        return v
-
-    def integer(self, name: str, default: int, lo: int | None = None,
-                hi: int | None = None) -> int:
-        v = int(self.get(name, int, default))
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise self.error(name, f"must be within {lo}..{hi}, got {v}")
-        return v
-
-    def table(self, name: str) -> ConfigTable:
-        self.used.add(name)
-        return ConfigTable(self.data.get(name, {}), self.key(name), self.file)
-
-    def finish(self) -> None:
-        for k in self.data:
-            if k not in self.used:
-                close = difflib.get_close_matches(k, sorted(self.used), n=1)
-                hint = f"did you mean '{close[0]}'?" if close else \
-                    f"known keys here: {', '.join(sorted(self.used)) or '(none)'}"
-                raise ConfigError("unknown key", file=self.file, key=self.key(k), hint=hint)
-
-
-def _kind_name(kinds: tuple[type, ...]) -> str:
-    names = {int: "an integer", float: "a number", str: "a string", list: "a list",
-             bool: "true/false", dict: "a table"}
-    return " or ".join(names.get(k, k.__name__) for k in kinds)
