@@ -234,7 +234,7 @@ def main(argv: Sequence[str]) -> int:
     args = parser.parse_args(list(argv))
     scene = load_scene(args.scene)
     pair = scene.pair(args.pair)
-    preset = args.preset or (pair.stereo_preset if pair.stereo_preset != "default" else "fast")
+    preset = args.preset or pair.stereo_preset   # "default" is the stereo core's default
     from capture_client.sources.synthetic import default_cache_dir
     opts = ClientOptions(server=args.server or scene.server.address, frames=args.frames,
                          size=args.size, preset=preset, workers=max(1, args.workers),
