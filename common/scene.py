@@ -74,6 +74,8 @@ class BackgroundConfig:
     min_saturation: int = 60
     min_value: int = 30
     plate_bgr: tuple[int, int, int] = (40, 40, 40)
+    #: an image that replaces the blue screen in the rendered view (else plate_bgr)
+    plate_image: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -228,11 +230,17 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
                               key="background.key")
         key = (key_raw[0], key_raw[1], key_raw[2])
     plate = bg_s.vector("plate_bgr", 3, (40, 40, 40))
+    plate_image_raw = bg_s.get("plate_image", str, None)
+    plate_image = None
+    if plate_image_raw is not None:
+        plate_image = Path(plate_image_raw)
+        if not plate_image.is_absolute() and base_dir is not None:
+            plate_image = base_dir / plate_image
     background = BackgroundConfig(
         key=key, hue_band_deg=bg_s.get("hue_band_deg", float, 20.0),
         min_saturation=bg_s.get("min_saturation", int, 60),
         min_value=bg_s.get("min_value", int, 30),
-        plate_bgr=(int(plate[0]), int(plate[1]), int(plate[2])))
+        plate_bgr=(int(plate[0]), int(plate[1]), int(plate[2])), plate_image=plate_image)
     bg_s.finish()
 
     fr_s = root.table("frames")

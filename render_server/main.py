@@ -60,6 +60,19 @@ class ServerOptions:
     video: bool = True
 
 
+def load_plate(scene: SceneConfig) -> tuple[int, int, int] | np.ndarray:
+    """The background that replaces the blue screen: the scene's plate image, or its colour."""
+    path = scene.background.plate_image
+    if path is None:
+        return scene.background.plate_bgr
+    import cv2
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ConfigError("cannot read the plate image", file=str(path),
+                          key="background.plate_image", hint="give a PNG or JPEG file")
+    return img
+
+
 class ServerServices:
     """The asyncio side (trigger clock + ingest) on its own thread; start/stop pair."""
 
@@ -230,7 +243,7 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                                       video=opts.video, video_fps=scene.frames.fps),
                          headless=opts.headless)
     renderer = ReliefRenderer(viewer.ctx, opts.width, opts.height, scene.box,
-                              background=scene.background.plate_bgr)
+                              background=load_plate(scene))
     control = ViewControl(scene, opts, window=getattr(viewer, "glfw_window", None))
     hud = HudFeed(stats)
     stop = threading.Event()

@@ -73,3 +73,12 @@ def test_missing_and_invalid_files(tmp_path: Path) -> None:
     bad.write_text("[box\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_scene(bad)
+
+
+def test_plate_image_is_resolved_next_to_the_scene(tmp_path: Path) -> None:
+    scene_file = tmp_path / "s.toml"
+    scene_file.write_text('[background]\nplate_image = "plates/studio.png"\n'
+                          '[pairs.front]\nleft = "synthetic://front/left"\n'
+                          'right = "synthetic://front/right"\n')
+    scene = load_scene(scene_file)
+    assert scene.background.plate_image == tmp_path / "plates" / "studio.png"
