@@ -7,9 +7,9 @@ resident memory every second, and at the end reads the server's ``stats.json`` /
 ``timeline.json``. "Flat" means: the server's RSS in the last third of the run is within
 ``--rss-slack-mib`` of the middle third, the latency p95 of the last third is not more than
 ``--latency-slack-ms`` above the first third, and nothing was dropped as a backlog.
-Queue lengths: the ingest's receive queue is bounded by its HWM; what is observable from
-outside is frames received minus displayed+dropped per pair, sampled from the server's
-per-pair counters at the end, and the receive->display latency over time.
+Queue lengths: the ingest's receive queue is bounded by its HWM; observable from outside
+are the dual buffer's per-pair backlog at the end (taken in, neither shown nor dropped)
+and the capture -> display latency over time (a growing queue would show as growth).
 
     python tests/reliability/soak.py --duration 180 --out /tmp/soak        # a few minutes
     python tests/reliability/soak.py --duration 20 --size 96x80 --out ...  # the slow test
@@ -98,8 +98,10 @@ def run_soak(out: Path, *, duration_s: float, size: tuple[int, int], fps: float 
     per_pair = {name: {k: p[k] for k in ("received", "displayed", "dropped_late",
                                          "dropped_superseded", "stale_swaps")}
                 for name, p in stats["pairs"].items()}
-    backlog = {name: p["received"] - p["displayed"] - p["dropped_late"]
-               - p["dropped_superseded"] for name, p in per_pair.items()}
+    # frames the dual buffer took in and has neither shown nor dropped: its queue at the end
+    buf = stats.get("dual_buffer", {}).get("pairs", {})
+    backlog = {name: b["received"] - b["shown"] - b["dropped_late"] - b["dropped_duplicate"]
+               - b["dropped_superseded"] for name, b in buf.items()}
     flat_rss = rss_growth is not None and rss_growth <= rss_slack_mib
     flat_latency = lat_first is not None and lat_last is not None and \
         lat_last <= lat_first + latency_slack_ms
@@ -116,7 +118,10 @@ def run_soak(out: Path, *, duration_s: float, size: tuple[int, int], fps: float 
         "frames_received": stats["frames_received"], "frames_displayed":
             stats["frames_displayed"], "drops": stats["drops"], "rejects": stats["rejects"],
         "render_fps": stats["render_fps"], "per_pair": per_pair,
-        "undisplayed_at_end": backlog,
+        "buffer_backlog_at_end": backlog,
+        # received but superseded before decoding, or swapped in and replaced before a render
+        "received_not_displayed": {n: p["received"] - p["displayed"] for n, p in
+                                   per_pair.items()},
         "flat": bool(flat_rss and flat_latency and max(backlog.values(), default=0) <= 2),
     }
     (out / "soak.json").write_text(json.dumps(result, indent=2))
@@ -141,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"server RSS MiB start {rs['start']}, middle {rs['middle_median']}, end "
           f"{rs['end_median']} (growth {rs['growth_last_vs_middle']})")
     print(f"latency p95 ms first third {lat['first_third']}, last third {lat['last_third']}")
-    print(f"undisplayed at end per pair {r['undisplayed_at_end']}; flat: {r['flat']}")
+    print(f"dual-buffer backlog at end per pair {r['buffer_backlog_at_end']}; flat: {r['flat']}")
     return 0 if r["flat"] else 1
 
 

@@ -16,7 +16,7 @@ def test_short_soak_is_flat(tmp_path: Path) -> None:
     assert r["frames_displayed"] > 0.5 * 18 * 25 * 5, r["per_pair"]
     assert r["server_rss_mib"]["growth_last_vs_middle"] <= 20.0, r["server_rss_mib"]
     assert r["latency_ms_p95"]["last_third"] <= r["latency_ms_p95"]["first_third"] + 20.0
-    assert max(r["undisplayed_at_end"].values()) <= 2
+    assert max(r["buffer_backlog_at_end"].values()) <= 2, r["buffer_backlog_at_end"]
     assert r["flat"]
     print(f"\nsoak: RSS {r['server_rss_mib']}, latency p95 {r['latency_ms_p95']}, "
           f"displayed {r['frames_displayed']} / received {r['frames_received']}, "
