@@ -77,8 +77,9 @@ class ServerServices:
     """The asyncio side (trigger clock + ingest) on its own thread; start/stop pair."""
 
     def __init__(self, scene: SceneConfig, opts: ServerOptions, buffer: DualBuffer,
-                 stats: ServerStats) -> None:
+                 stats: ServerStats, faces: FaceCache) -> None:
         self.scene = scene
+        self.faces = faces
         self.opts = opts
         self.buffer = buffer
         self.stats = stats
@@ -93,7 +94,14 @@ class ServerServices:
         self.started = threading.Event()
 
     def _on_frame(self, frame: IngestedFrame) -> None:
-        if not self.buffer.put(frame.pair, frame.trigger_index, frame, frame.capture_ns):
+        # runs on a decode thread: the relief face and its texels are built here, so the GL
+        # thread only copies them into textures
+        if frame.pair not in self.buffer.pairs:
+            self.stats.reject("unknown pair")
+            return
+        face = self.faces.face(frame)
+        face.crop_texels  # noqa: B018 - computed (and cached) off the GL thread
+        if not self.buffer.put(frame.pair, frame.trigger_index, face, frame.capture_ns):
             self.stats.dropped(frame.pair, "late")
 
     async def _start(self) -> None:
@@ -129,10 +137,12 @@ class FaceCache:
 
     def rig(self, pair: str, width: int, height: int) -> StereoRig:
         key = (pair, width, height)
-        if key not in self._rigs:
-            self._rigs[key] = StereoRig.from_pair(self.scene.pair(pair), self.scene,
-                                                  size=(width, height))
-        return self._rigs[key]
+        rig = self._rigs.get(key)
+        if rig is None:   # decode threads may race here: both build the same rig, one wins
+            rig = StereoRig.from_pair(self.scene.pair(pair), self.scene, size=(width, height))
+            _ = rig.rect_left
+            self._rigs[key] = rig
+        return rig
 
     def face(self, frame: IngestedFrame) -> FaceTexture:
         img = frame.image
@@ -233,8 +243,8 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     pairs = [p.face for p in scene.pairs]
     stats = ServerStats(pairs)
     buffer = DualBuffer(pairs, scene.server.swap_deadline_ms / 1e3)
-    services = ServerServices(scene, opts, buffer, stats)
     faces = FaceCache(scene)
+    services = ServerServices(scene, opts, buffer, stats, faces)
     if opts.out is not None:
         opts.out.mkdir(parents=True, exist_ok=True)
     viewer = open_viewer(ViewerConfig(width=opts.width, height=opts.height,
@@ -276,7 +286,7 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                 seq = fs.sequence
                 for name, pf in fs.frames.items():
                     if shown.get(name) != pf.trigger_index:
-                        renderer.update_face(faces.face(pf.payload))
+                        renderer.update_face(pf.payload)
                         shown[name] = pf.trigger_index
                         if name not in fs.stale:
                             newly.append((name, pf.capture_ns))

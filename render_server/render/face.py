@@ -13,6 +13,7 @@ from ground-truth renders or estimated depth.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -87,6 +88,13 @@ class FaceTexture:
     def half_extent_m(self) -> float:
         """e: half the box size along the face normal (m)."""
         return float(np.abs(self.normal) @ np.asarray(self.box.size_m)) / 2
+
+    @cached_property
+    def crop_texels(self) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+        """(BGRA colour, heights) texels of the crop (the whole image without one), computed
+        once: the server builds faces on its decode threads, so this CPU work happens there
+        and the GL thread only copies the result into the texture."""
+        return self.texel_colour(self.crop), self.texel_heights(self.crop)
 
     def texel_heights(self, region: tuple[int, int, int, int] | None = None
                       ) -> NDArray[np.float32]:

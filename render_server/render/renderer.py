@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from common.camera import PinholeCamera
 from common.errors import ConfigError
 from common.scene import BoxConfig
-from render_server.render.face import FaceTexture, union_rect
+from render_server.render.face import HEIGHT_EMPTY, FaceTexture, union_rect
 from render_server.render.proxy import (
     FaceBounds,
     box_corners,
@@ -122,6 +122,23 @@ class _Slot:
     extra: dict[str, float] = field(default_factory=dict)
     #: per layer: the region that may hold content (None = the whole layer may)
     dirty: list[tuple[int, int, int, int] | None] = field(default_factory=lambda: [None, None])
+
+
+def _region_texels(face: FaceTexture, region: tuple[int, int, int, int]
+                   ) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+    """Texels of ``region`` from the face's precomputed crop texels (empty elsewhere)."""
+    cx, cy, cw, ch = face.crop if face.crop is not None else \
+        (0, 0, face.camera.width, face.camera.height)
+    colour_c, height_c = face.crop_texels
+    if region == (cx, cy, cw, ch):
+        return np.ascontiguousarray(colour_c), np.ascontiguousarray(height_c)
+    rx, ry, rw, rh = region
+    colour = np.zeros((rh, rw, 4), np.uint8)
+    height = np.full((rh, rw), HEIGHT_EMPTY, np.float32)
+    if cw > 0 and ch > 0:
+        colour[cy - ry:cy - ry + ch, cx - rx:cx - rx + cw] = colour_c
+        height[cy - ry:cy - ry + ch, cx - rx:cx - rx + cw] = height_c
+    return colour, height
 
 
 class ReliefRenderer:
@@ -278,8 +295,7 @@ class ReliefRenderer:
             slot.pending_bounds = FaceBounds(crop=None, height_max=0.0)
             slot.uploads += 1
             return
-        colour = np.ascontiguousarray(face.texel_colour(region))
-        height = np.ascontiguousarray(face.texel_heights(region))
+        colour, height = _region_texels(face, region)
         rx, ry, rw, rh = region
         # the layer holds exactly `height` inside region and empty texels outside it
         slot.pending_bounds = face_bounds(height, (rx, ry))
