@@ -72,6 +72,8 @@ class ZmqFrameReceiver:
         self._last_trigger: dict[str, int] = {}
         self._last_log_s = 0.0
         self._inflight: set[asyncio.Future[None]] = set()
+        self._decoding: set[str] = set()
+        self._waiting: dict[str, tuple[wire.FramePacket, int]] = {}
         self.clients: dict[str, wire.ClientHello] = {}
         self.client_stats: dict[str, dict[str, int | float]] = {}
         self.bound_endpoint: str | None = None
@@ -203,9 +205,30 @@ class ZmqFrameReceiver:
             return
         self._last_trigger[pkt.pair] = pkt.trigger_index
         receive_ns = time.time_ns()
+        # at most one decode in flight per pair and one waiting behind it (latest wins): a
+        # server that decodes slower than frames arrive drops old frames, it never builds a
+        # queue of seconds in the executor
+        if pkt.pair in self._decoding:
+            waiting = self._waiting.get(pkt.pair)
+            if waiting is not None:
+                self.stats.dropped(pkt.pair, "superseded")
+            self._waiting[pkt.pair] = (pkt, receive_ns)
+            return
+        self._launch(pkt, receive_ns, loop)
+
+    def _launch(self, pkt: wire.FramePacket, receive_ns: int,
+                loop: asyncio.AbstractEventLoop) -> None:
+        self._decoding.add(pkt.pair)
         fut = loop.run_in_executor(self._pool, self._decode_and_deliver, pkt, receive_ns)
         self._inflight.add(fut)
-        fut.add_done_callback(self._inflight.discard)
+
+        def done(f: asyncio.Future[None], pair: str = pkt.pair) -> None:
+            self._inflight.discard(f)
+            self._decoding.discard(pair)
+            nxt = self._waiting.pop(pair, None)
+            if nxt is not None and self._task is not None:
+                self._launch(nxt[0], nxt[1], loop)
+        fut.add_done_callback(done)
 
     def _decode_and_deliver(self, pkt: wire.FramePacket, receive_ns: int) -> None:
         try:
