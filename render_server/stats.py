@@ -144,6 +144,7 @@ class ServerStats:
                 pairs[name] = {
                     "received": s.received, "decoded": s.decoded, "displayed": s.displayed,
                     "dropped_late": s.dropped_late, "dropped_superseded": s.dropped_superseded,
+                    "not_displayed": max(0, s.received - s.displayed),
                     "stale_swaps": s.stale_swaps, "bytes": s.bytes, "fps": s.fps(),
                     "last_trigger": s.last_trigger,
                     "latency_ms": percentiles_ms(s.latency_ns),
@@ -152,7 +153,11 @@ class ServerStats:
             return {
                 "frames_received": sum(s.received for s in self.pairs.values()),
                 "frames_displayed": sum(s.displayed for s in self.pairs.values()),
-                "drops": sum(s.dropped_late + s.dropped_superseded for s in self.pairs.values()),
+                # every received frame that never reached the screen, whatever the reason
+                # (late, superseded in the ingest or the dual buffer, replaced before a render)
+                "drops": sum(max(0, s.received - s.displayed) for s in self.pairs.values()),
+                "dropped_late": sum(s.dropped_late for s in self.pairs.values()),
+                "dropped_superseded": sum(s.dropped_superseded for s in self.pairs.values()),
                 "rejects": sum(self.rejects.values()),
                 "reject_reasons": dict(self.rejects),
                 "rejects_by_peer": dict(self.rejects_by_peer),

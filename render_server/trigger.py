@@ -59,7 +59,10 @@ class TriggerClock:
     async def _run(self) -> None:
         assert self._sock is not None
         self.start_ns = time.time_ns()
-        mono0 = time.monotonic_ns()
+        # the index counts frame periods since the Unix epoch: a restarted server continues
+        # upward, so clients and the dual buffer never take new frames for old ones
+        first = -(-self.start_ns // self.period_ns)
+        mono0 = time.monotonic_ns() + (first * self.period_ns - self.start_ns)
         i = 0
         while True:
             due = mono0 + i * self.period_ns
@@ -69,10 +72,10 @@ class TriggerClock:
             else:
                 # we fell behind (a stalled loop): skip the missed instants, keep the grid
                 i = max(i, (time.monotonic_ns() - mono0) // self.period_ns)
-            tick = wire.TriggerTick(frame_index=int(i), server_ns=time.time_ns())
+            tick = wire.TriggerTick(frame_index=int(first + i), server_ns=time.time_ns())
             try:
                 await self._sock.send_multipart(tick.serialize(), flags=zmq.NOBLOCK)
             except zmq.Again:
                 pass
-            self.index = int(i)
+            self.index = int(first + i)
             i += 1
