@@ -33,7 +33,7 @@ from common.scene import SceneConfig, load_scene
 from common.security import SecurityConfig
 from render_server.dual_buffer import DualBuffer, FrameSet
 from render_server.ingest import IngestConfig, IngestedFrame, ZmqFrameReceiver
-from render_server.render import FaceTexture, ReliefRenderer
+from render_server.render import FaceTexture, GilFreeFinish, ReliefRenderer
 from render_server.stats import ServerStats
 from render_server.trigger import TriggerClock
 from render_server.viewer.hud import HudState
@@ -256,6 +256,7 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                               background=load_plate(scene))
     control = ViewControl(scene, opts, window=getattr(viewer, "glfw_window", None))
     hud = HudFeed(stats)
+    finish = GilFreeFinish(viewer.ctx)
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -305,7 +306,7 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                 viewer.show(lambda: viewer.ctx.clear(*(c / 255 for c in
                                                        scene.background.plate_bgr[::-1])),
                             hud=hud.state(fs, fps_ema))
-            viewer.ctx.finish()   # latency ends when the image is done, not when it is queued
+            finish()   # latency ends when the image is done, not when it is queued
             display_ns = time.time_ns()
             stats.rendered((time.perf_counter() - t0) * 1e3, newer is not None)
             for name, cap_ns in newly:

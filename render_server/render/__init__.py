@@ -12,6 +12,7 @@ from render_server.render.face import (
 )
 from render_server.render.renderer import (
     MAX_FACES,
+    GilFreeFinish,
     ReliefConfig,
     ReliefRenderer,
     depth_buffer_to_z,
@@ -20,7 +21,8 @@ from render_server.render.renderer import (
     orbit_camera,
 )
 
-__all__ = ["HEIGHT_EMPTY", "HEIGHT_UNKNOWN", "MAX_FACES", "RELIEF_FACE_NORMALS", "FaceTexture",
+__all__ = ["GilFreeFinish", "HEIGHT_EMPTY", "HEIGHT_UNKNOWN", "MAX_FACES", "RELIEF_FACE_NORMALS",
+           "FaceTexture",
            "ReliefConfig", "ReliefRenderer", "depth_buffer_to_z", "face_from_depth",
            "face_from_points", "gl_projection", "height_of_points", "offscreen_target",
            "orbit_camera", "orthographic_face"]

@@ -545,3 +545,27 @@ def orbit_camera(box: BoxConfig, azimuth_deg: float, elevation_deg: float, dista
     eye = c + distance_m * np.array([math.sin(az) * math.cos(el), math.sin(el),
                                      math.cos(az) * math.cos(el)])
     return PinholeCamera.looking_at(eye, c, width, height, fov_deg)
+
+
+class GilFreeFinish:
+    """``glFinish`` called through ctypes, which releases the GIL while the GPU (or Mesa's
+    llvmpipe threads) completes the frame — moderngl's ``ctx.finish()`` holds the GIL, which
+    starves the server's decode threads for the whole render time. Falls back to
+    ``ctx.finish()`` where no GL library can be loaded this way."""
+
+    def __init__(self, ctx: moderngl.Context) -> None:
+        import ctypes
+        self.ctx = ctx
+        self._fn = None
+        for name in ("libOpenGL.so.0", "libGL.so.1"):
+            try:
+                self._fn = ctypes.CDLL(name).glFinish
+                break
+            except (OSError, AttributeError):
+                continue
+
+    def __call__(self) -> None:
+        if self._fn is not None:
+            self._fn()
+        else:
+            self.ctx.finish()
