@@ -13,8 +13,8 @@ from ground-truth renders or estimated depth.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -89,12 +89,18 @@ class FaceTexture:
         """e: half the box size along the face normal (m)."""
         return float(np.abs(self.normal) @ np.asarray(self.box.size_m)) / 2
 
-    @cached_property
+    @property
     def crop_texels(self) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
         """(BGRA colour, heights) texels of the crop (the whole image without one), computed
         once: the server builds faces on its decode threads, so this CPU work happens there
-        and the GL thread only copies the result into the texture."""
-        return self.texel_colour(self.crop), self.texel_heights(self.crop)
+        and the GL thread only copies the result into the texture. (Not a cached_property:
+        before Python 3.12 that takes one lock for all instances and would serialise the
+        decode threads.)"""
+        cached = self.__dict__.get("_crop_texels")
+        if cached is None:
+            cached = (self.texel_colour(self.crop), self.texel_heights(self.crop))
+            object.__setattr__(self, "_crop_texels", cached)
+        return cached  # type: ignore[no-any-return]
 
     def texel_heights(self, region: tuple[int, int, int, int] | None = None
                       ) -> NDArray[np.float32]:
@@ -103,21 +109,23 @@ class FaceTexture:
         ys, xs = _region_slices(region)
         sil = np.asarray(self.alpha)[ys, xs] != 0
         h = np.asarray(self.height01, dtype=np.float32)[ys, xs]
-        out = np.where(np.isfinite(h), h, np.float32(HEIGHT_UNKNOWN))
-        out[~sil] = HEIGHT_EMPTY
-        return out.astype(np.float32, copy=False)
+        out = np.full(h.shape, HEIGHT_EMPTY, np.float32)
+        np.copyto(out, h, where=sil)
+        np.copyto(out, np.float32(HEIGHT_UNKNOWN), where=sil & ~np.isfinite(h))
+        return out
 
     def texel_colour(self, region: tuple[int, int, int, int] | None = None
                      ) -> NDArray[np.uint8]:
         """(H, W, 4) BGRA with the colour premultiplied by the silhouette, so bilinear
         filtering never pulls blue screen into the object's edge (of ``region`` only)."""
         ys, xs = _region_slices(region)
-        sil = np.asarray(self.alpha)[ys, xs] != 0
-        colour = self.colour[ys, xs]
-        out = np.zeros(colour.shape[:2] + (4,), np.uint8)
-        out[..., :3] = colour
-        out[~sil] = 0
-        out[..., 3] = np.where(sil, 255, 0).astype(np.uint8)
+        sil8 = (np.asarray(self.alpha)[ys, xs] != 0).view(np.uint8)
+        colour = np.ascontiguousarray(self.colour[ys, xs])
+        if colour.size == 0:
+            return np.zeros(colour.shape[:2] + (4,), np.uint8)
+        bgra = cv2.cvtColor(colour, cv2.COLOR_BGR2BGRA)   # alpha 255 everywhere ...
+        out = np.zeros_like(bgra)                          # ... and 0 outside the silhouette
+        cv2.copyTo(bgra, sil8, out)
         return out
 
 
