@@ -46,6 +46,9 @@ def test_keyboard_attaches_real_callbacks(glfw_display) -> None:
 
     glfw = glfw_display
     glfw.window_hint(glfw.VISIBLE, glfw.FALSE)
+    # no GL context: input needs none, and a GLX context in a process that already made an
+    # EGL context current (the session's GL tests) makes the X server abort the process
+    glfw.window_hint(glfw.CLIENT_API, glfw.NO_API)
     window = glfw.create_window(64, 48, "relief input test", None, None)
     assert window
     try:
