@@ -51,6 +51,7 @@ class ClientOptions:
     cache_dir: Path | None
     synthetic_frames: int
     local_clock: bool = False   # ignore the server's trigger ticks (recording alone)
+    stereo_threads: int = 1
 
 
 def _open_pair(scene: SceneConfig, pair: PairConfig, opts: ClientOptions,
@@ -89,7 +90,8 @@ class CaptureClient:
         self.sender = ZmqFrameSender(SenderConfig(
             server=opts.server, security=SecurityConfig.from_scene(scene), key_name=face)) \
             if opts.server else None
-        cfg = PipelineConfig(preset=opts.preset, workers=opts.workers)
+        cfg = PipelineConfig(preset=opts.preset, workers=opts.workers,
+                             stereo_threads=opts.stereo_threads)
         self.runner = PipelineRunner([PairProcessor(self.rig, cfg) for _ in range(opts.workers)],
                                      self._send)
         self.client_id = f"{socket.gethostname()}-{face}-{uuid.uuid4().hex[:6]}"
@@ -225,6 +227,8 @@ def main(argv: Sequence[str]) -> int:
                         help="synthetic sources: render at WxH instead of the scene's size")
     parser.add_argument("--preset", default=None, help="stereo preset (default: the pair's)")
     parser.add_argument("--workers", type=int, default=2, help="pairs processed in parallel")
+    parser.add_argument("--stereo-threads", type=int, default=1,
+                        help="threads each pair's matcher splits its rows over")
     parser.add_argument("--record", default=None, help="also record the stream to this file")
     parser.add_argument("--stats", default=None, help="write the client's counters here")
     parser.add_argument("--cache-dir", default=None,
@@ -238,6 +242,7 @@ def main(argv: Sequence[str]) -> int:
     from capture_client.sources.synthetic import default_cache_dir
     opts = ClientOptions(server=args.server or scene.server.address, frames=args.frames,
                          size=args.size, preset=preset, workers=max(1, args.workers),
+                         stereo_threads=max(1, args.stereo_threads),
                          record=Path(args.record) if args.record else None,
                          stats_out=Path(args.stats) if args.stats else None,
                          cache_dir=Path(args.cache_dir) if args.cache_dir else default_cache_dir(),

@@ -37,6 +37,9 @@ class PipelineConfig:
     preset: str = "fast"
     jpeg_quality: int = 85
     workers: int = 2
+    #: threads each matcher splits its rows over (OpenCV releases the GIL); with two
+    #: workers on two cores, one each measured best (relief bench e2e, live run)
+    stereo_threads: int = 1
     postprocess: PostprocessConfig = field(default_factory=PostprocessConfig)
     disparity_margin_px: int = 1
 
@@ -60,7 +63,8 @@ class PairProcessor:
         self.config = config
         self.matte = matte or BlueScreenMatte()
         self._fitted = False
-        self.matcher = FilterBankMatcher(make_config(config.preset, threads=1))
+        self.matcher = FilterBankMatcher(make_config(config.preset,
+                                                     threads=max(1, config.stereo_threads)))
         self.postprocessor = DisparityPostprocessor(config.postprocess)
         self.dmin, self.dmax = rig.disparity_range_px(config.disparity_margin_px)
 

@@ -103,7 +103,8 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
 
 
 def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float,
-             view: tuple[int, int], preset: str) -> dict[str, Any]:
+             view: tuple[int, int], preset: str, workers: int = 2,
+             stereo_threads: int = 1) -> dict[str, Any]:
     port, tport = free_port(), free_port()
     scene_path = work / "live_scene.toml"
     scene = write_run_scene(scene_path, pairs=1, fps=fps, size=size, server_port=port,
@@ -115,6 +116,7 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
                 "50", "--size", f"{view[0]}x{view[1]}", "--display-fps", str(fps))
     group.start("client", "client", "--scene", str(scene_path), "--pair",
                 scene.pairs[0].face, "--preset", preset, "--synthetic-frames", "25",
+                "--workers", str(workers), "--stereo-threads", str(stereo_threads),
                 "--cache-dir", str(work / "cache"), "--stats", str(work / "live_client.json"))
     for _ in tqdm(range(int(duration_s + 7)), desc="live e2e", unit="s"):
         if group.wait("server", 1.0) is not None:
@@ -190,6 +192,9 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--duration", type=float, default=None, help="seconds per run")
     parser.add_argument("--live-size", type=parse_size, default=(256, 256))
     parser.add_argument("--live-preset", default="fast")
+    parser.add_argument("--live-workers", type=int, default=2)
+    parser.add_argument("--live-stereo-threads", type=int, default=1)
+    parser.add_argument("--no-replay", action="store_true", help="skip the replay run")
     parser.add_argument("--no-live", action="store_true", help="skip the live run")
     parser.add_argument("--work", default=None, help="work folder (default: next to --json)")
     args = parser.parse_args(list(argv))
@@ -197,12 +202,16 @@ def main(argv: Sequence[str]) -> int:
     work = Path(args.work) if args.work else Path(args.json).with_suffix("") .parent / "e2e_work"
     work.mkdir(parents=True, exist_ok=True)
     runs: dict[str, dict[str, Any]] = {}
-    runs["replay"] = run_replay(work, pairs=args.pairs, fps=args.fps, size=args.size,
-                                net=args.net, duration_s=duration,
-                                record_frames=25 if args.quick else 50, view=args.view_size)
+    if not args.no_replay:
+        runs["replay"] = run_replay(work, pairs=args.pairs, fps=args.fps, size=args.size,
+                                    net=args.net, duration_s=duration,
+                                    record_frames=25 if args.quick else 50,
+                                    view=args.view_size)
     if not args.no_live:
         runs["live"] = run_live(work, size=args.live_size, fps=args.fps, duration_s=duration,
-                                view=args.view_size, preset=args.live_preset)
+                                view=args.view_size, preset=args.live_preset,
+                                workers=args.live_workers,
+                                stereo_threads=args.live_stereo_threads)
     results = [r["record"] for r in runs.values()]
     write_report(args.json, results, bench="e2e",
                  targets={"replay": "no drops, < 100 Mbit/s, latency p95 <= 80 ms",
