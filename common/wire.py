@@ -166,6 +166,16 @@ def _pack(header: dict[str, Any]) -> bytes:
     return data
 
 
+def _header_only(kind: str, **fields: Any) -> list[bytes]:
+    """A one-part message: the versioned header with ``fields`` in wire order, checked by
+    the same ``parse`` the receiver runs (a sender never emits what a receiver refuses)."""
+    header = _version_header(kind)
+    header.update(fields)
+    parts = [_pack(header)]
+    parse(parts)
+    return parts
+
+
 @dataclass(frozen=True)
 class FramePacket:
     """One pair-frame, client -> server. Payloads are ``common.codecs`` payloads of the crop."""
@@ -264,11 +274,7 @@ class TriggerTick:
     server_ns: int
 
     def serialize(self) -> list[bytes]:
-        header = _version_header(self.TYPE)
-        header.update(frame_index=self.frame_index, server_ns=self.server_ns)
-        parts = [_pack(header)]
-        parse(parts)
-        return parts
+        return _header_only(self.TYPE, frame_index=self.frame_index, server_ns=self.server_ns)
 
     @classmethod
     def _from(cls, f: _Fields, parts: Sequence[memoryview]) -> TriggerTick:
@@ -293,13 +299,9 @@ class ClientHello:
     software: str = ""
 
     def serialize(self) -> list[bytes]:
-        header = _version_header(self.TYPE)
-        header.update(pair=self.pair, client_id=self.client_id,
-                      calibration_id=self.calibration_id, width=self.width,
-                      height=self.height, fps=float(self.fps), software=self.software)
-        parts = [_pack(header)]
-        parse(parts)
-        return parts
+        return _header_only(self.TYPE, pair=self.pair, client_id=self.client_id,
+                            calibration_id=self.calibration_id, width=self.width,
+                            height=self.height, fps=float(self.fps), software=self.software)
 
     @classmethod
     def _from(cls, f: _Fields, parts: Sequence[memoryview]) -> ClientHello:
@@ -323,11 +325,8 @@ class ClientStats:
     counters: Mapping[str, int | float] = field(default_factory=dict)
 
     def serialize(self) -> list[bytes]:
-        header = _version_header(self.TYPE)
-        header.update(pair=self.pair, sent_ns=self.sent_ns, counters=dict(self.counters))
-        parts = [_pack(header)]
-        parse(parts)
-        return parts
+        return _header_only(self.TYPE, pair=self.pair, sent_ns=self.sent_ns,
+                            counters=dict(self.counters))
 
     @classmethod
     def _from(cls, f: _Fields, parts: Sequence[memoryview]) -> ClientStats:
