@@ -274,8 +274,10 @@ class FilterBankMatcher:
         if dmin_e > dmax_e:
             stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
             return MatchResult(disp, conf, stage_ms)
-        invalid_l = _dilate(bad_l, 1)
-        invalid_r = _dilate(bad_r, 1)
+        # a non-finite input pixel has no measurement, but its neighbours' descriptors are
+        # sound (it was filled from them): invalidate it alone (nan_inf hard case: dilating
+        # by 1 px lost ~31 % of the estimates and cost bad-2 2.71 vs 0.76 % after post)
+        invalid_l, invalid_r = bad_l, bad_r
         agg_mask = m if (m is not None and self.config.masked_aggregation) else None
         job = _Job(gl, gr, dmin_e, dmax_e, x0, x1, invalid_l, invalid_r, agg_mask)
         stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3

@@ -44,6 +44,7 @@ class PostprocessConfig:
     remove_specks: bool = True
     speck_max_px: int = 100
     speck_diff_px: float = 1.0
+    speck_keep_thin_px: int = 5
     remove_spikes: bool = True
     spike_threshold_px: float = 2.0
     fill_holes: bool = True
@@ -91,10 +92,16 @@ def crop_to_silhouette(disparity: F32, silhouette: BoolArray | None) -> F32:
     return out
 
 
-def remove_specks(disparity: F32, max_size_px: int = 100, max_diff_px: float = 1.0) -> F32:
+def remove_specks(disparity: F32, max_size_px: int = 100, max_diff_px: float = 1.0,
+                  silhouette: BoolArray | None = None, keep_thin_px: int = 0) -> F32:
     """Remove connected islands of <= ``max_size_px`` pixels (neighbours within
     ``max_diff_px`` are connected) — isolated false matches. Uses cv2.filterSpeckles on a
-    1/16 px fixed-point copy."""
+    1/16 px fixed-point copy.
+
+    With a ``silhouette`` and ``keep_thin_px`` > 0, islands are kept where the silhouette
+    itself is thinner than ``keep_thin_px`` (what a morphological opening of that size
+    removes): a thin limb is small because the silhouette is, not because it is noise
+    (thin_limbs hard case: bad-2 after post 1.92 -> see bench)."""
     out = _as_disp(disparity)
     if out.size == 0 or max_size_px <= 0:
         return out
@@ -111,30 +118,45 @@ def remove_specks(disparity: F32, max_size_px: int = 100, max_diff_px: float = 1
     scale = 16.0 if (hi - lo) * 16.0 < 32000 else 32000.0 / max(hi - lo, 1e-6)
     fixed = np.where(valid, np.rint((out - lo) * scale), -1).astype(np.int16)
     cv2.filterSpeckles(fixed, -1, int(max_size_px), max(1, int(round(max_diff_px * scale))))
-    out[fixed < 0] = np.nan
+    removed = fixed < 0
+    sil = _as_mask(silhouette, out.shape)
+    if sil is not None and keep_thin_px > 1:
+        s8 = sil.view(np.uint8)
+        k = cv2.getStructuringElement(cv2.MORPH_RECT, (keep_thin_px, keep_thin_px))
+        thin = s8 > cv2.morphologyEx(s8, cv2.MORPH_OPEN, k)
+        removed &= ~thin
+    out[removed] = np.nan
     return out
 
 
-def _valid_median5(d: F32) -> F32:
-    """Median of the valid values in each 5x5 window (NaN where none), via medianBlur on a
-    copy whose holes hold their neighbours' mean (median is robust to those few values)."""
-    filled = fill_holes(d, None, max_iters=2)
-    filled = np.where(np.isfinite(filled), filled, 0.0).astype(np.float32)
-    return cv2.medianBlur(filled, 5)
+def _valid_median5_bounds(d: F32, valid: BoolArray) -> tuple[F32, F32]:
+    """Bounds (lo, hi) on the median of the valid values in each 5x5 window: cv2.medianBlur
+    with the invalid pixels set far below (lo) and far above (hi) every valid value. With
+    all 25 valid both are the median; with fewer the bounds widen (with 12 or fewer valid
+    both are sentinels, so a sparse or thin region is never judged: a 2 px limb beside
+    holes used to be compared with a median of its hole-filling and removed)."""
+    vmin = float(np.min(d[valid]))
+    vmax = float(np.max(d[valid]))
+    span = vmax - vmin + 1.0
+    lo = cv2.medianBlur(np.where(valid, d, np.float32(vmin - 4 * span)).astype(np.float32), 5)
+    hi = cv2.medianBlur(np.where(valid, d, np.float32(vmax + 4 * span)).astype(np.float32), 5)
+    return lo, hi
 
 
 def remove_spikes(disparity: F32, threshold_px: float = 2.0) -> F32:
-    """Remove pixels farther than ``threshold_px`` from the median of their 5x5 neighbourhood
-    (spikes at occlusion edges and lone outliers that touch a valid region)."""
+    """Remove pixels farther than ``threshold_px`` from the median of the valid values of
+    their 5x5 neighbourhood (spikes at occlusion edges and lone outliers that touch a valid
+    region); a pixel is removed only when it is that far from every median the window's
+    holes could give (invalid neighbours never vote)."""
     out = _as_disp(disparity)
     if out.size == 0 or min(out.shape) < 5:
         return out
     valid = np.isfinite(out)
     if not valid.any():
         return out
-    med = _valid_median5(out)
+    lo, hi = _valid_median5_bounds(out, valid)
     with np.errstate(invalid="ignore"):
-        spike = valid & (np.abs(out - med) > threshold_px)
+        spike = valid & ((out > hi + threshold_px) | (out < lo - threshold_px))
     out[spike] = np.nan
     return out
 
@@ -241,7 +263,8 @@ class DisparityPostprocessor:
         steps = [
             ("crop", cfg.crop, lambda x: crop_to_silhouette(x, ssub)),
             ("remove_specks", cfg.remove_specks,
-             lambda x: remove_specks(x, cfg.speck_max_px, cfg.speck_diff_px)),
+             lambda x: remove_specks(x, cfg.speck_max_px, cfg.speck_diff_px, ssub,
+                                     cfg.speck_keep_thin_px)),
             ("remove_spikes", cfg.remove_spikes,
              lambda x: remove_spikes(x, cfg.spike_threshold_px)),
             ("fill_holes", cfg.fill_holes, lambda x: fill_holes(x, ssub, cfg.fill_max_iters)),
