@@ -17,7 +17,7 @@ import signal
 import socket
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +26,13 @@ from capture_client.pipeline import PairProcessor, PipelineConfig, PipelineRunne
 from capture_client.sender import SenderConfig, ZmqFrameSender
 from capture_client.sources import FrameSource, SourceConfig, SourceUri, open_source
 from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig, SyntheticSource
-from capture_client.sync import StereoCapture, SyncGate, TriggerPairer, TriggerTickListener
+from capture_client.sync import (
+    StereoCapture,
+    SyncGate,
+    TriggerPairer,
+    TriggerTickListener,
+    WatchdogConfig,
+)
 from common import wire
 from common.cli import parse_size
 from common.errors import ConfigError, SourceEnded
@@ -127,7 +133,18 @@ class CaptureClient:
             c.update(sync_pairs=s.pairs, unpaired_left=s.unpaired_left,
                      unpaired_right=s.unpaired_right,
                      dropped_pairs=self.capture.stats.dropped_pairs)
+            c.update(self.capture.stats.camera_counters())
         return c
+
+    def _ticks_alive(self, watchdog: WatchdogConfig) -> Callable[[], bool]:
+        listener = self.listener
+        assert listener is not None
+        window_ns = int(watchdog.stall_s * 1e9)
+
+        def alive() -> bool:
+            tick = listener.current()
+            return tick is not None and time.monotonic_ns() - tick.local_ns < window_ns
+        return alive
 
     async def _report(self, hello: wire.ClientHello) -> None:
         ticks = 0
@@ -147,7 +164,12 @@ class CaptureClient:
         ticks = self.listener if mode == "software" else None
         pairer = TriggerPairer(mode, int(self.scene.trigger.slop_ms * 1e6), ticks=ticks)
         gate = SyncGate(pairer, stable_pairs=3)
-        self.capture = StereoCapture(left, right, pairer, gate=gate)
+        # a camera that stalls or fails is restarted with backoff; while the server's ticks
+        # are missing (software trigger) no frames is expected, not a stall
+        watchdog = WatchdogConfig.for_fps(self.scene.frames.fps)
+        self.capture = StereoCapture(left, right, pairer, gate=gate, watchdog=watchdog,
+                                     trigger_alive=self._ticks_alive(watchdog)
+                                     if ticks is not None else None)
         if self.sender is not None:
             self.sender.start()
         if self.opts.record is not None:
@@ -200,8 +222,10 @@ class CaptureClient:
                     self.listener.stop()
                 if self._recorder is not None:
                     self._recorder.close()
+        health = self.capture.stats.health or {}
         out = {"pair": self.pair.face, "client_id": self.client_id, **self.counters(),
-               "sync": asdict(self.capture.stats.sync)}
+               "sync": asdict(self.capture.stats.sync),
+               "cameras": {side: asdict(h) for side, h in health.items()}}
         return out
 
 

@@ -239,6 +239,14 @@ class FrameSource:
     async def stop(self) -> None:
         """Release the device; safe to call more than once."""
 
+    async def restart(self) -> None:
+        """Reopen after a fault (stall, DeviceError): the capture watchdog calls this.
+
+        The default stops and starts again; a source that cannot reopen raises SourceEnded
+        (it is then treated as ended) or DeviceError (retried with backoff)."""
+        await self.stop()
+        await self.start()
+
     async def recv(self) -> Frame:
         raise NotImplementedError
 
@@ -288,6 +296,8 @@ class ThreadedFrameSource(FrameSource):
         self._dropped = 0
         self._ended = False
         self._stopped = False
+        self._generation = 0
+        self.restarts = 0
 
     # -- driver hooks -------------------------------------------------------------------
     def open_device(self) -> None:
@@ -308,7 +318,7 @@ class ThreadedFrameSource(FrameSource):
         self._loop = asyncio.get_running_loop()
         self._queue = asyncio.Queue()
         self._thread = threading.Thread(target=self._run, name=f"source-{self.name}",
-                                        daemon=True)
+                                        args=(self._generation,), daemon=True)
         self._thread.start()
         # open errors (missing device, permissions) surface from start(), not later
         await self._loop.run_in_executor(None, self._opened.wait)
@@ -318,6 +328,10 @@ class ThreadedFrameSource(FrameSource):
 
     async def stop(self) -> None:
         self._stopped = True
+        await self._halt(5.0)
+
+    async def _halt(self, join_s: float) -> None:
+        """Stop the reader thread (waiting up to ``join_s``) and wake a blocked consumer."""
         self._stop_event.set()
         self._space.release()  # wake a reader waiting for queue space
         if self._queue is not None:
@@ -325,9 +339,35 @@ class ThreadedFrameSource(FrameSource):
         thread, self._thread = self._thread, None
         if thread is not None and thread.is_alive():
             loop = asyncio.get_running_loop()
-            await loop.run_in_executor(None, thread.join, 5.0)
+            await loop.run_in_executor(None, thread.join, join_s)
             if thread.is_alive():
-                log.warning("source %s: reader thread did not stop within 5 s", self.name)
+                log.warning("source %s: reader thread did not stop within %.1f s (driver "
+                            "hung); it is abandoned", self.name, join_s)
+
+    async def restart(self, *, join_s: float = 0.2) -> None:
+        """Reopen the device on a fresh reader thread (after a stall or a DeviceError).
+
+        A reader stuck in a hung driver call is abandoned after ``join_s``: it belongs to an
+        old generation, so whatever it returns later is discarded and it does not close the
+        reopened device. Open errors of the new device are raised (DeviceError: retry)."""
+        if self._stopped:
+            raise SourceEnded(f"source '{self.name}' was stopped")
+        await self._halt(join_s)
+        self._generation += 1
+        self.restarts += 1
+        self._stop_event = threading.Event()
+        self._space = threading.Semaphore(self.config.queue_frames)
+        self._opened = threading.Event()
+        self._open_error = None
+        self._ended = False
+        self._queue = None
+        if not self.trust_monotonic_timestamps and self.config.epoch_ns is None:
+            self._rebase = MonotonicRebaser(trust_monotonic=False)  # the driver clock restarts
+        try:
+            await self.start()
+        except Exception:
+            self._stopped = False   # start() stopped us on the open error: still retryable
+            raise
 
     async def recv(self) -> Frame:
         if self._thread is None and not self._stopped:
@@ -356,15 +396,17 @@ class ThreadedFrameSource(FrameSource):
                            dropped=self._dropped)
 
     # -- reader thread --------------------------------------------------------------------
-    def _post(self, item: Any) -> None:
+    def _post(self, item: Any, generation: int | None = None) -> None:
         assert self._loop is not None
         try:
-            self._loop.call_soon_threadsafe(self._enqueue, item)
+            self._loop.call_soon_threadsafe(self._enqueue, item, generation)
         except RuntimeError:  # loop closed under us: nobody is listening any more
             self._stop_event.set()
 
-    def _enqueue(self, item: Any) -> None:
+    def _enqueue(self, item: Any, generation: int | None = None) -> None:
         """Runs on the event loop: bounded put that drops the oldest frame."""
+        if generation is not None and generation != self._generation:
+            return  # from a reader abandoned by restart(): stale
         assert self._queue is not None
         if isinstance(item, Frame) and not self._backpressure:
             while self._queue.qsize() >= self.config.queue_frames:
@@ -376,44 +418,50 @@ class ThreadedFrameSource(FrameSource):
                     break
         self._queue.put_nowait(item)
 
-    def _run(self) -> None:
+    def _run(self, generation: int = 0) -> None:
+        # this generation's own events: restart() replaces the attributes for the next one
+        stop, space, opened = self._stop_event, self._space, self._opened
         try:
             self.open_device()
         except BaseException as exc:  # handed to start()
             self._open_error = exc
-            self._opened.set()
-            self._safe_close()
+            opened.set()
+            self._safe_close(generation)
             return
-        self._opened.set()
+        opened.set()
         sequence = 0
         try:
-            while not self._stop_event.is_set():
+            while not stop.is_set():
                 if self._backpressure:
-                    while not self._space.acquire(timeout=0.1):
-                        if self._stop_event.is_set():
+                    while not space.acquire(timeout=0.1):
+                        if stop.is_set():
                             return
-                    if self._stop_event.is_set():
+                    if stop.is_set():
                         return
                 try:
                     image, driver_ns, trigger_id = self.read_frame()
                 except SourceEnded:
-                    self._post(_END)
+                    self._post(_END, generation)
                     return
-                if self._stop_event.is_set():
+                if stop.is_set():
                     return
                 frame = Frame(image=image, timestamp_ns=self._rebase(driver_ns),
                               sequence=sequence, trigger_id=trigger_id, source=self.name)
                 sequence += 1
                 self._captured += 1
-                self._post(frame)
+                self._post(frame, generation)
         except Exception as exc:
-            if not self._stop_event.is_set():
+            if not stop.is_set():
                 log.exception("source %s: reader failed", self.name)
-                self._post(exc)
+                self._post(exc, generation)
         finally:
-            self._safe_close()
+            self._safe_close(generation)
 
-    def _safe_close(self) -> None:
+    def _safe_close(self, generation: int | None = None) -> None:
+        if generation is not None and generation != self._generation:
+            log.warning("source %s: an abandoned reader returned; not closing the reopened "
+                        "device", self.name)
+            return
         try:
             self.close_device()
         except Exception:
