@@ -71,6 +71,16 @@ def gl_projection(camera: PinholeCamera, near_m: float, far_m: float) -> NDArray
     return P @ Rt
 
 
+def scaled_camera(camera: PinholeCamera, width: int, height: int) -> PinholeCamera:
+    """``camera`` with its image resampled to ``width`` x ``height`` px: the same rays through
+    the same normalised image positions (pixel centres at integers, so the principal point
+    moves by half a pixel's change in size)."""
+    sx, sy = width / camera.width, height / camera.height
+    S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+    return PinholeCamera(K=S @ camera.K, R=camera.R, t=camera.t, width=width, height=height,
+                         dist=camera.dist)
+
+
 def depth_buffer_to_z(depth01: NDArray[np.floating], near_m: float, far_m: float
                       ) -> NDArray[np.float64]:
     """Window depth in [0, 1] -> camera z (m); 1.0 (cleared) -> inf."""
@@ -103,10 +113,16 @@ class ReliefConfig:
     #: let faces that are not marched cut the proxy with their crop frustum too (they see
     #: the object inside it; removes phantom volume the marched faces cannot carve)
     carve_inactive: bool = True
+    #: draw into an internal framebuffer this fraction of the output size, then upscale it
+    #: bilinearly (the ray-march cost falls with the pixel count; 1.0 = draw directly)
+    render_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.proxy not in ("tight", "box"):
             raise ConfigError(f"ReliefConfig.proxy is '{self.proxy}'", hint="use 'tight' or 'box'")
+        if not 0.1 <= self.render_scale <= 1.0:
+            raise ConfigError(f"ReliefConfig.render_scale is {self.render_scale}",
+                              hint="use a fraction of the output size in [0.1, 1.0]")
 
 
 @dataclass
@@ -200,6 +216,26 @@ class ReliefRenderer:
         self._floor_vbo = ctx.buffer(quad.tobytes())
         self._floor_vao = ctx.vertex_array(self._floor_prog,
                                            [(self._floor_vbo, "3f", "in_pos")])
+
+        # render_scale < 1: draw into a smaller frame, then upscale it into the target
+        s = self.config.render_scale
+        self.internal_size = (max(1, round(width * s)), max(1, round(height * s)))
+        self._inner: tuple[moderngl.Framebuffer, moderngl.Texture, moderngl.Texture] | None = None
+        self._up_prog: moderngl.Program | None = None
+        self._up_vao: moderngl.VertexArray | None = None
+        if self.internal_size != (width, height):
+            colour = ctx.texture(self.internal_size, 4)
+            colour.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            colour.repeat_x = colour.repeat_y = False
+            depth = ctx.depth_texture(self.internal_size)
+            depth.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            depth.repeat_x = depth.repeat_y = False
+            depth.compare_func = ""
+            self._inner = (ctx.framebuffer(color_attachments=[colour], depth_attachment=depth),
+                           colour, depth)
+            self._up_prog = ctx.program(vertex_shader=load_shader("plate.vert"),
+                                        fragment_shader=load_shader("upscale.frag"))
+            self._up_vao = ctx.vertex_array(self._up_prog, [])
 
     # ------------------------------------------------------------------ inputs
     def set_background(self, background: tuple[int, int, int] | NDArray[np.uint8]) -> None:
@@ -385,14 +421,37 @@ class ReliefRenderer:
 
     def render(self, view_camera: PinholeCamera) -> None:
         """Draw the scene as ``view_camera`` sees it into the bound framebuffer (viewport =
-        the renderer's size); pending face uploads become visible now."""
-        self._swap_pending()
-        ctx = self.ctx
-        cfg = self.config
+        the renderer's size); pending face uploads become visible now. With
+        ``render_scale`` < 1 the scene is drawn at ``internal_size`` and upscaled into it."""
         if (view_camera.width, view_camera.height) != (self.width, self.height):
             raise ConfigError(f"view camera is {view_camera.width}x{view_camera.height}, the "
                               f"renderer draws {self.width}x{self.height}")
+        if self._inner is None:
+            self._draw_scene(view_camera)
+            return
+        assert self._up_prog is not None and self._up_vao is not None
+        ctx = self.ctx
+        target = ctx.fbo
+        fbo, colour, depth = self._inner
+        fbo.use()
+        self._draw_scene(scaled_camera(view_camera, *self.internal_size))
+        target.use()
         ctx.viewport = (0, 0, self.width, self.height)
+        ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.depth_func = "1"    # always: the upscaled frame replaces colour and depth
+        colour.use(0)
+        depth.use(1)
+        self._set(self._up_prog, "u_frame", 0)
+        self._set(self._up_prog, "u_depth", 1)
+        self._up_vao.render(moderngl.TRIANGLES, vertices=3)
+        ctx.depth_func = "<"
+
+    def _draw_scene(self, view_camera: PinholeCamera) -> None:
+        self._swap_pending()
+        ctx = self.ctx
+        cfg = self.config
+        ctx.viewport = (0, 0, view_camera.width, view_camera.height)
         ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
         ctx.depth_func = "<"
         if self._plate_tex is None:
@@ -526,7 +585,8 @@ class ReliefRenderer:
         self._progs.clear()
         for obj in (self._colour_tex, self._height_tex, self._plate_tex, self._box_vbo,
                     self._proxy_vbo, self._box_ibo, self._floor_vao, self._floor_vbo,
-                    self._plate_vao, self._plate_prog, self._floor_prog):
+                    self._plate_vao, self._plate_prog, self._floor_prog, self._up_vao,
+                    self._up_prog, *(self._inner or ())):
             if obj is not None:
                 obj.release()
 
