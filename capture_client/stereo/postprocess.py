@@ -162,9 +162,12 @@ def remove_spikes(disparity: F32, threshold_px: float = 2.0) -> F32:
 
 
 def fill_holes(disparity: F32, silhouette: BoolArray | None = None, max_iters: int = 24) -> F32:
-    """Fill invalid pixels inside the silhouette (everywhere if None) from valid neighbours:
-    each iteration gives every hole pixel touching valid ones the mean of its valid 3x3
-    neighbours. Values never come from outside the silhouette."""
+    """Fill invalid pixels inside the silhouette from valid neighbours: each iteration gives
+    every hole pixel touching valid ones the mean of its valid 3x3 neighbours. Values never
+    come from outside the silhouette. Without a silhouette only enclosed holes are filled
+    (invalid regions that do not touch the image border: the unmatched strip beside the
+    border of a general pair is no hole, and filling it was most of the 19 ms this step took
+    on a maskless 720x576 frame)."""
     out = _as_disp(disparity)
     if out.size == 0:
         return out
@@ -176,6 +179,10 @@ def fill_holes(disparity: F32, silhouette: BoolArray | None = None, max_iters: i
     target = ~known if sil is None else (sil & ~known)
     if not target.any() or not known.any():
         return out
+    if sil is None:
+        target = _enclosed(target)
+        if not target.any():
+            return out
     vals = np.where(known, out, 0.0).astype(np.float32)
     w = known.astype(np.float32)
     hh, ww = out.shape
@@ -199,6 +206,16 @@ def fill_holes(disparity: F32, silhouette: BoolArray | None = None, max_iters: i
     if sil is not None:
         res[~sil] = np.nan
     return res
+
+
+def _enclosed(holes: BoolArray) -> BoolArray:
+    """The connected (8-neighbour) regions of ``holes`` that do not touch the image border."""
+    hh, ww = holes.shape
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(holes.view(np.uint8), connectivity=8)
+    x, y, w, h = (stats[:, i] for i in range(4))
+    inner = (x > 0) & (y > 0) & (x + w < ww) & (y + h < hh)
+    inner[0] = False
+    return inner[labels]
 
 
 def smooth_within(disparity: F32, silhouette: BoolArray | None = None, sigma_px: float = 1.5,

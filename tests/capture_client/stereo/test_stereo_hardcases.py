@@ -164,3 +164,18 @@ def test_postprocess_rejects_bad_shapes() -> None:
         DisparityPostprocessor()(np.zeros((4, 4, 2), np.float32))
     with pytest.raises(ValueError):
         DisparityPostprocessor()(np.zeros((4, 4), np.float32), np.zeros((3, 3), bool))
+
+
+def test_nonfinite_pixels_invalidate_only_themselves() -> None:
+    p = plane_pair(64, 48, 3.25, seed=2)
+    left = p.left.astype(np.float32)
+    right = p.right.astype(np.float32)
+    left[20, 30] = np.nan
+    right[10, 40] = np.inf
+    clean = match(p.left, p.right, p.min_disparity, p.max_disparity)
+    d = match(left, right, p.min_disparity, p.max_disparity)
+    assert np.isnan(d[20, 30])
+    # the neighbours of the bad pixel keep their estimates
+    assert np.isfinite(d[19:22, 29:32]).sum() >= np.isfinite(clean[19:22, 29:32]).sum() - 1
+    lost = np.isfinite(clean) & ~np.isfinite(d)
+    assert lost.sum() <= 4

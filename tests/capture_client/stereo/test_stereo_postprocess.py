@@ -55,9 +55,15 @@ def test_fill_holes_inside_silhouette_only() -> None:
     assert np.max(np.abs(out[15:20, 15:25] - d[15:20, 15:25])) < 0.6
     # a hole wider than the iteration budget stays invalid, not invented
     big = d.copy()
-    big[:, 10:40] = np.nan
+    big[4:36, 10:40] = np.nan
     out2 = fill_holes(big, None, max_iters=3)
-    assert np.isnan(out2[:, 25]).all() and np.isfinite(out2[:, 12]).all()
+    assert np.isnan(out2[8:32, 25]).all() and np.isfinite(out2[4:36, 12]).all()
+    # without a silhouette only enclosed holes are holes: the strip at the border stays NaN
+    strip = d.copy()
+    strip[:, :6] = np.nan
+    strip[20, 20] = np.nan
+    out3 = fill_holes(strip, None)
+    assert np.isnan(out3[:, :6]).all() and abs(out3[20, 20] - d[20, 20]) < 0.6
 
 
 def test_smoothing_does_not_bleed_over_the_silhouette() -> None:
@@ -123,3 +129,20 @@ def test_depth_and_relief_through_the_rig(four_pair_scene) -> None:  # type: ign
     assert abs(float(z[5, 5]) - want) < 1e-3 and 500 < want < 10000
     h = disparity_to_height(d, rig)
     assert np.isnan(h[0, 0]) and np.nanmin(h) >= 0.0 and np.nanmax(h) <= 1.0
+
+
+def test_thin_limb_survives_specks_and_spikes() -> None:
+    """A 2 px limb beside a hole: not a speck (the silhouette is that thin) and not a spike
+    (its 5x5 window has too few valid neighbours to judge it)."""
+    d = np.full((40, 40), np.nan, np.float32)
+    sil = np.zeros((40, 40), bool)
+    sil[5:35, 5:20] = True                  # body
+    sil[5:35, 24:26] = True                 # limb, 2 px wide, 3 px gap
+    d[sil] = 4.0
+    d[5:35, 24:26] = 9.0
+    kept = remove_specks(d, 100, 1.0, sil, keep_thin_px=5)
+    assert np.all(kept[5:35, 24:26] == 9.0)
+    assert np.isnan(remove_specks(d, 100, 1.0, sil, keep_thin_px=0)[5:35, 24:26]).all()
+    assert np.all(remove_spikes(d, 2.0)[5:35, 24:26] == 9.0)
+    out = DisparityPostprocessor()(d, sil).disparity
+    assert np.all(np.abs(out[5:35, 24:26] - 9.0) < 0.01)
