@@ -158,7 +158,8 @@ def _frame_times(ctx: moderngl.Context, r: ReliefRenderer, view: Any, repeats: i
 
 def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int, int],
                   sizes: list[tuple[int, int]], counts: list[int], repeats: int,
-                  time_s: float = 0.5) -> list[dict[str, Any]]:
+                  time_s: float = 0.5, scales: Sequence[float] = (0.75, 0.5)
+                  ) -> list[dict[str, Any]]:
     from common.groundtruth import walker_for
     faces = ground_truth_faces(scene5, in_size, time_s)
     walker = walker_for(scene5)
@@ -172,21 +173,31 @@ def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int
         view = orbit_camera(scene5.box, az, el, 3.5, w, h, 50.0)
         truth = walker.render(view, time_s, noise=False)
         gt = np.where(truth.silhouette[..., None], truth.colour, plate).astype(np.uint8)
-        proxies = ["tight", "box"] if (w, h) == max(sizes) else ["tight"]
-        for proxy in proxies:
+        largest = (w, h) == max(sizes)
+        # (proxy, render_scale): the whole-box proxy and the scaled renders as in-run
+        # comparisons at the largest size
+        variants = [("tight", 1.0)] + ([("box", 1.0)] + [("tight", s) for s in scales]
+                                        if largest else [])
+        full: dict[int, NDArray[np.uint8]] = {}
+        for proxy, scale in variants:
             r = ReliefRenderer(ctx, w, h, scene5.box, background=scene5.background.plate_bgr,
-                               config=ReliefConfig(proxy=proxy))
+                               config=ReliefConfig(proxy=proxy, render_scale=scale))
             for n in counts:
                 r.set_faces(faces[:n])
                 ours = _render(r, view)
-                psnr, ssim = view_quality(ours, gt, truth.silhouette |
-                                          np.isfinite(r.read_depth_m()))
+                region = truth.silhouette | np.isfinite(r.read_depth_m())
+                psnr, ssim = view_quality(ours, gt, region)
+                if proxy == "tight" and scale == 1.0:
+                    full[n] = ours
+                psnr_full = view_quality(ours, full[n], region)[0] if n in full else \
+                    float("nan")
                 ms, spread, cpu_ms = _frame_times(ctx, r, view, repeats)
                 t0 = time.perf_counter()
                 r.update_face(faces[0])
                 upload_ms = (time.perf_counter() - t0) * 1e3
                 out.append({"kind": "speed", "width": w, "height": h, "faces": n,
                             "active_faces": len(r.active_faces(view)), "proxy": proxy,
+                            "render_scale": scale, "psnr_vs_full_db": psnr_full,
                             "projection": "frustum", "azimuth_deg": az, "elevation_deg": el,
                             "depth": "gt", "psnr_db": psnr, "ssim": ssim, "ms_median": ms,
                             "ms_spread": spread, "cpu_ms_median": cpu_ms, "fps": 1e3 / ms,
@@ -198,7 +209,8 @@ def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int
 
 
 def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int, int],
-                    azimuths: list[float], time_s: float, estimated: bool, repeats: int = 3
+                    azimuths: list[float], time_s: float, estimated: bool, repeats: int = 3,
+                    scales: Sequence[float] = (0.75, 0.5)
                     ) -> tuple[list[dict[str, Any]], list[NDArray[np.uint8]]]:
     from common.groundtruth import walker_for
     w, h = size
@@ -234,6 +246,7 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
             ms, _, cpu_ms = _frame_times(ctx, r, view, repeats)
             records.append({"kind": "quality", "width": w, "height": h, "faces": len(faces),
                             "active_faces": len(r.active_faces(view)), "proxy": "tight",
+                            "render_scale": 1.0,
                             "projection": projection, "azimuth_deg": az, "depth": depth,
                             "psnr_db": psnr, "ssim": ssim, "ms_median": ms,
                             "cpu_ms_median": cpu_ms, "fps": 1e3 / ms,
@@ -248,6 +261,26 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
                         cv2.FONT_HERSHEY_SIMPLEX, 0.4, (200, 200, 200), 1, cv2.LINE_AA)
             rows.append(row)
     r.release()
+    # render_scale: ground-truth relief drawn smaller and upscaled, against the same truth
+    for scale in scales:
+        r = ReliefRenderer(ctx, w, h, scene4.box, background=scene4.background.plate_bgr,
+                           config=ReliefConfig(render_scale=scale))
+        r.set_faces(gt_faces)
+        for az in azimuths:
+            view, sil, gt = truths[az]
+            ours = _render(r, view)
+            covered = np.isfinite(r.read_depth_m())
+            psnr, ssim = view_quality(ours, gt, sil | covered)
+            ms, _, cpu_ms = _frame_times(ctx, r, view, repeats)
+            records.append({"kind": "quality", "width": w, "height": h, "faces": len(gt_faces),
+                            "active_faces": len(r.active_faces(view)), "proxy": "tight",
+                            "render_scale": scale, "projection": "frustum",
+                            "azimuth_deg": az, "depth": "gt", "psnr_db": psnr, "ssim": ssim,
+                            "ms_median": ms, "cpu_ms_median": cpu_ms, "fps": 1e3 / ms,
+                            "convert_ms_per_face": 0.0,
+                            "coverage_iou": float((sil & covered).sum() /
+                                                  max(1, (sil | covered).sum()))})
+        r.release()
     fbo.release()
     return records, rows
 
@@ -258,7 +291,9 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
     import matplotlib.pyplot as plt
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     speed = [x for x in results if x["kind"] == "speed"]
-    labels = [f"{x['width']}x{x['height']}\n{x['faces']} f {x['proxy']}" for x in speed]
+    labels = [f"{x['width']}x{x['height']}\n{x['faces']} f {x['proxy']}"
+              f"{'' if x.get('render_scale', 1.0) == 1.0 else ' x' + str(x['render_scale'])}"
+              for x in speed]
     a.bar(range(len(speed)), [x["fps"] for x in speed],
           color=["C0" if x["proxy"] == "tight" else "C7" for x in speed])
     a.axhline(25, color="r", ls="--", label="25 fps target")
@@ -301,10 +336,12 @@ def main(argv: Sequence[str]) -> int:
                               0.5, not args.no_estimated, repeats=3 if args.quick else 7)
     results += q
     print(format_table([x for x in results if x["kind"] == "speed"],
-                       ["width", "height", "faces", "active_faces", "proxy", "ms_median",
-                        "cpu_ms_median", "fps", "psnr_db", "upload_ms_per_face"]))
+                       ["width", "height", "faces", "active_faces", "proxy", "render_scale",
+                        "ms_median", "cpu_ms_median", "fps", "psnr_db", "psnr_vs_full_db",
+                        "upload_ms_per_face"]))
     print()
-    print(format_table(q, ["width", "height", "depth", "projection", "azimuth_deg", "psnr_db",
+    print(format_table(q, ["width", "height", "depth", "projection", "render_scale",
+                           "azimuth_deg", "psnr_db",
                            "ssim", "coverage_iou", "ms_median", "convert_ms_per_face"]))
     write_report(args.json, results, bench="render", gl_renderer=ctx.info["GL_RENDERER"],
                  quick=args.quick)
