@@ -32,7 +32,8 @@ class PostprocessConfig:
     """Which post-processing steps run, and their parameters (px = disparity pixels).
 
     ``speck_max_px``: islands up to this many pixels whose disparities differ from their
-    surroundings by more than ``speck_diff_px`` are removed. ``spike_threshold_px``: a pixel
+    surroundings by more than ``speck_diff_px`` are removed, except where the silhouette is
+    thinner than ``speck_keep_thin_px`` (0 = nowhere). ``spike_threshold_px``: a pixel
     more than this from its 5x5 valid-neighbour median is removed. ``fill_max_iters``: hole
     filling grows valid values inward one pixel per iteration (holes wider than twice this
     stay NaN: explicit 'invalid' rather than invented depth). ``smooth_sigma_px``: spatial
