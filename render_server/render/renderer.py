@@ -114,7 +114,10 @@ class ReliefConfig:
     #: the object inside it; removes phantom volume the marched faces cannot carve)
     carve_inactive: bool = True
     #: draw into an internal framebuffer this fraction of the output size, then upscale it
-    #: bilinearly (the ray-march cost falls with the pixel count; 1.0 = draw directly)
+    #: bilinearly (the ray-march cost falls with the pixel count; 1.0 = draw directly, the
+    #: reference the GL tests hold). 0.5 at 720x576 on llvmpipe: ~0.45x the frame time,
+    #: ground-truth relief at 45 deg 32.5 dB against 32.9 dB at full size (bench render).
+    #: A plate image is drawn at the internal size too (slightly blurred).
     render_scale: float = 1.0
 
     def __post_init__(self) -> None:
