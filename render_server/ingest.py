@@ -7,6 +7,13 @@ zstd release the GIL). A frame that is not newer than the last one accepted from
 is dropped as late and counted — it is never shown after a newer one. Malformed or
 unknown-version messages are rejected, counted by reason and logged (rate-limited), and
 never stop the server. Decoded frames go to ``on_frame`` (the dual buffer's writer).
+
+With CURVE, each message carries the ZAP User-Id of the key its connection authenticated
+with (the allowlist file's name = the pair's name): a frame, hello or stats message whose
+pair is not that key's pair is rejected (``pair_key_mismatch``), so one client's key cannot
+speak for another pair. Frame sizes are bounded by :class:`common.codecs.CodecLimits` built
+from the scene's frame size (``IngestConfig.for_scene``): a header declaring a bigger frame
+is refused before anything is decoded or allocated.
 """
 
 from __future__ import annotations
@@ -17,12 +24,13 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import zmq
 import zmq.asyncio
 
 from common import wire
-from common.codecs import DecodedFrame
+from common.codecs import DEFAULT_LIMITS, CodecLimits, DecodedFrame
 from common.errors import WireError
 from common.security import CurveServerGuard, SecurityConfig
 from render_server.stats import ServerStats
@@ -39,6 +47,21 @@ class IngestConfig:
     decode_threads: int = 2
     rcvbuf_bytes: int = 4 * 1024 * 1024
     security: SecurityConfig = SecurityConfig()
+    limits: CodecLimits = DEFAULT_LIMITS
+
+    @classmethod
+    def for_scene(cls, scene: Any, bind: str, **kw: Any) -> IngestConfig:
+        """The scene's security and frame-size limits (see :func:`limits_for_scene`)."""
+        return cls(bind=bind, security=SecurityConfig.from_scene(scene),
+                   limits=limits_for_scene(scene), **kw)
+
+
+def limits_for_scene(scene: Any, slack: float = 1.25) -> CodecLimits:
+    """Decoder limits from the scene's ``[frames]`` size, with ``slack`` (+16 px) to spare:
+    full-size garbage is refused before its payload is decoded."""
+    w, h = int(scene.frames.width), int(scene.frames.height)
+    return CodecLimits(max_width_px=min(DEFAULT_LIMITS.max_width_px, int(w * slack) + 16),
+                       max_height_px=min(DEFAULT_LIMITS.max_height_px, int(h * slack) + 16))
 
 
 @dataclass(frozen=True)
@@ -136,13 +159,13 @@ class ZmqFrameReceiver:
         loop = asyncio.get_running_loop()
         while True:
             try:
-                batch = [await self._sock.recv_multipart(copy=True)]
+                batch = [self._unpack(await self._sock.recv_multipart(copy=False))]
                 # whatever else is already waiting: after a stall only the newest frame of
                 # each pair is worth decoding (latest wins; the others are counted)
                 while len(batch) < 64:
                     try:
-                        batch.append(self._sock.recv_multipart(flags=zmq.NOBLOCK, copy=True)
-                                     .result())
+                        batch.append(self._unpack(
+                            self._sock.recv_multipart(flags=zmq.NOBLOCK, copy=False).result()))
                     except zmq.Again:
                         break
             except asyncio.CancelledError:
@@ -152,8 +175,8 @@ class ZmqFrameReceiver:
                 await asyncio.sleep(0.01)
                 continue
             newest: dict[str, wire.FramePacket] = {}
-            for parts in batch:
-                msg = self._parse(parts)
+            for parts, user in batch:
+                msg = self._parse(parts, user)
                 if isinstance(msg, wire.FramePacket):
                     older = newest.get(msg.pair)
                     if older is not None and older.trigger_index < msg.trigger_index:
@@ -172,14 +195,40 @@ class ZmqFrameReceiver:
             for pkt in newest.values():
                 self._accept_frame(pkt, loop)
 
-    def _parse(self, parts: list[bytes]) -> wire.Message | None:
+    def _unpack(self, frames: list[zmq.Frame]) -> tuple[list[memoryview], str | None]:
+        """The parts (zero-copy views) and, with CURVE, the sender key's ZAP User-Id."""
+        user: str | None = None
+        if self.config.security.curve and frames:
+            try:
+                user = frames[0].get("User-Id")
+            except (zmq.ZMQError, UnicodeDecodeError):
+                user = ""
+        return [f.buffer for f in frames], user
+
+    def _parse(self, parts: list[memoryview] | list[bytes],
+               user: str | None = None) -> wire.Message | None:
         try:
-            return wire.parse(parts)
+            msg = wire.parse(parts)
         except WireError as exc:
             text = str(exc)
             reason = "version" if "protocol version" in text else "malformed"
             self._reject(reason, text)
             return None
+        pair = getattr(msg, "pair", None)
+        if user is not None and pair is not None and pair != user:
+            # an allowlisted key, but another pair's: it must not speak for this pair
+            self.stats.reject("pair_key_mismatch", user or "?")
+            self._log_reject("pair_key_mismatch", f"a {type(msg).__name__} for pair "
+                             f"'{pair}' came with key '{user}'")
+            return None
+        lim = self.config.limits
+        if isinstance(msg, wire.FramePacket) and (msg.width > lim.max_width_px
+                                                  or msg.height > lim.max_height_px):
+            # refused before it can supersede a good frame or reach a decoder
+            self._reject("size", f"pair '{msg.pair}' sent a {msg.width}x{msg.height} frame, "
+                         f"the scene allows up to {lim.max_width_px}x{lim.max_height_px}")
+            return None
+        return msg
 
     def _control(self, msg: wire.Message) -> None:
         if isinstance(msg, wire.ClientHello):
@@ -232,7 +281,7 @@ class ZmqFrameReceiver:
 
     def _decode_and_deliver(self, pkt: wire.FramePacket, receive_ns: int) -> None:
         try:
-            image = pkt.decode()
+            image = pkt.decode(self.config.limits)
         except WireError as exc:   # CodecError is a WireError
             self._reject("codec", f"pair '{pkt.pair}' frame {pkt.trigger_index}: {exc}")
             return

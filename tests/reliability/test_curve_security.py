@@ -127,3 +127,106 @@ def test_curve_accepts_allowlisted_client_and_counts_unknown(tmp_path: Path) -> 
     assert sum(v for k, v in reasons.items() if k.startswith("handshake")) >= 1, reasons  # plain
     assert "127.0.0.1" in snap["rejects_by_peer"]
     assert snap["pairs"]["front"]["received"] == 10
+
+
+def _packet_for(pair: str, trigger: int, size: tuple[int, int] = (32, 24)) -> wire.FramePacket:
+    w, h = size
+    return wire.FramePacket.from_images(
+        pair=pair, trigger_index=trigger, capture_ns=1, send_ns=1, calibration_id="c",
+        bgr=np.full((h, w, 3), 90, np.uint8), mask=np.ones((h, w), bool),
+        height01=np.full((h, w), 0.5, np.float32))
+
+
+def test_curve_key_is_tied_to_its_pair(tmp_path: Path) -> None:
+    """An allowlisted key speaks for its own pair only: 'right''s key claiming 'front' is
+    refused (frames, hello and stats), counted as pair_key_mismatch with the key's name."""
+    keys = tmp_path / "keys"
+    generate_keys(keys, ["front", "right"])
+    sec = SecurityConfig("curve", keys)
+
+    async def run() -> tuple[ServerStats, list[IngestedFrame], ZmqFrameReceiver]:
+        ctx = zmq.asyncio.Context()
+        stats = ServerStats(["front", "right"])
+        got: list[IngestedFrame] = []
+        rx = ZmqFrameReceiver(IngestConfig(bind="tcp://127.0.0.1:*", security=sec), stats,
+                              got.append, context=ctx)
+        await rx.start()
+        assert rx.bound_endpoint is not None
+        liar = ZmqFrameSender(SenderConfig(server=rx.bound_endpoint, security=sec,
+                                           key_name="right"), context=ctx)
+        honest = ZmqFrameSender(SenderConfig(server=rx.bound_endpoint, security=sec,
+                                             key_name="front"), context=ctx)
+        hello = wire.ClientHello(pair="front", client_id="liar", calibration_id="c",
+                                 width=32, height=24, fps=25.0)
+        assert await liar.send_when_connected(hello.serialize(), timeout_s=0.5)
+        await asyncio.sleep(0.1)
+        await liar.send_parts(wire.ClientStats(pair="front", sent_ns=1,
+                                               counters={"sent": 99}).serialize())
+        for i in range(5):
+            await liar.send(_packet_for("front", 100 + i))      # claims another pair
+            await liar.send(_packet_for("right", 1 + i))        # its own pair: accepted
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.2)
+        assert await honest.send_when_connected(_packet_for("front", 1).serialize(), 0.5)
+        for i in range(1, 5):
+            await honest.send(_packet_for("front", 1 + i))
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.3)
+        liar.stop()
+        honest.stop()
+        await rx.stop()
+        ctx.term()
+        return stats, got, rx
+
+    stats, got, rx = asyncio.run(run())
+    snap = stats.snapshot()
+    assert snap["pairs"]["right"]["received"] == 5, snap
+    assert [f.trigger_index for f in got if f.pair == "right"] == [1, 2, 3, 4, 5]
+    # the honest key's frames all arrive (its first may be superseded by the second, latest
+    # wins); none of the liar's 'front' frames (100..104) does
+    front = [f.trigger_index for f in got if f.pair == "front"]
+    assert front[-4:] == [2, 3, 4, 5] and snap["pairs"]["front"]["received"] == 5
+    assert snap["reject_reasons"].get("pair_key_mismatch") == 5 + 2   # frames + hello + stats
+    assert snap["rejects_by_peer"].get("right") == 7
+    assert "front" not in rx.clients and "front" not in rx.client_stats
+
+
+def test_frames_larger_than_the_scene_are_refused_before_decoding(tmp_path: Path) -> None:
+    from common.codecs import CodecLimits
+    from render_server.ingest import limits_for_scene
+    scene = parse_scene({**SCENE, "frames": {"width": 64, "height": 48}})
+    lim = limits_for_scene(scene)
+    assert (lim.max_width_px, lim.max_height_px) == (96, 76)
+    cfg = IngestConfig.for_scene(scene, "tcp://127.0.0.1:*")
+    assert cfg.limits == lim and not cfg.security.curve
+    assert limits_for_scene(parse_scene(SCENE)) == CodecLimits(916, 736)   # 720x576 default
+
+    async def run() -> tuple[ServerStats, list[IngestedFrame]]:
+        ctx = zmq.asyncio.Context()
+        stats = ServerStats(["front"])
+        got: list[IngestedFrame] = []
+        rx = ZmqFrameReceiver(cfg, stats, got.append, context=ctx)
+        await rx.start()
+        assert rx.bound_endpoint is not None
+        tx = ZmqFrameSender(SenderConfig(server=rx.bound_endpoint), context=ctx)
+        tx.start()
+        await asyncio.sleep(0.2)
+        await asyncio.sleep(0.05)
+        await tx.send(_packet_for("front", 1, (64, 48)))
+        await asyncio.sleep(0.05)
+        await tx.send(_packet_for("front", 2, (200, 48)))     # wider than the scene allows
+        await asyncio.sleep(0.05)
+        await tx.send(_packet_for("front", 3, (64, 400)))     # taller
+        await asyncio.sleep(0.05)
+        await tx.send(_packet_for("front", 4, (80, 60)))      # within the slack
+        await asyncio.sleep(0.4)
+        tx.stop()
+        await rx.stop()
+        ctx.term()
+        return stats, got
+
+    stats, got = asyncio.run(run())
+    assert [f.trigger_index for f in got] == [1, 4]
+    snap = stats.snapshot()
+    assert snap["reject_reasons"].get("size") == 2
+    assert snap["pairs"]["front"]["received"] == 2
