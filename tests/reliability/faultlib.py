@@ -8,14 +8,19 @@ import json
 import os
 import random
 import socket
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 import zmq
+from numpy.typing import NDArray
 
+from capture_client.sources.base import SourceConfig, ThreadedFrameSource
+from common.errors import DeviceError
 from common.launch import ProcessGroup, free_port, write_run_scene
 
 
@@ -145,3 +150,45 @@ def env_without_display() -> dict[str, str]:
     env = dict(os.environ)
     env.pop("DISPLAY", None)
     return env
+
+
+class ClockCamera(ThreadedFrameSource):
+    """A triggered camera: frame k fires at k periods of CLOCK_MONOTONIC, id k, so both
+    cameras of a pair agree across restarts. ``fault`` after ``after`` frames of the first
+    opening: 'stall' hangs in the driver until released, 'raise' raises DeviceError;
+    ``open_failures`` reopenings fail before one succeeds."""
+
+    def __init__(self, name: str, *, fps: float, fault: str | None = None, after: int = 10,
+                 open_failures: int = 0, size: tuple[int, int] = (8, 8)) -> None:
+        super().__init__(SourceConfig(name=name, fps=fps))
+        self.period_ns = int(1e9 / fps)
+        self.size = size
+        self.fault, self.after, self.open_failures = fault, after, open_failures
+        self.opens = 0
+        self.read = 0
+        self.release = threading.Event()
+        self.fault_at: float | None = None
+        self.last_k = -1
+        self.fault_k = -1
+
+    def open_device(self) -> None:
+        self.opens += 1
+        if self.opens > 1 and self.open_failures > 0:
+            self.open_failures -= 1
+            raise DeviceError(f"camera {self.name} not found (still unplugged)")
+
+    def read_frame(self) -> tuple[NDArray[np.uint8], int | None, int | None]:
+        if self.opens == 1 and self.fault and self.read >= self.after:
+            if self.fault_at is None:
+                self.fault_at, self.fault_k = time.monotonic(), self.last_k
+            if self.fault == "stall":
+                self.release.wait(10)       # a hung driver call
+            else:
+                raise DeviceError(f"camera {self.name}: read failed (device vanished)")
+        self.read += 1
+        k = time.monotonic_ns() // self.period_ns + 1
+        time.sleep(max(0.0, (k * self.period_ns - time.monotonic_ns()) / 1e9))
+        self.last_k = int(k)
+        w, h = self.size
+        image = np.random.default_rng(int(k)).integers(0, 255, (h, w, 3), np.uint8)
+        return image, k * self.period_ns, int(k)

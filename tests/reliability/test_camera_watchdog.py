@@ -4,61 +4,18 @@ it with backoff, and pairs flow again while the other camera went on being read.
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 
-import numpy as np
 import pytest
-from numpy.typing import NDArray
+from faultlib import ClockCamera
 
-from capture_client.sources.base import SourceConfig, ThreadedFrameSource
 from capture_client.sync import StereoCapture, SyncGate, TriggerPairer, WatchdogConfig
-from common.errors import DeviceError
 
 FPS = 50.0
-PERIOD_NS = int(1e9 / FPS)
-
-
-class ClockCamera(ThreadedFrameSource):
-    """A triggered camera: frame k fires at k periods of CLOCK_MONOTONIC, id k, so both
-    cameras of a pair agree across restarts. ``fault`` after ``after`` frames of the first
-    opening: 'stall' hangs in the driver until released, 'raise' raises DeviceError;
-    ``open_failures`` reopenings fail before one succeeds."""
-
-    def __init__(self, name: str, *, fault: str | None = None, after: int = 10,
-                 open_failures: int = 0) -> None:
-        super().__init__(SourceConfig(name=name, fps=FPS))
-        self.fault, self.after, self.open_failures = fault, after, open_failures
-        self.opens = 0
-        self.read = 0
-        self.release = threading.Event()
-        self.fault_at: float | None = None
-        self.last_k = -1
-        self.fault_k = -1
-
-    def open_device(self) -> None:
-        self.opens += 1
-        if self.opens > 1 and self.open_failures > 0:
-            self.open_failures -= 1
-            raise DeviceError(f"camera {self.name} not found (still unplugged)")
-
-    def read_frame(self) -> tuple[NDArray[np.uint8], int | None, int | None]:
-        if self.opens == 1 and self.fault and self.read >= self.after:
-            if self.fault_at is None:
-                self.fault_at, self.fault_k = time.monotonic(), self.last_k
-            if self.fault == "stall":
-                self.release.wait(10)       # a hung driver call
-            else:
-                raise DeviceError(f"camera {self.name}: read failed (device vanished)")
-        self.read += 1
-        k = time.monotonic_ns() // PERIOD_NS + 1
-        time.sleep(max(0.0, (k * PERIOD_NS - time.monotonic_ns()) / 1e9))
-        self.last_k = int(k)
-        return np.full((8, 8, 3), k % 256, np.uint8), k * PERIOD_NS, int(k)
 
 
 async def _run(right: ClockCamera, seconds: float) -> tuple[list[tuple[float, int]], StereoCapture]:
-    left = ClockCamera("front.left")
+    left = ClockCamera("front.left", fps=FPS)
     pairer = TriggerPairer("hardware", 5_000_000)
     cap = StereoCapture(left, right, pairer, gate=SyncGate(pairer, stable_pairs=3),
                         watchdog=WatchdogConfig(stall_s=0.3, backoff_s=0.1, max_backoff_s=0.4))
@@ -81,7 +38,7 @@ async def _run(right: ClockCamera, seconds: float) -> tuple[list[tuple[float, in
 
 @pytest.mark.parametrize("fault", ["stall", "raise"])
 def test_faulty_camera_is_restarted_and_pairs_resume(fault: str) -> None:
-    right = ClockCamera("front.right", fault=fault, after=15,
+    right = ClockCamera("front.right", fps=FPS, fault=fault, after=15,
                         open_failures=1 if fault == "raise" else 0)
     got, cap = asyncio.run(_run(right, 2.2))
     assert right.fault_at is not None
@@ -113,10 +70,10 @@ def test_faulty_camera_is_restarted_and_pairs_resume(fault: str) -> None:
 
 
 def test_backoff_doubles_and_caps_while_camera_stays_away() -> None:
-    right = ClockCamera("front.right", fault="raise", after=5, open_failures=100)
+    right = ClockCamera("front.right", fps=FPS, fault="raise", after=5, open_failures=100)
 
     async def run() -> tuple[StereoCapture, list[float]]:
-        left = ClockCamera("front.left")
+        left = ClockCamera("front.left", fps=FPS)
         pairer = TriggerPairer("hardware", 5_000_000)
         cap = StereoCapture(left, right, pairer, watchdog=WatchdogConfig(
             stall_s=0.3, backoff_s=0.05, max_backoff_s=0.2))
