@@ -152,10 +152,11 @@ def test_curve_key_is_tied_to_its_pair(tmp_path: Path) -> None:
                               got.append, context=ctx)
         await rx.start()
         assert rx.bound_endpoint is not None
+        # a deep send queue: this test is about who may send, not about a busy socket
         liar = ZmqFrameSender(SenderConfig(server=rx.bound_endpoint, security=sec,
-                                           key_name="right"), context=ctx)
+                                           key_name="right", sndhwm=64), context=ctx)
         honest = ZmqFrameSender(SenderConfig(server=rx.bound_endpoint, security=sec,
-                                             key_name="front"), context=ctx)
+                                             key_name="front", sndhwm=64), context=ctx)
         hello = wire.ClientHello(pair="front", client_id="liar", calibration_id="c",
                                  width=32, height=24, fps=25.0)
         assert await liar.send_when_connected(hello.serialize(), timeout_s=0.5)
@@ -172,6 +173,7 @@ def test_curve_key_is_tied_to_its_pair(tmp_path: Path) -> None:
             await honest.send(_packet_for("front", 1 + i))
             await asyncio.sleep(0.02)
         await asyncio.sleep(0.3)
+        assert liar.stats.dropped_busy == honest.stats.dropped_busy == 0
         liar.stop()
         honest.stop()
         await rx.stop()
@@ -208,7 +210,7 @@ def test_frames_larger_than_the_scene_are_refused_before_decoding(tmp_path: Path
         rx = ZmqFrameReceiver(cfg, stats, got.append, context=ctx)
         await rx.start()
         assert rx.bound_endpoint is not None
-        tx = ZmqFrameSender(SenderConfig(server=rx.bound_endpoint), context=ctx)
+        tx = ZmqFrameSender(SenderConfig(server=rx.bound_endpoint, sndhwm=64), context=ctx)
         tx.start()
         await asyncio.sleep(0.2)
         await asyncio.sleep(0.05)
