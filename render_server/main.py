@@ -33,7 +33,7 @@ from common.scene import SceneConfig, load_scene
 from common.security import SecurityConfig
 from render_server.dual_buffer import DualBuffer, FrameSet
 from render_server.ingest import IngestConfig, IngestedFrame, ZmqFrameReceiver
-from render_server.render import FaceTexture, GilFreeFinish, ReliefRenderer
+from render_server.render import FaceTexture, GilFreeFinish, ReliefConfig, ReliefRenderer
 from render_server.stats import ServerStats
 from render_server.trigger import TriggerClock
 from render_server.viewer.hud import HudState
@@ -58,6 +58,7 @@ class ServerOptions:
     trigger: bool
     control: str = "scripted"
     video: bool = True
+    render_scale: float = 1.0
 
 
 def load_plate(scene: SceneConfig) -> tuple[int, int, int] | np.ndarray:
@@ -253,7 +254,8 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                                       video=opts.video, video_fps=scene.frames.fps),
                          headless=opts.headless)
     renderer = ReliefRenderer(viewer.ctx, opts.width, opts.height, scene.box,
-                              background=load_plate(scene))
+                              background=load_plate(scene),
+                              config=ReliefConfig(render_scale=opts.render_scale))
     control = ViewControl(scene, opts, window=getattr(viewer, "glfw_window", None))
     hud = HudFeed(stats)
     finish = GilFreeFinish(viewer.ctx)
@@ -335,6 +337,19 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     return snap
 
 
+def _render_scale(text: str, width: int) -> float:
+    if text == "auto":
+        return 0.5 if width >= 640 else 1.0
+    try:
+        value = float(text)
+    except ValueError:
+        raise ConfigError(f"must be 'auto' or a number in 0.1..1, got '{text}'",
+                          key="--render-scale") from None
+    if not 0.1 <= value <= 1.0:
+        raise ConfigError(f"must be within 0.1..1, got {value}", key="--render-scale")
+    return value
+
+
 def main(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="relief server", description=__doc__.split("\n")[0])
     parser.add_argument("--scene", required=True, help="scene TOML")
@@ -355,6 +370,10 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--control", default=None,
                         help="view control: scripted, or inputs joined by '+' (keyboard, wheel, "
                              "joystick); default: keyboard+wheel in a window, scripted headless")
+    parser.add_argument("--render-scale", default="auto",
+                        help="draw the relief at this fraction of the view size and upscale "
+                             "(auto: 0.5 for views 640 px wide or more, where it costs ~0.5 dB "
+                             "and halves the render time on a CPU; else 1)")
     parser.add_argument("--no-video", action="store_true",
                         help="headless: PNG frames only, no video file")
     args = parser.parse_args(list(argv))
@@ -369,7 +388,8 @@ def main(argv: Sequence[str]) -> int:
                          orbit_deg_per_s=args.orbit_deg_per_s, trigger=not args.no_trigger,
                          control=args.control or ("scripted" if args.headless
                                                   else "keyboard+wheel"),
-                         video=not args.no_video)
+                         video=not args.no_video,
+                         render_scale=_render_scale(args.render_scale, w))
     snap = run_server(scene, opts)
     print(json.dumps({k: snap[k] for k in ("frames_received", "frames_displayed", "drops",
                                            "rejects", "render_fps")}))
