@@ -34,9 +34,9 @@ def test_client_process_recovers_from_failing_and_hanging_cameras(tmp_path: Path
     pull.bind(f"tcp://127.0.0.1:{port}")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(HERE), os.environ.get("PYTHONPATH", "")])}
-    # right raises after 25 frames (~2.5 s), left hangs after 60 (~6 s)
+    # right raises after 20 frames (~2 s), left hangs after 45 (~4.5 s)
     proc = subprocess.Popen(
-        [sys.executable, str(HERE / "faulty_client.py"), "right:raise:25,left:stall:60", "--",
+        [sys.executable, str(HERE / "faulty_client.py"), "right:raise:20,left:stall:45", "--",
          "--scene", str(scene), "--pair", "front", "--workers", "1"],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     frames: list[tuple[float, int]] = []
@@ -53,7 +53,7 @@ def test_client_process_recovers_from_failing_and_hanging_cameras(tmp_path: Path
                 frames.append((time.monotonic(), msg.trigger_index))
             elif isinstance(msg, wire.ClientStats):
                 last_stats = dict(msg.counters)
-            if frames and time.monotonic() - frames[0][0] > 11.0:
+            if frames and time.monotonic() - frames[0][0] > 9.0:
                 break
     finally:
         proc.send_signal(signal.SIGTERM)
