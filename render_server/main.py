@@ -30,7 +30,6 @@ from common.cli import parse_size
 from common.errors import ConfigError, ReliefError
 from common.geometry import StereoRig
 from common.scene import SceneConfig, load_scene
-from common.security import SecurityConfig
 from render_server.dual_buffer import DualBuffer, FrameSet
 from render_server.ingest import IngestConfig, IngestedFrame, ZmqFrameReceiver
 from render_server.render import FaceTexture, GilFreeFinish, ReliefConfig, ReliefRenderer
@@ -88,7 +87,7 @@ class ServerServices:
         self._thread = threading.Thread(target=self.loop.run_forever, name="server-loop",
                                         daemon=True)
         self.receiver = ZmqFrameReceiver(
-            IngestConfig(bind=opts.bind, security=SecurityConfig.from_scene(scene)), stats,
+            IngestConfig.for_scene(scene, opts.bind), stats,
             self._on_frame)
         self.clock = TriggerClock(scene.server.trigger_address, scene.frames.fps) \
             if opts.trigger else None
