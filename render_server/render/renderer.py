@@ -181,6 +181,7 @@ class ReliefRenderer:
         self._colour_tex: moderngl.TextureArray | None = None
         self._height_tex: moderngl.TextureArray | None = None
         self.frames_rendered = 0
+        self._gil_free_finish = GilFreeFinish(ctx)
 
         # one relief program per marched-face count (N_FACES is a compile-time constant)
         self._relief_src = (load_shader("relief.vert"), load_shader("relief.frag"))
@@ -438,6 +439,9 @@ class ReliefRenderer:
         fbo, colour, depth = self._inner
         fbo.use()
         self._draw_scene(scaled_camera(view_camera, *self.internal_size))
+        # the upscale samples that frame: wait for it here with the GIL released, or the
+        # next draw call waits inside moderngl holding it (and starves the decode threads)
+        self._gil_free_finish()
         target.use()
         ctx.viewport = (0, 0, self.width, self.height)
         ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
