@@ -339,13 +339,15 @@ class ReliefRenderer:
         rx, ry, rw, rh = region
         # the layer holds exactly `height` inside region and empty texels outside it
         slot.pending_bounds = face_bounds(height, (rx, ry))
-        if slot.pbo_colour is None or slot.pbo_colour.size < colour.nbytes:
-            slot.pbo_colour = self.ctx.buffer(reserve=w * h * 4, dynamic=True)
-        if slot.pbo_height is None or slot.pbo_height.size < height.nbytes:
-            slot.pbo_height = self.ctx.buffer(reserve=w * h * 4, dynamic=True)
-        slot.pbo_colour.orphan()
+        if slot.pbo_colour is None:
+            slot.pbo_colour = self.ctx.buffer(reserve=colour.nbytes, dynamic=True)
+        if slot.pbo_height is None:
+            slot.pbo_height = self.ctx.buffer(reserve=height.nbytes, dynamic=True)
+        # orphan to exactly what this upload needs: a whole-frame buffer would be
+        # reallocated (and held under the GIL) on every upload for a crop-sized write
+        slot.pbo_colour.orphan(colour.nbytes)
         slot.pbo_colour.write(colour)
-        slot.pbo_height.orphan()
+        slot.pbo_height.orphan(height.nbytes)
         slot.pbo_height.write(height)
         self._colour_tex.write(slot.pbo_colour, viewport=(rx, ry, layer, rw, rh, 1))
         self._height_tex.write(slot.pbo_height, viewport=(rx, ry, layer, rw, rh, 1))
