@@ -8,6 +8,8 @@ and to ``DIR/video.mp4`` (mp4v) or ``DIR/video.avi`` (MJPG) when OpenCV has such
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 from pathlib import Path
 
 import cv2
@@ -31,6 +33,12 @@ class HeadlessViewer(Viewer):
                                   ) from exc
         self.ctx = ctx
         self._init_gl()
+        from render_server.render.renderer import GilFreeFinish
+        self._gl_finish = GilFreeFinish(ctx)
+        # encoding PNG / video happens on a writer thread (cv2 releases the GIL), so the
+        # render loop never waits for it; the bounded queue pushes back, nothing is dropped
+        self._writes: queue.Queue[tuple[str, object] | None] = queue.Queue(maxsize=8)
+        self._writer: threading.Thread | None = None
         self._video: cv2.VideoWriter | None = None
         self.video_path: Path | None = None
         self.frames_written = 0
@@ -62,19 +70,44 @@ class HeadlessViewer(Viewer):
         out = self.config.out_dir
         if out is None:
             return
-        bgr = None
         every = self.config.png_every
-        if every > 0 and (self.frames_shown - 1) % every == 0:
-            bgr = self.read_rgb()[..., ::-1]
-            cv2.imwrite(str(Path(out) / "frames" / f"frame_{self.frames_shown - 1:06d}.png"),
-                        bgr)
+        png = every > 0 and (self.frames_shown - 1) % every == 0
+        if not png and self._video is None:
+            return
+        self._gl_finish()   # wait for the frame with the GIL released, then read it back
+        bgr = self.read_rgb()[..., ::-1].copy()
+        if self._writer is None:
+            self._writer = threading.Thread(target=self._write_loop, name="frame-writer",
+                                            daemon=True)
+            self._writer.start()
+        if png:
+            path = Path(out) / "frames" / f"frame_{self.frames_shown - 1:06d}.png"
+            self._writes.put(("png", (path, bgr)))
             self.frames_written += 1
         if self._video is not None:
-            if bgr is None:
-                bgr = self.read_rgb()[..., ::-1]
-            self._video.write(bgr.copy())
+            self._writes.put(("video", bgr))
+
+    def _write_loop(self) -> None:
+        while True:
+            item = self._writes.get()
+            if item is None:
+                return
+            kind, data = item
+            try:
+                if kind == "png":
+                    path, img = data  # type: ignore[misc]
+                    if not cv2.imwrite(str(path), img):
+                        log.error("could not write frame %s", path)
+                elif self._video is not None:
+                    self._video.write(data)
+            except cv2.error as exc:
+                log.error("frame writer: %s", exc)
 
     def _finish(self) -> None:
+        if self._writer is not None:
+            self._writes.put(None)
+            self._writer.join()
+            self._writer = None
         if self._video is not None:
             self._video.release()
             self._video = None
