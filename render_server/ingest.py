@@ -33,6 +33,7 @@ from common import wire
 from common.codecs import DEFAULT_LIMITS, CodecLimits, DecodedFrame
 from common.errors import WireError
 from common.security import CurveServerGuard, SecurityConfig
+from common.tasks import cancel_and_wait
 from render_server.stats import ServerStats
 
 log = logging.getLogger(__name__)
@@ -128,12 +129,7 @@ class ZmqFrameReceiver:
 
     async def stop(self) -> None:
         task, self._task = self._task, None
-        if task is not None:
-            task.cancel()
-            try:
-                await task
-            except asyncio.CancelledError:
-                pass
+        await cancel_and_wait(task)
         if self._inflight:
             await asyncio.gather(*self._inflight, return_exceptions=True)
         if self._guard is not None:

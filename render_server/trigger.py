@@ -17,6 +17,7 @@ import zmq
 import zmq.asyncio
 
 from common import wire
+from common.tasks import cancel_and_wait
 
 log = logging.getLogger(__name__)
 
@@ -46,12 +47,7 @@ class TriggerClock:
 
     async def stop(self) -> None:
         task, self._task = self._task, None
-        if task is not None:
-            task.cancel()
-            try:
-                await task
-            except asyncio.CancelledError:
-                pass
+        await cancel_and_wait(task)
         if self._sock is not None:
             self._sock.close(linger=0)
             self._sock = None
