@@ -34,7 +34,7 @@ from capture_client.sync import (
     WatchdogConfig,
 )
 from common import wire
-from common.cli import parse_size
+from common.cli import parse_size, summary
 from common.errors import ConfigError, SourceEnded
 from common.geometry import StereoRig
 from common.scene import PairConfig, SceneConfig, load_scene
@@ -241,7 +241,7 @@ async def _main_async(scene: SceneConfig, face: str, opts: ClientOptions) -> dic
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief client", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="relief client", description=summary(__doc__))
     parser.add_argument("--scene", required=True, help="scene TOML")
     parser.add_argument("--pair", required=True, help="which camera pair (box face) this is")
     parser.add_argument("--server", default=None,

@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from common import wire
-from common.cli import parse_size
+from common.cli import parse_size, summary
 from common.errors import ConfigError
 from common.geometry import StereoRig
 from common.groundtruth import walker_for
@@ -65,7 +65,7 @@ def record_ground_truth(scene: SceneConfig, face: str, out: Path, frames: int, *
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief record", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="relief record", description=summary(__doc__))
     parser.add_argument("--scene", required=True, help="scene TOML")
     parser.add_argument("--pair", required=True, help="camera pair (box face)")
     parser.add_argument("--out", required=True, help="recording file to write")

@@ -28,6 +28,7 @@ from typing import Any
 import zmq
 
 from common import wire
+from common.cli import summary
 from common.errors import ConfigError, WireError
 from common.netsim import NetworkLink, star_network
 from common.recording import RecordingReader
@@ -219,7 +220,7 @@ class Replayer:
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief replay", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="relief replay", description=summary(__doc__))
     parser.add_argument("recordings", nargs="+", help="recording files, one per pair")
     parser.add_argument("--server", required=True, help="the server's address")
     parser.add_argument("--net", default="", help="simulated network spec, e.g. "

@@ -20,6 +20,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from common.cli import summary
 from common.errors import ReliefError
 
 #: kind -> module with ``main(argv) -> int``
@@ -127,7 +128,7 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief bench", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="relief bench", description=summary(__doc__))
     parser.add_argument("kind", choices=sorted(BENCHES), help="which benchmark")
     args, rest = parser.parse_known_args(list(argv))
     try:

@@ -35,6 +35,11 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
 }
 
 
+def summary(doc: str | None) -> str:
+    """The first line of a module docstring, without reST markup, for ``--help``."""
+    return (doc or "").strip().split("\n")[0].replace("``", "")
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """'720x576' -> (720, 576), for every ``--size`` option; a clear error otherwise."""
     try:

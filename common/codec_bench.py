@@ -25,6 +25,7 @@ import numpy.typing as npt
 
 from common import codecs, wire
 from common.bench import format_table, time_call, write_report
+from common.cli import summary
 from common.codecs import DepthCodec
 
 BUDGET_BYTES = 100_000
@@ -259,7 +260,7 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief bench codec", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="relief bench codec", description=summary(__doc__))
     parser.add_argument("--json", help="write the bench JSON here")
     parser.add_argument("--plot", help="write the figure (PNG) here")
     parser.add_argument("--quick", action="store_true", help="fewer variants, frames and runs")

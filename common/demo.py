@@ -19,12 +19,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from common.cli import parse_size
+from common.cli import summary as cli_summary
 from common.errors import ConfigError
 from common.launch import ProcessGroup, free_port, write_run_scene
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief demo", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="relief demo", description=cli_summary(__doc__))
     parser.add_argument("--pairs", type=int, default=4, help="camera pairs (1-5, default 4)")
     parser.add_argument("--fps", type=float, default=10.0,
                         help="capture rate (default 10: four live pairs on a 2-core machine)")

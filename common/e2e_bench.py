@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from common.bench import format_table, write_report
-from common.cli import parse_size
+from common.cli import parse_size, summary
 from common.launch import ProcessGroup, free_port, write_run_scene
 
 COLUMNS = ("run", "pairs", "fps", "width", "height", "net", "frames_sent", "frames_displayed",
@@ -180,7 +180,7 @@ def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief bench e2e", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="relief bench e2e", description=summary(__doc__))
     parser.add_argument("--json", required=True, help="where to write the results")
     parser.add_argument("--plot", default=None, help="latency and bandwidth over time (PNG)")
     parser.add_argument("--quick", action="store_true", help="short runs (about 30 s)")

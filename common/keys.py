@@ -19,6 +19,7 @@ from pathlib import Path
 import zmq
 import zmq.auth
 
+from common.cli import summary
 from common.errors import ConfigError
 from common.security import CLIENTS_DIR, SERVER_KEY_NAME, check_key_name
 
@@ -55,7 +56,7 @@ def generate_keys(out: Path, clients: Sequence[str], *, force: bool = False) -> 
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief keys", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="relief keys", description=summary(__doc__))
     parser.add_argument("--out", required=True, help="folder for the keys (the scene's keys_dir)")
     parser.add_argument("--clients", required=True,
                         help="comma-separated client key names, one per pair: front,right,...")

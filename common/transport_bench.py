@@ -23,6 +23,7 @@ from typing import Any
 import zmq
 
 from common.bench import format_table, write_report
+from common.cli import summary
 from common.launch import free_port
 
 
@@ -129,7 +130,7 @@ def _run(pattern: str, *, hwm: int, fps: float, size: int, seconds: float, stall
 
 def main(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="relief bench transport",
-                                     description=__doc__.split("\n")[0])
+                                     description=summary(__doc__))
     parser.add_argument("--json", required=True)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--size", type=int, default=60_000, help="message bytes")

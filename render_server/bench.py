@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from common import wire
 from common.bench import format_table, time_call, write_report
+from common.cli import summary
 from common.geometry import StereoRig, scene_rigs
 from common.scene import SceneConfig, load_scene
 from render_server.render import (
@@ -317,7 +318,7 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
 
 
 def main(argv: Sequence[str]) -> int:
-    ap = argparse.ArgumentParser(prog="relief bench render", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="relief bench render", description=summary(__doc__))
     ap.add_argument("--json", type=Path, help="write results here")
     ap.add_argument("--plot", type=Path, help="figure: fps per size / faces, PSNR by azimuth")
     ap.add_argument("--grid", type=Path, help="picture grid (default: next to --json)")

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from common.camera import PinholeCamera
-from common.cli import parse_size
+from common.cli import parse_size, summary
 from common.errors import ConfigError, ReliefError
 from common.geometry import StereoRig
 from common.scene import SceneConfig, load_scene
@@ -350,7 +350,7 @@ def _render_scale(text: str, width: int) -> float:
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief server", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="relief server", description=summary(__doc__))
     parser.add_argument("--scene", required=True, help="scene TOML")
     parser.add_argument("--bind", default=None, help="ZeroMQ bind address (default: scene's)")
     parser.add_argument("--headless", action="store_true", help="no window: render offscreen")

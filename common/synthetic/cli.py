@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from common.cli import parse_size
+from common.cli import parse_size, summary
 from common.errors import ConfigError
 from common.groundtruth import stereo_sample
 from common.scene import default_scene_path, load_scene
@@ -33,7 +33,7 @@ from common.synthetic import HARD_CASES
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief synth", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="relief synth", description=summary(__doc__))
     parser.add_argument("--scene", default=str(default_scene_path()),
                         help="scene TOML (default: the built-in 4-pair synthetic scene)")
     parser.add_argument("--frames", type=int, default=4, help="number of frames (default 4)")

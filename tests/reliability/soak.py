@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from faultlib import Rig, read_stats, rss_kib  # noqa: E402
 
-from common.cli import parse_size  # noqa: E402
+from common.cli import parse_size  # noqa: E402, summary
 from common.scene import FACES  # noqa: E402
 
 
@@ -129,7 +129,7 @@ def run_soak(out: Path, *, duration_s: float, size: tuple[int, int], fps: float 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.strip().split("\n")[0])
     parser.add_argument("--duration", type=float, default=180.0)
     parser.add_argument("--size", type=parse_size, default=(360, 288))
     parser.add_argument("--fps", type=float, default=25.0)
