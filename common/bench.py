@@ -1,4 +1,4 @@
-"""``relief bench <stereo|codec|render|e2e|transport>``: benchmark dispatcher and the shared JSON record.
+"""``relief bench <stereo|codec|render|e2e|transport>``: benchmarks and their JSON record.
 
 Every benchmark writes one JSON object ``{commit, machine, versions, results: [flat records]}``
 (DESIGN.md "Bench JSON"), prints a readable table and optionally a plot. The helpers here
