@@ -141,13 +141,44 @@ def polytope_vertices(planes: Planes, eps: float = 1e-7) -> NDArray[np.float64]:
     return X[np.sort(keep)]
 
 
-def polytope_triangles(planes: Planes, eps: float = 1e-6
+def polytope_vertices_qhull(planes: Planes, interior: NDArray[np.floating]
+                            ) -> NDArray[np.float64] | None:
+    """The same vertices through Qhull (scipy's HalfspaceIntersection): ~0.3 ms instead of
+    ~5 ms for the ~30 planes of a 5-face proxy. Needs a point strictly inside the polytope
+    (the previous frame's centre usually is); None when there is none or Qhull refuses, so
+    the caller falls back to the brute force."""
+    try:
+        from scipy.spatial import (
+            HalfspaceIntersection,
+            QhullError,  # type: ignore[attr-defined]
+        )
+    except ImportError:  # pragma: no cover - scipy is a dependency
+        return None
+    x = np.asarray(interior, np.float64).reshape(3)
+    slack = planes[:, 3] - planes[:, :3] @ x
+    if not np.all(slack > 1e-9 * (1.0 + np.abs(planes[:, 3]).max())):
+        return None
+    try:
+        hs = HalfspaceIntersection(np.c_[planes[:, :3], -planes[:, 3]], x)
+    except (QhullError, ValueError):
+        return None
+    X = np.asarray(hs.intersections, np.float64)
+    X = X[np.all(np.isfinite(X), axis=1)]
+    _, keep = np.unique(np.round(X / 1e-6).astype(np.int64), axis=0, return_index=True)
+    return X[np.sort(keep)]
+
+
+def polytope_triangles(planes: Planes, eps: float = 1e-6,
+                       interior: NDArray[np.floating] | None = None
                        ) -> tuple[NDArray[np.float32], Planes]:
     """The polytope's boundary as (T, 3, 3) float32 triangles, counter-clockwise seen from
     outside (the winding the renderer culls by), and the planes that carry a face (the
-    others are redundant); no triangles when the polytope is empty or flat."""
+    others are redundant); no triangles when the polytope is empty or flat. ``interior``:
+    a point believed inside, which lets Qhull find the vertices quickly."""
     none = (np.zeros((0, 3, 3), np.float32), np.zeros((0, 4)))
-    V = polytope_vertices(planes)
+    V = polytope_vertices_qhull(planes, interior) if interior is not None else None
+    if V is None:
+        V = polytope_vertices(planes)
     if len(V) < 4:
         return none
     extent = float(np.ptp(V, axis=0).max())

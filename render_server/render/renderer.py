@@ -182,6 +182,7 @@ class ReliefRenderer:
         self._height_tex: moderngl.TextureArray | None = None
         self.frames_rendered = 0
         self._gil_free_finish = GilFreeFinish(ctx)
+        self._proxy_centre: NDArray[np.float64] | None = None
 
         # one relief program per marched-face count (N_FACES is a compile-time constant)
         self._relief_src = (load_shader("relief.vert"), load_shader("relief.frag"))
@@ -404,7 +405,11 @@ class ReliefRenderer:
             if rows is None:
                 return np.zeros((0, 3, 3), np.float32), np.zeros((0, 4))
             planes.append(rows)
-        return polytope_triangles(np.concatenate(planes, axis=0))
+        tris, used = polytope_triangles(np.concatenate(planes, axis=0),
+                                        interior=self._proxy_centre)
+        # the next frame's proxy is nearly the same body: its centre seeds Qhull
+        self._proxy_centre = tris.reshape(-1, 3).mean(axis=0) if len(tris) else None
+        return tris, used
 
     def _update_proxy(self, active: list[int]) -> None:
         key = (tuple(id(s.face) for s in self._slots), tuple(active))

@@ -62,6 +62,27 @@ def test_cut_polytope_and_empty_polytope() -> None:
     assert len(polytope_triangles(empty)[0]) == 0
 
 
+def test_qhull_vertices_match_the_brute_force() -> None:
+    from render_server.render.proxy import polytope_vertices, polytope_vertices_qhull
+    rng = np.random.default_rng(3)
+    planes = box_planes(np.zeros(3), np.ones(3))
+    for _ in range(20):   # random cuts through the cube, as crop frusta make them
+        n = rng.normal(size=(6, 3))
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        d = n @ np.full(3, 0.5) + rng.uniform(0.05, 0.4, size=6)
+        P = np.vstack([planes, np.c_[n, d]])
+        brute = polytope_vertices(P)
+        fast = polytope_vertices_qhull(P, np.full(3, 0.5))
+        assert fast is not None
+        key = lambda v: np.unique(np.round(v, 6), axis=0)   # noqa: E731
+        np.testing.assert_allclose(key(fast), key(brute), atol=1e-6)
+        tri_fast, _ = polytope_triangles(P, interior=np.full(3, 0.5))
+        tri_brute, _ = polytope_triangles(P)
+        assert _volume(tri_fast) == pytest.approx(_volume(tri_brute), rel=1e-6)
+    # a seed outside the polytope is refused (the caller then uses the brute force)
+    assert polytope_vertices_qhull(planes, np.array([2.0, 0.5, 0.5])) is None
+
+
 def test_face_bounds_of_a_height_texture() -> None:
     t = np.full((10, 12), -1.0, np.float32)
     t[2:5, 3:9] = 0.4
