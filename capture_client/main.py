@@ -103,13 +103,14 @@ class CaptureClient:
         self.client_id = f"{socket.gethostname()}-{face}-{uuid.uuid4().hex[:6]}"
         self._stop = asyncio.Event()
         self._recorder: Any = None
+        self.frames_sent = 0
         self.capture: StereoCapture | None = None
 
     async def _send(self, out: ProcessedPair) -> None:
         if self._recorder is not None:
             self._recorder.write(out.packet.serialize())
-        if self.sender is not None:
-            await self.sender.send(out.packet)
+        if self.sender is not None and await self.sender.send(out.packet):
+            self.frames_sent += 1
 
     async def _send_parts(self, parts: list[bytes]) -> None:
         if self.sender is not None:
@@ -123,7 +124,8 @@ class CaptureClient:
         c: dict[str, int | float] = {
             "pairs_in": r.pairs_in, "processed": r.processed, "dropped_busy": r.dropped_busy,
             "dropped_stale": r.dropped_stale, "errors": r.errors,
-            "sent": self.sender.stats.sent if self.sender else 0,
+            "sent": self.sender.stats.sent if self.sender else 0,   # every message
+            "frames_sent": self.frames_sent,
             "send_dropped": self.sender.stats.dropped_busy if self.sender else 0,
             "bytes_sent": self.sender.stats.bytes_sent if self.sender else 0}
         for k, v in r.stage_ms.items():

@@ -130,14 +130,14 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
     pair = next(iter(stats["pairs"].values()), {})
     span = stats.get("frame_sets") or 0
     rec = _server_record(stats, run="live", pairs=1, fps=fps, width=size[0], height=size[1],
-                         net="loopback", frames_sent=client.get("sent"),
+                         net="loopback", frames_sent=client.get("frames_sent"),
                          mbit_per_s=pair.get("bytes", 0) * 8 / 1e6 / max(1.0, duration_s + 5),
                          displayed_fps=pair.get("displayed", 0) / max(1.0, duration_s + 5),
                          client_processed=client.get("processed"),
                          client_dropped_busy=client.get("dropped_busy"),
                          stage_ms={k[3:]: v for k, v in client.items() if k.startswith("ms_")},
                          frame_sets=span)
-    sent = client.get("sent") or 0
+    sent = client.get("frames_sent") or 0
     rec["drops"] = max(0, sent - stats["frames_displayed"]) if sent else stats["drops"]
     # the first seconds include the client's start-up (rendering its loop): count from the
     # first displayed frame
