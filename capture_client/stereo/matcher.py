@@ -51,6 +51,13 @@ class MatcherConfig:
     over a large area, e.g. a general pair without silhouette), ``"on"`` or ``"off"``: match
     at half resolution first, then full-resolution tiles of ``tile_px`` (rows, cols) search
     only the disparities seen nearby at the coarse level.
+    ``edge_window_px``: 0 (off) or an odd window smaller than ``window_px`` that re-decides
+    the pixels within ``edge_band_px`` of a depth edge (3x3 disparity max - min above
+    ``edge_jump_px``, a missing neighbour counts) or of the silhouette's inner edge, with
+    its own left-right check (``edge_lr_tolerance_px``); direct (not coarse-to-fine) path
+    only. Hard cases, bad-2 after post-processing at 256x256: textureless 2.31 -> 2.09 %,
+    grey/black/white clothes 3.20 -> 2.59 %, thin limbs 1.24 -> 1.20 %; the walker at
+    720x576: 0.866 -> 0.875 % at +10-25 % time, so the presets leave it off.
     """
 
     filters: FilterBankConfig = field(default_factory=FilterBankConfig)
@@ -67,6 +74,10 @@ class MatcherConfig:
     refine_radius_px: int = 2
     fine_level: int = 0
     threads: int = 2
+    edge_window_px: int = 0
+    edge_jump_px: float = 1.5
+    edge_band_px: int = 2
+    edge_lr_tolerance_px: int = 1
 
     def __post_init__(self) -> None:
         if self.window_px < 1 or self.window_px % 2 == 0:
@@ -85,6 +96,10 @@ class MatcherConfig:
                              f"{self.coarse_window_px}")
         if not 0 <= self.fine_level <= 2:
             raise ValueError(f"MatcherConfig.fine_level must be 0, 1 or 2, got {self.fine_level}")
+        if self.edge_window_px < 0 or (self.edge_window_px and (
+                self.edge_window_px % 2 == 0 or self.edge_window_px >= self.window_px)):
+            raise ValueError(f"MatcherConfig.edge_window_px must be 0 (off) or odd and smaller "
+                             f"than window_px {self.window_px}, got {self.edge_window_px}")
         if self.threads < 1:
             raise ValueError(f"MatcherConfig.threads must be >= 1, got {self.threads}")
         if not 0.0 <= self.uniqueness < 1.0:
@@ -286,9 +301,23 @@ class FilterBankMatcher:
         tasks = [(job, a, b) for a, b in self._split_rows(y0, y1)]
         outs = self._run(tasks)
         n_workers = max(1, min(self.config.threads, len(tasks)))
-        for (tj, a, b), (d_chunk, c_chunk, ms) in zip(tasks, outs, strict=True):
+        for (tj, a, b), (d_chunk, c_chunk, _, _) in zip(tasks, outs, strict=True):
             disp[a:b, tj.x0:tj.x1] = d_chunk
             conf[a:b, tj.x0:tj.x1] = c_chunk
+        if self.config.edge_window_px > 0:
+            # the band comes from the whole map (not per chunk) so it does not depend on
+            # the row split; each chunk then re-decides its band pixels with its small window
+            t_e = time.perf_counter()
+            band = self._edge_band(disp[y0:y1, x0:x1], None if m is None else m[y0:y1, x0:x1])
+            edge_tasks = [(o[3], band[a - y0:b - y0])
+                          for (_, a, b), o in zip(tasks, outs, strict=True)]
+            fixes = self._map_bands(lambda k, _: self._edge_select(*edge_tasks[k]),
+                                    [(k, k) for k in range(len(edge_tasks))])
+            for (_, a, _), (ys, xs, d3, c3) in zip(tasks, fixes, strict=True):
+                disp[a + ys, x0 + xs] = d3
+                conf[a + ys, x0 + xs] = c3
+            stage_ms["edge"] = (time.perf_counter() - t_e) * 1e3
+        for _, (_, _, ms, _) in zip(tasks, outs, strict=True):
             for k, v in ms.items():
                 # one chunk per worker: the slowest; many tiles: their share of the wall
                 stage_ms[k] = (max(stage_ms[k], v) if len(tasks) <= n_workers
@@ -299,7 +328,7 @@ class FilterBankMatcher:
         return MatchResult(disp, conf, stage_ms)
 
     def _run(self, tasks: list[tuple[_Job, int, int]]
-             ) -> list[tuple[F32, F32, dict[str, float]]]:
+             ) -> list[tuple[F32, F32, dict[str, float], _EdgeCosts | None]]:
         if len(tasks) == 1 or self.config.threads == 1:
             return [self._match_rows(j, a, b) for j, a, b in tasks]
         if self._pool is None:
@@ -383,7 +412,8 @@ class FilterBankMatcher:
         edges = [y0 + (rows * i) // n for i in range(n + 1)]
         return [(edges[i], edges[i + 1]) for i in range(n)]
 
-    def _match_rows(self, job: _Job, ya: int, yb: int) -> tuple[F32, F32, dict[str, float]]:
+    def _match_rows(self, job: _Job, ya: int, yb: int
+                    ) -> tuple[F32, F32, dict[str, float], _EdgeCosts | None]:
         cfg = self.config
         bank = self.bank
         t0 = time.perf_counter()
@@ -427,6 +457,8 @@ class FilterBankMatcher:
         rbest = np.full((hh, wrr), np.inf, dtype=key_t)
         ddepth = cv2.CV_32F if key_t is np.float32 else cv2.CV_64F
         keep = None
+        we = cfg.edge_window_px
+        vol_e = np.empty((n_d, hf, wr), dtype=np.uint16) if we > 0 else None
         if job.mask is not None:
             mwin = job.mask[fa:fb, job.x0:job.x1]
             keep = np.where(mwin, np.uint16(0xFFFF), np.uint16(0))
@@ -462,6 +494,16 @@ class FilterBankMatcher:
                 np.rint(a_out, out=a_out)
                 np.minimum(a_out, np.float32(big), out=a_out)
                 cv2.max(a_out, floor, dst=a_out)
+            if vol_e is not None:
+                # small-window sums for the edge band (edge_window_px): one box filter per
+                # plane here; the winner is taken later for the band's pixels only
+                # uint16 sums saturate at 65535: only windows with a partnerless pixel
+                # (cost min(big, 65535)) get there, and those are marked below
+                cv2.boxFilter(plane, cv2.CV_16U, (we, we), dst=vol_e[i], normalize=False,
+                              borderType=cv2.BORDER_REFLECT_101)
+                if pa > 0 or pb < wr:
+                    vol_e[i][:, :pa] = 65535
+                    vol_e[i][:, pb:] = 65535
             key = cv2.addWeighted(agg[r0:r1], float(n_d), agg[r0:r1], 0.0, float(i),
                                   dtype=ddepth)
             cv2.min(best, key, dst=best)
@@ -475,7 +517,114 @@ class FilterBankMatcher:
                                   energies[0][r0:r1, job.x0 - cx0:job.x1 - cx0])
         t3 = time.perf_counter()
         ms = {"filters": (t1 - t0) * 1e3, "cost": (t2 - t1) * 1e3, "select": (t3 - t2) * 1e3}
-        return disp, conf, ms
+        edge = None
+        if vol_e is not None:
+            scale_e = floor_e = None
+            if job.mask is not None:
+                cnt = cv2.boxFilter(mwin.astype(np.float32), cv2.CV_32F, (we, we),
+                                    normalize=False, borderType=cv2.BORDER_REFLECT_101)
+                ins = mwin & (cnt > 0.5)
+                scale_e = np.where(ins, np.float32(we * we) / np.maximum(cnt, 1.0),
+                                   0.0).astype(np.float32)
+                floor_e = np.where(ins, 0.0, np.float32(big)).astype(np.float32)
+            edge = _EdgeCosts(vol_e, r0, scale_e, floor_e, big, job, ya,
+                              energies[0][r0:r1, job.x0 - cx0:job.x1 - cx0])
+        return disp, conf, ms, edge
+
+    def _edge_band(self, disp: F32, mask: BoolArray | None) -> BoolArray:
+        """Pixels within ``edge_band_px`` of a disparity jump > ``edge_jump_px`` (3x3
+        max - min, a missing neighbour counts as a jump) or of the silhouette's inner edge."""
+        cfg = self.config
+        k3 = np.ones((3, 3), np.uint8)
+        hi = cv2.dilate(np.nan_to_num(disp, nan=-1e6), k3)
+        lo = cv2.erode(np.nan_to_num(disp, nan=1e6), k3)
+        edge = (hi - lo) > cfg.edge_jump_px
+        if mask is not None:
+            m8 = mask.astype(np.uint8)
+            edge |= (m8 > 0) & (cv2.erode(m8, k3, borderType=cv2.BORDER_REPLICATE) == 0)
+        r = cfg.edge_band_px
+        band = cv2.dilate(edge.astype(np.uint8),
+                          np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+        if mask is not None:
+            band &= mask
+        return band
+
+    def _edge_select(self, ec: _EdgeCosts | None, band: BoolArray
+                     ) -> tuple[NDArray[np.intp], NDArray[np.intp], F32, F32]:
+        """Winner, subpixel offset, left-right check and confidence of the band's pixels
+        (chunk rows, ROI columns) from the small-window sums, gathered for them alone."""
+        cfg = self.config
+        ys, xs = np.nonzero(band)
+        if ec is None or ys.size == 0:
+            return ys, xs, np.empty(0, np.float32), np.empty(0, np.float32)
+        job, big = ec.job, ec.big
+        n_d, hp, wr = ec.vol.shape
+        flat = ec.vol.reshape(-1)
+        bigf = np.float32(big)
+        lin = (ys + ec.r0) * wr + xs               # in the (rows with context, cols) plane
+        planes = np.arange(n_d) * (hp * wr)
+        scale = None if ec.scale is None else ec.scale.reshape(-1)
+        floor = None if ec.floor is None else ec.floor.reshape(-1)
+
+        raw = flat.take(planes + lin[:, None])              # (n, n_d) uint16 window sums
+        # one pixel's candidates share its rescale factor: the winner on the raw sums
+        idx = np.argmin(raw, axis=1)
+        n = np.arange(xs.size)
+        s_px = np.ones(xs.size, np.float32) if scale is None else scale.take(lin)
+
+        def rescaled(v: NDArray[np.uint16]) -> F32:
+            out = np.minimum(np.rint(v * s_px), bigf).astype(np.float32)
+            out[v >= 65535] = bigf
+            return out
+
+        cv_ = raw if cfg.uniqueness > 0 else None
+        c0 = rescaled(raw[n, idx])
+        cm = rescaled(raw[n, np.clip(idx - 1, 0, n_d - 1)])
+        cp = rescaled(raw[n, np.clip(idx + 1, 0, n_d - 1)])
+        interior = (idx > 0) & (idx < n_d - 1) & (cm < big) & (cp < big)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if cfg.subpixel == "equiangular":
+                den = 2.0 * (np.maximum(cm, cp) - c0)
+            elif cfg.subpixel == "parabola":
+                den = 2.0 * (cm - 2.0 * c0 + cp)
+            else:
+                den = np.zeros_like(c0)
+            off = np.where(den > 0, (cm - cp) / den, 0.0)
+        off = np.where(interior, np.clip(off, -0.5, 0.5), 0.0)
+        disp = (idx + job.dmin).astype(np.float32) + off.astype(np.float32)
+        valid = c0 < big
+        if cfg.lr_check and n_d > 1:
+            # right pixel x - d is matched by left pixel x - idx + i at candidate i
+            # right pixel x - d is matched by left pixel x - idx + i at candidate i; those
+            # pixels differ in window pixel count, so compare rescaled sums
+            cols = (xs - idx)[:, None] + np.arange(n_d)[None, :]
+            px = np.clip(cols, 0, wr - 1) + (lin - xs)[:, None]
+            rc = flat.take(planes + px).astype(np.float32)
+            if scale is not None and floor is not None:
+                rc *= scale.take(px)
+                rc += floor.take(px)
+            rc[(cols < 0) | (cols >= wr)] = np.inf
+            back = np.argmin(rc, axis=1)
+            valid &= np.abs(back - idx) <= cfg.edge_lr_tolerance_px
+        if cfg.min_texture > 0:
+            valid &= ec.energy.reshape(-1).take(lin - ec.r0 * wr) >= cfg.min_texture
+        with np.errstate(divide="ignore", invalid="ignore"):
+            curv = np.where(interior, np.maximum(cm, cp) - c0, 0.0)
+            conf = np.where(valid, curv / (curv + c0 / max(1, cfg.window_px) + 1.0), 0.0)
+        if cfg.uniqueness > 0 and n_d > 3:
+            far = np.abs(np.arange(n_d)[None, :] - idx[:, None]) > 1
+            second = np.where(far, cv_ * s_px[:, None], np.inf).min(axis=1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                margin = np.where(np.isfinite(second), (second - c0) / second, 1.0)
+            valid &= margin >= cfg.uniqueness
+        if job.invalid_l is not None:
+            valid &= ~job.invalid_l[ec.ya + ys, job.x0 + xs]
+        if job.invalid_r is not None:
+            xr = np.clip(job.x0 + xs - (idx + job.dmin), 0, job.right.shape[1] - 1)
+            valid &= ~job.invalid_r[ec.ya + ys, xr]
+        disp[~valid] = np.nan
+        conf = np.where(valid, conf, 0.0).astype(np.float32)
+        return ys, xs, disp, conf
 
     def _select(self, vol: F32, best: NDArray[np.floating], rbest: NDArray[np.floating],
                 big: int, job: _Job, ya: int, yb: int, energy: F32) -> tuple[F32, F32]:
@@ -550,6 +699,21 @@ class _Job:
     invalid_l: BoolArray | None
     invalid_r: BoolArray | None
     mask: BoolArray | None = None
+
+
+@dataclass
+class _EdgeCosts:
+    """A chunk's small-window sums (n_d, rows with context, ROI cols), its output rows
+    starting at ``r0``, and what its band select needs (scale, floor on the same grid)."""
+
+    vol: NDArray[np.uint16]
+    r0: int
+    scale: F32 | None
+    floor: F32 | None
+    big: int
+    job: _Job
+    ya: int
+    energy: F32
 
 
 def _check_range(min_disparity: int, max_disparity: int) -> tuple[int, int]:
