@@ -321,7 +321,14 @@ class StereoRig:
 
 def points_to_height(points_m: NDArray[np.floating], box: BoxConfig, face: str) -> F32:
     """Relief height in [0, 1] of world points for ``face`` of ``box`` (see StereoRig)."""
-    n = np.asarray(FACE_NORMALS[face], dtype=np.float64)
+    return height_along(points_m, box, FACE_NORMALS[face])
+
+
+def height_along(points_m: NDArray[np.floating], box: BoxConfig,
+                 normal: tuple[float, float, float] | NDArray[np.floating]) -> F32:
+    """(dot(X - c, n) + e) / (2 e), clipped to [0, 1], for an axis-aligned outward ``normal``
+    of the box with half-extent e along it; NaN points stay NaN."""
+    n = np.asarray(normal, dtype=np.float64)
     e = float(np.abs(n) @ np.asarray(box.half_m))
     s = (np.asarray(points_m, dtype=np.float64) - np.asarray(box.centre_m)) @ n
     with np.errstate(invalid="ignore"):

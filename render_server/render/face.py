@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from common.camera import PinholeCamera
 from common.errors import ConfigError
+from common.geometry import height_along
 from common.scene import FACE_NORMALS, BoxConfig
 
 #: outward normal of every box face the renderer accepts (the scene's five plus the floor side)
@@ -151,12 +152,9 @@ def union_rect(a: tuple[int, int, int, int] | None, b: tuple[int, int, int, int]
 
 def height_of_points(points_m: NDArray[np.floating], box: BoxConfig,
                      face: str) -> NDArray[np.float32]:
-    """Relief height (dot(X - c, n) + e) / (2 e) of world points (..., 3); NaN stays NaN."""
-    n = np.asarray(RELIEF_FACE_NORMALS[face], dtype=np.float64)
-    e = float(np.abs(n) @ np.asarray(box.size_m)) / 2
-    s = (np.asarray(points_m, dtype=np.float64) - np.asarray(box.centre_m)) @ n
-    with np.errstate(invalid="ignore"):
-        return np.clip((s + e) / (2 * e), 0.0, 1.0).astype(np.float32)
+    """Relief height (dot(X - c, n) + e) / (2 e) of world points (..., 3); NaN stays NaN.
+    The rig geometry's formula, also for the 'bottom' face no camera pair looks at."""
+    return height_along(points_m, box, RELIEF_FACE_NORMALS[face])
 
 
 def face_from_points(camera: PinholeCamera, colour: NDArray[np.uint8],
