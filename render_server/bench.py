@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from common import wire
 from common.bench import format_table, time_call, write_report
+from common.camera import PinholeCamera
 from common.cli import summary
 from common.geometry import StereoRig, scene_rigs
 from common.scene import SceneConfig, load_scene
@@ -135,6 +136,23 @@ def view_quality(ours_bgr: NDArray[np.uint8], gt_bgr: NDArray[np.uint8],
     gb = cv2.cvtColor(gt_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float64)
     return psnr, _ssim(ga, gb)
 
+
+
+def _quality_record(ctx: moderngl.Context, r: ReliefRenderer, view: PinholeCamera,
+                    sil: NDArray[np.bool_], gt: NDArray[np.uint8], repeats: int,
+                    **fields: Any) -> tuple[dict[str, Any], NDArray[np.uint8]]:
+    """Render ``view``, score it against the ground truth over the object's region and time
+    it: one 'quality' record (``fields`` name the configuration) and the rendered image."""
+    ours = _render(r, view)
+    covered = np.isfinite(r.read_depth_m())
+    psnr, ssim = view_quality(ours, gt, sil | covered)
+    ms, _, cpu_ms = _frame_times(ctx, r, view, repeats)
+    rec = {"kind": "quality", "width": r.width, "height": r.height, **fields,
+           "active_faces": len(r.active_faces(view)), "proxy": "tight",
+           "psnr_db": psnr, "ssim": ssim, "ms_median": ms, "cpu_ms_median": cpu_ms,
+           "fps": 1e3 / ms,
+           "coverage_iou": float((sil & covered).sum() / max(1, (sil | covered).sum()))}
+    return rec, ours
 
 def _render(renderer: ReliefRenderer, view: Any) -> NDArray[np.uint8]:
     renderer.render(view)
@@ -241,19 +259,13 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
         r.set_faces(faces)
         for az in azimuths:
             view, sil, gt = truths[az]
-            ours = _render(r, view)
-            covered = np.isfinite(r.read_depth_m())
-            psnr, ssim = view_quality(ours, gt, sil | covered)
-            ms, _, cpu_ms = _frame_times(ctx, r, view, repeats)
-            records.append({"kind": "quality", "width": w, "height": h, "faces": len(faces),
-                            "active_faces": len(r.active_faces(view)), "proxy": "tight",
-                            "render_scale": 1.0,
-                            "projection": projection, "azimuth_deg": az, "depth": depth,
-                            "psnr_db": psnr, "ssim": ssim, "ms_median": ms,
-                            "cpu_ms_median": cpu_ms, "fps": 1e3 / ms,
-                            "convert_ms_per_face": ortho_ms if projection == "ortho" else 0.0,
-                            "coverage_iou": float((sil & covered).sum() /
-                                                  max(1, (sil | covered).sum()))})
+            rec, ours = _quality_record(ctx, r, view, sil, gt, repeats, faces=len(faces),
+                                        render_scale=1.0, projection=projection,
+                                        azimuth_deg=az, depth=depth,
+                                        convert_ms_per_face=ortho_ms
+                                        if projection == "ortho" else 0.0)
+            records.append(rec)
+            psnr = rec["psnr_db"]
             err = np.clip(np.abs(ours.astype(int) - gt.astype(int)) * 4, 0, 255).astype(np.uint8)
             row = np.concatenate([gt, ours, err], axis=1)
             cv2.putText(row, f"{depth} {projection} az {az:g}: {psnr:.1f} dB", (6, 18),
@@ -269,18 +281,10 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
         r.set_faces(gt_faces)
         for az in azimuths:
             view, sil, gt = truths[az]
-            ours = _render(r, view)
-            covered = np.isfinite(r.read_depth_m())
-            psnr, ssim = view_quality(ours, gt, sil | covered)
-            ms, _, cpu_ms = _frame_times(ctx, r, view, repeats)
-            records.append({"kind": "quality", "width": w, "height": h, "faces": len(gt_faces),
-                            "active_faces": len(r.active_faces(view)), "proxy": "tight",
-                            "render_scale": scale, "projection": "frustum",
-                            "azimuth_deg": az, "depth": "gt", "psnr_db": psnr, "ssim": ssim,
-                            "ms_median": ms, "cpu_ms_median": cpu_ms, "fps": 1e3 / ms,
-                            "convert_ms_per_face": 0.0,
-                            "coverage_iou": float((sil & covered).sum() /
-                                                  max(1, (sil | covered).sum()))})
+            rec, _ = _quality_record(ctx, r, view, sil, gt, repeats, faces=len(gt_faces),
+                                     render_scale=scale, projection="frustum",
+                                     azimuth_deg=az, depth="gt", convert_ms_per_face=0.0)
+            records.append(rec)
         r.release()
     fbo.release()
     return records, rows
