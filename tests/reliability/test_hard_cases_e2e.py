@@ -10,7 +10,6 @@ finite, and a re-run gives the same bytes.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from functools import lru_cache
 
 import moderngl
@@ -34,16 +33,6 @@ from render_server.render import (
 )
 
 SIZE = (96, 80)
-
-
-@pytest.fixture(scope="module")
-def gl_ctx() -> Iterator[moderngl.Context]:
-    try:
-        ctx = moderngl.create_standalone_context(backend="egl")
-    except Exception as exc:  # noqa: BLE001 - any EGL failure means: no GL here
-        pytest.skip(f"no EGL OpenGL context available ({exc})")
-    yield ctx
-    ctx.release()
 
 
 @lru_cache(maxsize=1)
