@@ -4,11 +4,14 @@ Ingest workers ``put`` each decoded pair frame (pair, trigger index, payload, ca
 into the back buffer, which assembles one set per trigger index. The back set becomes the
 front when every live pair has delivered the same trigger index, or when the oldest open
 set has waited ``deadline_s``: then a pair that is late keeps its previous frame and is
-flagged stale. Readers only ever get the front ``FrameSet``: an immutable, complete snapshot
-that never changes under them. Frames for a trigger index at or below the front's are
-dropped and counted (never shown after newer ones). All methods are thread-safe; a lock
-guards a few dict operations, so ``put`` may be called from worker threads or the event
-loop, and asyncio readers can ``await wait_newer_async``.
+flagged stale. Readers only ever get a front ``FrameSet``: an immutable, complete snapshot
+that never changes under them. ``wait_next`` hands the renderer every front in order, from
+a short history (``backlog`` sets): two sets completing within one render are both shown,
+the older first, while a renderer that falls further behind skips to the oldest one kept
+(so the lag stays bounded); ``wait_newer`` jumps straight to the newest. Frames for a
+trigger index at or below the front's are dropped and counted (never shown after newer
+ones). All methods are thread-safe; a lock guards a few dict operations, so ``put`` may be
+called from worker threads or the event loop, and asyncio readers can ``await wait_newer_async``.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -50,6 +54,7 @@ class FrameSet:
     sequence: int
     swapped_ns: int
     by_deadline: bool
+    swapped_wall_ns: int = 0   # time.time_ns() of the swap, for the latency breakdown
 
     @property
     def complete(self) -> bool:
@@ -89,7 +94,7 @@ class DualBuffer:
     """
 
     def __init__(self, pairs: Sequence[str], deadline_s: float, *,
-                 dead_after_misses: int = 3,
+                 dead_after_misses: int = 3, backlog: int = 4,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         if not pairs:
             raise ConfigError("the dual buffer needs at least one pair")
@@ -108,6 +113,9 @@ class DualBuffer:
         self._opened_ns: dict[int, int] = {}
         self._shown: dict[str, PairFrame] = {}
         self._front: FrameSet | None = None
+        if backlog < 1:
+            raise ConfigError(f"the frame set backlog must be at least 1, got {backlog}")
+        self._history: deque[FrameSet] = deque(maxlen=backlog)
         self._waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future[FrameSet], int]] = []
         self.stats = DualBufferStats(pairs={p: PairStats() for p in self.pairs})
 
@@ -166,6 +174,22 @@ class DualBuffer:
                 if remaining is not None and remaining <= 0:
                     return None
                 # wake at least at the deadline of the oldest open set
+                step = self.deadline_ns / 1e9 / 4
+                self._cond.wait(step if remaining is None else min(step, remaining))
+
+    def wait_next(self, sequence: int, timeout_s: float | None = None) -> FrameSet | None:
+        """Block until a front after ``sequence`` exists and return the *oldest* one still
+        in the backlog (None on timeout): rendering each in turn shows every set."""
+        end = None if timeout_s is None else time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                self._check_deadline(self._clock())
+                for fs in self._history:
+                    if fs.sequence > sequence:
+                        return fs
+                remaining = None if end is None else end - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None
                 step = self.deadline_ns / 1e9 / 4
                 self._cond.wait(step if remaining is None else min(step, remaining))
 
@@ -237,7 +261,9 @@ class DualBuffer:
         seq = 0 if self._front is None else self._front.sequence + 1
         self._front = FrameSet(trigger_index=index, frames=MappingProxyType(dict(self._shown)),
                                stale=frozenset(stale), missing=frozenset(missing),
-                               sequence=seq, swapped_ns=now, by_deadline=by_deadline)
+                               sequence=seq, swapped_ns=now, by_deadline=by_deadline,
+                               swapped_wall_ns=time.time_ns())
+        self._history.append(self._front)
         self.stats.swaps += 1
         if by_deadline:
             self.stats.deadline_swaps += 1

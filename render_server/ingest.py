@@ -4,7 +4,11 @@ A ZeroMQ PULL socket (bound; clients PUSH-connect, so they stay stateless and re
 themselves) is read by one asyncio task. Headers are parsed on the loop (cheap, bounded by
 ``common.wire`` limits); colour / mask / depth decoding runs in a thread pool (OpenCV and
 zstd release the GIL). A frame that is not newer than the last one accepted from its pair
-is dropped as late and counted — it is never shown after a newer one. Malformed or
+is dropped as late and counted — it is never shown after a newer one. Each pair has one
+decode in flight and up to ``pending_per_pair`` frames queued behind it, in order: the
+frames that pile up during a stall of the host (a few frame periods) are all decoded and
+shown, while a server that stays slower than its streams drops the oldest queued frame
+(counted as superseded) instead of building seconds of lag. Malformed or
 unknown-version messages are rejected, counted by reason and logged (rate-limited), and
 never stop the server. Decoded frames go to ``on_frame`` (the dual buffer's writer).
 
@@ -21,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -46,6 +51,8 @@ class IngestConfig:
     bind: str = "tcp://127.0.0.1:5555"
     rcvhwm: int = 32
     decode_threads: int = 2
+    #: frames of one pair queued behind its decode in flight (4 = 160 ms at 25 fps)
+    pending_per_pair: int = 4
     rcvbuf_bytes: int = 4 * 1024 * 1024
     security: SecurityConfig = SecurityConfig()
     limits: CodecLimits = DEFAULT_LIMITS
@@ -97,7 +104,7 @@ class ZmqFrameReceiver:
         self._last_log_s = 0.0
         self._inflight: set[asyncio.Future[None]] = set()
         self._decoding: set[str] = set()
-        self._waiting: dict[str, tuple[wire.FramePacket, int]] = {}
+        self._waiting: dict[str, deque[tuple[wire.FramePacket, int]]] = {}
         self.clients: dict[str, wire.ClientHello] = {}
         self.client_stats: dict[str, dict[str, int | float]] = {}
         self.bound_endpoint: str | None = None
@@ -156,8 +163,7 @@ class ZmqFrameReceiver:
         while True:
             try:
                 batch = [self._unpack(await self._sock.recv_multipart(copy=False))]
-                # whatever else is already waiting: after a stall only the newest frame of
-                # each pair is worth decoding (latest wins; the others are counted)
+                # whatever else is already waiting (after a stall: several frames per pair)
                 while len(batch) < 64:
                     try:
                         batch.append(self._unpack(
@@ -170,26 +176,12 @@ class ZmqFrameReceiver:
                 self._reject("socket", str(exc))
                 await asyncio.sleep(0.01)
                 continue
-            newest: dict[str, wire.FramePacket] = {}
             for parts, user in batch:
                 msg = self._parse(parts, user)
                 if isinstance(msg, wire.FramePacket):
-                    older = newest.get(msg.pair)
-                    if older is not None and older.trigger_index < msg.trigger_index:
-                        self.stats.received(older.pair, older.payload_bytes(), older.send_ns,
-                                            older.trigger_index)
-                        self.stats.dropped(older.pair, "superseded")
-                        newest[msg.pair] = msg
-                    elif older is None:
-                        newest[msg.pair] = msg
-                    else:
-                        self.stats.received(msg.pair, msg.payload_bytes(), msg.send_ns,
-                                            msg.trigger_index)
-                        self.stats.dropped(msg.pair, "late")
+                    self._accept_frame(msg, loop)
                 elif msg is not None:
                     self._control(msg)
-            for pkt in newest.values():
-                self._accept_frame(pkt, loop)
 
     def _unpack(self, frames: list[zmq.Frame]) -> tuple[list[memoryview], str | None]:
         """The parts (zero-copy views) and, with CURVE, the sender key's ZAP User-Id."""
@@ -250,14 +242,13 @@ class ZmqFrameReceiver:
             return
         self._last_trigger[pkt.pair] = pkt.trigger_index
         receive_ns = time.time_ns()
-        # at most one decode in flight per pair and one waiting behind it (latest wins): a
-        # server that decodes slower than frames arrive drops old frames, it never builds a
-        # queue of seconds in the executor
+        # one decode in flight per pair, a bounded queue behind it (see the module docstring)
         if pkt.pair in self._decoding:
-            waiting = self._waiting.get(pkt.pair)
-            if waiting is not None:
+            waiting = self._waiting.setdefault(pkt.pair, deque())
+            if len(waiting) >= self.config.pending_per_pair:
+                waiting.popleft()
                 self.stats.dropped(pkt.pair, "superseded")
-            self._waiting[pkt.pair] = (pkt, receive_ns)
+            waiting.append((pkt, receive_ns))
             return
         self._launch(pkt, receive_ns, loop)
 
@@ -270,7 +261,8 @@ class ZmqFrameReceiver:
         def done(f: asyncio.Future[None], pair: str = pkt.pair) -> None:
             self._inflight.discard(f)
             self._decoding.discard(pair)
-            nxt = self._waiting.pop(pair, None)
+            waiting = self._waiting.get(pair)
+            nxt = waiting.popleft() if waiting else None
             if nxt is not None and self._task is not None:
                 self._launch(nxt[0], nxt[1], loop)
         fut.add_done_callback(done)

@@ -101,6 +101,7 @@ class ServerServices:
             return
         face = self.faces.face(frame)
         face.crop_texels  # noqa: B018 - computed (and cached) off the GL thread
+        self.stats.stage("decode", time.time_ns() - frame.receive_ns)
         if not self.buffer.put(frame.pair, frame.trigger_index, face, frame.capture_ns):
             self.stats.dropped(frame.pair, "late")
 
@@ -144,6 +145,19 @@ class FaceCache:
             self._rigs[key] = rig
         return rig
 
+    def placeholder_faces(self) -> list[FaceTexture]:
+        """One face per pair at the scene's frame size (a full silhouette at mid height):
+        what the renderer warms its programs up with before the first frame arrives."""
+        w, h = self.scene.frames.width, self.scene.frames.height
+        faces = []
+        for pair in self.scene.pairs:
+            rig = self.rig(pair.face, w, h)
+            faces.append(FaceTexture(camera=rig.rect_left, colour=np.zeros((h, w, 3), np.uint8),
+                                     alpha=np.ones((h, w), np.uint8),
+                                     height01=np.full((h, w), 0.5, np.float32),
+                                     face=pair.face, box=self.scene.box))
+        return faces
+
     def face(self, frame: IngestedFrame) -> FaceTexture:
         img = frame.image
         h, w = img.mask.shape
@@ -171,22 +185,54 @@ class HudFeed:
 
 
 def _hud_state(fs: FrameSet | None, stats: ServerStats, fps: float) -> HudState:
-    snap = stats.snapshot()
-    latency = {name: p["latency_ms"]["p50"] for name, p in snap["pairs"].items()
-               if p["latency_ms"]["p50"] is not None}
-    drops = {name: p["dropped_late"] + p["dropped_superseded"]
-             for name, p in snap["pairs"].items()}
+    recent = stats.recent()
+    latency = {name: p["latency_ms"] for name, p in recent.items()
+               if p["latency_ms"] is not None}
+    drops = {name: p["drops"] for name, p in recent.items()}
+    rejects = stats.reject_count()
     if fs is None:
         sync = "waiting"
     elif fs.by_deadline:
         sync = "deadline"
     else:
         sync = "locked" if fs.complete else "partial"
-    extra = (f"rejects {snap['rejects']}",) if snap["rejects"] else ()
+    extra = (f"rejects {rejects}",) if rejects else ()
     return HudState(fps=fps, latency_ms=latency, drops=drops,
                     stale=fs.stale | fs.missing if fs is not None else frozenset(),
                     sync=sync, trigger_index=None if fs is None else fs.trigger_index,
                     extra=extra)
+
+
+class RedrawPolicy:
+    """When the render loop draws a frame without a new frame set (camera motion only).
+
+    With no stream it redraws at the display rate. While frame sets arrive, a redraw between
+    two sets costs what the next set needs (on a CPU renderer it delays that set by up to a
+    render and takes cores from decoding), so the loop waits for the next set up to
+    ``hold_periods`` set periods, unless rendering is cheap (under ``cheap_fraction`` of a
+    set period, as on a GPU): then the camera also moves between sets.
+    """
+
+    def __init__(self, display_fps: float, set_fps: float, *, hold_periods: float = 1.5,
+                 cheap_fraction: float = 0.25) -> None:
+        if display_fps <= 0 or set_fps <= 0:
+            raise ConfigError(f"display and frame rates must be positive, got {display_fps} "
+                              f"and {set_fps}", key="--display-fps")
+        self.display_period_s = 1.0 / display_fps
+        self.set_period_s = 1.0 / set_fps
+        self.hold_s = hold_periods * self.set_period_s
+        self.cheap_s = cheap_fraction * self.set_period_s
+        self.render_s = 0.0   # running mean of a render's duration
+
+    def rendered(self, seconds: float) -> None:
+        self.render_s = seconds if self.render_s == 0 else 0.9 * self.render_s + 0.1 * seconds
+
+    def wait_s(self, now: float, last_render: float, last_set: float | None) -> float:
+        """How long to wait for a new set before drawing a camera-only frame."""
+        due = last_render + self.display_period_s
+        if last_set is not None and self.render_s >= self.cheap_s:
+            due = max(due, last_set + self.hold_s)
+        return max(0.0, due - now)
 
 
 class ViewControl:
@@ -256,6 +302,10 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                               background=load_plate(scene),
                               config=ReliefConfig(render_scale=opts.render_scale))
     control = ViewControl(scene, opts, window=getattr(viewer, "glfw_window", None))
+    t_warm = time.perf_counter()
+    renderer.warm_up(faces.placeholder_faces(), control.camera(0.0, 0.0))
+    log.info("renderer ready in %.2f s (%d relief programs)", time.perf_counter() - t_warm,
+             len(scene.pairs))
     hud = HudFeed(stats)
     finish = GilFreeFinish(viewer.ctx)
     stop = threading.Event()
@@ -269,7 +319,8 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     shown: dict[str, int] = {}
     sets_displayed = 0
     have_faces = False
-    period = 1.0 / opts.display_fps
+    redraw = RedrawPolicy(opts.display_fps, scene.frames.fps)
+    last_set_t: float | None = None
     fps_ema = 0.0
     last_t = time.monotonic()
     fs: FrameSet | None = None
@@ -280,10 +331,13 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                 break
             if opts.frames is not None and sets_displayed >= opts.frames:
                 break
-            newer = buffer.wait_newer(seq, timeout_s=max(0.0, period - (now - last_t)))
+            # every set in order (the buffer's short backlog), see RedrawPolicy for the rest
+            newer = buffer.wait_next(seq, timeout_s=redraw.wait_s(now, last_t, last_set_t))
             now = time.monotonic()
+            taken_ns = time.time_ns()
             newly: list[tuple[str, int]] = []
             if newer is not None:
+                last_set_t = now
                 fs = newer
                 seq = fs.sequence
                 for name, pf in fs.frames.items():
@@ -309,10 +363,15 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                             hud=hud.state(fs, fps_ema))
             finish()   # latency ends when the image is done, not when it is queued
             display_ns = time.time_ns()
+            redraw.rendered(time.perf_counter() - t0)
             stats.rendered((time.perf_counter() - t0) * 1e3, newer is not None)
             for name, cap_ns in newly:
                 stats.displayed(name, cap_ns, display_ns, stale=False)
             if newer is not None:
+                if newly:
+                    stats.stage("assemble", newer.swapped_wall_ns - min(c for _, c in newly))
+                stats.stage("queue", taken_ns - newer.swapped_wall_ns)
+                stats.stage("render", display_ns - taken_ns)
                 for name in newer.stale:
                     stats.displayed(name, 0, display_ns, stale=True)
                 sets_displayed += 1

@@ -13,6 +13,7 @@ import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from itertools import islice
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,15 @@ def percentiles_ms(samples_ns: list[int] | deque[int]) -> dict[str, float | None
     p50, p95, p99 = np.percentile(a, [50, 95, 99])
     return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "mean": float(a.mean()),
             "max": float(a.max())}
+
+
+STAGES = {
+    "decode": "frame received -> decoded and turned into a relief face",
+    "assemble": "capture -> its frame set complete in the dual buffer (network, decode, "
+                "waiting for the slowest pair)",
+    "queue": "frame set complete -> the render loop takes it",
+    "render": "render loop takes the set -> its image is finished",
+}
 
 
 @dataclass
@@ -66,6 +76,8 @@ class ServerStats:
         self.frames_rendered = 0
         self.frame_sets_displayed = 0
         self.render_ms: deque[float] = deque(maxlen=5000)
+        # latency breakdown: named stages of a frame's way to the screen (see STAGES)
+        self.stages_ns: dict[str, deque[int]] = {k: deque(maxlen=20000) for k in STAGES}
         self.started_ns = time.time_ns()
         self.first_render_ns: int | None = None
         self.last_render_ns: int | None = None
@@ -116,6 +128,15 @@ class ServerStats:
             s.latency_timeline.append(((display_ns - self.started_ns) / 1e9,
                                        (display_ns - capture_ns) / 1e6))
 
+    def reject_count(self) -> int:
+        with self._lock:
+            return sum(self.rejects.values())
+
+    def stage(self, name: str, ns: int) -> None:
+        """One sample of a latency stage (a key of ``STAGES``)."""
+        with self._lock:
+            self.stages_ns[name].append(ns)
+
     def rendered(self, ms: float, new_set: bool) -> None:
         now = time.time_ns()
         with self._lock:
@@ -135,39 +156,54 @@ class ServerStats:
             return (self.frames_rendered - 1) / span if span > 0 else 0.0
 
     def snapshot(self) -> dict[str, Any]:
+        """Everything, with percentiles. The samples are copied under the lock and the
+        percentiles computed outside it, so ingest threads never wait on the statistics."""
         fps = self.render_fps()
         with self._lock:
-            pairs = {}
-            all_latency: list[int] = []
-            for name, s in self.pairs.items():
-                all_latency += list(s.latency_ns)
-                pairs[name] = {
-                    "received": s.received, "decoded": s.decoded, "displayed": s.displayed,
-                    "dropped_late": s.dropped_late, "dropped_superseded": s.dropped_superseded,
-                    "not_displayed": max(0, s.received - s.displayed),
-                    "stale_swaps": s.stale_swaps, "bytes": s.bytes, "fps": s.fps(),
-                    "last_trigger": s.last_trigger,
-                    "latency_ms": percentiles_ms(s.latency_ns),
-                    "transit_ms": percentiles_ms(s.transit_ns),
-                }
-            return {
-                "frames_received": sum(s.received for s in self.pairs.values()),
-                "frames_displayed": sum(s.displayed for s in self.pairs.values()),
-                # every received frame that never reached the screen, whatever the reason
-                # (late, superseded in the ingest or the dual buffer, replaced before a render)
-                "drops": sum(max(0, s.received - s.displayed) for s in self.pairs.values()),
-                "dropped_late": sum(s.dropped_late for s in self.pairs.values()),
-                "dropped_superseded": sum(s.dropped_superseded for s in self.pairs.values()),
-                "rejects": sum(self.rejects.values()),
-                "reject_reasons": dict(self.rejects),
-                "rejects_by_peer": dict(self.rejects_by_peer),
-                "frames_rendered": self.frames_rendered,
-                "frame_sets_displayed": self.frame_sets_displayed,
-                "render_fps": fps,
-                "render_ms": percentiles_ms([int(v * 1e6) for v in self.render_ms]),
-                "latency_ms": percentiles_ms(all_latency),
-                "pairs": pairs,
-            }
+            counters = {name: {
+                "received": s.received, "decoded": s.decoded, "displayed": s.displayed,
+                "dropped_late": s.dropped_late, "dropped_superseded": s.dropped_superseded,
+                "not_displayed": max(0, s.received - s.displayed),
+                "stale_swaps": s.stale_swaps, "bytes": s.bytes, "fps": s.fps(),
+                "last_trigger": s.last_trigger} for name, s in self.pairs.items()}
+            latency = {name: list(s.latency_ns) for name, s in self.pairs.items()}
+            transit = {name: list(s.transit_ns) for name, s in self.pairs.items()}
+            stages = {k: list(v) for k, v in self.stages_ns.items()}
+            render_ms = list(self.render_ms)
+            rejects, by_peer = dict(self.rejects), dict(self.rejects_by_peer)
+            rendered, sets = self.frames_rendered, self.frame_sets_displayed
+        pairs = {name: {**c, "latency_ms": percentiles_ms(latency[name]),
+                        "transit_ms": percentiles_ms(transit[name])}
+                 for name, c in counters.items()}
+        return {
+            "frames_received": sum(c["received"] for c in counters.values()),
+            "frames_displayed": sum(c["displayed"] for c in counters.values()),
+            # every received frame that never reached the screen, whatever the reason
+            # (late, superseded in the ingest or the dual buffer, replaced before a render)
+            "drops": sum(c["not_displayed"] for c in counters.values()),
+            "dropped_late": sum(c["dropped_late"] for c in counters.values()),
+            "dropped_superseded": sum(c["dropped_superseded"] for c in counters.values()),
+            "rejects": sum(rejects.values()),
+            "reject_reasons": rejects,
+            "rejects_by_peer": by_peer,
+            "frames_rendered": rendered,
+            "frame_sets_displayed": sets,
+            "render_fps": fps,
+            "render_ms": percentiles_ms([int(v * 1e6) for v in render_ms]),
+            "latency_ms": percentiles_ms([v for lat in latency.values() for v in lat]),
+            "stage_ms": {k: percentiles_ms(v) for k, v in stages.items()},
+            "pairs": pairs,
+        }
+
+    def recent(self, samples: int = 50) -> dict[str, dict[str, Any]]:
+        """What the HUD shows, cheap enough for every display frame: per pair the median
+        latency (ms) of the last ``samples`` displayed frames and the drop count."""
+        with self._lock:
+            tails = {name: (list(islice(reversed(s.latency_ns), samples)),
+                            s.dropped_late + s.dropped_superseded)
+                     for name, s in self.pairs.items()}
+        return {name: {"latency_ms": float(np.median(lat)) / 1e6 if lat else None,
+                       "drops": drops} for name, (lat, drops) in tails.items()}
 
     def timelines(self) -> dict[str, dict[str, list[tuple[float, ...]]]]:
         """Per pair: 'received' (t_s, Mbit of the message, trigger) and 'latency'

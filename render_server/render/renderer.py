@@ -288,6 +288,42 @@ class ReliefRenderer:
         for i, f in enumerate(faces):
             self._upload(i, f)
 
+    def warm_up(self, faces: list[FaceTexture], view_camera: PinholeCamera) -> None:
+        """Compile every relief program ``faces`` can need (1 to all of them marched) and
+        draw each once, then forget the faces. Programs are built on first use and Mesa
+        compiles a shader at its first draw: without this, the first frame with a new number
+        of marched faces stalls the render loop for ~0.5 s on llvmpipe (a frame set backlog
+        the server then has to drop). Any faces with the real cameras and sizes will do."""
+        self.set_faces(faces)
+        self._swap_pending()
+        target = self.ctx.fbo
+        scratch = None
+        if target is None:   # no framebuffer bound yet (a headless viewer binds at show)
+            scratch = target = offscreen_target(self.ctx, self.width, self.height)
+            target.use()
+        view = view_camera
+        if self._inner is not None:
+            self._inner[0].use()
+            view = scaled_camera(view_camera, *self.internal_size)
+        self.ctx.viewport = (0, 0, view.width, view.height)
+        vp_bytes = gl_projection(view, self.config.near_m, self.config.far_m).T \
+            .astype("f4").tobytes()
+        for n in range(1, len(faces) + 1):
+            self._draw_relief(view, vp_bytes, list(range(n)))
+        self.render(view_camera)   # the upscale and scene programs too
+        self.ctx.finish()
+        target.use()
+        if scratch is not None:
+            for obj in (*scratch.color_attachments, scratch.depth_attachment, scratch):
+                obj.release()
+        for slot in self._slots:
+            for pbo in (slot.pbo_colour, slot.pbo_height):
+                if pbo is not None:
+                    pbo.release()
+        self._slots = []
+        self._proxy_key = None
+        self._proxy_centre = None
+
     def update_face(self, face: FaceTexture) -> None:
         """Upload a new frame for the slot of ``face.face``; shown from the next ``render``.
 
