@@ -20,9 +20,10 @@ class FakeClock:
 
 
 def _complete_sets(buf: DualBuffer, triggers: range) -> None:
-    """One complete set per trigger index (the buffer has the single pair 'front')."""
+    """One complete set per trigger index (the buffer has the single pair 'front'), captured
+    now on the wall clock (fresh sets: the reader is only behind, not late)."""
     for k in triggers:
-        assert buf.put("front", k, f"f{k}", k)
+        assert buf.put("front", k, f"f{k}", time.time_ns())
 
 
 def _drain(buf: DualBuffer, seq: int) -> list[FrameSet]:
@@ -101,8 +102,8 @@ def test_wait_next_wakes_on_a_put_from_another_thread() -> None:
     reader = threading.Thread(target=lambda: got.append(buf.wait_next(-1, timeout_s=5.0)))
     reader.start()
     time.sleep(0.03)
-    buf.put("front", 7, "f", 0)
-    buf.put("right", 7, "r", 0)
+    buf.put("front", 7, "f", time.time_ns())
+    buf.put("right", 7, "r", time.time_ns())
     reader.join(5.0)
     assert not reader.is_alive()
     assert len(got) == 1 and got[0] is not None
@@ -115,7 +116,7 @@ def test_deadline_swaps_after_a_stall_are_all_handed_out_in_order() -> None:
     clock = FakeClock()
     buf = DualBuffer(["front", "right"], 0.05, dead_after_misses=10, clock_ns=clock)
     for k in (1, 2, 3):
-        buf.put("front", k, f"f{k}", 0)
+        buf.put("front", k, f"f{k}", time.time_ns())
     assert buf.wait_next(-1, timeout_s=0.0) is None
     clock.now = 60_000_000
     got = _drain(buf, -1)
@@ -130,7 +131,7 @@ def test_swapped_wall_ns_is_the_wall_clock_of_the_swap() -> None:
     clock.now = 123   # the injected monotonic clock stamps swapped_ns, not the wall clock
     buf = DualBuffer(["front"], 1.0, clock_ns=clock)
     before = time.time_ns()
-    buf.put("front", 1, "f1", 0)
+    buf.put("front", 1, "f1", before)
     after = time.time_ns()
     fs = buf.front()
     assert fs is not None
