@@ -9,8 +9,11 @@ Two runs, real processes on this machine:
 2. **live**: one synthetic pair (256x256 by default) end to end — capture, rectify, matte,
    stereo, encode, stream, decode, render.
 
-Writes the bench JSON (``common.bench.write_report``) and a plot of latency and bandwidth
-over time.
+A host-jitter probe (``common.host_jitter``) runs beside each run: the stalls it sees are
+reported (count, longest, share of the run) with the latency of the frames that no stall
+touched (``latency_ms_p95_clear``), and drawn on the latency plot, so a slow or shared host
+shows as what it is. Writes the bench JSON (``common.bench.write_report``) and a plot of
+latency and bandwidth over time.
 """
 
 from __future__ import annotations
@@ -28,11 +31,13 @@ from tqdm import tqdm
 
 from common.bench import format_table, write_report
 from common.cli import parse_size, summary
+from common.host_jitter import HostJitter
+from common.host_jitter import load as load_jitter
 from common.launch import ProcessGroup, free_port, write_run_scene
 
 COLUMNS = ("run", "pairs", "fps", "width", "height", "net", "frames_sent", "frames_displayed",
            "drops", "mbit_per_s", "latency_ms_p50", "latency_ms_p95", "latency_ms_p99",
-           "render_fps")
+           "latency_ms_p95_clear", "host_stalls", "host_stall_max_ms", "render_fps")
 
 
 def _record_all(scene_path: Path, faces: list[str], rec_dir: Path, frames: int) -> list[Path]:
@@ -63,12 +68,41 @@ def _server_record(stats: dict[str, Any], **extra: Any) -> dict[str, Any]:
             "deadline_swaps": stats.get("dual_buffer", {}).get("deadline_swaps")}
 
 
+def _start_probe(group: ProcessGroup, work: Path, name: str, seconds: float) -> Path:
+    out = work / f"host_jitter_{name}.json"
+    out.unlink(missing_ok=True)
+    group.start("host_jitter", "--seconds", str(seconds), "--json", str(out),
+                module="common.host_jitter")
+    return out
+
+
+def _host_figures(rec: dict[str, Any], stats: dict[str, Any],
+                  timeline: dict[str, Any], probe_json: Path) -> HostJitter | None:
+    """Add the probe's stalls to ``rec`` and the p95 latency of frames no stall touched."""
+    if not probe_json.exists():
+        return None
+    jitter = load_jitter(probe_json)
+    rec.update(jitter.summary())
+    t0 = stats.get("started_unix_ns", 0) / 1e9
+    lat = np.asarray([row for p in timeline.values() for row in p["latency"]],
+                     float).reshape(-1, 2)
+    if len(lat):
+        shown = t0 + lat[:, 0]
+        clear = jitter.clear_mask(shown - lat[:, 1] / 1e3, shown)
+        rec["frames_clear_share"] = float(clear.mean())
+        rec["latency_ms_p95_clear"] = float(np.percentile(lat[clear, 1], 95)) \
+            if clear.any() else None
+    return jitter
+
+
 def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net: str,
-               duration_s: float, record_frames: int, view: tuple[int, int]) -> dict[str, Any]:
+               duration_s: float, record_frames: int, view: tuple[int, int],
+               catch_up_ms: float | None = None) -> dict[str, Any]:
     port, tport = free_port(), free_port()
     scene_path = work / "replay_scene.toml"
     scene = write_run_scene(scene_path, pairs=pairs, fps=fps, size=size, server_port=port,
-                            trigger_port=tport, trigger_mode="hardware")
+                            trigger_port=tport, trigger_mode="hardware",
+                            catch_up_ms=catch_up_ms)
     faces = [p.face for p in scene.pairs]
     recs = _record_all(scene_path, faces, work / "recordings", record_frames)
     group = ProcessGroup(work / "logs-replay")
@@ -78,6 +112,7 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
                 "--size", f"{view[0]}x{view[1]}", "--no-trigger", "--display-fps",
                 str(fps))
     time.sleep(2.0)
+    probe = _start_probe(group, work, "replay", duration_s + 2)
     group.start("replay", "replay", *map(str, recs), "--server", scene.server.address,
                 "--net", net, "--loop", "--duration", str(duration_s), "--stats",
                 str(work / "replay.json"))
@@ -97,9 +132,14 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
                          mbit_per_s_per_pair=rep["mbit_per_s"] / pairs,
                          kb_per_pair_frame=rep["bytes_total"] / max(1, sent) / 1e3)
     rec["drops"] = sent - stats["frames_displayed"]
+    rec["sets_skipped"] = stats.get("dual_buffer", {}).get("skipped_sets")
     rec["net_dropped"] = sum(v.get("dropped_loss", 0) + v.get("dropped_queue", 0)
                              + v.get("dropped_partition", 0) for v in rep["link"].values())
-    return {"record": rec, "timeline": json.loads((out / "timeline.json").read_text())}
+    rec["stage_ms_p95"] = {k: v["p95"] for k, v in stats.get("stage_ms", {}).items()}
+    timeline = json.loads((out / "timeline.json").read_text())
+    jitter = _host_figures(rec, stats, timeline, probe)
+    return {"record": rec, "timeline": timeline, "jitter": jitter,
+            "t0_unix_s": stats.get("started_unix_ns", 0) / 1e9}
 
 
 def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float,
@@ -118,6 +158,7 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
                 scene.pairs[0].face, "--preset", preset, "--synthetic-frames", "25",
                 "--workers", str(workers), "--stereo-threads", str(stereo_threads),
                 "--cache-dir", str(work / "cache"), "--stats", str(work / "live_client.json"))
+    probe = _start_probe(group, work, "live", duration_s + 5)
     for _ in tqdm(range(int(duration_s + 7)), desc="live e2e", unit="s"):
         if group.wait("server", 1.0) is not None:
             break
@@ -145,7 +186,10 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
     times = [t for p in lat.values() for t, _ in p["latency"]]
     if len(times) > 1:
         rec["displayed_fps"] = (len(times) - 1) / (max(times) - min(times))
-    return {"record": rec, "timeline": lat}
+    rec["stage_ms_p95"] = {k: v["p95"] for k, v in stats.get("stage_ms", {}).items()}
+    jitter = _host_figures(rec, stats, lat, probe)
+    return {"record": rec, "timeline": lat, "jitter": jitter,
+            "t0_unix_s": stats.get("started_unix_ns", 0) / 1e9}
 
 
 def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
@@ -164,6 +208,12 @@ def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
                 sec = np.floor(rx[:, 0])
                 bins = np.unique(sec)
                 row[1].plot(bins, [rx[sec == b, 1].sum() for b in bins], "-", label=pair)
+        jitter = run.get("jitter")
+        if jitter is not None:
+            for i, (t, ms) in enumerate(jitter.stalls):
+                end = t - run["t0_unix_s"]
+                row[0].axvspan(end - ms / 1e3, end, color="0.6", alpha=0.5, lw=0,
+                               label="host stall (probe)" if i == 0 else None)
         row[0].axhline(80 if name == "replay" else 100, color="r", ls="--", lw=1,
                        label="p95 target")
         row[0].set(title=f"{name}: capture -> display latency (p95 "
@@ -194,6 +244,8 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--live-preset", default="fast")
     parser.add_argument("--live-workers", type=int, default=2)
     parser.add_argument("--live-stereo-threads", type=int, default=1)
+    parser.add_argument("--catch-up-ms", type=float, default=None,
+                        help="replay server's server.catch_up_ms (default: the scene's)")
     parser.add_argument("--no-replay", action="store_true", help="skip the replay run")
     parser.add_argument("--no-live", action="store_true", help="skip the live run")
     parser.add_argument("--work", default=None, help="work folder (default: next to --json)")
@@ -206,7 +258,7 @@ def main(argv: Sequence[str]) -> int:
         runs["replay"] = run_replay(work, pairs=args.pairs, fps=args.fps, size=args.size,
                                     net=args.net, duration_s=duration,
                                     record_frames=25 if args.quick else 50,
-                                    view=args.view_size)
+                                    view=args.view_size, catch_up_ms=args.catch_up_ms)
     if not args.no_live:
         runs["live"] = run_live(work, size=args.live_size, fps=args.fps, duration_s=duration,
                                 view=args.view_size, preset=args.live_preset,

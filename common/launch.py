@@ -31,7 +31,8 @@ def free_port() -> int:
 
 def write_run_scene(path: Path, *, pairs: int, fps: float, size: tuple[int, int],
                     server_port: int, trigger_port: int, base: Path | None = None,
-                    trigger_mode: str = "software") -> SceneConfig:
+                    trigger_mode: str = "software", catch_up_ms: float | None = None
+                    ) -> SceneConfig:
     """A scene TOML for this run: the first ``pairs`` pairs of the base scene (5-pair scene)."""
     base_scene = load_scene(base or default_scene_path().with_name("five_pairs.toml"))
     if not 1 <= pairs <= len(base_scene.pairs):
@@ -47,7 +48,8 @@ def write_run_scene(path: Path, *, pairs: int, fps: float, size: tuple[int, int]
              f"slop_ms = {min(base_scene.trigger.slop_ms, 400.0 / fps)}", "",
              "[server]", f'address = "tcp://127.0.0.1:{server_port}"',
              f'trigger_address = "tcp://127.0.0.1:{trigger_port}"',
-             f"swap_deadline_ms = {base_scene.server.swap_deadline_ms}", ""]
+             f"swap_deadline_ms = {base_scene.server.swap_deadline_ms}",
+             f"catch_up_ms = {catch_up_ms or base_scene.server.catch_up_ms}", ""]
     for p in order:
         r = p.rig
         assert r is not None
@@ -67,17 +69,18 @@ class ProcessGroup:
     log_dir: Path
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
 
-    def start(self, name: str, *args: str, env: dict[str, str] | None = None
-              ) -> subprocess.Popen[bytes]:
+    def start(self, name: str, *args: str, env: dict[str, str] | None = None,
+              module: str | None = None) -> subprocess.Popen[bytes]:
+        """Run ``relief ARGS`` (or ``python -m MODULE ARGS``) with its output in the log."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
         full_env = dict(os.environ)
         full_env.setdefault("PYTHONUNBUFFERED", "1")
         if env:
             full_env.update(env)
-        proc = subprocess.Popen([sys.executable, "-m", "common.cli", *args], stdout=log,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                env=full_env)
+        proc = subprocess.Popen([sys.executable, "-m", module or "common.cli", *args],
+                                stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=full_env)
         self.procs[name] = proc
         return proc
 

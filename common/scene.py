@@ -99,6 +99,9 @@ class ServerConfig:
     trigger_address: str = "tcp://127.0.0.1:5556"
     security: str = "plain"
     swap_deadline_ms: float = 60.0
+    #: a frame set older than this (since capture) when the renderer reaches it is skipped
+    #: if a newer one waits: after a host stall the view catches up this far, not further
+    catch_up_ms: float = 100.0
     #: folder of CURVE keys (``relief keys``); required when security = "curve"
     keys_dir: Path | None = None
 
@@ -266,6 +269,8 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
                          "server.security"),
         swap_deadline_ms=_positive(sv_s.get("swap_deadline_ms", float, 60.0), file,
                                    "server.swap_deadline_ms"),
+        catch_up_ms=_positive(sv_s.get("catch_up_ms", float, 100.0), file,
+                              "server.catch_up_ms"),
         keys_dir=_keys_dir(sv_s.get("keys_dir", str, None), base_dir))
     for k in ("address", "trigger_address"):
         if "://" not in getattr(server, k):

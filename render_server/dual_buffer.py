@@ -7,8 +7,9 @@ set has waited ``deadline_s``: then a pair that is late keeps its previous frame
 flagged stale. Readers only ever get a front ``FrameSet``: an immutable, complete snapshot
 that never changes under them. ``wait_next`` hands the renderer every front in order, from
 a short history (``backlog`` sets): two sets completing within one render are both shown,
-the older first, while a renderer that falls further behind skips to the oldest one kept
-(so the lag stays bounded); ``wait_newer`` jumps straight to the newest. Frames for a
+the older first; a set older than ``catch_up_s`` (since capture) is skipped when a newer
+one waits, and one beyond the backlog is gone, so the lag after a stall stays bounded
+(skipped sets are counted); ``wait_newer`` jumps straight to the newest. Frames for a
 trigger index at or below the front's are dropped and counted (never shown after newer
 ones). All methods are thread-safe; a lock guards a few dict operations, so ``put`` may be
 called from worker threads or the event loop, and asyncio readers can ``await wait_newer_async``.
@@ -57,6 +58,11 @@ class FrameSet:
     swapped_wall_ns: int = 0   # time.time_ns() of the swap, for the latency breakdown
 
     @property
+    def capture_ns(self) -> int:
+        """Capture time (wall clock) of the newest frame in the set."""
+        return max((f.capture_ns for f in self.frames.values()), default=0)
+
+    @property
     def complete(self) -> bool:
         """Every live pair delivered this trigger index."""
         return not self.stale and not self.missing
@@ -78,10 +84,12 @@ class PairStats:
 class DualBufferStats:
     swaps: int = 0
     deadline_swaps: int = 0
+    skipped_sets: int = 0   # fronts the renderer never got (too old, or beyond the backlog)
     pairs: dict[str, PairStats] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {"swaps": self.swaps, "deadline_swaps": self.deadline_swaps,
+                "skipped_sets": self.skipped_sets,
                 "pairs": {k: {n: getattr(v, n) for n in v.__dataclass_fields__}
                           for k, v in self.pairs.items()}}
 
@@ -94,7 +102,7 @@ class DualBuffer:
     """
 
     def __init__(self, pairs: Sequence[str], deadline_s: float, *,
-                 dead_after_misses: int = 3, backlog: int = 4,
+                 dead_after_misses: int = 3, backlog: int = 4, catch_up_s: float = 0.1,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         if not pairs:
             raise ConfigError("the dual buffer needs at least one pair")
@@ -116,6 +124,7 @@ class DualBuffer:
         if backlog < 1:
             raise ConfigError(f"the frame set backlog must be at least 1, got {backlog}")
         self._history: deque[FrameSet] = deque(maxlen=backlog)
+        self.catch_up_ns = int(catch_up_s * 1e9)
         self._waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future[FrameSet], int]] = []
         self.stats = DualBufferStats(pairs={p: PairStats() for p in self.pairs})
 
@@ -179,14 +188,20 @@ class DualBuffer:
 
     def wait_next(self, sequence: int, timeout_s: float | None = None) -> FrameSet | None:
         """Block until a front after ``sequence`` exists and return the *oldest* one still
-        in the backlog (None on timeout): rendering each in turn shows every set."""
+        worth showing (None on timeout): rendering each in turn shows every set, except
+        those older than ``catch_up_s`` with a newer one waiting (see the module docstring).
+        """
         end = None if timeout_s is None else time.monotonic() + timeout_s
         with self._cond:
             while True:
                 self._check_deadline(self._clock())
-                for fs in self._history:
-                    if fs.sequence > sequence:
-                        return fs
+                after = [fs for fs in self._history if fs.sequence > sequence]
+                if after:
+                    now_wall = time.time_ns()
+                    pick = next((fs for fs in after[:-1]
+                                 if now_wall - fs.capture_ns <= self.catch_up_ns), after[-1])
+                    self.stats.skipped_sets += pick.sequence - (sequence + 1)
+                    return pick
                 remaining = None if end is None else end - time.monotonic()
                 if remaining is not None and remaining <= 0:
                     return None

@@ -288,7 +288,8 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
 
     pairs = [p.face for p in scene.pairs]
     stats = ServerStats(pairs)
-    buffer = DualBuffer(pairs, scene.server.swap_deadline_ms / 1e3)
+    buffer = DualBuffer(pairs, scene.server.swap_deadline_ms / 1e3,
+                        catch_up_s=scene.server.catch_up_ms / 1e3)
     faces = FaceCache(scene)
     services = ServerServices(scene, opts, buffer, stats, faces)
     if opts.out is not None:

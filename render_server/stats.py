@@ -189,6 +189,7 @@ class ServerStats:
             "frames_rendered": rendered,
             "frame_sets_displayed": sets,
             "render_fps": fps,
+            "started_unix_ns": self.started_ns,   # timelines count seconds from here
             "render_ms": percentiles_ms([int(v * 1e6) for v in render_ms]),
             "latency_ms": percentiles_ms([v for lat in latency.values() for v in lat]),
             "stage_ms": {k: percentiles_ms(v) for k, v in stages.items()},

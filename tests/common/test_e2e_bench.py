@@ -1,0 +1,44 @@
+"""e2e bench bookkeeping: host stalls beside the latency, and the scene's catch-up bound."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+from common.e2e_bench import _host_figures
+from common.errors import ConfigError
+from common.host_jitter import HostJitter
+from common.launch import write_run_scene
+
+
+def test_latency_of_frames_no_stall_touched(tmp_path: Path) -> None:
+    t0 = 1000.0
+    # ten frames displayed 0.1 s apart with 40 ms latency, one of them (at 0.5 s) 200 ms
+    # late because the host stalled from t0 + 0.35 to t0 + 0.45; the frame shown at 0.4 s
+    # (captured at 0.36 s) was in flight during the stall too
+    latency = [[0.1 * k, 200.0 if k == 5 else 40.0] for k in range(1, 11)]
+    timeline = {"front": {"latency": latency, "received": []}}
+    probe = tmp_path / "jitter.json"
+    probe.write_text(json.dumps(asdict(HostJitter(2.0, 1.0, 10.0, 2000,
+                                                  stalls=[(t0 + 0.45, 100.0)]))))
+    rec: dict[str, object] = {}
+    jitter = _host_figures(rec, {"started_unix_ns": int(t0 * 1e9)}, timeline, probe)
+    assert jitter is not None and rec["host_stalls"] == 1
+    assert rec["host_stall_max_ms"] == pytest.approx(100.0)
+    assert rec["frames_clear_share"] == pytest.approx(0.8)
+    assert rec["latency_ms_p95_clear"] == pytest.approx(40.0)
+    assert _host_figures({}, {}, timeline, tmp_path / "missing.json") is None
+
+
+def test_run_scene_carries_catch_up_and_refuses_a_bad_one(tmp_path: Path) -> None:
+    scene = write_run_scene(tmp_path / "s.toml", pairs=2, fps=25.0, size=(64, 48),
+                            server_port=5999, trigger_port=5998, catch_up_ms=60.0)
+    assert scene.server.catch_up_ms == 60.0
+    text = (tmp_path / "s.toml").read_text().replace("catch_up_ms = 60.0", "catch_up_ms = -1")
+    (tmp_path / "bad.toml").write_text(text)
+    from common.scene import load_scene
+    with pytest.raises(ConfigError, match="catch_up_ms"):
+        load_scene(tmp_path / "bad.toml")
