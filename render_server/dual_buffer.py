@@ -173,38 +173,42 @@ class DualBuffer:
 
     def wait_newer(self, sequence: int, timeout_s: float | None = None) -> FrameSet | None:
         """Block until a front newer than ``sequence`` exists (None on timeout)."""
-        end = None if timeout_s is None else time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                self._check_deadline(self._clock())
-                if self._front is not None and self._front.sequence > sequence:
-                    return self._front
-                remaining = None if end is None else end - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    return None
-                # wake at least at the deadline of the oldest open set
-                step = self.deadline_ns / 1e9 / 4
-                self._cond.wait(step if remaining is None else min(step, remaining))
+        def newest() -> FrameSet | None:
+            fs = self._front
+            return fs if fs is not None and fs.sequence > sequence else None
+        return self._wait(newest, timeout_s)
 
     def wait_next(self, sequence: int, timeout_s: float | None = None) -> FrameSet | None:
         """Block until a front after ``sequence`` exists and return the *oldest* one still
         worth showing (None on timeout): rendering each in turn shows every set, except
         those older than ``catch_up_s`` with a newer one waiting (see the module docstring).
         """
+        def oldest_fresh() -> FrameSet | None:
+            after = [fs for fs in self._history if fs.sequence > sequence]
+            if not after:
+                return None
+            now_wall = time.time_ns()
+            pick = next((fs for fs in after[:-1]
+                         if now_wall - fs.capture_ns <= self.catch_up_ns), after[-1])
+            self.stats.skipped_sets += pick.sequence - (sequence + 1)
+            return pick
+        return self._wait(oldest_fresh, timeout_s)
+
+    def _wait(self, choose: Callable[[], FrameSet | None],
+              timeout_s: float | None) -> FrameSet | None:
+        """Under the lock, apply due deadlines and return ``choose()`` once it gives a set
+        (None on timeout)."""
         end = None if timeout_s is None else time.monotonic() + timeout_s
         with self._cond:
             while True:
                 self._check_deadline(self._clock())
-                after = [fs for fs in self._history if fs.sequence > sequence]
-                if after:
-                    now_wall = time.time_ns()
-                    pick = next((fs for fs in after[:-1]
-                                 if now_wall - fs.capture_ns <= self.catch_up_ns), after[-1])
-                    self.stats.skipped_sets += pick.sequence - (sequence + 1)
-                    return pick
+                fs = choose()
+                if fs is not None:
+                    return fs
                 remaining = None if end is None else end - time.monotonic()
                 if remaining is not None and remaining <= 0:
                     return None
+                # wake at least at the deadline of the oldest open set
                 step = self.deadline_ns / 1e9 / 4
                 self._cond.wait(step if remaining is None else min(step, remaining))
 
