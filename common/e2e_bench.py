@@ -76,6 +76,16 @@ def _start_probe(group: ProcessGroup, work: Path, name: str, seconds: float) -> 
     return out
 
 
+def _run_result(rec: dict[str, Any], stats: dict[str, Any], timeline: dict[str, Any],
+                probe_json: Path) -> dict[str, Any]:
+    """What a run returns: its record (with stage p95s and the host's stalls), the server
+    timeline, the probe's stalls and the timeline's origin (s since the epoch)."""
+    rec["stage_ms_p95"] = {k: v["p95"] for k, v in stats.get("stage_ms", {}).items()}
+    return {"record": rec, "timeline": timeline,
+            "jitter": _host_figures(rec, stats, timeline, probe_json),
+            "t0_unix_s": stats.get("started_unix_ns", 0) / 1e9}
+
+
 def _host_figures(rec: dict[str, Any], stats: dict[str, Any],
                   timeline: dict[str, Any], probe_json: Path) -> HostJitter | None:
     """Add the probe's stalls to ``rec`` and the p95 latency of frames no stall touched."""
@@ -135,11 +145,7 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
     rec["sets_skipped"] = stats.get("dual_buffer", {}).get("skipped_sets")
     rec["net_dropped"] = sum(v.get("dropped_loss", 0) + v.get("dropped_queue", 0)
                              + v.get("dropped_partition", 0) for v in rep["link"].values())
-    rec["stage_ms_p95"] = {k: v["p95"] for k, v in stats.get("stage_ms", {}).items()}
-    timeline = json.loads((out / "timeline.json").read_text())
-    jitter = _host_figures(rec, stats, timeline, probe)
-    return {"record": rec, "timeline": timeline, "jitter": jitter,
-            "t0_unix_s": stats.get("started_unix_ns", 0) / 1e9}
+    return _run_result(rec, stats, json.loads((out / "timeline.json").read_text()), probe)
 
 
 def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float,
@@ -186,10 +192,7 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
     times = [t for p in lat.values() for t, _ in p["latency"]]
     if len(times) > 1:
         rec["displayed_fps"] = (len(times) - 1) / (max(times) - min(times))
-    rec["stage_ms_p95"] = {k: v["p95"] for k, v in stats.get("stage_ms", {}).items()}
-    jitter = _host_figures(rec, stats, lat, probe)
-    return {"record": rec, "timeline": lat, "jitter": jitter,
-            "t0_unix_s": stats.get("started_unix_ns", 0) / 1e9}
+    return _run_result(rec, stats, lat, probe)
 
 
 def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:

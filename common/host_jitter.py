@@ -45,7 +45,7 @@ class HostJitter:
 
     def covers(self, start_unix_s: float, end_unix_s: float) -> bool:
         """True when a stall overlaps the interval (both ends in s since the epoch)."""
-        return any(t - ms / 1e3 < end_unix_s and t > start_unix_s for t, ms in self.stalls)
+        return not bool(self.clear_mask(np.array([start_unix_s]), np.array([end_unix_s]))[0])
 
     def clear_mask(self, start_unix_s: np.ndarray, end_unix_s: np.ndarray) -> np.ndarray:
         """Vectorised ``not covers`` for many intervals."""
