@@ -35,6 +35,7 @@ from capture_client.sync import (
 )
 from common import wire
 from common.cli import parse_size, summary
+from common.clock import mono_to_wall_ns
 from common.errors import ConfigError, SourceEnded
 from common.geometry import StereoRig
 from common.scene import PairConfig, SceneConfig, load_scene
@@ -185,7 +186,6 @@ class CaptureClient:
         if self.sender is not None:
             await self.sender.send_when_connected(hello.serialize())
         reporter = asyncio.create_task(self._report(hello))
-        wall_offset = time.time_ns() - time.monotonic_ns()
         log.info("client '%s' streaming to %s (range %d..%d px, preset %s)", self.pair.face,
                  self.opts.server or "nowhere (recording only)", self.runner.processors[0].dmin,
                  self.runner.processors[0].dmax, self.opts.preset)
@@ -204,7 +204,7 @@ class CaptureClient:
                 except SourceEnded:
                     break
                 self.runner.submit(pair.left.image, pair.right.image, pair.trigger_index,
-                                   pair.left.timestamp_ns + wall_offset)
+                                   mono_to_wall_ns(pair.left.timestamp_ns))
             stop_wait.cancel()
             await self.runner.drain()
         finally:

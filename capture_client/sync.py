@@ -34,7 +34,7 @@ import time
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import ClassVar, Literal, Protocol
 
 import zmq
 
@@ -566,6 +566,9 @@ class TriggerTickListener:
     (``rejected``) and logged, never fatal.
     """
 
+    #: ticks kept for ``wait_after``: a camera driver's ring of frame buffers
+    RING: ClassVar[int] = 8
+
     def __init__(self, endpoint: str, *, window: int = 64,
                  context: zmq.Context | None = None) -> None:
         self.endpoint = endpoint
@@ -574,7 +577,7 @@ class TriggerTickListener:
         self._delays: deque[int] = deque(maxlen=window)
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
-        self._recent: deque[Tick] = deque(maxlen=8)
+        self._recent: deque[Tick] = deque(maxlen=self.RING)
         self._offset_ns: int | None = None
         self._latest: Tick | None = None
         self._stop = threading.Event()
@@ -658,15 +661,17 @@ class TriggerTickListener:
             return self._latest
 
     def wait_after(self, index: int, timeout_s: float = 1.0) -> Tick | None:
-        """The oldest recent tick with an index above ``index`` (a triggered camera fires on
-        each tick), or the newest one if we fell more than a few ticks behind; None on
-        timeout or stop."""
+        """The oldest kept tick with an index above ``index``; None on timeout or stop.
+
+        A triggered camera fires on every tick and its driver holds the frames in a ring, so
+        a reader that fell behind (a stalled process) gets every instant in order, late,
+        as long as the last ``RING`` ticks cover it; older ones are lost, as in the ring."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while not self._stop.is_set():
                 newer = [t for t in self._recent if t.index > index]
                 if newer:
-                    return newer[0] if newer[-1].index - newer[0].index < 3 else newer[-1]
+                    return newer[0]
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return None

@@ -390,6 +390,9 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     snap["frame_sets"] = sets_displayed
     snap["viewer"] = viewer_stats
     snap["client_stats"] = services.receiver.client_stats
+    if services.clock is not None:
+        snap["trigger"] = {"late_ticks": services.clock.late_ticks,
+                           "skipped_ticks": services.clock.skipped_ticks}
     if opts.out is not None:
         (opts.out / "stats.json").write_text(json.dumps(snap, indent=2, default=str))
         (opts.out / "timeline.json").write_text(json.dumps(stats.timelines()))

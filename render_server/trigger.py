@@ -5,6 +5,12 @@ A ZeroMQ PUB socket (bound at the scene's ``trigger_address``) publishes a
 rate on absolute deadlines, so ticks do not drift. Clients in ``software`` trigger mode
 stamp each captured pair with the tick it belongs to; every pair then shares the index the
 dual buffer assembles frame sets by.
+
+A tick is stamped with the instant it was due (wall-clock ns), not with the moment it left.
+When the server's loop stalls, the instants it missed are published at once, each with its
+own stamp, up to ``max_catch_up`` of them: a trigger generator keeps firing while a PC
+stalls, and a triggered camera holds those frames in its driver ring, so a short stall
+delays frames instead of losing them. A longer stall skips ahead on the grid.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import zmq
 import zmq.asyncio
 
 from common import wire
+from common.clock import mono_to_wall_ns
 from common.tasks import cancel_and_wait
 
 log = logging.getLogger(__name__)
@@ -25,10 +32,16 @@ log = logging.getLogger(__name__)
 class TriggerClock:
     """Publishes ticks at ``fps``; ``index`` is the last published frame index."""
 
-    def __init__(self, bind: str, fps: float, *,
+    def __init__(self, bind: str, fps: float, *, max_catch_up: int = 8,
                  context: zmq.asyncio.Context | None = None) -> None:
+        if max_catch_up < 1:
+            raise ValueError(f"TriggerClock max_catch_up must be >= 1, got {max_catch_up}")
         self.bind = bind
         self.period_ns = int(round(1e9 / fps))
+        self.max_catch_up = max_catch_up
+        #: ticks published more than a period late (after a stall), instants skipped (too long)
+        self.late_ticks = 0
+        self.skipped_ticks = 0
         self._ctx = context or zmq.asyncio.Context.instance()
         self._sock: zmq.asyncio.Socket | None = None
         self._task: asyncio.Task[None] | None = None
@@ -65,10 +78,16 @@ class TriggerClock:
             delay = (due - time.monotonic_ns()) / 1e9
             if delay > 0:
                 await asyncio.sleep(delay)
-            else:
-                # we fell behind (a stalled loop): skip the missed instants, keep the grid
-                i = max(i, (time.monotonic_ns() - mono0) // self.period_ns)
-            tick = wire.TriggerTick(frame_index=int(first + i), server_ns=time.time_ns())
+            elif delay < -self.period_ns / 1e9:
+                # a stalled loop: publish the missed instants now (see the module docstring),
+                # the newest max_catch_up of them; older ones are skipped, the grid is kept
+                behind = (time.monotonic_ns() - mono0) // self.period_ns
+                oldest = max(i, behind - self.max_catch_up + 1)
+                self.skipped_ticks += oldest - i
+                i = oldest
+                self.late_ticks += 1
+            due = mono0 + i * self.period_ns
+            tick = wire.TriggerTick(frame_index=int(first + i), server_ns=mono_to_wall_ns(due))
             try:
                 await self._sock.send_multipart(tick.serialize(), flags=zmq.NOBLOCK)
             except zmq.Again:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -25,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from capture_client.sources.base import SourceConfig, SourceUri, ThreadedFrameSource
+from common.clock import wall_to_mono_ns
 from common.errors import ConfigError, DeviceError
 
 LIB_HELP = ("install libdc1394: `sudo apt install libdc1394-25` (Debian 12 name; "
@@ -213,7 +213,6 @@ class IidcSource(ThreadedFrameSource):
         self._context: int | None = None
         self._camera: int | None = None
         self._capturing = False
-        self._realtime_offset_ns = 0
         self._last_stamp_us: int | None = None
         self._trigger_count = -1
 
@@ -269,8 +268,6 @@ class IidcSource(ThreadedFrameSource):
                     "set up DMA capture (is the ISO bandwidth used by another camera?)")
         self._capturing = True
         self._check(lib.dc1394_video_set_transmission(camera, DC1394_ON), "start transmission")
-        # ring timestamps are CLOCK_REALTIME microseconds: map them to CLOCK_MONOTONIC once
-        self._realtime_offset_ns = time.time_ns() - time.monotonic_ns()
 
     def _check(self, err: int, what: str) -> None:
         if err != DC1394_SUCCESS:
@@ -295,7 +292,8 @@ class IidcSource(ThreadedFrameSource):
             self._trigger_count += trigger_counter_step(stamp_us - self._last_stamp_us,
                                                         1e6 / self.fps)
         self._last_stamp_us = stamp_us
-        stamp_ns = stamp_us * 1000 - self._realtime_offset_ns if stamp_us else None
+        # ring timestamps are CLOCK_REALTIME microseconds (common.clock: offset of the moment)
+        stamp_ns = wall_to_mono_ns(stamp_us * 1000) if stamp_us else None
         trigger = self._trigger_count if self.hardware_trigger else None
         return to_bgr(data, self.mode), stamp_ns, trigger
 

@@ -310,7 +310,13 @@ class ReliefRenderer:
             .astype("f4").tobytes()
         for n in range(1, len(faces) + 1):
             self._draw_relief(view, vp_bytes, list(range(n)))
-        self.render(view_camera)   # the upscale and scene programs too
+        # then frames as the server draws them: uploads through the PBOs into both layers of
+        # every slot (Mesa builds shader variants per texture state at the first draw that
+        # samples it: a cold second layer cost ~0.2 s on the second real frame)
+        for _ in range(2):
+            for face in faces:
+                self.update_face(face)
+            self.render(view_camera)   # the upscale and scene programs too
         self.ctx.finish()
         target.use()
         if scratch is not None:
