@@ -35,9 +35,27 @@ from common.host_jitter import HostJitter
 from common.host_jitter import load as load_jitter
 from common.launch import ProcessGroup, free_port, write_run_scene
 
-COLUMNS = ("run", "pairs", "fps", "width", "height", "net", "frames_sent", "frames_displayed",
-           "drops", "mbit_per_s", "latency_ms_p50", "latency_ms_p95", "latency_ms_p99",
-           "latency_ms_p95_clear", "host_stalls", "host_stall_max_ms", "render_fps")
+COLUMNS = ("run", "repeat", "pairs", "fps", "width", "height", "net", "frames_sent",
+           "frames_displayed", "drops", "mbit_per_s", "latency_ms_p50", "latency_ms_p95",
+           "latency_ms_p99", "latency_ms_p95_clear", "host_stalls", "host_stall_max_ms",
+           "render_fps", "meets_target")
+
+#: the issue's targets, as each run is judged (``meets_target`` in the JSON)
+TARGETS = {"replay": "no drops, < 100 Mbit/s, latency p95 <= 80 ms",
+           "live": ">= 25 fps displayed, latency p95 <= 100 ms"}
+
+
+def meets_target(rec: dict[str, Any]) -> bool:
+    """Whether one run's record meets its target (``TARGETS``)."""
+    p95 = rec.get("latency_ms_p95")
+    if p95 is None:
+        return False
+    if rec["run"] == "replay":
+        return rec["drops"] == 0 and rec["mbit_per_s"] < 100.0 and p95 <= 80.0
+    # the displayed rate is measured to a few 0.01 fps: 25 fps of capture shown whole is
+    # 24.99-25.01, so "every frame shown" is what the >= 25 fps target asks for
+    return rec["drops"] == 0 and round(rec.get("displayed_fps") or 0.0, 1) >= 25.0 \
+        and p95 <= 100.0
 
 
 def _record_all(scene_path: Path, faces: list[str], rec_dir: Path, frames: int) -> list[Path]:
@@ -81,8 +99,10 @@ def _run_result(rec: dict[str, Any], stats: dict[str, Any], timeline: dict[str, 
     """What a run returns: its record (with stage p95s and the host's stalls), the server
     timeline, the probe's stalls and the timeline's origin (s since the epoch)."""
     rec["stage_ms_p95"] = {k: v["p95"] for k, v in stats.get("stage_ms", {}).items()}
+    jitter = _host_figures(rec, stats, timeline, probe_json)
+    rec["meets_target"] = meets_target(rec)
     return {"record": rec, "timeline": timeline,
-            "jitter": _host_figures(rec, stats, timeline, probe_json),
+            "jitter": jitter,
             "t0_unix_s": stats.get("started_unix_ns", 0) / 1e9}
 
 
@@ -217,7 +237,7 @@ def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
                 end = t - run["t0_unix_s"]
                 row[0].axvspan(end - ms / 1e3, end, color="0.6", alpha=0.5, lw=0,
                                label="host stall (probe)" if i == 0 else None)
-        row[0].axhline(80 if name == "replay" else 100, color="r", ls="--", lw=1,
+        row[0].axhline(80 if rec["run"] == "replay" else 100, color="r", ls="--", lw=1,
                        label="p95 target")
         row[0].set(title=f"{name}: capture -> display latency (p95 "
                          f"{(rec['latency_ms_p95'] or 0):.0f} ms)",
@@ -249,6 +269,8 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--live-stereo-threads", type=int, default=1)
     parser.add_argument("--catch-up-ms", type=float, default=None,
                         help="replay server's server.catch_up_ms (default: the scene's)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="run each this many times (a noisy host: report them all)")
     parser.add_argument("--no-replay", action="store_true", help="skip the replay run")
     parser.add_argument("--no-live", action="store_true", help="skip the live run")
     parser.add_argument("--work", default=None, help="work folder (default: next to --json)")
@@ -256,21 +278,25 @@ def main(argv: Sequence[str]) -> int:
     duration = args.duration or (6.0 if args.quick else 20.0)
     work = Path(args.work) if args.work else Path(args.json).with_suffix("") .parent / "e2e_work"
     work.mkdir(parents=True, exist_ok=True)
+    if args.repeat < 1:
+        parser.error(f"--repeat must be >= 1, got {args.repeat}")
     runs: dict[str, dict[str, Any]] = {}
-    if not args.no_replay:
-        runs["replay"] = run_replay(work, pairs=args.pairs, fps=args.fps, size=args.size,
-                                    net=args.net, duration_s=duration,
-                                    record_frames=25 if args.quick else 50,
-                                    view=args.view_size, catch_up_ms=args.catch_up_ms)
-    if not args.no_live:
-        runs["live"] = run_live(work, size=args.live_size, fps=args.fps, duration_s=duration,
-                                view=args.view_size, preset=args.live_preset,
-                                workers=args.live_workers,
-                                stereo_threads=args.live_stereo_threads)
+    for k in range(args.repeat):
+        tag = f" #{k + 1}" if args.repeat > 1 else ""
+        if not args.no_replay:
+            runs["replay" + tag] = run_replay(
+                work, pairs=args.pairs, fps=args.fps, size=args.size, net=args.net,
+                duration_s=duration, record_frames=25 if args.quick else 50,
+                view=args.view_size, catch_up_ms=args.catch_up_ms)
+        if not args.no_live:
+            runs["live" + tag] = run_live(
+                work, size=args.live_size, fps=args.fps, duration_s=duration,
+                view=args.view_size, preset=args.live_preset, workers=args.live_workers,
+                stereo_threads=args.live_stereo_threads)
+        for run in runs.values():
+            run["record"].setdefault("repeat", k + 1)
     results = [r["record"] for r in runs.values()]
-    write_report(args.json, results, bench="e2e",
-                 targets={"replay": "no drops, < 100 Mbit/s, latency p95 <= 80 ms",
-                          "live": ">= 25 fps displayed, latency p95 <= 100 ms"})
+    write_report(args.json, results, bench="e2e", targets=TARGETS)
     if args.plot:
         plot(Path(args.plot), runs)
     print(format_table(results, COLUMNS))

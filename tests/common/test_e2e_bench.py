@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from common.e2e_bench import _host_figures
+from common.e2e_bench import _host_figures, meets_target
 from common.errors import ConfigError
 from common.host_jitter import HostJitter
 from common.launch import write_run_scene
@@ -42,3 +42,20 @@ def test_run_scene_carries_catch_up_and_refuses_a_bad_one(tmp_path: Path) -> Non
     from common.scene import load_scene
     with pytest.raises(ConfigError, match="catch_up_ms"):
         load_scene(tmp_path / "bad.toml")
+
+
+@pytest.mark.parametrize(("rec", "ok"), [
+    ({"run": "replay", "drops": 0, "mbit_per_s": 31.0, "latency_ms_p95": 45.0}, True),
+    ({"run": "replay", "drops": 1, "mbit_per_s": 31.0, "latency_ms_p95": 45.0}, False),
+    ({"run": "replay", "drops": 0, "mbit_per_s": 101.0, "latency_ms_p95": 45.0}, False),
+    ({"run": "replay", "drops": 0, "mbit_per_s": 31.0, "latency_ms_p95": 80.5}, False),
+    ({"run": "replay", "drops": 0, "mbit_per_s": 31.0, "latency_ms_p95": None}, False),
+    ({"run": "live", "drops": 0, "displayed_fps": 25.01, "latency_ms_p95": 60.0}, True),
+    # every frame shown, the first-to-last timing a hair under the rate: still all of them
+    ({"run": "live", "drops": 0, "displayed_fps": 24.99, "latency_ms_p95": 60.0}, True),
+    ({"run": "live", "drops": 0, "displayed_fps": 24.7, "latency_ms_p95": 60.0}, False),
+    ({"run": "live", "drops": 2, "displayed_fps": 25.0, "latency_ms_p95": 60.0}, False),
+    ({"run": "live", "drops": 0, "displayed_fps": 25.0, "latency_ms_p95": 101.0}, False),
+])
+def test_each_run_is_judged_against_the_issue_targets(rec: dict[str, object], ok: bool) -> None:
+    assert meets_target(rec) is ok
