@@ -12,8 +12,10 @@ Two runs, real processes on this machine:
 A host-jitter probe (``common.host_jitter``) runs beside each run: the stalls it sees are
 reported (count, longest, share of the run) with the latency of the frames that no stall
 touched (``latency_ms_p95_clear``), and drawn on the latency plot, so a slow or shared host
-shows as what it is. Writes the bench JSON (``common.bench.write_report``) and a plot of
-latency and bandwidth over time.
+shows as what it is. ``--inject-stall-ms MS --inject-every-s S`` adds stalls of a known size
+(``common.stall_injector``: every process of the run frozen together), so what a stall
+costs can be measured on a quiet host too. Writes the bench JSON
+(``common.bench.write_report``) and a plot of latency and bandwidth over time.
 """
 
 from __future__ import annotations
@@ -34,11 +36,12 @@ from common.cli import parse_size, summary
 from common.host_jitter import HostJitter
 from common.host_jitter import load as load_jitter
 from common.launch import ProcessGroup, free_port, write_run_scene
+from common.stall_injector import StallInjector, StallPlan
 
 COLUMNS = ("run", "repeat", "pairs", "fps", "width", "height", "net", "frames_sent",
            "frames_displayed", "drops", "mbit_per_s", "latency_ms_p50", "latency_ms_p95",
            "latency_ms_p99", "latency_ms_p95_clear", "host_stalls", "host_stall_max_ms",
-           "render_fps", "meets_target")
+           "injected_stalls", "render_fps", "meets_target")
 
 #: the issue's targets, as each run is judged (``meets_target`` in the JSON)
 TARGETS = {"replay": "no drops, < 100 Mbit/s, latency p95 <= 80 ms",
@@ -94,6 +97,23 @@ def _start_probe(group: ProcessGroup, work: Path, name: str, seconds: float) -> 
     return out
 
 
+def _injector(group: ProcessGroup, plan: StallPlan | None) -> StallInjector | None:
+    """Freezes every process of the run together on ``plan`` (None: no injected stalls)."""
+    if plan is None:
+        return None
+    inj = StallInjector(plan, lambda: [p.pid for p in group.procs.values() if p.poll() is None])
+    inj.start()
+    return inj
+
+
+def _stop_run(group: ProcessGroup, inj: StallInjector | None,
+              rec_extra: dict[str, Any]) -> dict[str, int]:
+    if inj is not None:
+        inj.stop()
+        rec_extra.update(inj.summary())
+    return group.stop()
+
+
 def _run_result(rec: dict[str, Any], stats: dict[str, Any], timeline: dict[str, Any],
                 probe_json: Path) -> dict[str, Any]:
     """What a run returns: its record (with stage p95s and the host's stalls), the server
@@ -127,7 +147,8 @@ def _host_figures(rec: dict[str, Any], stats: dict[str, Any],
 
 def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net: str,
                duration_s: float, record_frames: int, view: tuple[int, int],
-               catch_up_ms: float | None = None) -> dict[str, Any]:
+               catch_up_ms: float | None = None,
+               stalls: StallPlan | None = None) -> dict[str, Any]:
     port, tport = free_port(), free_port()
     scene_path = work / "replay_scene.toml"
     scene = write_run_scene(scene_path, pairs=pairs, fps=fps, size=size, server_port=port,
@@ -146,10 +167,11 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
     group.start("replay", "replay", *map(str, recs), "--server", scene.server.address,
                 "--net", net, "--loop", "--duration", str(duration_s), "--stats",
                 str(work / "replay.json"))
+    inj, injected = _injector(group, stalls), {}
     for _ in tqdm(range(int(duration_s + 6)), desc="replay e2e", unit="s"):
         if group.wait("server", 1.0) is not None:
             break
-    codes = group.stop()
+    codes = _stop_run(group, inj, injected)
     if codes.get("server") != 0 or codes.get("replay") != 0:
         raise RuntimeError(f"e2e replay failed {codes}:\n{group.tail('server')}\n"
                            f"{group.tail('replay')}")
@@ -160,7 +182,8 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
                          height=size[1], net=net, frames_sent=sent,
                          mbit_per_s=rep["mbit_per_s"],
                          mbit_per_s_per_pair=rep["mbit_per_s"] / pairs,
-                         kb_per_pair_frame=rep["bytes_total"] / max(1, sent) / 1e3)
+                         kb_per_pair_frame=rep["bytes_total"] / max(1, sent) / 1e3,
+                         **injected)
     rec["drops"] = sent - stats["frames_displayed"]
     rec["sets_skipped"] = stats.get("dual_buffer", {}).get("skipped_sets")
     rec["net_dropped"] = sum(v.get("dropped_loss", 0) + v.get("dropped_queue", 0)
@@ -170,7 +193,7 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
 
 def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float,
              view: tuple[int, int], preset: str, workers: int = 2,
-             stereo_threads: int = 1) -> dict[str, Any]:
+             stereo_threads: int = 1, stalls: StallPlan | None = None) -> dict[str, Any]:
     port, tport = free_port(), free_port()
     scene_path = work / "live_scene.toml"
     scene = write_run_scene(scene_path, pairs=1, fps=fps, size=size, server_port=port,
@@ -185,10 +208,11 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
                 "--workers", str(workers), "--stereo-threads", str(stereo_threads),
                 "--cache-dir", str(work / "cache"), "--stats", str(work / "live_client.json"))
     probe = _start_probe(group, work, "live", duration_s + 5)
+    inj, injected = _injector(group, stalls), {}
     for _ in tqdm(range(int(duration_s + 7)), desc="live e2e", unit="s"):
         if group.wait("server", 1.0) is not None:
             break
-    codes = group.stop()
+    codes = _stop_run(group, inj, injected)
     if codes.get("server") != 0:
         raise RuntimeError(f"e2e live run failed {codes}:\n{group.tail('server')}")
     stats = json.loads((out / "stats.json").read_text())
@@ -203,7 +227,7 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
                          client_processed=client.get("processed"),
                          client_dropped_busy=client.get("dropped_busy"),
                          stage_ms={k[3:]: v for k, v in client.items() if k.startswith("ms_")},
-                         frame_sets=span)
+                         frame_sets=span, **injected)
     sent = client.get("frames_sent") or 0
     rec["drops"] = max(0, sent - stats["frames_displayed"]) if sent else stats["drops"]
     # the first seconds include the client's start-up (rendering its loop): count from the
@@ -271,6 +295,11 @@ def main(argv: Sequence[str]) -> int:
                         help="replay server's server.catch_up_ms (default: the scene's)")
     parser.add_argument("--repeat", type=int, default=1,
                         help="run each this many times (a noisy host: report them all)")
+    parser.add_argument("--inject-stall-ms", type=float, default=None,
+                        help="freeze every process of a run for this long (SIGSTOP/SIGCONT), "
+                             "as a host stall does (common.stall_injector)")
+    parser.add_argument("--inject-every-s", type=float, default=2.0,
+                        help="mean seconds between injected stalls (exponential, seeded)")
     parser.add_argument("--no-replay", action="store_true", help="skip the replay run")
     parser.add_argument("--no-live", action="store_true", help="skip the live run")
     parser.add_argument("--work", default=None, help="work folder (default: next to --json)")
@@ -283,16 +312,18 @@ def main(argv: Sequence[str]) -> int:
     runs: dict[str, dict[str, Any]] = {}
     for k in range(args.repeat):
         tag = f" #{k + 1}" if args.repeat > 1 else ""
+        plan = StallPlan(args.inject_stall_ms, args.inject_every_s, seed=k) \
+            if args.inject_stall_ms else None
         if not args.no_replay:
             runs["replay" + tag] = run_replay(
                 work, pairs=args.pairs, fps=args.fps, size=args.size, net=args.net,
                 duration_s=duration, record_frames=25 if args.quick else 50,
-                view=args.view_size, catch_up_ms=args.catch_up_ms)
+                view=args.view_size, catch_up_ms=args.catch_up_ms, stalls=plan)
         if not args.no_live:
             runs["live" + tag] = run_live(
                 work, size=args.live_size, fps=args.fps, duration_s=duration,
                 view=args.view_size, preset=args.live_preset, workers=args.live_workers,
-                stereo_threads=args.live_stereo_threads)
+                stereo_threads=args.live_stereo_threads, stalls=plan)
         for run in runs.values():
             run["record"].setdefault("repeat", k + 1)
     results = [r["record"] for r in runs.values()]

@@ -4,7 +4,11 @@ Ingest workers ``put`` each decoded pair frame (pair, trigger index, payload, ca
 into the back buffer, which assembles one set per trigger index. The back set becomes the
 front when every live pair has delivered the same trigger index, or when the oldest open
 set has waited ``deadline_s``: then a pair that is late keeps its previous frame and is
-flagged stale. Readers only ever get a front ``FrameSet``: an immutable, complete snapshot
+flagged stale. A pair whose frame for that index is already received (``expect``, called by
+the ingest before decoding) is not late: the set waits for it up to ``hold_s`` instead.
+After a host stall the deadline has counted the stall and the whole set arrives in a burst;
+without the hold the first frame's deadline would swap a partial set and drop the rest as
+late. Readers only ever get a front ``FrameSet``: an immutable, complete snapshot
 that never changes under them. ``wait_next`` hands the renderer every front in order, from
 a short history (``backlog`` sets): two sets completing within one render are both shown,
 the older first; a set older than ``catch_up_s`` (since capture) is skipped when a newer
@@ -103,6 +107,7 @@ class DualBuffer:
 
     def __init__(self, pairs: Sequence[str], deadline_s: float, *,
                  dead_after_misses: int = 3, backlog: int = 4, catch_up_s: float = 0.1,
+                 hold_s: float | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         if not pairs:
             raise ConfigError("the dual buffer needs at least one pair")
@@ -113,12 +118,18 @@ class DualBuffer:
                               key="server.swap_deadline_ms")
         self.pairs = tuple(pairs)
         self.deadline_ns = int(deadline_s * 1e9)
+        #: how long a set may wait for frames already received (default 4 deadlines)
+        self.hold_ns = int((hold_s if hold_s is not None else 4 * deadline_s) * 1e9)
+        if self.hold_ns < self.deadline_ns:
+            raise ConfigError(f"the hold for received frames ({self.hold_ns / 1e6:.0f} ms) is "
+                              f"shorter than the swap deadline ({deadline_s * 1e3:.0f} ms)")
         self.dead_after_misses = dead_after_misses
         self._clock = clock_ns
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._open: dict[int, dict[str, PairFrame]] = {}   # trigger index -> frames
         self._opened_ns: dict[int, int] = {}
+        self._expected: dict[int, set[str]] = {}   # trigger index -> pairs received, decoding
         self._shown: dict[str, PairFrame] = {}
         self._front: FrameSet | None = None
         if backlog < 1:
@@ -150,12 +161,28 @@ class DualBuffer:
                 st.dropped_duplicate += 1
                 return False
             self._opened_ns.setdefault(trigger_index, now)
+            self._unexpect(pair, trigger_index)
             frames[pair] = PairFrame(pair, trigger_index, payload, capture_ns, now)
             if all(p in frames for p in self._live_pairs()):
                 self._swap(trigger_index, now, by_deadline=False)
             else:
                 self._check_deadline(now)
             return True
+
+    def expect(self, pair: str, trigger_index: int) -> None:
+        """``pair``'s frame for ``trigger_index`` was received and is being decoded: its set
+        waits for it (up to ``hold_s``) rather than swap without it at the deadline."""
+        with self._lock:
+            if pair not in self.stats.pairs:
+                return
+            if self._front is None or trigger_index > self._front.trigger_index:
+                self._expected.setdefault(trigger_index, set()).add(pair)
+
+    def forget(self, pair: str, trigger_index: int) -> None:
+        """The expected frame will not come (dropped or undecodable before delivery)."""
+        with self._lock:
+            self._unexpect(pair, trigger_index)
+            self._check_deadline(self._clock())
 
     def set_live(self, pair: str, live: bool) -> None:
         """Mark a pair as (not) waited for, e.g. when its client disconnects."""
@@ -244,16 +271,26 @@ class DualBuffer:
                 self._swap(index, now, by_deadline=False)
                 return
 
+    def _unexpect(self, pair: str, trigger_index: int) -> None:
+        pending = self._expected.get(trigger_index)
+        if pending is not None:
+            pending.discard(pair)
+            if not pending:
+                del self._expected[trigger_index]
+
     def _check_deadline(self, now: int) -> None:
         while self._open:
             oldest = min(self._open)
-            if now - self._opened_ns[oldest] < self.deadline_ns:
+            coming = self._expected.get(oldest, set()) - self._open[oldest].keys()
+            if now - self._opened_ns[oldest] < (self.hold_ns if coming else self.deadline_ns):
                 return
             self._swap(oldest, now, by_deadline=True)
 
     def _swap(self, index: int, now: int, *, by_deadline: bool) -> None:
         frames = self._open.pop(index)
         self._opened_ns.pop(index, None)
+        for k in [k for k in self._expected if k <= index]:
+            del self._expected[k]
         for older in [k for k in self._open if k < index]:
             for p in self._open.pop(older):
                 self.stats.pairs[p].dropped_superseded += 1

@@ -10,7 +10,9 @@ frames that pile up during a stall of the host (a few frame periods) are all dec
 shown, while a server that stays slower than its streams drops the oldest queued frame
 (counted as superseded) instead of building seconds of lag. Malformed or
 unknown-version messages are rejected, counted by reason and logged (rate-limited), and
-never stop the server. Decoded frames go to ``on_frame`` (the dual buffer's writer).
+never stop the server. Decoded frames go to ``on_frame`` (the dual buffer's writer); each
+frame taken for decoding is announced to ``on_pending`` first (and withdrawn if it is then
+dropped), so the dual buffer does not give up on a pair whose frame is already here.
 
 With CURVE, each message carries the ZAP User-Id of the key its connection authenticated
 with (the allowlist file's name = the pair's name): a frame, hello or stats message whose
@@ -89,11 +91,15 @@ class ZmqFrameReceiver:
 
     def __init__(self, config: IngestConfig, stats: ServerStats,
                  on_frame: Callable[[IngestedFrame], None], *,
+                 on_pending: Callable[[str, int, bool], None] | None = None,
                  context: zmq.asyncio.Context | None = None,
                  expected_calibration: dict[str, str] | None = None) -> None:
         self.config = config
         self.stats = stats
         self.on_frame = on_frame
+        #: (pair, trigger index, True) when a frame is taken for decoding, (..., False) when
+        #: that frame will not be delivered after all (the dual buffer's ``expect``/``forget``)
+        self.on_pending = on_pending
         self.expected_calibration = expected_calibration or {}
         self._ctx = context or zmq.asyncio.Context.instance()
         self._sock: zmq.asyncio.Socket | None = None
@@ -242,15 +248,20 @@ class ZmqFrameReceiver:
             return
         self._last_trigger[pkt.pair] = pkt.trigger_index
         receive_ns = time.time_ns()
+        self._pending(pkt, True)
         # one decode in flight per pair, a bounded queue behind it (see the module docstring)
         if pkt.pair in self._decoding:
             waiting = self._waiting.setdefault(pkt.pair, deque())
             if len(waiting) >= self.config.pending_per_pair:
-                waiting.popleft()
+                self._pending(waiting.popleft()[0], False)
                 self.stats.dropped(pkt.pair, "superseded")
             waiting.append((pkt, receive_ns))
             return
         self._launch(pkt, receive_ns, loop)
+
+    def _pending(self, pkt: wire.FramePacket, coming: bool) -> None:
+        if self.on_pending is not None:
+            self.on_pending(pkt.pair, pkt.trigger_index, coming)
 
     def _launch(self, pkt: wire.FramePacket, receive_ns: int,
                 loop: asyncio.AbstractEventLoop) -> None:
@@ -272,6 +283,7 @@ class ZmqFrameReceiver:
             image = pkt.decode(self.config.limits)
         except WireError as exc:   # CodecError is a WireError
             self._reject("codec", f"pair '{pkt.pair}' frame {pkt.trigger_index}: {exc}")
+            self._pending(pkt, False)
             return
         self.stats.decoded(pkt.pair)
         try:

@@ -88,10 +88,16 @@ class ServerServices:
                                         daemon=True)
         self.receiver = ZmqFrameReceiver(
             IngestConfig.for_scene(scene, opts.bind), stats,
-            self._on_frame)
+            self._on_frame, on_pending=self._on_pending)
         self.clock = TriggerClock(scene.server.trigger_address, scene.frames.fps) \
             if opts.trigger else None
         self.started = threading.Event()
+
+    def _on_pending(self, pair: str, trigger_index: int, coming: bool) -> None:
+        if coming:
+            self.buffer.expect(pair, trigger_index)
+        else:
+            self.buffer.forget(pair, trigger_index)
 
     def _on_frame(self, frame: IngestedFrame) -> None:
         # runs on a decode thread: the relief face and its texels are built here, so the GL

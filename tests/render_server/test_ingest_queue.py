@@ -40,7 +40,8 @@ async def _until(cond, timeout_s: float = 5.0) -> bool:  # type: ignore[no-untyp
     return True
 
 
-def _run_stalled(triggers: list[tuple[str, int]], expect_before: int, expect_delivered: int
+def _run_stalled(triggers: list[tuple[str, int]], expect_before: int, expect_delivered: int,
+                 pending: list[tuple[str, int, bool]] | None = None
                  ) -> tuple[list[IngestedFrame], list[IngestedFrame], ServerStats]:
     """Send ``triggers`` while the first frame's delivery blocks; then release it. Returns
     (frames delivered while it blocked, all frames delivered, the stats)."""
@@ -62,7 +63,9 @@ def _run_stalled(triggers: list[tuple[str, int]], expect_before: int, expect_del
         ctx = zmq.asyncio.Context()
         stats = ServerStats(sorted({p for p, _ in triggers}))
         rx = ZmqFrameReceiver(IngestConfig(bind="tcp://127.0.0.1:*", pending_per_pair=PENDING),
-                              stats, on_frame, context=ctx)
+                              stats, on_frame, context=ctx,
+                              on_pending=None if pending is None else
+                              lambda pair, k, coming: pending.append((pair, k, coming)))
         await rx.start()
         assert rx.bound_endpoint is not None
         push = ctx.socket(zmq.PUSH)
@@ -103,8 +106,13 @@ def test_a_stall_of_up_to_the_queue_length_delivers_every_frame_in_order() -> No
 
 def test_a_longer_stall_drops_exactly_the_oldest_queued_frames() -> None:
     n = 1 + PENDING + 3
-    before, got, stats = _run_stalled([("front", k) for k in range(1, n + 1)], 0, 1 + PENDING)
+    pending: list[tuple[str, int, bool]] = []
+    before, got, stats = _run_stalled([("front", k) for k in range(1, n + 1)], 0, 1 + PENDING,
+                                      pending)
     assert before == []
+    # every frame taken is announced to the dual buffer, the superseded ones withdrawn
+    assert [k for _, k, coming in pending if coming] == list(range(1, n + 1))
+    assert [k for _, k, coming in pending if not coming] == list(range(2, n - PENDING + 1))
     # the one in flight, then the newest PENDING; 2..n-PENDING were superseded in the queue
     assert [f.trigger_index for f in got] == [1, *range(n - PENDING + 1, n + 1)]
     snap = stats.snapshot()
