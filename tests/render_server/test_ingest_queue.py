@@ -43,15 +43,17 @@ async def _until(cond, timeout_s: float = 5.0) -> bool:  # type: ignore[no-untyp
 def _run_stalled(triggers: list[tuple[str, int]], expect_before: int, expect_delivered: int,
                  pending: list[tuple[str, int, bool]] | None = None
                  ) -> tuple[list[IngestedFrame], list[IngestedFrame], ServerStats]:
-    """Send ``triggers`` while the first frame's delivery blocks; then release it. Returns
-    (frames delivered while it blocked, all frames delivered, the stats)."""
+    """Send ``triggers`` while the delivery of the first 'front' frame blocks; then release
+    it. Returns (frames delivered while it blocked, all frames delivered, the stats)."""
     release = threading.Event()
     entered = threading.Event()
     got: list[IngestedFrame] = []
     lock = threading.Lock()
 
     def on_frame(frame: IngestedFrame) -> None:
-        if not entered.is_set():
+        # the stalled pair is 'front': with two decode threads another pair's first frame
+        # may be decoded first, and it must not be the one that blocks
+        if frame.pair == "front" and not entered.is_set():
             entered.set()
             assert release.wait(5.0), "test never released the first frame"
         with lock:
