@@ -106,12 +106,12 @@ def _injector(group: ProcessGroup, plan: StallPlan | None) -> StallInjector | No
     return inj
 
 
-def _stop_run(group: ProcessGroup, inj: StallInjector | None,
-              rec_extra: dict[str, Any]) -> dict[str, int]:
-    if inj is not None:
-        inj.stop()
-        rec_extra.update(inj.summary())
-    return group.stop()
+def _end_injection(inj: StallInjector | None) -> dict[str, Any]:
+    """Stop the injector; what it did, for the run's record ({} without one)."""
+    if inj is None:
+        return {}
+    inj.stop()
+    return inj.summary()
 
 
 def _run_result(rec: dict[str, Any], stats: dict[str, Any], timeline: dict[str, Any],
@@ -167,11 +167,12 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
     group.start("replay", "replay", *map(str, recs), "--server", scene.server.address,
                 "--net", net, "--loop", "--duration", str(duration_s), "--stats",
                 str(work / "replay.json"))
-    inj, injected = _injector(group, stalls), {}
+    inj = _injector(group, stalls)
     for _ in tqdm(range(int(duration_s + 6)), desc="replay e2e", unit="s"):
         if group.wait("server", 1.0) is not None:
             break
-    codes = _stop_run(group, inj, injected)
+    injected = _end_injection(inj)
+    codes = group.stop()
     if codes.get("server") != 0 or codes.get("replay") != 0:
         raise RuntimeError(f"e2e replay failed {codes}:\n{group.tail('server')}\n"
                            f"{group.tail('replay')}")
@@ -208,11 +209,12 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
                 "--workers", str(workers), "--stereo-threads", str(stereo_threads),
                 "--cache-dir", str(work / "cache"), "--stats", str(work / "live_client.json"))
     probe = _start_probe(group, work, "live", duration_s + 5)
-    inj, injected = _injector(group, stalls), {}
+    inj = _injector(group, stalls)
     for _ in tqdm(range(int(duration_s + 7)), desc="live e2e", unit="s"):
         if group.wait("server", 1.0) is not None:
             break
-    codes = _stop_run(group, inj, injected)
+    injected = _end_injection(inj)
+    codes = group.stop()
     if codes.get("server") != 0:
         raise RuntimeError(f"e2e live run failed {codes}:\n{group.tail('server')}")
     stats = json.loads((out / "stats.json").read_text())

@@ -85,8 +85,8 @@ class TriggerClock:
                 oldest = max(i, behind - self.max_catch_up + 1)
                 self.skipped_ticks += oldest - i
                 i = oldest
+                due = mono0 + i * self.period_ns
                 self.late_ticks += 1
-            due = mono0 + i * self.period_ns
             tick = wire.TriggerTick(frame_index=int(first + i), server_ns=mono_to_wall_ns(due))
             try:
                 await self._sock.send_multipart(tick.serialize(), flags=zmq.NOBLOCK)
