@@ -14,6 +14,10 @@ key's (a shadow keeps it) are taken back, and the key colour spilled onto the ob
 is removed in a thin band along the silhouette edge. Objects smaller than
 ``speck_area_px`` count as specks. Empty frames give an all-false silhouette and an all-zero
 object frame; all-foreground frames give an all-true silhouette and the frame itself.
+Pixels a rectified frame takes from outside the camera image (the black wedges along its
+borders) are never foreground: ``valid`` (built once from the rectification maps, see
+``capture_client.pipeline.rectified_valid_mask``) is ANDed into the key before anything
+else, so those wedges neither join the silhouette nor stretch its rectangle over the frame.
 Everything is OpenCV inRange / connected-component work on the object's rectangle: a few
 ms at 720 x 576.
 """
@@ -118,6 +122,17 @@ def _check_frame(frame: NDArray[Any]) -> U8:
     if frame.dtype != np.uint8:
         raise ValueError(f"matting needs a uint8 frame, got {frame.dtype}")
     return np.ascontiguousarray(frame)
+
+
+def _valid_u8(valid: NDArray[Any] | None, shape: tuple[int, ...] | None = None) -> U8 | None:
+    """A bool ``valid`` mask as 0/255 uint8 (None stays None), checked against ``shape``."""
+    if valid is None:
+        return None
+    v = np.asarray(valid)
+    if v.ndim != 2 or (shape is not None and v.shape != shape):
+        raise ValueError(f"matting: the valid mask must be (H, W) like the frame "
+                         f"{shape}, got {v.shape}")
+    return np.where(v.astype(bool, copy=False), 255, 0).astype(np.uint8)
 
 
 def key_from_frame(frame: U8, config: MatteConfig = MatteConfig()) -> tuple[int, int, int]:
@@ -230,9 +245,19 @@ def _despill(frame: U8, fg: U8, key_bgr: tuple[int, int, int], width_px: int) ->
 
 
 def matte_frame(frame: U8, key_bgr: tuple[int, int, int],
-                config: MatteConfig = MatteConfig()) -> MatteResult:
-    """Key ``frame`` (H, W, 3) uint8 BGR against ``key_bgr``: silhouette, object, alpha."""
+                config: MatteConfig = MatteConfig(), *,
+                valid: NDArray[Any] | None = None) -> MatteResult:
+    """Key ``frame`` (H, W, 3) uint8 BGR against ``key_bgr``: silhouette, object, alpha.
+
+    ``valid``: (H, W) bool pixels that hold camera data; everything outside it is
+    background (the rectification's border wedges)."""
     frame = _check_frame(frame)
+    return _matte(frame, key_bgr, config, _valid_u8(valid, frame.shape[:2]))
+
+
+def _matte(frame: U8, key_bgr: tuple[int, int, int], config: MatteConfig,
+           valid8: U8 | None) -> MatteResult:
+    """:func:`matte_frame` on a checked frame, ``valid8`` a 0/255 mask of its shape or None."""
     h, w = frame.shape[:2]
     if h == 0 or w == 0:
         return MatteResult(silhouette=np.zeros((h, w), dtype=bool), object_bgr=frame.copy(),
@@ -243,6 +268,8 @@ def matte_frame(frame: U8, key_bgr: tuple[int, int, int],
     for lo, hi in ranges[1:]:
         bg = cv2.bitwise_or(bg, cv2.inRange(hsv, lo, hi))
     fg_full = cv2.bitwise_not(bg)
+    if valid8 is not None:
+        fg_full = cv2.bitwise_and(fg_full, valid8)
     if config.open_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.open_px, config.open_px))
         fg_full = cv2.morphologyEx(fg_full, cv2.MORPH_OPEN, k)
@@ -275,10 +302,14 @@ class BlueScreenMatte:
     """Stateful wrapper: fits the key once (explicit, or 'auto' from the first frame).
 
     ``apply`` before ``fit`` fits on the frame it is given (the thesis' "first frame").
+    ``valid``: (H, W) bool pixels that hold camera data (the rectified frame's image area),
+    fixed for the calibration; outside it nothing is ever foreground.
     """
 
-    def __init__(self, config: MatteConfig | None = None) -> None:
+    def __init__(self, config: MatteConfig | None = None, *,
+                 valid: NDArray[np.bool_] | None = None) -> None:
         self.config = config if config is not None else MatteConfig()
+        self._valid8 = _valid_u8(valid)
         self.key_bgr: tuple[int, int, int] | None = (
             None if self.config.key_bgr == "auto" else tuple(self.config.key_bgr))  # type: ignore[assignment]
 
@@ -296,4 +327,8 @@ class BlueScreenMatte:
         if self.key_bgr is None:
             self.fit(frame)
         assert self.key_bgr is not None
-        return matte_frame(frame, self.key_bgr, self.config)
+        frame = _check_frame(frame)
+        if self._valid8 is not None and self._valid8.shape != frame.shape[:2]:
+            raise ValueError(f"matting: frame {frame.shape[:2]} differs from the valid mask "
+                             f"{self._valid8.shape} this matte was built with")
+        return _matte(frame, self.key_bgr, self.config, self._valid8)

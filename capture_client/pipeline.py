@@ -18,10 +18,11 @@ import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from capture_client.matting import BlueScreenMatte
+from capture_client.matting import BlueScreenMatte, MatteConfig
 from capture_client.stereo import FilterBankMatcher, make_config
 from capture_client.stereo.postprocess import DisparityPostprocessor, PostprocessConfig
 from common import wire
@@ -42,6 +43,8 @@ class PipelineConfig:
     stereo_threads: int = 1
     postprocess: PostprocessConfig = field(default_factory=PostprocessConfig)
     disparity_margin_px: int = 1
+    #: pixels beside the rectification's border wedges also left out of the silhouette
+    border_erode_px: int = 1
 
 
 @dataclass(frozen=True)
@@ -54,14 +57,35 @@ class ProcessedPair:
     silhouette_px: int
 
 
+def rectified_valid_mask(rig: StereoRig, erode_px: int = 1) -> NDArray[np.bool_]:
+    """(H, W) bool: the rectified left pixels that hold camera data, from the rig's maps.
+
+    A ones image remapped with the same maps (bilinear, constant 0 outside) is below one
+    wherever a pixel takes any of its value from outside the camera image: the black wedges
+    along the borders of a verged pair's rectified frame, and the darkened pixel or so along
+    their edge. ``erode_px`` more pixels go for margin. The frame's own edge is not eroded.
+    """
+    (l1, l2), _ = rig.maps
+    ones = np.full((rig.left.height, rig.left.width), 255, np.uint8)
+    covered = cv2.remap(ones, l1, l2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=0)
+    valid = np.where(covered == 255, 255, 0).astype(np.uint8)
+    if erode_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * erode_px + 1, 2 * erode_px + 1))
+        valid = cv2.erode(valid, k, borderType=cv2.BORDER_CONSTANT, borderValue=255)
+    return valid > 0
+
+
 class PairProcessor:
     """Synchronous chain for one camera pair (one per client; reusable across frames)."""
 
     def __init__(self, rig: StereoRig, config: PipelineConfig, *,
-                 matte: BlueScreenMatte | None = None) -> None:
+                 matte_config: MatteConfig | None = None) -> None:
         self.rig = rig
         self.config = config
-        self.matte = matte or BlueScreenMatte()
+        # the rectified borders hold no camera data: never foreground (built once)
+        self.valid = rectified_valid_mask(rig, config.border_erode_px)
+        self.matte = BlueScreenMatte(matte_config, valid=self.valid)
         self._fitted = False
         self.matcher = FilterBankMatcher(make_config(config.preset,
                                                      threads=max(1, config.stereo_threads)))

@@ -185,3 +185,25 @@ def test_fast_at_full_size(walker, matte):
         matte.apply(frame)
         times.append(time.perf_counter() - t0)
     assert np.median(times) < 0.04          # a few ms normally; loose for a shared machine
+
+
+def test_pixels_outside_the_valid_area_are_never_foreground():
+    key = (185, 80, 25)
+    frame = np.full((90, 120, 3), key, np.uint8)
+    frame[20:70, 50:70] = (30, 90, 200)       # the person
+    frame[:, :12] = 0                         # rectification wedge: black, not blue
+    frame[:3, :] = 0
+    valid = np.ones((90, 120), bool)
+    valid[:, :12] = False
+    valid[:3, :] = False
+    plain = matte_frame(frame, key)
+    assert plain.silhouette[:, :12].all()     # what the key alone says (the bug)
+    r = matte_frame(frame, key, valid=valid)
+    assert cv2.boundingRect(r.silhouette.astype(np.uint8)) == (50, 20, 20, 50)
+    assert not r.object_bgr[~valid].any() and not r.alpha[~valid].any()
+    m = BlueScreenMatte(MatteConfig(key_bgr=key), valid=valid)
+    np.testing.assert_array_equal(m.apply(frame).silhouette, r.silhouette)
+    with pytest.raises(ValueError, match="valid mask"):
+        m.apply(np.full((40, 40, 3), key, np.uint8))
+    with pytest.raises(ValueError, match="valid mask"):
+        matte_frame(frame, key, valid=valid[:10])
