@@ -1,4 +1,4 @@
-"""``relief bench <stereo|codec|render|e2e|transport>``: benchmarks and their JSON record.
+"""``relief bench <stereo|client|codec|render|e2e|transport>``: benchmarks and their JSON record.
 
 Every benchmark writes one JSON object ``{commit, machine, versions, results: [flat records]}``
 (DESIGN.md "Bench JSON"), prints a readable table and optionally a plot. The helpers here
@@ -26,6 +26,7 @@ from common.errors import ReliefError
 #: kind -> module with ``main(argv) -> int``
 BENCHES: dict[str, str] = {
     "stereo": "capture_client.stereo.bench",
+    "client": "capture_client.bench",
     "codec": "common.codec_bench",
     "render": "render_server.bench",
     "e2e": "common.e2e_bench",
