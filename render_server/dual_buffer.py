@@ -15,13 +15,23 @@ the older first; a set older than ``catch_up_s`` (since capture) is skipped when
 one waits, and one beyond the backlog is gone, so the lag after a stall stays bounded
 (skipped sets are counted); ``wait_newer`` jumps straight to the newest. Frames for a
 trigger index at or below the front's are dropped and counted (never shown after newer
-ones). All methods are thread-safe; a lock guards a few dict operations, so ``put`` may be
+ones). With ``start_gate`` (the server's choice) no front exists before every pair has
+delivered a frame: a first picture that shows the whole object, not one face while the other
+clients are still starting. Frames that arrive before the gate opens are dropped as
+``before_start`` (only sets from the last pair's first frame on are assembled); if a pair
+has not delivered ``start_timeout_s`` after the first frame arrived, the gate opens without
+it.
+Every frame the buffer does not hand to the renderer is reported to ``on_drop(pair, reason)``
+once, with reason ``before_start``, ``late``, ``duplicate``, ``superseded`` (its set was
+overtaken by a newer complete one) or ``skipped`` (its front was skipped by the renderer).
+All methods are thread-safe; a lock guards a few dict operations, so ``put`` may be
 called from worker threads or the event loop, and asyncio readers can ``await wait_newer_async``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 import time
 from collections import deque
@@ -31,6 +41,11 @@ from types import MappingProxyType
 from typing import Any
 
 from common.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+#: why the buffer did not hand a frame to the renderer (see ``on_drop``)
+DROP_REASONS = ("before_start", "late", "duplicate", "superseded", "skipped")
 
 
 @dataclass(frozen=True)
@@ -79,6 +94,8 @@ class PairStats:
     dropped_late: int = 0        # trigger index at or below the front's
     dropped_duplicate: int = 0   # a second frame for an open trigger index
     dropped_superseded: int = 0  # its set was overtaken by a newer complete set
+    dropped_before_start: int = 0  # arrived before every pair had delivered (start gate)
+    dropped_skipped: int = 0     # in a front the renderer skipped (catch-up, backlog)
     stale_swaps: int = 0         # swaps where this pair kept an older frame
     live: bool = True
     missed_in_row: int = 0
@@ -90,10 +107,13 @@ class DualBufferStats:
     deadline_swaps: int = 0
     skipped_sets: int = 0   # fronts the renderer never got (too old, or beyond the backlog)
     pairs: dict[str, PairStats] = field(default_factory=dict)
+    gate_opened_ns: int | None = None     # wall clock when the start gate opened
+    gate_missing: tuple[str, ...] = ()    # pairs it opened without (start timeout)
 
     def as_dict(self) -> dict[str, Any]:
         return {"swaps": self.swaps, "deadline_swaps": self.deadline_swaps,
-                "skipped_sets": self.skipped_sets,
+                "skipped_sets": self.skipped_sets, "gate_opened_unix_ns": self.gate_opened_ns,
+                "gate_missing": list(self.gate_missing),
                 "pairs": {k: {n: getattr(v, n) for n in v.__dataclass_fields__}
                           for k, v in self.pairs.items()}}
 
@@ -102,12 +122,19 @@ class DualBuffer:
     """Back-buffer assembly and atomic front swap for ``pairs`` (see module docstring).
 
     ``dead_after_misses``: a pair that missed that many deadline swaps in a row stops being
-    waited for (it is 'not live') until it delivers again.
+    waited for (it is 'not live') until it delivers again. ``start_gate``: no front before
+    every pair delivered (up to ``start_timeout_s``); ``on_drop(pair, reason)`` hears of every
+    frame not handed on (both in the module docstring).
     """
+
+    #: fresh frames per pair kept for skip accounting when no reader takes fronts
+    UNREAD_LIMIT = 256
 
     def __init__(self, pairs: Sequence[str], deadline_s: float, *,
                  dead_after_misses: int = 3, backlog: int = 4, catch_up_s: float = 0.1,
-                 hold_s: float | None = None,
+                 hold_s: float | None = None, start_gate: bool = False,
+                 start_timeout_s: float = 30.0,
+                 on_drop: Callable[[str, str], None] | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         if not pairs:
             raise ConfigError("the dual buffer needs at least one pair")
@@ -138,6 +165,15 @@ class DualBuffer:
         self.catch_up_ns = int(catch_up_s * 1e9)
         self._waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future[FrameSet], int]] = []
         self.stats = DualBufferStats(pairs={p: PairStats() for p in self.pairs})
+        if start_timeout_s <= 0:
+            raise ConfigError(f"the start timeout must be positive, got {start_timeout_s} s")
+        self._gate_open = not start_gate
+        self._arrived: set[str] = set()
+        self._first_ns: int | None = None
+        self.start_timeout_ns = int(start_timeout_s * 1e9)
+        self._on_drop = on_drop
+        # per pair, the trigger indices of its fresh frames in fronts not yet handed out
+        self._unread: dict[str, deque[int]] = {p: deque() for p in self.pairs}
 
     # ------------------------------------------------------------------ writers
     def put(self, pair: str, trigger_index: int, payload: Any, capture_ns: int) -> bool:
@@ -155,14 +191,22 @@ class DualBuffer:
             front_index = self._front.trigger_index if self._front is not None else None
             if front_index is not None and trigger_index <= front_index:
                 st.dropped_late += 1
+                self._dropped(pair, "late")
                 return False
             frames = self._open.setdefault(trigger_index, {})
             if pair in frames:
                 st.dropped_duplicate += 1
+                self._dropped(pair, "duplicate")
                 return False
             self._opened_ns.setdefault(trigger_index, now)
             self._unexpect(pair, trigger_index)
             frames[pair] = PairFrame(pair, trigger_index, payload, capture_ns, now)
+            if not self._gate_open:
+                self._arrived.add(pair)
+                self._first_ns = now if self._first_ns is None else self._first_ns
+                self._prune_before_start(pair, trigger_index)
+                if not self._check_gate(now, trigger_index):
+                    return True
             if all(p in frames for p in self._live_pairs()):
                 self._swap(trigger_index, now, by_deadline=False)
             else:
@@ -184,6 +228,19 @@ class DualBuffer:
             self._unexpect(pair, trigger_index)
             self._check_deadline(self._clock())
 
+    def waiting_for(self) -> tuple[str, ...]:
+        """Pairs the start gate still waits for (empty once it is open)."""
+        with self._lock:
+            if self._gate_open:
+                return ()
+            return tuple(p for p in self.pairs if p not in self._arrived)
+
+    @property
+    def started(self) -> bool:
+        """Whether the start gate is open (always, without ``start_gate``)."""
+        with self._lock:
+            return self._gate_open
+
     def set_live(self, pair: str, live: bool) -> None:
         """Mark a pair as (not) waited for, e.g. when its client disconnects."""
         with self._lock:
@@ -202,7 +259,10 @@ class DualBuffer:
         """Block until a front newer than ``sequence`` exists (None on timeout)."""
         def newest() -> FrameSet | None:
             fs = self._front
-            return fs if fs is not None and fs.sequence > sequence else None
+            if fs is None or fs.sequence <= sequence:
+                return None
+            self._handed_out(fs)
+            return fs
         return self._wait(newest, timeout_s)
 
     def wait_next(self, sequence: int, timeout_s: float | None = None) -> FrameSet | None:
@@ -218,6 +278,7 @@ class DualBuffer:
             pick = next((fs for fs in after[:-1]
                          if now_wall - fs.capture_ns <= self.catch_up_ns), after[-1])
             self.stats.skipped_sets += pick.sequence - (sequence + 1)
+            self._handed_out(pick)
             return pick
         return self._wait(oldest_fresh, timeout_s)
 
@@ -261,10 +322,66 @@ class DualBuffer:
             return sorted(self._open)
 
     # ------------------------------------------------------------------ internals
+    def _dropped(self, pair: str, reason: str) -> None:
+        if self._on_drop is not None:
+            self._on_drop(pair, reason)
+
+    def _check_gate(self, now: int, newest_index: int | None = None) -> bool:
+        """Open the start gate once every pair has delivered (or the start timeout passed):
+        the open sets before the newest arrival are dropped as ``before_start``. True when
+        the gate is open."""
+        if self._gate_open:
+            return True
+        missing = [p for p in self.pairs if p not in self._arrived]
+        timed_out = self._first_ns is not None and now - self._first_ns >= self.start_timeout_ns
+        if missing and not timed_out:
+            return False
+        self._gate_open = True
+        self.stats.gate_opened_ns = time.time_ns()
+        self.stats.gate_missing = tuple(missing)
+        if missing:
+            log.warning("start: no frame of pair(s) %s within %.0f s; showing the others",
+                        ", ".join(missing), self.start_timeout_ns / 1e9)
+            for p in missing:   # not waited for until they deliver
+                self.stats.pairs[p].live = False
+        first = newest_index if newest_index is not None else max(self._open, default=0)
+        for index in sorted(k for k in self._open if k < first):
+            for p in self._open.pop(index):
+                self.stats.pairs[p].dropped_before_start += 1
+                self._dropped(p, "before_start")
+            self._opened_ns.pop(index, None)
+            self._expected.pop(index, None)
+        # the first set's deadline counts from the gate, not from its first frame's arrival
+        for index in self._open:
+            self._opened_ns[index] = max(self._opened_ns.get(index, now), now)
+        return True
+
+    def _prune_before_start(self, pair: str, index: int) -> None:
+        """While the gate is shut each pair keeps only its newest frame (a client that starts
+        late must not make the others pile up decoded frames)."""
+        for older in [k for k in self._open if k < index and pair in self._open[k]]:
+            del self._open[older][pair]
+            self.stats.pairs[pair].dropped_before_start += 1
+            self._dropped(pair, "before_start")
+            if not self._open[older]:
+                del self._open[older]
+                self._opened_ns.pop(older, None)
+
+    def _handed_out(self, fs: FrameSet) -> None:
+        """``fs`` goes to the renderer: fresh frames of skipped fronts are lost."""
+        for p, pf in fs.frames.items():
+            unread = self._unread[p]
+            while unread and unread[0] <= pf.trigger_index:
+                if unread.popleft() != pf.trigger_index:
+                    self.stats.pairs[p].dropped_skipped += 1
+                    self._dropped(p, "skipped")
+
     def _live_pairs(self) -> list[str]:
         return [p for p in self.pairs if self.stats.pairs[p].live]
 
     def _check_complete(self, now: int) -> None:
+        if not self._gate_open:
+            return
         live = self._live_pairs()
         for index in sorted(self._open, reverse=True):
             if all(p in self._open[index] for p in live):
@@ -279,6 +396,8 @@ class DualBuffer:
                 del self._expected[trigger_index]
 
     def _check_deadline(self, now: int) -> None:
+        if not self._gate_open and not self._check_gate(now):
+            return
         while self._open:
             oldest = min(self._open)
             coming = self._expected.get(oldest, set()) - self._open[oldest].keys()
@@ -294,6 +413,7 @@ class DualBuffer:
         for older in [k for k in self._open if k < index]:
             for p in self._open.pop(older):
                 self.stats.pairs[p].dropped_superseded += 1
+                self._dropped(p, "superseded")
             self._opened_ns.pop(older, None)
         stale: set[str] = set()
         missing: set[str] = set()
@@ -303,6 +423,12 @@ class DualBuffer:
                 self._shown[p] = frames[p]
                 st.shown += 1
                 st.missed_in_row = 0
+                unread = self._unread[p]
+                if len(unread) >= self.UNREAD_LIMIT:   # nobody reads: do not grow forever
+                    unread.popleft()
+                    st.dropped_skipped += 1
+                    self._dropped(p, "skipped")
+                unread.append(index)
             elif st.live:
                 st.missed_in_row += 1
                 if by_deadline and st.missed_in_row >= self.dead_after_misses:

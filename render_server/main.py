@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import json
 import logging
 import math
+import shutil
 import signal
 import threading
 import time
@@ -27,7 +29,7 @@ import numpy as np
 
 from common.camera import PinholeCamera
 from common.cli import parse_size, summary
-from common.errors import ConfigError, ReliefError
+from common.errors import ConfigError, DiskFullError, RecordingError, ReliefError
 from common.geometry import StereoRig
 from common.scene import SceneConfig, load_scene
 from render_server.dual_buffer import DualBuffer, FrameSet
@@ -89,9 +91,11 @@ class ServerServices:
         self.receiver = ZmqFrameReceiver(
             IngestConfig.for_scene(scene, opts.bind), stats,
             self._on_frame, on_pending=self._on_pending)
-        self.clock = TriggerClock(scene.server.trigger_address, scene.frames.fps) \
+        self.clock = TriggerClock(scene.server.trigger_address, scene.frames.fps,
+                                  file=str(scene.source_path) if scene.source_path else None) \
             if opts.trigger else None
         self.started = threading.Event()
+        self._stopped = False
 
     def _on_pending(self, pair: str, trigger_index: int, coming: bool) -> None:
         if coming:
@@ -108,8 +112,7 @@ class ServerServices:
         face = self.faces.face(frame)
         face.crop_texels  # noqa: B018 - computed (and cached) off the GL thread
         self.stats.stage("decode", time.time_ns() - frame.receive_ns)
-        if not self.buffer.put(frame.pair, frame.trigger_index, face, frame.capture_ns):
-            self.stats.dropped(frame.pair, "late")
+        self.buffer.put(frame.pair, frame.trigger_index, face, frame.capture_ns)  # drops: on_drop
 
     async def _start(self) -> None:
         await self.receiver.start()
@@ -122,12 +125,21 @@ class ServerServices:
         await self.receiver.stop()
 
     def start(self) -> None:
+        """Bind the ingest and the trigger socket; on failure (a BindError naming the scene
+        key) whatever did start is stopped again before the error goes on."""
         self._thread.start()
-        asyncio.run_coroutine_threadsafe(self._start(), self.loop).result(10)
+        try:
+            asyncio.run_coroutine_threadsafe(self._start(), self.loop).result(10)
+        except BaseException:
+            self.stop()
+            raise
         log.info("server listening on %s (trigger ticks on %s)", self.receiver.bound_endpoint,
                  self.scene.server.trigger_address if self.clock else "off")
 
     def stop(self) -> None:
+        if self._stopped or not self._thread.is_alive():
+            return
+        self._stopped = True
         try:
             asyncio.run_coroutine_threadsafe(self._stop(), self.loop).result(10)
         finally:
@@ -176,8 +188,9 @@ class FaceCache:
 class HudFeed:
     """HUD lines from the stats, refreshed a few times a second (percentiles are not free)."""
 
-    def __init__(self, stats: ServerStats, refresh_s: float = 0.3) -> None:
+    def __init__(self, stats: ServerStats, buffer: DualBuffer, refresh_s: float = 0.3) -> None:
         self.stats = stats
+        self.buffer = buffer
         self.refresh_s = refresh_s
         self._at = -1e9
         self._state = HudState()
@@ -185,12 +198,13 @@ class HudFeed:
     def state(self, fs: FrameSet | None, fps: float) -> HudState:
         now = time.monotonic()
         if now - self._at >= self.refresh_s:
-            self._state = _hud_state(fs, self.stats, fps)
+            self._state = _hud_state(fs, self.stats, fps, self.buffer.waiting_for())
             self._at = now
         return self._state
 
 
-def _hud_state(fs: FrameSet | None, stats: ServerStats, fps: float) -> HudState:
+def _hud_state(fs: FrameSet | None, stats: ServerStats, fps: float,
+               waiting_for: tuple[str, ...] = ()) -> HudState:
     recent = stats.recent()
     latency = {name: p["latency_ms"] for name, p in recent.items()
                if p["latency_ms"] is not None}
@@ -206,7 +220,7 @@ def _hud_state(fs: FrameSet | None, stats: ServerStats, fps: float) -> HudState:
     return HudState(fps=fps, latency_ms=latency, drops=drops,
                     stale=fs.stale | fs.missing if fs is not None else frozenset(),
                     sync=sync, trigger_index=None if fs is None else fs.trigger_index,
-                    extra=extra)
+                    extra=extra, waiting_for=waiting_for)
 
 
 class RedrawPolicy:
@@ -294,8 +308,10 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
 
     pairs = [p.face for p in scene.pairs]
     stats = ServerStats(pairs)
+    # nothing is shown, saved or counted before every pair has delivered (the start gate)
     buffer = DualBuffer(pairs, scene.server.swap_deadline_ms / 1e3,
-                        catch_up_s=scene.server.catch_up_ms / 1e3)
+                        catch_up_s=scene.server.catch_up_ms / 1e3, start_gate=True,
+                        on_drop=stats.dropped)
     faces = FaceCache(scene)
     services = ServerServices(scene, opts, buffer, stats, faces)
     if opts.out is not None:
@@ -313,14 +329,13 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     renderer.warm_up(faces.placeholder_faces(), control.camera(0.0, 0.0))
     log.info("renderer ready in %.2f s (%d relief programs)", time.perf_counter() - t_warm,
              len(scene.pairs))
-    hud = HudFeed(stats)
+    hud = HudFeed(stats, buffer)
     finish = GilFreeFinish(viewer.ctx)
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
 
-    services.start()
     t_start = time.monotonic()
     seq = -1
     shown: dict[str, int] = {}
@@ -332,8 +347,13 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     last_t = time.monotonic()
     fs: FrameSet | None = None
     try:
+        services.start()   # inside: a bind error still closes the viewer and the renderer
+        t_start = last_t = disk_checked = time.monotonic()
         while not stop.is_set() and not viewer.should_close:
             now = time.monotonic()
+            if opts.out is not None and now - disk_checked >= 1.0:
+                disk_checked = now
+                check_out_space(opts.out, 3 * opts.width * opts.height)
             if opts.duration_s is not None and now - t_start >= opts.duration_s:
                 break
             if opts.frames is not None and sets_displayed >= opts.frames:
@@ -342,17 +362,18 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
             newer = buffer.wait_next(seq, timeout_s=redraw.wait_s(now, last_t, last_set_t))
             now = time.monotonic()
             taken_ns = time.time_ns()
-            newly: list[tuple[str, int]] = []
+            newly: list[tuple[str, int, int]] = []
             if newer is not None:
                 last_set_t = now
                 fs = newer
                 seq = fs.sequence
                 for name, pf in fs.frames.items():
                     if shown.get(name) != pf.trigger_index:
+                        # first time on screen (stale here if the set that brought it was
+                        # skipped): it counts as displayed
                         renderer.update_face(pf.payload)
                         shown[name] = pf.trigger_index
-                        if name not in fs.stale:
-                            newly.append((name, pf.capture_ns))
+                        newly.append((name, pf.capture_ns, pf.trigger_index))
                 have_faces = True
             elif fs is None:
                 fs = buffer.front()
@@ -364,19 +385,19 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
             t0 = time.perf_counter()
             if have_faces:
                 viewer.show(lambda v=view: renderer.render(v), hud=hud.state(fs, fps_ema))
-            else:
+            else:   # the waiting card: shown in a window, never saved
                 viewer.show(lambda: viewer.ctx.clear(*(c / 255 for c in
                                                        scene.background.plate_bgr[::-1])),
-                            hud=hud.state(fs, fps_ema))
+                            hud=hud.state(fs, fps_ema), keep=False)
             finish()   # latency ends when the image is done, not when it is queued
             display_ns = time.time_ns()
             redraw.rendered(time.perf_counter() - t0)
             stats.rendered((time.perf_counter() - t0) * 1e3, newer is not None)
-            for name, cap_ns in newly:
-                stats.displayed(name, cap_ns, display_ns, stale=False)
+            for name, cap_ns, index in newly:
+                stats.displayed(name, cap_ns, display_ns, stale=False, trigger_index=index)
             if newer is not None:
                 if newly:
-                    stats.stage("assemble", newer.swapped_wall_ns - min(c for _, c in newly))
+                    stats.stage("assemble", newer.swapped_wall_ns - min(c for _, c, _ in newly))
                 stats.stage("queue", taken_ns - newer.swapped_wall_ns)
                 stats.stage("render", display_ns - taken_ns)
                 for name in newer.stale:
@@ -400,9 +421,26 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
         snap["trigger"] = {"late_ticks": services.clock.late_ticks,
                            "skipped_ticks": services.clock.skipped_ticks}
     if opts.out is not None:
-        (opts.out / "stats.json").write_text(json.dumps(snap, indent=2, default=str))
-        (opts.out / "timeline.json").write_text(json.dumps(stats.timelines()))
+        try:
+            (opts.out / "stats.json").write_text(json.dumps(snap, indent=2, default=str))
+            (opts.out / "timeline.json").write_text(json.dumps(stats.timelines()))
+        except OSError as exc:
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise DiskFullError(str(opts.out), option="--out") from None
+            raise RecordingError(f"{opts.out}: cannot write stats.json: {exc.strerror} (hint: "
+                                 f"give --out a writable folder)") from None
     return snap
+
+
+def check_out_space(out: Path, need_bytes: int) -> None:
+    """DiskFullError when ``--out``'s disk has no room for ``need_bytes`` (the next frame):
+    a headless run that can no longer save what it renders stops and says so."""
+    try:
+        free = shutil.disk_usage(out).free
+    except OSError:
+        return
+    if free < need_bytes:
+        raise DiskFullError(str(out), option="--out", free_bytes=free)
 
 
 def _render_scale(text: str, width: int) -> float:

@@ -1,9 +1,16 @@
 """Server statistics: per-pair counters and latency, written to ``stats.json``.
 
-Every frame the ingest sees is counted once: received, rejected (with the reason),
-dropped (late, out of order, or superseded before display) or displayed. Latency is
-capture -> display on the wall clock (both ends stamp ``time.time_ns()``, so on one host or
-NTP/PTP-synced hosts it is honest). The HUD and the benchmarks read the same object.
+Every frame the ingest sees is counted once: received, rejected (with the reason), and
+then either displayed or dropped where it was lost — ``late`` (out of order, or behind the
+front), ``superseded`` (queued behind a slow decode, or its set overtaken), ``skipped`` (in a
+front the renderer skipped to catch up) — with ``drops`` their sum. Two kinds of frame are
+neither: ``before_start`` (they arrived before every pair had delivered, see the dual
+buffer's start gate; the run starts when the whole object can be shown) and ``after_end``
+(still on their way to the screen when the server stopped). Latency is capture -> display on
+the wall clock (both ends stamp ``time.time_ns()``, so on one host or NTP/PTP-synced hosts
+it is honest), from the capture instant the packet states: a ground-truth recording states
+its send instant, and whoever replays one reports the figure as send -> display. The HUD
+and the benchmarks read the same object.
 """
 
 from __future__ import annotations
@@ -47,9 +54,13 @@ class PairStats:
     displayed: int = 0
     dropped_late: int = 0
     dropped_superseded: int = 0
+    dropped_skipped: int = 0
+    before_start: int = 0
     stale_swaps: int = 0
     bytes: int = 0
     last_trigger: int | None = None
+    last_displayed_trigger: int | None = None
+    recent_triggers: deque[int] = field(default_factory=lambda: deque(maxlen=512))
     last_receive_ns: int | None = None
     first_receive_ns: int | None = None
     latency_ns: deque[int] = field(default_factory=lambda: deque(maxlen=20000))
@@ -63,6 +74,30 @@ class PairStats:
             return 0.0
         span = (self.last_receive_ns - self.first_receive_ns) / 1e9
         return (self.received - 1) / span if span > 0 else 0.0
+
+
+#: where the server loses a received frame (``dropped_<key>`` per pair, summed in ``drops``)
+SERVER_LOSSES = ("late", "superseded", "skipped", "other")
+
+
+def _pair_losses(s: PairStats) -> dict[str, int]:
+    """One pair's received frames split into displayed, lost (by place) and outside the run.
+
+    What no counter names is either still on its way at the end (frames whose trigger index
+    is past the last one displayed: ``after_end``) or ``dropped_other`` (e.g. undecodable),
+    so ``received == before_start + after_end + displayed + drops`` holds exactly."""
+    named = s.before_start + s.displayed + s.dropped_late + s.dropped_superseded \
+        + s.dropped_skipped
+    rest = max(0, s.received - named)
+    last = s.last_displayed_trigger
+    tail = sum(1 for t in s.recent_triggers if last is None or t > last)
+    after_end = min(rest, tail)
+    other = rest - after_end
+    return {"before_start": s.before_start, "after_end": after_end,
+            "dropped_late": s.dropped_late, "dropped_superseded": s.dropped_superseded,
+            "dropped_skipped": s.dropped_skipped, "dropped_other": other,
+            "drops": s.dropped_late + s.dropped_superseded + s.dropped_skipped + other,
+            "not_displayed": max(0, s.received - s.displayed)}
 
 
 class ServerStats:
@@ -94,6 +129,7 @@ class ServerStats:
             s.received += 1
             s.bytes += nbytes
             s.last_trigger = trigger
+            s.recent_triggers.append(trigger)
             s.last_receive_ns = now
             if s.first_receive_ns is None:
                 s.first_receive_ns = now
@@ -110,20 +146,31 @@ class ServerStats:
             self.rejects_by_peer[peer] += 1
 
     def dropped(self, pair: str, why: str) -> None:
+        """A frame of ``pair`` that will not be shown: ``late`` / ``duplicate``,
+        ``superseded``, ``skipped``, or ``before_start`` (not a loss, see the module doc)."""
         with self._lock:
             s = self._pair(pair)
-            if why == "late":
+            if why in ("late", "duplicate"):
                 s.dropped_late += 1
-            else:
+            elif why == "superseded":
                 s.dropped_superseded += 1
+            elif why == "skipped":
+                s.dropped_skipped += 1
+            elif why == "before_start":
+                s.before_start += 1
+            else:
+                raise ValueError(f"unknown drop reason '{why}'")
 
-    def displayed(self, pair: str, capture_ns: int, display_ns: int, stale: bool) -> None:
+    def displayed(self, pair: str, capture_ns: int, display_ns: int, stale: bool,
+                  trigger_index: int | None = None) -> None:
         with self._lock:
             s = self._pair(pair)
             if stale:
                 s.stale_swaps += 1
                 return
             s.displayed += 1
+            if trigger_index is not None:
+                s.last_displayed_trigger = trigger_index
             s.latency_ns.append(display_ns - capture_ns)
             s.latency_timeline.append(((display_ns - self.started_ns) / 1e9,
                                        (display_ns - capture_ns) / 1e6))
@@ -160,12 +207,11 @@ class ServerStats:
         percentiles computed outside it, so ingest threads never wait on the statistics."""
         fps = self.render_fps()
         with self._lock:
-            counters = {name: {
-                "received": s.received, "decoded": s.decoded, "displayed": s.displayed,
-                "dropped_late": s.dropped_late, "dropped_superseded": s.dropped_superseded,
-                "not_displayed": max(0, s.received - s.displayed),
-                "stale_swaps": s.stale_swaps, "bytes": s.bytes, "fps": s.fps(),
-                "last_trigger": s.last_trigger} for name, s in self.pairs.items()}
+            counters = {name: {**_pair_losses(s), "received": s.received,
+                               "decoded": s.decoded, "displayed": s.displayed,
+                               "stale_swaps": s.stale_swaps, "bytes": s.bytes, "fps": s.fps(),
+                               "last_trigger": s.last_trigger}
+                        for name, s in self.pairs.items()}
             latency = {name: list(s.latency_ns) for name, s in self.pairs.items()}
             transit = {name: list(s.transit_ns) for name, s in self.pairs.items()}
             stages = {k: list(v) for k, v in self.stages_ns.items()}
@@ -175,14 +221,19 @@ class ServerStats:
         pairs = {name: {**c, "latency_ms": percentiles_ms(latency[name]),
                         "transit_ms": percentiles_ms(transit[name])}
                  for name, c in counters.items()}
+        def total(key: str) -> int:
+            return sum(int(c[key]) for c in counters.values())
         return {
-            "frames_received": sum(c["received"] for c in counters.values()),
-            "frames_displayed": sum(c["displayed"] for c in counters.values()),
-            # every received frame that never reached the screen, whatever the reason
-            # (late, superseded in the ingest or the dual buffer, replaced before a render)
-            "drops": sum(c["not_displayed"] for c in counters.values()),
-            "dropped_late": sum(c["dropped_late"] for c in counters.values()),
-            "dropped_superseded": sum(c["dropped_superseded"] for c in counters.values()),
+            "frames_received": total("received"),
+            "frames_displayed": total("displayed"),
+            # every received frame of the run that never reached the screen, by where it was
+            # lost (see _pair_losses); before_start / after_end frames are outside the run
+            "drops": total("drops"),
+            "losses": {k: total(f"dropped_{k}") for k in SERVER_LOSSES},
+            "dropped_late": total("dropped_late"),
+            "dropped_superseded": total("dropped_superseded"),
+            "frames_before_start": total("before_start"),
+            "frames_after_end": total("after_end"),
             "rejects": sum(rejects.values()),
             "reject_reasons": rejects,
             "rejects_by_peer": by_peer,
@@ -201,7 +252,7 @@ class ServerStats:
         latency (ms) of the last ``samples`` displayed frames and the drop count."""
         with self._lock:
             tails = {name: (list(islice(reversed(s.latency_ns), samples)),
-                            s.dropped_late + s.dropped_superseded)
+                            s.dropped_late + s.dropped_superseded + s.dropped_skipped)
                      for name, s in self.pairs.items()}
         return {name: {"latency_ms": float(np.median(lat)) / 1e6 if lat else None,
                        "drops": drops} for name, (lat, drops) in tails.items()}

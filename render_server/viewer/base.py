@@ -4,7 +4,9 @@
 ``HeadlessViewer`` (EGL, offscreen) are siblings, chosen once by ``open_viewer`` so the
 server never branches on platform. Both draw every frame into their own offscreen
 framebuffer (so screenshots and headless output read the same pixels), overlay the HUD,
-then present it: the window blits it to the screen, the headless viewer writes files.
+then present it: the window blits it to the screen, the headless viewer writes files. A
+frame shown with ``keep=False`` (the server's "waiting for ..." card before every pair has
+delivered) is presented but never saved: the PNGs and the video hold only the run itself.
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ class Viewer(abc.ABC):
         self.width, self.height = config.width, config.height
         self.hud_enabled = config.hud
         self.frames_shown = 0
+        self.frames_kept = 0      # shown with keep=True: what files may hold
         self.screenshots: list[Path] = []
         self._events: list[ViewerEvent] = []
         self._closed = False
@@ -86,8 +89,9 @@ class Viewer(abc.ABC):
         self._img_tex: moderngl.Texture | None = None
 
     # ------------------------------------------------------------------ API
-    def show(self, frame: Frame, hud: HudState | None = None) -> None:
-        """Draw ``frame`` (image or render callback), the HUD on top, and present it."""
+    def show(self, frame: Frame, hud: HudState | None = None, *, keep: bool = True) -> None:
+        """Draw ``frame`` (image or render callback), the HUD on top, and present it;
+        ``keep=False``: show it only, never write it to the PNG frames or the video."""
         if self._closed:
             raise ConfigError("viewer is closed")
         self.fbo.use()
@@ -100,7 +104,8 @@ class Viewer(abc.ABC):
         if hud is not None and self.hud_enabled:
             self._hud.draw(hud, self.width, self.height)
         self.frames_shown += 1
-        self._present()
+        self.frames_kept += int(keep)
+        self._present(keep)
 
     def read_rgb(self) -> NDArray[np.uint8]:
         """The last shown frame (HUD included), (H, W, 3) uint8 RGB, top row first."""
@@ -149,7 +154,7 @@ class Viewer(abc.ABC):
         self._release_context()
 
     def stats(self) -> dict[str, object]:
-        return {"frames_shown": self.frames_shown,
+        return {"frames_shown": self.frames_shown, "frames_kept": self.frames_kept,
                 "screenshots": [str(p) for p in self.screenshots]}
 
     def __enter__(self) -> Viewer:
@@ -160,7 +165,8 @@ class Viewer(abc.ABC):
 
     # ------------------------------------------------------------------ hooks
     @abc.abstractmethod
-    def _present(self) -> None: ...
+    def _present(self, keep: bool) -> None:
+        """Put the frame in ``self.fbo`` where it goes; ``keep``: files may hold it."""
 
     def _pump(self) -> None:
         """Collect platform events into ``self._events`` (none without a window)."""

@@ -2,7 +2,8 @@
 
 Used by ``relief server --headless --out DIR`` and ``relief demo --headless``, by the
 benchmarks and in CI. Frames go to ``DIR/frames/frame_NNNNNN.png`` (every ``png_every``-th)
-and to ``DIR/video.mp4`` (mp4v) or ``DIR/video.avi`` (MJPG) when OpenCV has such a writer.
+and to ``DIR/video.mp4`` (mp4v) or ``DIR/video.avi`` (MJPG) when OpenCV has such a writer;
+frames shown with ``keep=False`` go nowhere, and the numbering counts kept frames only.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ class HeadlessViewer(Viewer):
         self._video: cv2.VideoWriter | None = None
         self.video_path: Path | None = None
         self.frames_written = 0
+        self.video_frames = 0
         out = config.out_dir
         if out is not None:
             Path(out).mkdir(parents=True, exist_ok=True)
@@ -66,12 +68,12 @@ class HeadlessViewer(Viewer):
         m = self.config.max_frames
         return self._closed or (m is not None and self.frames_shown >= m)
 
-    def _present(self) -> None:
+    def _present(self, keep: bool) -> None:
         out = self.config.out_dir
-        if out is None:
+        if out is None or not keep:
             return
         every = self.config.png_every
-        png = every > 0 and (self.frames_shown - 1) % every == 0
+        png = every > 0 and (self.frames_kept - 1) % every == 0
         if not png and self._video is None:
             return
         self._gl_finish()   # wait for the frame with the GIL released, then read it back
@@ -81,11 +83,12 @@ class HeadlessViewer(Viewer):
                                             daemon=True)
             self._writer.start()
         if png:
-            path = Path(out) / "frames" / f"frame_{self.frames_shown - 1:06d}.png"
+            path = Path(out) / "frames" / f"frame_{self.frames_kept - 1:06d}.png"
             self._writes.put(("png", (path, bgr)))
             self.frames_written += 1
         if self._video is not None:
             self._writes.put(("video", bgr))
+            self.video_frames += 1
 
     def _write_loop(self) -> None:
         while True:
@@ -118,4 +121,5 @@ class HeadlessViewer(Viewer):
 
     def stats(self) -> dict[str, object]:
         return {**super().stats(), "frames_written": self.frames_written,
-                "video": str(self.video_path) if self.video_path else None}
+                "video": str(self.video_path) if self.video_path else None,
+                "video_frames": self.video_frames}

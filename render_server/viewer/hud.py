@@ -27,8 +27,12 @@ class HudState:
     sync: str = "waiting"            # e.g. 'locked', 'deadline', 'waiting'
     trigger_index: int | None = None
     extra: tuple[str, ...] = ()
+    #: pairs that have not delivered a first frame yet (the server's start gate)
+    waiting_for: tuple[str, ...] = ()
 
     def lines(self) -> list[str]:
+        if self.waiting_for:
+            return [f"waiting for {', '.join(self.waiting_for)} ...", *self.extra]
         head = f"{self.fps:5.1f} fps  sync {self.sync}"
         if self.trigger_index is not None:
             head += f"  #{self.trigger_index}"

@@ -65,7 +65,7 @@ class WindowViewer(Viewer):
     def _pump(self) -> None:
         glfw.poll_events()
 
-    def _present(self) -> None:
+    def _present(self, keep: bool) -> None:
         fw, fh = glfw.get_framebuffer_size(self.glfw_window)
         self.ctx.copy_framebuffer(self.ctx.screen, self.fbo)
         if self.capture_screen:

@@ -282,3 +282,91 @@ def test_expectations_for_unknown_pairs_or_shown_sets_are_ignored() -> None:
 def test_a_hold_shorter_than_the_deadline_is_refused() -> None:
     with pytest.raises(ConfigError, match="hold"):
         DualBuffer(HELD_PAIRS, 0.06, hold_s=0.03)
+
+
+# ---------------------------------------------------------------- start gate and drop reports
+def _gated(pairs: tuple[str, ...], clock: FakeClock, drops: list[tuple[str, str]],
+           **kw: object) -> DualBuffer:
+    return DualBuffer(pairs, 0.05, start_gate=True, clock_ns=clock,
+                      on_drop=lambda p, why: drops.append((p, why)), **kw)  # type: ignore[arg-type]
+
+
+def test_no_front_before_every_pair_delivered_even_past_deadlines() -> None:
+    clock, drops = FakeClock(), []
+    buf = _gated(PAIRS[:3], clock, drops)
+    for k in range(1, 6):   # front and right stream, back is still starting
+        buf.put("front", k, f"f{k}", 0)
+        buf.put("right", k, f"r{k}", 0)
+        clock.now += 100_000_000   # two deadlines per frame
+        assert buf.front() is None
+        assert buf.wait_next(-1, timeout_s=0) is None
+    assert buf.waiting_for() == ("back",) and not buf.started
+    # each pair kept only its newest frame while waiting: the rest reported as before_start
+    assert drops.count(("front", "before_start")) == 4
+    assert drops.count(("right", "before_start")) == 4
+    assert buf.put("back", 6, "b6", 0)
+    assert buf.started and buf.waiting_for() == ()
+    # the sets before the last pair's first frame are gone; set 6 waits for the others
+    assert drops.count(("front", "before_start")) == 5
+    assert buf.front() is None
+    buf.put("front", 6, "f6", 0)
+    buf.put("right", 6, "r6", 0)
+    fs = buf.wait_next(-1, timeout_s=0)
+    assert fs is not None and fs.complete and fs.sequence == 0 and fs.trigger_index == 6
+    assert {p: f.payload for p, f in fs.frames.items()} == {"front": "f6", "right": "r6",
+                                                            "back": "b6"}
+    assert buf.stats.pairs["front"].dropped_before_start == 5
+    assert buf.stats.gate_missing == ()
+
+
+def test_first_set_deadline_counts_from_the_gate() -> None:
+    clock, drops = FakeClock(), []
+    buf = _gated(PAIRS[:2], clock, drops)
+    buf.put("front", 3, "f3", 0)
+    clock.now += 500_000_000
+    buf.put("right", 3, "r3", 0)   # front's frame 3 waited 0.5 s: the set is complete anyway
+    assert buf.front() is not None and buf.front().complete  # type: ignore[union-attr]
+    buf.put("front", 4, "f4", 0)
+    clock.now += 40_000_000
+    assert buf.front().trigger_index == 3  # type: ignore[union-attr]
+
+
+def test_gate_opens_without_a_pair_that_never_comes() -> None:
+    clock, drops = FakeClock(), []
+    buf = _gated(PAIRS[:2], clock, drops, start_timeout_s=1.0)
+    buf.put("front", 1, "f1", 0)
+    clock.now = 900_000_000
+    assert buf.front() is None
+    clock.now = 1_000_000_000
+    buf.put("front", 2, "f2", 0)   # the timeout opened the gate: front alone is live
+    fs = buf.front()
+    assert fs is not None and fs.trigger_index == 2 and set(fs.frames) == {"front"}
+    assert not buf.stats.pairs["right"].live
+    assert buf.stats.gate_missing == ("right",)
+    assert drops == [("front", "before_start")]
+
+
+def test_every_frame_not_handed_on_is_reported_once_with_its_reason() -> None:
+    clock, drops = FakeClock(), []
+    buf = DualBuffer(PAIRS[:2], 1.0, backlog=2, catch_up_s=10.0, clock_ns=clock,
+                     on_drop=lambda p, why: drops.append((p, why)))
+    buf.put("front", 1, "f1", 0)
+    buf.put("front", 2, "f2", 0)
+    buf.put("right", 2, "r2", 0)         # set 2 supersedes the open set 1
+    assert drops == [("front", "superseded")]
+    assert not buf.put("right", 2, "again", 0)
+    assert not buf.put("right", 1, "old", 0)
+    assert drops[1:] == [("right", "late"), ("right", "late")]
+    drops.clear()
+    now = time.time_ns()
+    for k in (3, 4, 5):                  # three sets, backlog 2: the renderer skips set 2, 3
+        buf.put("front", k, k, now)
+        buf.put("right", k, k, now)
+    fs = buf.wait_next(-1, timeout_s=0)
+    assert fs is not None and fs.trigger_index == 4   # oldest in the backlog
+    assert sorted(drops) == [("front", "skipped"), ("front", "skipped"),
+                             ("right", "skipped"), ("right", "skipped")]
+    drops.clear()
+    assert buf.wait_next(fs.sequence, timeout_s=0).trigger_index == 5  # type: ignore[union-attr]
+    assert drops == []
+    assert buf.stats.pairs["front"].dropped_skipped == 2
