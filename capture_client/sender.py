@@ -5,6 +5,9 @@ stateless; ZeroMQ reconnects by itself after a server restart). A slow or absent
 must cost dropped *old* frames, never memory growth or seconds of lag, so the send
 high-water mark is tiny, ``ZMQ_IMMEDIATE`` keeps frames from queueing for a peer that is not
 connected, and a send that would block drops the frame (counted) instead of waiting.
+Building a sender checks its security against the server's address (``common.security``:
+no keys off loopback refuses, explicit plain text off loopback warns) and that its CURVE
+key files are there, so a client with a wrong scene stops before it opens a camera.
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ class ZmqFrameSender:
 
     def __init__(self, config: SenderConfig, *,
                  context: zmq.asyncio.Context | None = None) -> None:
+        config.security.check_endpoint(config.server, role="client")
+        config.security.check_keys(role="client", key_name=config.key_name)
         self.config = config
         self.stats = SenderStats()
         self._ctx = context or zmq.asyncio.Context.instance()

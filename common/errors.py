@@ -7,6 +7,8 @@ without a traceback; programming errors stay ordinary exceptions.
 
 from __future__ import annotations
 
+import errno
+
 
 class ReliefError(Exception):
     """Base of every error the system raises on purpose."""
@@ -32,6 +34,36 @@ class ConfigError(ReliefError, ValueError):
         super().__init__(text)
 
 
+class BindError(ConfigError):
+    """A server socket cannot bind its endpoint: the port is taken, the address is not one
+    of this host's, or the endpoint is not usable. ``key`` is the scene key or option the
+    endpoint came from (``server.address``, ``server.trigger_address``, ``--bind`` ...)."""
+
+    def __init__(self, endpoint: str, *, key: str, code: int, reason: str,
+                 file: str | None = None) -> None:
+        self.endpoint = endpoint
+        self.code = code
+        rest = endpoint.partition("://")[2]
+        host, _, port = rest.rpartition(":")
+        where = f"in {key}" if not key.startswith("-") else f"with {key}"
+        if code == errno.EADDRINUSE:
+            message = (f"cannot bind {endpoint}: port {port} is already in use (another "
+                       f"relief server, or another program)")
+            hint = (f"stop it ('ss -ltnp sport = :{port}' shows who holds it) or choose a "
+                    f"free port {where}")
+        elif code in (errno.EADDRNOTAVAIL, errno.ENODEV):
+            message = f"cannot bind {endpoint}: {host or rest} is not an address of this host"
+            hint = (f"give one of this host's addresses ('ip -brief address' lists them), or "
+                    f"0.0.0.0 for all of them, {where}")
+        elif code == errno.EACCES:
+            message = f"cannot bind {endpoint}: permission denied"
+            hint = f"ports below 1024 need privileges: choose a port above 1024 {where}"
+        else:
+            message = f"cannot bind {endpoint}: {reason}"
+            hint = f"give tcp://HOST:PORT with an address of this host and a free port {where}"
+        super().__init__(message, file=file, key=key, hint=hint)
+
+
 class CalibrationError(ReliefError):
     """A calibration could not be computed, or is too poor to use."""
 
@@ -54,6 +86,19 @@ class CodecError(WireError):
 
 class RecordingError(ReliefError):
     """A recording file cannot be written or read."""
+
+
+class DiskFullError(RecordingError):
+    """The disk of an output (``--out``, ``--record``, ``--stats``) has no room for the next
+    write; what was written before is kept."""
+
+    def __init__(self, path: str, *, option: str, free_bytes: int | None = None) -> None:
+        self.path = path
+        self.option = option
+        self.free_bytes = free_bytes
+        left = f" ({free_bytes // 1024} KiB free)" if free_bytes is not None else ""
+        super().__init__(f"{path}: the disk is full{left} (hint: free disk space or give "
+                         f"{option} a folder on another disk; what was written so far is kept)")
 
 
 class NotBuiltError(ReliefError):

@@ -97,13 +97,18 @@ class ServerConfig:
 
     address: str = "tcp://127.0.0.1:5555"
     trigger_address: str = "tcp://127.0.0.1:5556"
-    security: str = "plain"
+    #: "curve" (the default; needs keys_dir) or "plain", which must be written out; a scene
+    #: that writes neither security nor keys_dir runs unencrypted on loopback only
+    #: (``common.security``)
+    security: str = "curve"
     swap_deadline_ms: float = 60.0
     #: a frame set older than this (since capture) when the renderer reaches it is skipped
     #: if a newer one waits: after a host stall the view catches up this far, not further
     catch_up_ms: float = 100.0
     #: folder of CURVE keys (``relief keys``); required when security = "curve"
     keys_dir: Path | None = None
+    #: whether the scene wrote ``security`` (else it is the default)
+    security_explicit: bool = False
 
 
 @dataclass(frozen=True)
@@ -265,8 +270,9 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
     server = ServerConfig(
         address=sv_s.get("address", str, "tcp://127.0.0.1:5555"),
         trigger_address=sv_s.get("trigger_address", str, "tcp://127.0.0.1:5556"),
-        security=_choice(sv_s.get("security", str, "plain"), SECURITY_MODES, file,
+        security=_choice(sv_s.get("security", str, "curve"), SECURITY_MODES, file,
                          "server.security"),
+        security_explicit=sv_s.has("security"),
         swap_deadline_ms=_positive(sv_s.get("swap_deadline_ms", float, 60.0), file,
                                    "server.swap_deadline_ms"),
         catch_up_ms=_positive(sv_s.get("catch_up_ms", float, 100.0), file,

@@ -1,13 +1,20 @@
 """Transport security of the client -> server stream: ZeroMQ CURVE with a key allowlist.
 
-Both ends call this module and nothing else decides: the scene's ``[server] security`` says
-``"plain"`` (no encryption, any peer; only for a closed studio network or the simulator) or
-``"curve"`` with ``keys_dir``, the folder ``relief keys`` writes::
+Both ends call this module and nothing else decides. The scene's ``[server]`` table says
+``security = "curve"`` (the default) with ``keys_dir``, the folder ``relief keys`` writes::
 
     KEYS_DIR/server.key            server public key   (copy to every client host)
     KEYS_DIR/server.key_secret     server secret key   (render host only)
     KEYS_DIR/clients/NAME.key      client public keys  (the server's allowlist)
     KEYS_DIR/clients/NAME.key_secret  client secret    (host of client NAME only)
+
+or ``security = "plain"`` (no encryption, any peer: a closed test network or the simulator),
+which must be written out and is warned about at start when the stream leaves loopback. A
+scene that names neither ``security`` nor ``keys_dir`` streams unencrypted on loopback only
+(127.0.0.0/8, ::1, localhost, ipc://, inproc://: nothing leaves the host, so the demo and
+the synthetic scenes run out of the box); off loopback such a scene refuses to start with
+one line naming ``server.keys_dir`` and ``relief keys`` (:meth:`SecurityConfig.check_endpoint`,
+called by the sender and the ingest when they are built, before any socket exists).
 
 A client uses the key named after its pair (``clients/front.key_secret``) and the server's
 public key; the server is a CURVE server whose ZAP handler (``CurveServerGuard``, an
@@ -21,10 +28,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ipaddress
 import logging
 import re
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -56,34 +64,97 @@ def check_key_name(name: str) -> str:
     return name
 
 
+_KEYS_HINT = ("run 'relief keys --out DIR --clients front,...' and set keys_dir = \"DIR\" "
+              "in [server]")
+#: hosts of a tcp:// endpoint that never leave this machine
+_LOOPBACK_NAMES = frozenset({"localhost", "ip6-localhost", "lo"})
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True when a ZeroMQ endpoint stays on this host (loopback tcp, ipc, inproc).
+
+    ``tcp://*:P`` and ``tcp://0.0.0.0:P`` bind every interface, so they are not loopback;
+    a connect endpoint with a source (``tcp://SRC;HOST:P``) is judged by its destination."""
+    scheme, _, rest = endpoint.partition("://")
+    if scheme in ("ipc", "inproc"):
+        return True
+    if scheme != "tcp" or not rest:
+        return False
+    host = rest.rsplit(";", 1)[-1].rsplit(":", 1)[0].strip("[]").lower()
+    if host in _LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 @dataclass(frozen=True)
 class SecurityConfig:
-    """How a socket of the frame stream is secured: ``mode`` plain or curve, and the keys."""
+    """How a socket of the frame stream is secured: ``mode`` plain or curve, and the keys.
 
-    mode: str = "plain"
+    ``mode=None`` means the scene chose nothing (no ``security``, no ``keys_dir``): the
+    stream may run unencrypted on loopback, and :meth:`check_endpoint` refuses anything
+    else. ``scene_file`` only names the scene in error messages."""
+
+    mode: str | None = None
     keys_dir: Path | None = None
+    scene_file: str | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
-        if self.mode not in SECURITY_MODES:
+        if self.mode is not None and self.mode not in SECURITY_MODES:
             raise ConfigError(f"must be one of {', '.join(SECURITY_MODES)}, got '{self.mode}'",
-                              key="server.security")
+                              file=self.scene_file, key="server.security")
         if self.mode == "curve" and self.keys_dir is None:
             raise ConfigError("security = \"curve\" needs keys_dir (the folder 'relief keys' "
-                              "wrote)", key="server.keys_dir",
-                              hint="run 'relief keys --out DIR --clients front,...'")
+                              "wrote)", file=self.scene_file, key="server.keys_dir",
+                              hint=_KEYS_HINT)
 
     @classmethod
     def from_scene(cls, scene: Any) -> SecurityConfig:
-        """From a ``SceneConfig`` (its ``[server]`` table's ``security`` and ``keys_dir``)."""
+        """From a ``SceneConfig``'s ``[server]`` table: ``security`` and ``keys_dir``, and
+        whether ``security`` was written (``security_explicit``; unwritten is curve when
+        ``keys_dir`` is set and loopback-only plain when it is not)."""
         server = scene.server
         keys_dir = getattr(server, "keys_dir", None)
-        if server.security == "curve" and keys_dir is None:
-            raise ConfigError('security = "curve" needs keys_dir (the folder \'relief keys\' '
-                              'wrote)', file=str(scene.source_path or "scene"),
+        explicit = getattr(server, "security_explicit", True)
+        file = str(scene.source_path) if getattr(scene, "source_path", None) else None
+        mode: str | None = server.security
+        if not explicit and mode == "curve" and keys_dir is None:
+            mode = None
+        return cls(mode=mode, keys_dir=keys_dir, scene_file=file)
+
+    def check_endpoint(self, endpoint: str, *, role: str) -> None:
+        """Before a socket of ``role`` (``server`` binds, ``client`` connects) uses
+        ``endpoint``: refuse an unchosen security off loopback (ConfigError naming
+        ``server.keys_dir``), warn about explicit plain text off loopback."""
+        if is_loopback(endpoint) or self.curve:
+            return
+        verb = "bind" if role == "server" else "connect to"
+        if self.mode is None:
+            raise ConfigError(f"no CURVE keys, so the {role} will not {verb} {endpoint} "
+                              f"(off loopback) in plain text", file=self.scene_file,
                               key="server.keys_dir",
-                              hint="run 'relief keys --out DIR --clients front,...' and set "
-                                   "keys_dir = \"DIR\" in [server]")
-        return cls(mode=server.security, keys_dir=keys_dir)
+                              hint=_KEYS_HINT + ", or write security = \"plain\" for a closed "
+                                   "test network")
+        log.warning("security = \"plain\": the %s %s %s without encryption or an allowlist; "
+                    "any host that reaches it can read%s the stream (run 'relief keys' and set "
+                    "security = \"curve\" in [server])", role,
+                    "binds" if role == "server" else "connects to", endpoint,
+                    " and inject into" if role == "server" else "")
+
+    def check_keys(self, *, role: str, key_name: str = "") -> None:
+        """With CURVE, that the key files ``role`` needs are there and valid (ConfigError
+        naming the file otherwise): called when a socket is built, so a missing key stops
+        the process before it opens a window or a camera."""
+        if not self.curve:
+            return
+        if role == "server":
+            _load(self.server_secret(), secret=True)
+            CurveServerGuard.allowlist(self)
+        else:
+            _load(self.client_secret(key_name), secret=True)
+            _load(self.server_public(), secret=False)
 
     @property
     def curve(self) -> bool:
@@ -110,7 +181,8 @@ class SecurityConfig:
 
 def _load(path: Path, *, secret: bool) -> tuple[bytes, bytes | None]:
     if not path.is_file():
-        raise ConfigError("CURVE key file not found", file=str(path),
+        raise ConfigError("CURVE key file not found (the scene's server.keys_dir)",
+                          file=str(path),
                           hint="run 'relief keys --out KEYS_DIR --clients ...' and copy the "
                                "files this host needs")
     try:
@@ -194,8 +266,10 @@ class CurveServerGuard:
         self._watched: zmq.Socket[Any] | None = None
         self.allowed: dict[bytes, str] = {}
 
-    def _allowlist(self) -> dict[bytes, str]:
-        folder = self.security.allowlist_dir()
+    @staticmethod
+    def allowlist(security: SecurityConfig) -> dict[bytes, str]:
+        """Public key (z85) -> client name of every ``clients/*.key``; ConfigError if none."""
+        folder = security.allowlist_dir()
         if not folder.is_dir():
             raise ConfigError("CURVE allowlist folder not found", file=str(folder),
                               hint="run 'relief keys --out KEYS_DIR --clients ...'")
@@ -213,7 +287,7 @@ class CurveServerGuard:
         if not self.security.curve:
             return
         public, secret = _load(self.security.server_secret(), secret=True)
-        self.allowed = self._allowlist()
+        self.allowed = self.allowlist(self.security)
         # the ZAP handler must live in the socket's context; a sync shadow of it, because
         # pyzmq's asyncio authenticator reads its REP socket without awaiting
         sync_ctx = zmq.Context.shadow(self._ctx.underlying)

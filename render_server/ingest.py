@@ -20,6 +20,12 @@ pair is not that key's pair is rejected (``pair_key_mismatch``), so one client's
 speak for another pair. Frame sizes are bounded by :class:`common.codecs.CodecLimits` built
 from the scene's frame size (``IngestConfig.for_scene``): a header declaring a bigger frame
 is refused before anything is decoded or allocated.
+
+The receiver checks its security when it is built (``common.security``: no keys off
+loopback refuses, explicit plain text warns, CURVE key files must be there), and a bind
+that fails (port in use, address not on this host) is a :class:`common.errors.BindError`
+naming the scene key or option the address came from (``IngestConfig.bind_key``). Control
+messages (hellos, client stats) arrive on this same socket.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ import zmq.asyncio
 
 from common import wire
 from common.codecs import DEFAULT_LIMITS, CodecLimits, DecodedFrame
-from common.errors import WireError
+from common.errors import BindError, WireError
 from common.security import CurveServerGuard, SecurityConfig
 from common.tasks import cancel_and_wait
 from render_server.stats import ServerStats
@@ -58,12 +64,21 @@ class IngestConfig:
     rcvbuf_bytes: int = 4 * 1024 * 1024
     security: SecurityConfig = SecurityConfig()
     limits: CodecLimits = DEFAULT_LIMITS
+    #: where ``bind`` came from, for error messages: a scene key (with ``scene_file``) or
+    #: an option
+    bind_key: str = "server.address"
+    scene_file: str | None = None
 
     @classmethod
     def for_scene(cls, scene: Any, bind: str, **kw: Any) -> IngestConfig:
-        """The scene's security and frame-size limits (see :func:`limits_for_scene`)."""
+        """The scene's security and frame-size limits (see :func:`limits_for_scene`);
+        ``bind`` other than the scene's ``server.address`` came from ``--bind``."""
+        from_scene = bind == scene.server.address
+        file = str(scene.source_path) if from_scene and scene.source_path else None
         return cls(bind=bind, security=SecurityConfig.from_scene(scene),
-                   limits=limits_for_scene(scene), **kw)
+                   limits=limits_for_scene(scene),
+                   bind_key="server.address" if from_scene else "--bind", scene_file=file,
+                   **kw)
 
 
 def limits_for_scene(scene: Any, slack: float = 1.25) -> CodecLimits:
@@ -94,6 +109,8 @@ class ZmqFrameReceiver:
                  on_pending: Callable[[str, int, bool], None] | None = None,
                  context: zmq.asyncio.Context | None = None,
                  expected_calibration: dict[str, str] | None = None) -> None:
+        config.security.check_endpoint(config.bind, role="server")
+        config.security.check_keys(role="server")
         self.config = config
         self.stats = stats
         self.on_frame = on_frame
@@ -135,7 +152,15 @@ class ZmqFrameReceiver:
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.MAXMSGSIZE, wire.MAX_MESSAGE_BYTES)
         self._socket_options(sock)
-        sock.bind(self.config.bind)
+        try:
+            sock.bind(self.config.bind)
+        except zmq.ZMQError as exc:
+            if self._guard is not None:
+                await self._guard.stop()
+                self._guard = None
+            sock.close(linger=0)
+            raise BindError(self.config.bind, key=self.config.bind_key, code=exc.errno,
+                            reason=exc.strerror, file=self.config.scene_file) from None
         self.bound_endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self._sock = sock
         self._task = asyncio.create_task(self._run(), name="ingest")

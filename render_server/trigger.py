@@ -11,6 +11,9 @@ When the server's loop stalls, the instants it missed are published at once, eac
 own stamp, up to ``max_catch_up`` of them: a trigger generator keeps firing while a PC
 stalls, and a triggered camera holds those frames in its driver ring, so a short stall
 delays frames instead of losing them. A longer stall skips ahead on the grid.
+
+A bind that fails is a :class:`common.errors.BindError` naming ``key`` (the scene's
+``server.trigger_address`` unless told otherwise).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import zmq.asyncio
 
 from common import wire
 from common.clock import mono_to_wall_ns
+from common.errors import BindError
 from common.tasks import cancel_and_wait
 
 log = logging.getLogger(__name__)
@@ -33,10 +37,13 @@ class TriggerClock:
     """Publishes ticks at ``fps``; ``index`` is the last published frame index."""
 
     def __init__(self, bind: str, fps: float, *, max_catch_up: int = 8,
-                 context: zmq.asyncio.Context | None = None) -> None:
+                 context: zmq.asyncio.Context | None = None,
+                 key: str = "server.trigger_address", file: str | None = None) -> None:
         if max_catch_up < 1:
             raise ValueError(f"TriggerClock max_catch_up must be >= 1, got {max_catch_up}")
         self.bind = bind
+        self.key = key
+        self.file = file
         self.period_ns = int(round(1e9 / fps))
         self.max_catch_up = max_catch_up
         #: ticks published more than a period late (after a stall), instants skipped (too long)
@@ -54,7 +61,12 @@ class TriggerClock:
         sock = self._ctx.socket(zmq.PUB)
         sock.setsockopt(zmq.SNDHWM, 16)
         sock.setsockopt(zmq.LINGER, 0)
-        sock.bind(self.bind)
+        try:
+            sock.bind(self.bind)
+        except zmq.ZMQError as exc:
+            sock.close(linger=0)
+            raise BindError(self.bind, key=self.key, code=exc.errno, reason=exc.strerror,
+                            file=self.file) from None
         self._sock = sock
         self._task = asyncio.create_task(self._run(), name="trigger-clock")
 

@@ -61,7 +61,12 @@ def test_scene_keys_dir_and_curve_needs_it(tmp_path: Path) -> None:
         SecurityConfig.from_scene(parse_scene({**SCENE, "server": {"security": "curve"}}))
     with pytest.raises(ConfigError, match="server.keys_dirr"):
         parse_scene({**SCENE, "server": {"keys_dirr": "x"}})
-    assert not SecurityConfig.from_scene(parse_scene(SCENE)).curve   # plain by default
+    # curve by default: with keys_dir alone a scene is curve; with neither, loopback only
+    keyed = parse_scene({**SCENE, "server": {"keys_dir": "keys"}}, base_dir=tmp_path)
+    assert keyed.server.security == "curve" and SecurityConfig.from_scene(keyed).curve
+    silent = SecurityConfig.from_scene(parse_scene(SCENE))
+    assert silent.mode is None and not silent.curve
+    silent.check_endpoint("tcp://127.0.0.1:5555", role="server")      # loopback: runs
 
 
 def test_missing_key_file_names_it(tmp_path: Path) -> None:
