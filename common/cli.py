@@ -3,17 +3,23 @@
 Each subcommand lives in the package that owns it and is imported only when used, so
 ``common`` never imports ``capture_client`` or ``render_server`` at module level and a
 broken optional part cannot stop the others from starting. A subcommand's ``main(argv)``
-returns the process exit status.
+returns the process exit status. A ``ReliefError`` (a mistake the user can fix) ends the
+process with its one-line message and exit status 2, no traceback; so does a write that
+finds the disk full wherever it happens (the message names the output option whose disk
+is full when one of the arguments points there).
 """
 
 from __future__ import annotations
 
+import errno
 import importlib
 import logging
+import shutil
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
-from common.errors import ReliefError
+from common.errors import DiskFullError, ReliefError
 
 #: subcommand -> (module, function, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
@@ -72,6 +78,23 @@ def _resolve(name: str) -> Callable[[Sequence[str]], int]:
     return getattr(module, func_name)
 
 
+def _disk_full(exc: OSError, args: Sequence[str]) -> DiskFullError:
+    """The error for a write that found no space: the option and path among ``args`` whose
+    disk is (nearly) full, else the file the error names."""
+    for option, value in zip(args, args[1:], strict=False):
+        if not option.startswith("--") or value.startswith("-"):
+            continue
+        path = Path(value)
+        folder = path if path.is_dir() else path.parent
+        try:
+            free = shutil.disk_usage(folder).free
+        except OSError:
+            continue
+        if free < 1024 * 1024:
+            return DiskFullError(value, option=option, free_bytes=free)
+    return DiskFullError(exc.filename or "an output file", option=None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help", "help"):
@@ -86,6 +109,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(_resolve(name)(rest) or 0)
     except ReliefError as exc:
         print(f"relief {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        print(f"relief {name}: error: {_disk_full(exc, rest)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

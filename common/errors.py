@@ -92,13 +92,14 @@ class DiskFullError(RecordingError):
     """The disk of an output (``--out``, ``--record``, ``--stats``) has no room for the next
     write; what was written before is kept."""
 
-    def __init__(self, path: str, *, option: str, free_bytes: int | None = None) -> None:
+    def __init__(self, path: str, *, option: str | None, free_bytes: int | None = None) -> None:
         self.path = path
         self.option = option
         self.free_bytes = free_bytes
         left = f" ({free_bytes // 1024} KiB free)" if free_bytes is not None else ""
-        super().__init__(f"{path}: the disk is full{left} (hint: free disk space or give "
-                         f"{option} a folder on another disk; what was written so far is kept)")
+        where = f"give {option} a folder" if option else "write to a folder"
+        super().__init__(f"{path}: the disk is full{left} (hint: free disk space or {where} "
+                         f"on another disk; what was written so far is kept)")
 
 
 class NotBuiltError(ReliefError):
