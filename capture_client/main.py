@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from capture_client.pipeline import PairProcessor, PipelineConfig, PipelineRunner, ProcessedPair
+from capture_client.pipeline import PipelineConfig, ProcessedPair, make_runner
 from capture_client.sender import SenderConfig, ZmqFrameSender
 from capture_client.sources import FrameSource, SourceConfig, SourceUri, open_source
 from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig, SyntheticSource
@@ -99,8 +99,7 @@ class CaptureClient:
             if opts.server else None
         cfg = PipelineConfig(preset=opts.preset, workers=opts.workers,
                              stereo_threads=opts.stereo_threads)
-        self.runner = PipelineRunner([PairProcessor(self.rig, cfg) for _ in range(opts.workers)],
-                                     self._send)
+        self.runner = make_runner(self.rig, cfg, self._send)
         self.client_id = f"{socket.gethostname()}-{face}-{uuid.uuid4().hex[:6]}"
         self._stop = asyncio.Event()
         self._recorder: Any = None

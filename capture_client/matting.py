@@ -257,41 +257,55 @@ def matte_frame(frame: U8, key_bgr: tuple[int, int, int],
 
 def _matte(frame: U8, key_bgr: tuple[int, int, int], config: MatteConfig,
            valid8: U8 | None) -> MatteResult:
-    """:func:`matte_frame` on a checked frame, ``valid8`` a 0/255 mask of its shape or None."""
+    """:func:`matte_frame` on a checked frame, ``valid8`` a 0/255 mask of its shape or None.
+
+    Only the valid area's rectangle is keyed: outside it nothing can be foreground."""
     h, w = frame.shape[:2]
+    alpha = np.zeros((h, w), dtype=np.uint8)
+    object_bgr = np.zeros_like(frame)
+    empty = MatteResult(silhouette=np.zeros((h, w), dtype=bool), object_bgr=object_bgr,
+                        alpha=alpha)
     if h == 0 or w == 0:
-        return MatteResult(silhouette=np.zeros((h, w), dtype=bool), object_bgr=frame.copy(),
-                           alpha=np.zeros((h, w), dtype=np.uint8))
-    hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
+        return MatteResult(silhouette=empty.silhouette, object_bgr=frame.copy(), alpha=alpha)
+    vx, vy, vw, vh = (0, 0, w, h) if valid8 is None else cv2.boundingRect(valid8)
+    if vw == 0 or vh == 0:
+        return empty
+    area = frame[vy:vy + vh, vx:vx + vw]
+    hsv = cv2.cvtColor(area, cv2.COLOR_BGR2HSV)
     ranges = _hsv_ranges(key_bgr, config)
     bg = cv2.inRange(hsv, ranges[0][0], ranges[0][1])
     for lo, hi in ranges[1:]:
         bg = cv2.bitwise_or(bg, cv2.inRange(hsv, lo, hi))
-    fg_full = cv2.bitwise_not(bg)
+    fg_area = cv2.bitwise_not(bg)
     if valid8 is not None:
-        fg_full = cv2.bitwise_and(fg_full, valid8)
+        fg_area = cv2.bitwise_and(fg_area, valid8[vy:vy + vh, vx:vx + vw])
     if config.open_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.open_px, config.open_px))
-        fg_full = cv2.morphologyEx(fg_full, cv2.MORPH_OPEN, k)
+        fg_area = cv2.morphologyEx(fg_area, cv2.MORPH_OPEN, k)
     if config.close_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.close_px, config.close_px))
-        fg_full = cv2.morphologyEx(fg_full, cv2.MORPH_CLOSE, k)
+        fg_area = cv2.morphologyEx(fg_area, cv2.MORPH_CLOSE, k)
     # the rest works on the object's bounding rectangle (+ a margin for the edge steps):
     # everything outside it is background, and a background piece touching the rectangle's
     # edge reaches the outside, so it is not a hole
-    x, y, bw, bh = cv2.boundingRect(fg_full)
-    alpha = np.zeros((h, w), dtype=np.uint8)
-    object_bgr = np.zeros_like(frame)
+    x, y, bw, bh = cv2.boundingRect(fg_area)
     if bw == 0 or bh == 0:
-        return MatteResult(silhouette=alpha > 0, object_bgr=object_bgr, alpha=alpha)
+        return empty
+    x, y = x + vx, y + vy
     x0, y0 = max(0, x - 2), max(0, y - 2)
     x1, y1 = min(w, x + bw + 2), min(h, y + bh + 2)
     roi = frame[y0:y1, x0:x1]
-    fg = fg_full[y0:y1, x0:x1]
+    fg = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    # the object's rectangle within the keyed area (the margin may reach outside it)
+    ax0, ay0 = max(x0, vx), max(y0, vy)
+    ax1, ay1 = min(x1, vx + vw), min(y1, vy + vh)
+    fg[ay0 - y0:ay1 - y0, ax0 - x0:ax1 - x0] = fg_area[ay0 - vy:ay1 - vy, ax0 - vx:ax1 - vx]
     fg = _grow_spilled_edge(roi, fg, key_bgr, config.edge_chroma_dist)
     fg = _remove_small(fg, config.speck_area_px, keep_border=False, connectivity=8)
     fg = cv2.bitwise_not(_remove_small(cv2.bitwise_not(fg), config.hole_area_px,
                                        keep_border=True, connectivity=4))
+    if valid8 is not None:   # a grown rim or a filled hole never reaches outside either
+        fg = cv2.bitwise_and(fg, valid8[y0:y1, x0:x1])
     despilled = _despill(roi, fg, key_bgr, config.despill_px)
     alpha[y0:y1, x0:x1] = fg
     object_bgr[y0:y1, x0:x1] = cv2.bitwise_and(despilled, despilled, mask=fg)

@@ -26,6 +26,7 @@ from capture_client.matting import BlueScreenMatte, MatteConfig
 from capture_client.stereo import FilterBankMatcher, make_config
 from capture_client.stereo.postprocess import DisparityPostprocessor, PostprocessConfig
 from common import wire
+from common.errors import ConfigError
 from common.geometry import StereoRig
 
 log = logging.getLogger(__name__)
@@ -35,7 +36,8 @@ log = logging.getLogger(__name__)
 class PipelineConfig:
     """Options of a pair's processing chain."""
 
-    preset: str = "fast"
+    #: the stereo core's default preset (scene TOMLs say "default" too)
+    preset: str = "default"
     jpeg_quality: int = 85
     workers: int = 2
     #: threads each matcher splits its rows over (OpenCV releases the GIL); with two
@@ -45,6 +47,13 @@ class PipelineConfig:
     disparity_margin_px: int = 1
     #: pixels beside the rectification's border wedges also left out of the silhouette
     border_erode_px: int = 1
+    #: only the box's projection (+ this margin) is matted, for an object that keeps to its
+    #: box; None (default) keys the whole frame, so an object that leaves it (touching the
+    #: frame border) is still streamed
+    box_margin_px: int | None = None
+    #: rectify only the windows the chain reads (the object region, the right columns the
+    #: silhouette's disparities reach, + this context for the filters); 0: whole frames
+    rectify_context_px: int = 32
 
 
 @dataclass(frozen=True)
@@ -55,6 +64,8 @@ class ProcessedPair:
     stage_ms: dict[str, float]
     valid_px: int
     silhouette_px: int
+    #: (H, W) float32 disparity the packet's relief was made from (NaN = none)
+    disparity: NDArray[np.float32] | None = None
 
 
 def rectified_valid_mask(rig: StereoRig, erode_px: int = 1) -> NDArray[np.bool_]:
@@ -76,6 +87,159 @@ def rectified_valid_mask(rig: StereoRig, erode_px: int = 1) -> NDArray[np.bool_]
     return valid > 0
 
 
+def object_region(rig: StereoRig, config: PipelineConfig) -> NDArray[np.bool_]:
+    """(H, W) bool: where the object can be in the rectified left image — the pixels that
+    hold camera data (:func:`rectified_valid_mask`), inside the box's projection unless
+    ``config.box_margin_px`` is None. Nothing outside it is ever foreground."""
+    region = rectified_valid_mask(rig, config.border_erode_px)
+    if config.box_margin_px is not None:
+        x, y, w, h = rig.box_roi_px(config.box_margin_px)
+        inside = np.zeros_like(region)
+        inside[y:y + h, x:x + w] = True
+        region &= inside
+    return region
+
+
+@dataclass(frozen=True)
+class Window:
+    """A rectangle of the rectified frame: rows y0:y1, columns x0:x1."""
+
+    y0: int
+    y1: int
+    x0: int
+    x1: int
+
+    @property
+    def slices(self) -> tuple[slice, slice]:
+        return slice(self.y0, self.y1), slice(self.x0, self.x1)
+
+    @property
+    def empty(self) -> bool:
+        return self.y1 <= self.y0 or self.x1 <= self.x0
+
+
+class WindowRectifier:
+    """Rectifies a raw pair on the rig's precomputed maps, only where the chain reads.
+
+    The maps are per output pixel, so remapping a window of them gives that window of the
+    rectified frame exactly. The left frame is rectified over the object region's bounding
+    box (where the matte may find the object) plus ``context_px``; the right one, once the
+    silhouette is known, over the silhouette's rows and the columns its disparities reach
+    (x_right = x_left - d for d in [dmin, dmax]), plus ``context_px`` for the matcher's
+    filters. The rest of both frames is black. The frames returned are this object's
+    buffers, overwritten by the next call (one rectifier per worker).
+    """
+
+    def __init__(self, rig: StereoRig, region: NDArray[np.bool_], dmin: int, dmax: int,
+                 context_px: int) -> None:
+        self.rig = rig
+        self.dmin, self.dmax = dmin, dmax
+        self.context_px = context_px
+        h, w = rig.left.height, rig.left.width
+        self.full = Window(0, h, 0, w)
+        x, y, bw, bh = cv2.boundingRect(region.astype(np.uint8))
+        self.left_window = self._grown(Window(y, y + bh, x, x + bw), 0, 0)
+        (l1, l2), (r1, r2) = rig.maps
+        win = self.left_window.slices
+        self._left_maps = (np.ascontiguousarray(l1[win]), np.ascontiguousarray(l2[win]))
+        self._right_maps = (r1, r2)
+        self._left = np.zeros((h, w, 3), np.uint8)
+        self._right = np.zeros((h, w, 3), np.uint8)
+        self._right_written = Window(0, 0, 0, 0)
+
+    def _grown(self, win: Window, left_px: int, right_px: int) -> Window:
+        """``win`` widened by ``left_px`` / ``right_px`` columns and the context, clipped."""
+        if self.context_px <= 0:
+            return self.full
+        c, f = self.context_px, self.full
+        return Window(max(0, win.y0 - c), min(f.y1, win.y1 + c),
+                      max(0, win.x0 - left_px - c), min(f.x1, win.x1 + right_px + c))
+
+    def _check(self, name: str, img: NDArray[np.uint8]) -> None:
+        want = (self.rig.left.height, self.rig.left.width)
+        if img.ndim != 3 or img.shape[2] != 3:
+            raise ConfigError(f"the {name} camera delivers frames of shape {img.shape}, the "
+                              "chain needs BGR (H, W, 3)", key=f"pairs.{self.rig.face}")
+        if img.shape[:2] != want:
+            raise ConfigError(
+                f"the {name} camera delivers {img.shape[1]}x{img.shape[0]} frames, the pair "
+                f"is calibrated for {want[1]}x{want[0]}", key=f"pairs.{self.rig.face}",
+                hint="set the scene's frames.width/height (or --size) to the camera's size, "
+                     "or calibrate at this size")
+
+    def left(self, raw: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """The rectified left frame (H, W, 3) uint8 over the object region's window."""
+        self._check("left", raw)
+        win = self.left_window
+        if not win.empty:
+            self._left[win.slices] = cv2.remap(raw, *self._left_maps, cv2.INTER_LINEAR)
+        return self._left
+
+    def right_window(self, silhouette: NDArray[np.bool_]) -> Window:
+        """The right frame's window the matcher reads for ``silhouette`` (empty if none)."""
+        x, y, bw, bh = cv2.boundingRect(silhouette.view(np.uint8))
+        if bw == 0 or bh == 0:
+            return Window(0, 0, 0, 0)
+        return self._grown(Window(y, y + bh, x, x + bw), self.dmax, -self.dmin)
+
+    def right(self, raw: NDArray[np.uint8], silhouette: NDArray[np.bool_]) -> NDArray[np.uint8]:
+        """The rectified right frame (H, W, 3) uint8 over ``silhouette``'s window."""
+        self._check("right", raw)
+        win = self.right_window(silhouette)
+        if win.empty:
+            return self._right
+        old = self._right_written
+        if not old.empty and win != old:   # what the last frame wrote is not this frame's
+            self._right[old.slices] = 0
+        r1, r2 = self._right_maps
+        ys, xs = win.slices
+        self._right[ys, xs] = cv2.remap(raw, r1[ys, xs], r2[ys, xs], cv2.INTER_LINEAR)
+        self._right_written = win
+        return self._right
+
+
+class ReliefMapper:
+    """Disparity -> relief height of the rig's face, with its per-pixel factor built once.
+
+    The same conversion as ``StereoRig.disparity_to_height`` (back-project at the depth of
+    the disparity, height along the face normal, clipped to [0, 1]) in closed form: a
+    rectified-left pixel (u, v) at depth z = f B / (d - d_inf) lies at
+    C + z R^T K^-1 (u, v, 1), so its height is alpha + beta g(u, v) / (d - d_inf) with g
+    linear in (u, v). Computed over the silhouette's box only, in float32.
+    """
+
+    def __init__(self, rig: StereoRig) -> None:
+        cam = rig.rect_left
+        n = rig.face_normal
+        e = rig.face_half_extent_m
+        grad = np.linalg.inv(cam.K).T @ (cam.R @ n)      # g(u, v) = (u, v, 1) . grad
+        a = float((cam.center_m - np.asarray(rig.box.centre_m)) @ n)
+        self.alpha = np.float32((a + e) / (2 * e))
+        self.beta = cam.focal_px * rig.baseline_m / (2 * e)
+        self.offset = np.float32(rig.disparity_offset_px)
+        h, w = rig.left.height, rig.left.width
+        u = np.arange(w, dtype=np.float64)[None, :]
+        v = np.arange(h, dtype=np.float64)[:, None]
+        self._g = ((u * grad[0] + v * grad[1] + grad[2]) * self.beta).astype(np.float32)
+
+    def __call__(self, disparity: NDArray[np.float32], mask: NDArray[np.bool_]
+                 ) -> NDArray[np.float32]:
+        """(H, W) float32 height in [0, 1]; NaN outside ``mask``, where the disparity is NaN
+        or at/beyond infinity."""
+        out = np.full(disparity.shape, np.nan, dtype=np.float32)
+        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+        if w == 0 or h == 0:
+            return out
+        win = slice(y, y + h), slice(x, x + w)
+        q = disparity[win] - self.offset
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hgt = self.alpha + self._g[win] / q
+        np.clip(hgt, 0.0, 1.0, out=hgt)
+        keep = mask[win] & (q > 0)      # NaN compares false: no estimate stays NaN
+        out[win] = np.where(keep, hgt, np.float32(np.nan))
+        return out
+
+
 class PairProcessor:
     """Synchronous chain for one camera pair (one per client; reusable across frames)."""
 
@@ -83,14 +247,18 @@ class PairProcessor:
                  matte_config: MatteConfig | None = None) -> None:
         self.rig = rig
         self.config = config
-        # the rectified borders hold no camera data: never foreground (built once)
-        self.valid = rectified_valid_mask(rig, config.border_erode_px)
+        # the rectified borders hold no camera data and the object stays inside the box:
+        # nothing else is ever foreground (built once per calibration)
+        self.valid = object_region(rig, config)
         self.matte = BlueScreenMatte(matte_config, valid=self.valid)
         self._fitted = False
         self.matcher = FilterBankMatcher(make_config(config.preset,
                                                      threads=max(1, config.stereo_threads)))
         self.postprocessor = DisparityPostprocessor(config.postprocess)
         self.dmin, self.dmax = rig.disparity_range_px(config.disparity_margin_px)
+        self.rectify = WindowRectifier(rig, self.valid, self.dmin, self.dmax,
+                                       config.rectify_context_px)
+        self.relief = ReliefMapper(rig)
 
     def close(self) -> None:
         self.matcher.close()
@@ -103,23 +271,25 @@ class PairProcessor:
         def lap(name: str) -> None:
             nonlocal t
             now = time.perf_counter()
-            ms[name] = (now - t) * 1e3
+            ms[name] = ms.get(name, 0.0) + (now - t) * 1e3
             t = now
 
-        left, right = self.rig.rectify(left_raw, right_raw)
+        left = self.rectify.left(left_raw)
         lap("rectify")
         if not self._fitted:
-            self.matte.fit(left)
+            # the 'auto' key is the median of the whole first frame's border strip
+            self.matte.fit(self.rig.rectify(left_raw, right_raw)[0])
             self._fitted = True
         matte = self.matte.apply(left)
         sil = np.asarray(matte.silhouette, dtype=bool)
         lap("matte")
+        right = self.rectify.right(right_raw, sil)
+        lap("rectify")   # both halves of the rectification count as one stage
         result = self.matcher.match_full(left, right, self.dmin, self.dmax, mask=sil)
         lap("stereo")
         disparity = self.postprocessor(result.disparity, sil).disparity
         lap("postprocess")
-        height = self.rig.disparity_to_height(disparity)
-        height[~sil] = np.nan
+        height = self.relief(disparity, sil)
         lap("relief")
         packet = wire.FramePacket.from_images(
             pair=self.rig.face, trigger_index=trigger_index, capture_ns=capture_ns,
@@ -128,7 +298,7 @@ class PairProcessor:
             quality=self.config.jpeg_quality)
         lap("encode")
         return ProcessedPair(packet=packet, stage_ms=ms, valid_px=int(np.isfinite(height).sum()),
-                             silhouette_px=int(sil.sum()))
+                             silhouette_px=int(sil.sum()), disparity=disparity)
 
 
 @dataclass
@@ -143,6 +313,14 @@ class RunnerStats:
     def add_stages(self, ms: dict[str, float]) -> None:
         for k, v in ms.items():   # exponential moving average: what the HUD wants
             self.stage_ms[k] = v if k not in self.stage_ms else 0.9 * self.stage_ms[k] + 0.1 * v
+
+
+def make_runner(rig: StereoRig, config: PipelineConfig,
+                send: Callable[[ProcessedPair], Awaitable[None]]) -> PipelineRunner:
+    """The worker setup ``relief client`` runs: one :class:`PairProcessor` per worker (each
+    with its own matcher and matte), ``config.workers`` pairs in flight."""
+    return PipelineRunner([PairProcessor(rig, config) for _ in range(max(1, config.workers))],
+                          send)
 
 
 class PipelineRunner:
@@ -164,6 +342,7 @@ class PipelineRunner:
         self._tasks: set[asyncio.Task[None]] = set()
         self._idle = asyncio.Event()
         self._idle.set()
+        self._slot = asyncio.Event()   # set whenever a worker may have come free
 
     def submit(self, left: NDArray[np.uint8], right: NDArray[np.uint8], trigger_index: int,
                capture_ns: int) -> None:
@@ -174,6 +353,16 @@ class PipelineRunner:
                 self.stats.dropped_busy += 1
             self._pending = (left, right, trigger_index, capture_ns)
             return
+        self._launch(left, right, trigger_index, capture_ns)
+
+    async def submit_wait(self, left: NDArray[np.uint8], right: NDArray[np.uint8],
+                          trigger_index: int, capture_ns: int) -> None:
+        """Hand over one pair as soon as a worker is free, never dropping it as busy: for a
+        source that can wait (frames in memory, a file), e.g. ``relief bench client``."""
+        while self._inflight >= self.workers or self._pending is not None:
+            self._slot.clear()
+            await self._slot.wait()
+        self.stats.pairs_in += 1
         self._launch(left, right, trigger_index, capture_ns)
 
     def _launch(self, left: NDArray[np.uint8], right: NDArray[np.uint8], trigger_index: int,
@@ -214,6 +403,7 @@ class PipelineRunner:
                 self._launch(*pending)
             elif self._inflight == 0:
                 self._idle.set()
+            self._slot.set()
 
     async def drain(self) -> None:
         """Wait until every submitted pair has been processed or dropped."""
