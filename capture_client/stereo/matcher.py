@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from capture_client.stereo.filterbank import FilterBankConfig, SteerableFilterBank
 from capture_client.stereo.pyramid import PyramidParams, pyramid_match
+from capture_client.stereo.sgm import SgmParams, sgm_match
 
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
@@ -78,6 +79,13 @@ class MatcherConfig:
     edge_jump_px: float = 1.5
     edge_band_px: int = 2
     edge_lr_tolerance_px: int = 1
+    aggregation: str = "window"
+    sgm_p1: float = 6.0
+    sgm_p2: float = 120.0
+    sgm_p2_edge_grey: float = 10.0
+    sgm_uniqueness: float = 0.01
+    fill: bool = True
+    sgm_max_cells: int = 6_000_000
 
     def __post_init__(self) -> None:
         if self.window_px < 1 or self.window_px % 2 == 0:
@@ -102,6 +110,16 @@ class MatcherConfig:
                              f"than window_px {self.window_px}, got {self.edge_window_px}")
         if self.threads < 1:
             raise ValueError(f"MatcherConfig.threads must be >= 1, got {self.threads}")
+        if self.aggregation not in ("window", "sgm"):
+            raise ValueError(f"MatcherConfig.aggregation must be 'window' or 'sgm', got "
+                             f"{self.aggregation!r}")
+        if not (0 < self.sgm_p1 <= self.sgm_p2):
+            raise ValueError(f"MatcherConfig needs 0 < sgm_p1 <= sgm_p2, got {self.sgm_p1}, "
+                             f"{self.sgm_p2}")
+        if self.sgm_p2_edge_grey < 0 or not 0.0 <= self.sgm_uniqueness < 1.0:
+            raise ValueError(f"MatcherConfig.sgm_p2_edge_grey must be >= 0 and "
+                             f"sgm_uniqueness in [0, 1), got {self.sgm_p2_edge_grey}, "
+                             f"{self.sgm_uniqueness}")
         if not 0.0 <= self.uniqueness < 1.0:
             raise ValueError(f"MatcherConfig.uniqueness must be in [0, 1), got {self.uniqueness}")
 
@@ -111,12 +129,13 @@ PRESETS: dict[str, MatcherConfig] = {
     "fast": MatcherConfig(filters=FilterBankConfig(
         orders=(1, 2), orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))),
         window_px=5, uniqueness=0.0, coarse_to_fine="auto", fine_level=1),
-    # sigma 1.5 (9x9 taps) and a 5x5 window beat the thesis' sigma 2 / 11x11 on the walker
-    # (bad-2 after post-processing 0.76 vs 0.91 % at 720x576, 0.26 vs 0.31 % at 256x256).
-    # A general pair (no silhouette, range 0..64, 720x576) goes coarse-to-fine at half
-    # resolution: 22 ms vs SGBM_3WAY 57 ms, bad-2 0.009 vs 3.8 % (full resolution: 75 ms)
-    "balanced": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), window_px=5,
-                              coarse_to_fine="auto", fine_level=1),
+    # dense by default: semi-global aggregation of the filter-bank cost (sgm.py), with the
+    # sigma 1.5 (9x9 taps) bank; half resolution above sgm_max_cells (a full frame with a
+    # wide range), full resolution inside a silhouette's box
+    "balanced": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), aggregation="sgm"),
+    # the window matcher of the earlier releases (sparse: NaN where the window cannot decide)
+    "window": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), window_px=5,
+                            coarse_to_fine="auto", fine_level=1),
     "thesis": MatcherConfig(),
     "accurate": MatcherConfig(filters=FilterBankConfig(sigmas_px=(2.0, 1.0)), window_px=9,
                               uniqueness=0.02, coarse_to_fine="auto"),
@@ -296,6 +315,8 @@ class FilterBankMatcher:
         agg_mask = m if (m is not None and self.config.masked_aggregation) else None
         job = _Job(gl, gr, dmin_e, dmax_e, x0, x1, invalid_l, invalid_r, agg_mask)
         stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
+        if self.config.aggregation == "sgm":
+            return self._match_sgm(job, (y0, y1, x0, x1), m, stage_ms)
         if self._use_coarse_to_fine(y1 - y0, x1 - x0, dmax_e - dmin_e + 1, m is not None):
             return self._match_pyramid(job, m, stage_ms)
         tasks = [(job, a, b) for a, b in self._split_rows(y0, y1)]
@@ -326,6 +347,18 @@ class FilterBankMatcher:
             disp[~m] = np.nan
             conf[~m] = 0.0
         return MatchResult(disp, conf, stage_ms)
+
+    def _match_sgm(self, job: _Job, roi: tuple[int, int, int, int], m: BoolArray | None,
+                   stage_ms: dict[str, float]) -> MatchResult:
+        """Semi-global aggregation of the filter-bank cost (sgm.py), filled and dense."""
+        cfg = self.config
+        params = SgmParams(cfg.sgm_p1, cfg.sgm_p2, cfg.sgm_p2_edge_grey, cfg.sgm_uniqueness,
+                           cfg.lr_tolerance_px if cfg.lr_check else -1, cfg.fill,
+                           cfg.sgm_max_cells)
+        res = sgm_match(self.bank, params, job.left, job.right, job.dmin, job.dmax, roi, m,
+                        job.invalid_l, job.invalid_r, self._map_bands, cfg.threads)
+        stage_ms.update(res.stage_ms)
+        return MatchResult(res.disparity, res.confidence, stage_ms)
 
     def _run(self, tasks: list[tuple[_Job, int, int]]
              ) -> list[tuple[F32, F32, dict[str, float], _EdgeCosts | None]]:

@@ -19,10 +19,10 @@ def _pair():  # type: ignore[no-untyped-def]
 
 def test_band_changes_only_band_pixels_and_is_split_independent() -> None:
     left, right, dmin, dmax, mask = _pair()
-    base = FilterBankMatcher("balanced", threads=1).match(left, right, dmin, dmax, mask)
+    base = FilterBankMatcher("window", threads=1).match(left, right, dmin, dmax, mask)
     outs = []
     for threads in (1, 2, 3):
-        with FilterBankMatcher("balanced", edge_window_px=3, threads=threads) as m:
+        with FilterBankMatcher("window", edge_window_px=3, threads=threads) as m:
             outs.append(m.match(left, right, dmin, dmax, mask))
             np.testing.assert_array_equal(outs[-1], m.match(left, right, dmin, dmax, mask))
             band = m._edge_band(base, mask)
@@ -46,7 +46,7 @@ def test_band_helps_textureless_clothes_after_postprocessing() -> None:
     post = DisparityPostprocessor()
     bad = []
     for e in (0, 3):
-        m = FilterBankMatcher("balanced", edge_window_px=e)
+        m = FilterBankMatcher("window", edge_window_px=e)
         n_bad = n = 0
         for f in frames:
             d = post(m.match(f.left, f.right, f.dmin, f.dmax, f.silhouette),
@@ -62,4 +62,4 @@ def test_band_helps_textureless_clothes_after_postprocessing() -> None:
 @pytest.mark.parametrize("window", [-1, 2, 5, 7])
 def test_edge_window_must_be_odd_and_smaller(window: int) -> None:
     with pytest.raises(ValueError, match="edge_window_px"):
-        make_config("balanced", edge_window_px=window)
+        make_config("window", edge_window_px=window)

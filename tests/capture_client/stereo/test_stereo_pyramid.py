@@ -20,7 +20,7 @@ def general_pair():  # type: ignore[no-untyped-def]
 @pytest.mark.parametrize("fine_level", [0, 1])
 def test_general_pair_coarse_to_fine(general_pair, fine_level: int) -> None:  # type: ignore[no-untyped-def]
     p = general_pair
-    with FilterBankMatcher("balanced", coarse_to_fine="on", fine_level=fine_level) as m:
+    with FilterBankMatcher("window", coarse_to_fine="on", fine_level=fine_level) as m:
         r = m.match_full(p.left, p.right, 0, 64)
     assert "coarse" in r.stage_ms
     err = np.abs(r.disparity - p.disparity_gt)[p.valid]
@@ -33,16 +33,16 @@ def test_general_pair_coarse_to_fine(general_pair, fine_level: int) -> None:  # 
 
 
 def test_auto_switch_only_without_mask_and_wide_range() -> None:
-    m = FilterBankMatcher("balanced")
+    m = FilterBankMatcher("window")
     assert m.config.coarse_to_fine == "auto"
     assert m._use_coarse_to_fine(576, 720, 65, masked=False)
     assert not m._use_coarse_to_fine(576, 720, 65, masked=True)
     assert not m._use_coarse_to_fine(576, 720, 20, masked=False)
     assert not FilterBankMatcher("thesis")._use_coarse_to_fine(576, 720, 65, masked=False)
     with pytest.raises(ValueError, match="fine_level"):
-        make_config("balanced", fine_level=3)
+        make_config("window", fine_level=3)
     with pytest.raises(ValueError, match="coarse_window_px"):
-        make_config("balanced", coarse_window_px=4)
+        make_config("window", coarse_window_px=4)
 
 
 def test_threads_and_reruns_identical(general_pair) -> None:  # type: ignore[no-untyped-def]
@@ -60,7 +60,7 @@ def test_mask_crops_the_coarse_to_fine_output(general_pair) -> None:  # type: ig
     p = general_pair
     mask = np.zeros(p.left.shape[:2], bool)
     mask[40:200, 60:300] = True
-    d = FilterBankMatcher("balanced", coarse_to_fine="on").match(p.left, p.right, 0, 64, mask)
+    d = FilterBankMatcher("window", coarse_to_fine="on").match(p.left, p.right, 0, 64, mask)
     assert np.all(np.isnan(d[~mask]))
     assert np.isfinite(d[mask & p.valid]).mean() > 0.9
 

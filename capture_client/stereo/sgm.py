@@ -1,0 +1,625 @@
+"""Semi-global aggregation of the filter-bank matching cost (Hirschmüller 2008), compiled.
+
+Stage 5 of the client pipeline, dense form. The per-pixel matching cost stays the mission's:
+the L1 distance between the left and right filter-bank descriptors (filterbank.py), for the
+scene's disparity range only. A window sum cannot decide weak texture (plain cloth, a shaded
+wall): its minimum is flat there. Semi-global matching adds, along 8 straight paths through
+the image, a penalty P1 for a 1-px disparity step and P2 for a larger jump, so evidence from
+textured edges carries across the plain regions; at intensity edges P2 is lowered (depth
+edges usually sit on intensity edges).
+
+The path recursions are sequential along each path, which numpy cannot vectorise; numba
+compiles them (SIMD over the disparity axis). The 8 paths split into two sweeps that run at
+the same time on two threads with no synchronisation: top-down (left-right, top, top-left,
+top-right) and bottom-up (the four opposite paths), each into its own uint16 volume. The
+winner, subpixel offset (equiangular fit on the summed cost), right-view winner for the
+left-right check and a uniqueness margin are then taken from their sum.
+
+Pixels outside ``mask`` carry no evidence and cut the paths: a path restarts at the next
+mask pixel, so depth never leaks across the background between two limbs.
+
+Arithmetic is int16 throughout, written with explicit casts and conditional expressions
+so that LLVM keeps 16 lanes per AVX2 register (numba otherwise widens small integers to
+int64 and the loops run scalar: measured 0.08 vs 0.5-2.7 ns per disparity step). Layout:
+descriptors (H, W, C) int16; cost and path-sum volumes (H, W, D) int16, D innermost. Costs
+are capped at COST_CAP and P2 at P2_CAP so that four path sums always fit int16.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from capture_client.stereo.filterbank import SteerableFilterBank
+
+I16 = NDArray[np.int16]
+F32 = NDArray[np.float32]
+U8 = NDArray[np.uint8]
+
+#: largest matching cost (also the cost of a candidate whose partner is outside the image)
+COST_CAP = 4000
+#: largest P2; a path value stays below COST_CAP + P2_CAP, four of them below 32767
+P2_CAP = 4000
+
+_JIT = dict(nogil=True, cache=True, fastmath=True, error_model="numpy", boundscheck=False)
+
+
+@numba.njit(**_JIT)
+def cost_rows(fl: U8, frr: U8, dmin: int, x0: int, ya: int, yb: int,
+              out: I16) -> None:  # pragma: no cover - compiled
+    """Matching cost of the rows ``ya:yb`` of ``out``: L1 distance of the descriptors.
+
+    fl: (H, W, C) uint8 left descriptors (full image width); frr: (H, C, W) uint8 right
+    descriptors mirrored in x (frr[y, c, W - 1 - x] = right[y, x, c]), so that one left
+    pixel's candidates x - d, d = dmin..dmax, are a forward contiguous run;
+    out: (H, W_roi, D) for the ROI columns x0:x0 + W_roi: out[y, x, i] =
+    sum_c |left - right| at d = dmin + i, capped at COST_CAP; COST_CAP where x0 + x - d is
+    outside the right image.
+    """
+    h, w_roi, nd = out.shape
+    c = fl.shape[2]
+    w = frr.shape[2]
+    cap = np.int16(COST_CAP)
+    for y in range(ya, yb):
+        for xo in range(w_roi):
+            x = x0 + xo
+            o = out[y, xo]
+            base = w - 1 - x + dmin       # mirrored column of candidate i: base + i
+            lo = max(0, -base)
+            hi = min(nd, w - base)
+            for i in range(nd):
+                o[i] = 0
+            if hi <= lo:
+                for i in range(nd):
+                    o[i] = cap
+                continue
+            for ch in range(c):
+                a = fl[y, x, ch]
+                row = frr[y, ch, base + lo:base + hi]
+                oo = o[lo:hi]
+                for i in range(hi - lo):
+                    b = row[i]
+                    dv = np.int16(a - b) if a > b else np.int16(b - a)
+                    oo[i] = np.int16(oo[i] + dv)
+            for i in range(nd):
+                v = o[i]
+                o[i] = cap if (i < lo or i >= hi or v > cap) else v
+
+
+@numba.njit(**_JIT)
+def _p2_at(p1: int, p2: int, edge: float, g: float, gp: float) -> np.int16:  # pragma: no cover
+    if edge <= 0:
+        return np.int16(p2)
+    q = p2 * edge / (edge + abs(g - gp))
+    return np.int16(max(p1, int(q)))
+
+
+@numba.njit(**_JIT)
+def sweep(cost: I16, grey: F32, mask: U8, p1: int, p2: int, p2_edge_grey: float,
+          reverse: bool, out: I16) -> None:  # pragma: no cover - compiled
+    """Four of the eight SGM paths in one sweep, summed into ``out`` (H, W, D) int16.
+
+    Forward (reverse=False): rows top to bottom, each row left to right: the paths from
+    the left, top, top-left and top-right. Reverse: the opposite four. ``grey`` (H, W) is
+    the reference image of the ROI: P2 is scaled by p2_edge_grey / (p2_edge_grey + |dI|)
+    along each path, never below P1 (0 disables). ``mask`` (H, W) uint8: 0 cuts every path.
+
+    Each path's recursion, L(p, d) = C(p, d) + min(L(p-r, d), L(p-r, d+-1) + P1,
+    min L(p-r) + P2) - min L(p-r), runs for the four paths in one fused loop over d. Row
+    buffers hold the previous row of the three paths that come from it, padded with a large
+    value at both ends of the disparity axis; buffer column 0 is the all-zero "no
+    predecessor" (image edge, or cut by the mask), so such a path restarts at C(p, d).
+    """
+    h, w, nd = cost.shape
+    big = np.int16(30000)
+    p1s = np.int16(p1)
+    p2 = min(p2, P2_CAP)
+    # [path, buffer column (x + 1), d + 1]: vertical, diagonal behind, diagonal ahead
+    prev = np.zeros((3, w + 1, nd + 2), np.int16)
+    cur = np.zeros((3, w + 1, nd + 2), np.int16)
+    prev_min = np.zeros((3, w + 1), np.int16)
+    cur_min = np.zeros((3, w + 1), np.int16)
+    hb = np.zeros((2, nd + 2), np.int16)
+    zero = np.zeros(nd + 2, np.int16)
+    for buf in (prev, cur):
+        buf[:, :, 0] = big
+        buf[:, :, nd + 1] = big
+    hb[:, 0] = big
+    hb[:, nd + 1] = big
+    zero[0] = big
+    zero[nd + 1] = big
+    s = -1 if reverse else 1
+    for yi in range(h):
+        y = h - 1 - yi if reverse else yi
+        yp = y - s
+        row_ok = yi > 0
+        hp = 0
+        h_min = np.int16(0)
+        h_ok = False
+        for xi in range(w):
+            x = w - 1 - xi if reverse else xi
+            bx = x + 1
+            o = out[y, x]
+            if mask[y, x] == 0:
+                cv = cur[0, bx]
+                ca = cur[1, bx]
+                cb = cur[2, bx]
+                for i in range(nd):
+                    cv[i + 1] = 0
+                    ca[i + 1] = 0
+                    cb[i + 1] = 0
+                    o[i] = 0
+                cur_min[0, bx] = 0
+                cur_min[1, bx] = 0
+                cur_min[2, bx] = 0
+                h_ok = False
+                continue
+            g = grey[y, x]
+            xa = x - s
+            xb = x + s
+            va = row_ok and mask[yp, x] != 0
+            da = row_ok and 0 <= xa < w and mask[yp, xa] != 0
+            db = row_ok and 0 <= xb < w and mask[yp, xb] != 0
+            j1 = bx if va else 0
+            j2 = xa + 1 if da else 0
+            j3 = xb + 1 if db else 0
+            m0 = h_min if h_ok else np.int16(0)
+            m1 = prev_min[0, j1]
+            m2 = prev_min[1, j2]
+            m3 = prev_min[2, j3]
+            q0 = _p2_at(p1, p2, p2_edge_grey, g, grey[y, xa]) if h_ok else np.int16(p2)
+            q1 = _p2_at(p1, p2, p2_edge_grey, g, grey[yp, x]) if va else np.int16(p2)
+            q2 = _p2_at(p1, p2, p2_edge_grey, g, grey[yp, xa]) if da else np.int16(p2)
+            q3 = _p2_at(p1, p2, p2_edge_grey, g, grey[yp, xb]) if db else np.int16(p2)
+            k0 = np.int16(m0 + q0)
+            k1 = np.int16(m1 + q1)
+            k2 = np.int16(m2 + q2)
+            k3 = np.int16(m3 + q3)
+            if h_ok:
+                ph = hb[hp]
+                hn = hb[1 - hp]
+            else:
+                ph = zero
+                hn = hb[hp]
+            pv = prev[0, j1]
+            pa = prev[1, j2]
+            pb = prev[2, j3]
+            cv = cur[0, bx]
+            ca = cur[1, bx]
+            cb = cur[2, bx]
+            c = cost[y, x]
+            n0 = big
+            n1 = big
+            n2 = big
+            n3 = big
+            for i in range(nd):
+                ci = c[i]
+                a0 = ph[i] if ph[i] < ph[i + 2] else ph[i + 2]
+                a0 = np.int16(a0 + p1s)
+                a0 = a0 if a0 < ph[i + 1] else ph[i + 1]
+                a0 = a0 if a0 < k0 else k0
+                r0 = np.int16(ci + a0 - m0)
+                a1 = pv[i] if pv[i] < pv[i + 2] else pv[i + 2]
+                a1 = np.int16(a1 + p1s)
+                a1 = a1 if a1 < pv[i + 1] else pv[i + 1]
+                a1 = a1 if a1 < k1 else k1
+                r1 = np.int16(ci + a1 - m1)
+                a2 = pa[i] if pa[i] < pa[i + 2] else pa[i + 2]
+                a2 = np.int16(a2 + p1s)
+                a2 = a2 if a2 < pa[i + 1] else pa[i + 1]
+                a2 = a2 if a2 < k2 else k2
+                r2 = np.int16(ci + a2 - m2)
+                a3 = pb[i] if pb[i] < pb[i + 2] else pb[i + 2]
+                a3 = np.int16(a3 + p1s)
+                a3 = a3 if a3 < pb[i + 1] else pb[i + 1]
+                a3 = a3 if a3 < k3 else k3
+                r3 = np.int16(ci + a3 - m3)
+                hn[i + 1] = r0
+                cv[i + 1] = r1
+                ca[i + 1] = r2
+                cb[i + 1] = r3
+                n0 = r0 if r0 < n0 else n0
+                n1 = r1 if r1 < n1 else n1
+                n2 = r2 if r2 < n2 else n2
+                n3 = r3 if r3 < n3 else n3
+                o[i] = np.int16(r0 + r1 + r2 + r3)
+            h_min = n0
+            if h_ok:
+                hp = 1 - hp
+            h_ok = True
+            cur_min[0, bx] = n1
+            cur_min[1, bx] = n2
+            cur_min[2, bx] = n3
+        prev, cur = cur, prev
+        prev_min, cur_min = cur_min, prev_min
+
+
+@numba.njit(**_JIT)
+def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, ya: int, yb: int, disp: F32,
+                rdisp: NDArray[np.int32], best_cost: F32, margin: F32, equiangular: bool
+                ) -> None:  # pragma: no cover - compiled
+    """Winner of the summed path costs (s_a + s_b) for rows ``ya:yb`` of the ROI.
+
+    disp (H, W) float32: winner + subpixel offset (equiangular or parabola fit of the three
+    summed costs around the winner) in disparity units, NaN outside
+    the mask; rdisp (H, W + D - 1) int32: the right view's winning candidate index at right
+    column xr, stored at (xr - x0) + dmin + D - 1 (the diagonal minimum of the same
+    volume), -1 where none; best_cost: the winning sum; margin: (second - best) / second,
+    the second best taken more than one candidate from the winner (1 where there is none).
+    """
+    h, w, nd = s_a.shape
+    tot = np.empty(nd, np.int32)
+    totr = np.empty(nd, np.int32)
+    wr = rdisp.shape[1]
+    rbest = np.empty(wr, np.int32)
+    rbi = np.empty(wr, np.int32)
+    big = np.int32(1 << 30)
+    for y in range(ya, yb):
+        for j in range(wr):
+            rbest[j] = big
+            rbi[j] = -1
+        for x in range(w):
+            if mask[y, x] == 0:
+                disp[y, x] = np.nan
+                best_cost[y, x] = 0.0
+                margin[y, x] = 0.0
+                continue
+            a = s_a[y, x]
+            b = s_b[y, x]
+            bv = big
+            for i in range(nd):
+                t = np.int32(a[i]) + np.int32(b[i])
+                tot[i] = t
+                bv = t if t < bv else bv
+            bi = 0
+            for i in range(nd):
+                if tot[i] == bv:
+                    bi = i
+                    break
+            sec = big
+            for i in range(nd):
+                t = tot[i] if (i < bi - 1 or i > bi + 1) else big
+                sec = t if t < sec else sec
+            off = np.float32(0.0)
+            if 0 < bi < nd - 1:
+                cm = np.float32(tot[bi - 1])
+                cp = np.float32(tot[bi + 1])
+                c0 = np.float32(bv)
+                if equiangular:
+                    den = np.float32(2.0) * (max(cm, cp) - c0)
+                else:
+                    den = np.float32(2.0) * (cm + cp - np.float32(2.0) * c0)
+                if den > 0:
+                    off = (cm - cp) / den
+                    off = min(max(off, np.float32(-0.5)), np.float32(0.5))
+            disp[y, x] = np.float32(bi + dmin) + off
+            best_cost[y, x] = np.float32(bv)
+            margin[y, x] = (np.float32(sec - bv) / np.float32(sec)) if (sec < big and sec > 0) \
+                else np.float32(1.0)
+            # right pixel xr = x - d at candidate i is stored at x + nd - 1 - i: candidate
+            # nd - 1 - k lands at x + k, a forward run over the reversed costs
+            for k in range(nd):
+                totr[k] = tot[nd - 1 - k]
+            rb = rbest[x:x + nd]
+            ri = rbi[x:x + nd]
+            for k in range(nd):
+                t = totr[k]
+                better = t < rb[k]
+                rb[k] = t if better else rb[k]
+                ri[k] = np.int32(nd - 1 - k) if better else ri[k]
+        for j in range(wr):
+            rdisp[y, j] = rbi[j]
+
+
+@numba.njit(**_JIT)
+def refine_subpixel(cost: I16, disp: F32, mask: U8, dmin: int, radius: int, ya: int, yb: int
+                    ) -> None:  # pragma: no cover - compiled
+    """Subpixel offset of the rows ``ya:yb`` re-fitted on the raw matching cost summed over
+    a (2r+1)^2 window of mask pixels at the winner and its two neighbours (equiangular fit,
+    right for L1 costs). The path penalties pull the aggregated cost towards integer
+    disparities (pixel locking); the window sum does not."""
+    h, w, nd = cost.shape
+    for y in range(ya, yb):
+        for x in range(w):
+            d = disp[y, x]
+            if mask[y, x] == 0 or not np.isfinite(d):
+                continue
+            i = int(np.floor(d - dmin + 0.5))
+            if i <= 0 or i >= nd - 1:
+                continue
+            cm = 0.0
+            c0 = 0.0
+            cp = 0.0
+            for yy in range(max(0, y - radius), min(h, y + radius + 1)):
+                for xx in range(max(0, x - radius), min(w, x + radius + 1)):
+                    if mask[yy, xx] == 0:
+                        continue
+                    c = cost[yy, xx]
+                    cm += c[i - 1]
+                    c0 += c[i]
+                    cp += c[i + 1]
+            if c0 > cm or c0 > cp:
+                continue          # the window disagrees with the winner: keep its offset
+            den = 2.0 * (max(cm, cp) - c0)
+            if den > 0:
+                off = min(max((cm - cp) / den, -0.5), 0.5)
+                disp[y, x] = np.float32(i + dmin + off)
+
+
+@numba.njit(**_JIT)
+def lr_consistency(disp: F32, rdisp: NDArray[np.int32], dmin: int, tol: float, ya: int,
+                   yb: int, ok: U8) -> None:  # pragma: no cover - compiled
+    """ok[y, x] = 1 where the right view's winner at x - d points back within ``tol``."""
+    h, w = disp.shape
+    nd = rdisp.shape[1] - w + 1
+    for y in range(ya, yb):
+        for x in range(w):
+            d = disp[y, x]
+            if not np.isfinite(d):
+                ok[y, x] = 0
+                continue
+            i = int(np.floor(d - dmin + 0.5))
+            i = min(max(i, 0), nd - 1)
+            r = rdisp[y, x + nd - 1 - i]
+            ok[y, x] = 1 if (r >= 0 and abs(r - i) <= tol) else 0
+
+
+@numba.njit(**_JIT)
+def fill_rows(disp: F32, ok: U8, mask: U8, ya: int, yb: int,
+              out: F32) -> None:  # pragma: no cover - compiled
+    """Occlusion-aware fill along rows: a pixel that failed the check takes the smaller
+    (farther: x_right = x_left - d) of the nearest good disparities left and right of it in
+    the same mask run, because a pixel one view cannot see is hidden by the nearer surface
+    and belongs to the one behind it. A run with no good pixel stays NaN."""
+    h, w = disp.shape
+    left = np.empty(w, np.float32)
+    for y in range(ya, yb):
+        last = np.float32(np.nan)
+        for x in range(w):
+            if mask[y, x] == 0:
+                last = np.float32(np.nan)
+                left[x] = np.nan
+                continue
+            if ok[y, x] != 0:
+                last = disp[y, x]
+            left[x] = last
+        nxt = np.float32(np.nan)
+        for xi in range(w):
+            x = w - 1 - xi
+            if mask[y, x] == 0:
+                nxt = np.float32(np.nan)
+                out[y, x] = np.nan
+                continue
+            if ok[y, x] != 0:
+                nxt = disp[y, x]
+                out[y, x] = disp[y, x]
+                continue
+            a = left[x]
+            if np.isnan(a):
+                out[y, x] = nxt
+            elif np.isnan(nxt):
+                out[y, x] = a
+            else:
+                out[y, x] = min(a, nxt)
+
+
+# ---------------------------------------------------------------------------- driver
+#: map a function over bands (a thread pool or inline): run(fn, [(a, b), ...]) -> results
+BandRunner = Callable[[Callable[[int, int], Any], Sequence[tuple[int, int]]], list[Any]]
+
+
+@dataclass(frozen=True)
+class SgmParams:
+    """Options of one semi-global match (a view of MatcherConfig).
+
+    p1 / p2: penalties per descriptor channel (grey levels of the uint8 descriptor) for a
+    1-px step and for a larger jump; p2_edge_grey: P2 is scaled by e / (e + |dI|) across an
+    intensity step dI (0 = constant P2); uniqueness: least (second - best) / second margin
+    for a winner to count as sure; lr_tolerance_px: left-right check; fill: occlusion-aware
+    fill of the pixels that fail either; max_cells: ROI pixels x disparities above which the
+    match runs at half resolution (then the disparity is scaled back).
+    """
+
+    p1: float
+    p2: float
+    p2_edge_grey: float
+    uniqueness: float
+    lr_tolerance_px: int
+    fill: bool
+    max_cells: int
+    subpixel: str = "equiangular"
+    min_texture: float = 1.0
+    subpixel_window_px: int = 5
+
+
+@dataclass
+class SgmResult:
+    disparity: F32          # (H, W), NaN = none
+    confidence: F32         # (H, W) in [0, 1]; 0 where filled or NaN
+    sure: NDArray[np.bool_]  # passed the left-right check and the uniqueness margin
+    stage_ms: dict[str, float]
+
+
+def sgm_match(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: int,
+              dmax: int, roi: tuple[int, int, int, int], mask: NDArray[np.bool_] | None,
+              invalid_l: NDArray[np.bool_] | None, invalid_r: NDArray[np.bool_] | None,
+              run: BandRunner, threads: int) -> SgmResult:
+    """Dense disparity of the ROI (y0, y1, x0, x1) of a rectified grey pair (H, W) float32.
+
+    The ROI and range must already be clipped to what can match (see FilterBankMatcher);
+    mask (H, W) bool limits the estimates and cuts the aggregation paths. Above
+    ``p.max_cells`` ROI pixels x disparities, the images are reduced once (cv2.pyrDown),
+    matched over the halved range, and the disparity is scaled back up.
+    """
+    y0, y1, x0, x1 = roi
+    nd = dmax - dmin + 1
+    if p.max_cells > 0 and (y1 - y0) * (x1 - x0) * nd > p.max_cells and \
+            min(y1 - y0, x1 - x0) >= 32 and nd >= 8:
+        return _reduced(bank, p, left, right, dmin, dmax, roi, mask, invalid_l, invalid_r,
+                        run, threads)
+    return _full(bank, p, left, right, dmin, dmax, roi, mask, invalid_l, invalid_r, run,
+                 threads)
+
+
+def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: int,
+          dmax: int, roi: tuple[int, int, int, int], mask: NDArray[np.bool_] | None,
+          invalid_l: NDArray[np.bool_] | None, invalid_r: NDArray[np.bool_] | None,
+          run: BandRunner, threads: int) -> SgmResult:
+    t0 = time.perf_counter()
+    h, w = left.shape
+    y0, y1, x0, x1 = roi
+    nd = dmax - dmin + 1
+    hr, wroi = y1 - y0, x1 - x0
+    margin = bank.margin_px
+    # right columns any ROI pixel can reach
+    rx0, rx1 = max(0, x0 - dmax), min(w, x1 - dmin)
+    ia, ib = max(0, y0 - margin), min(h, y1 + margin)
+    spans = ((left, x0, x1), (right, rx0, rx1))
+
+    def describe(k: int, _: int) -> tuple[NDArray[np.uint8], F32]:
+        img, a, b = spans[k]
+        ja, jb = max(0, a - margin), min(w, b + margin)
+        q, e = bank.features(np.ascontiguousarray(img[ia:ib, ja:jb]))
+        q = q[:, y0 - ia:y1 - ia, a - ja:b - ja]
+        e = e[y0 - ia:y1 - ia, a - ja:b - ja]
+        if k == 0:
+            return np.ascontiguousarray(q.transpose(1, 2, 0)), e        # (H, W, C)
+        return np.ascontiguousarray(q[:, :, ::-1].transpose(1, 0, 2)), e  # (H, C, W) mirrored
+
+    (fl, energy), (frr, _) = run(describe, [(0, 0), (1, 1)])
+    t1 = time.perf_counter()
+
+    m8 = np.ones((hr, wroi), np.uint8) if mask is None else \
+        np.ascontiguousarray(mask[y0:y1, x0:x1]).astype(np.uint8)
+    if invalid_l is not None:
+        m8[invalid_l[y0:y1, x0:x1]] = 0
+    grey = np.ascontiguousarray(left[y0:y1, x0:x1])
+    cost = np.empty((hr, wroi, nd), np.int16)
+    d_crop = dmin - x0 + rx0
+    bands = _bands(hr, threads)
+    run(lambda a, b: cost_rows(fl, frr, d_crop, 0, a, b, cost), bands)
+    t2 = time.perf_counter()
+    c = bank.channels
+    p1 = int(round(p.p1 * c))
+    p2 = int(round(p.p2 * c))
+    vols = [np.empty_like(cost), np.empty_like(cost)]
+    run(lambda k, _: sweep(cost, grey, m8, p1, p2, p.p2_edge_grey, k == 1, vols[k]),
+        [(0, 0), (1, 1)])
+    t3 = time.perf_counter()
+    disp = np.empty((hr, wroi), np.float32)
+    rdisp = np.empty((hr, wroi + nd - 1), np.int32)
+    best = np.empty((hr, wroi), np.float32)
+    marg = np.empty((hr, wroi), np.float32)
+    ok = np.empty((hr, wroi), np.uint8)
+    filled = np.empty((hr, wroi), np.float32)
+
+    def select(a: int, b: int) -> None:
+        select_rows(vols[0], vols[1], m8, dmin, a, b, disp, rdisp, best, marg,
+                    p.subpixel == "equiangular")
+        if p.lr_tolerance_px >= 0:
+            lr_consistency(disp, rdisp, dmin, float(p.lr_tolerance_px), a, b, ok)
+        else:
+            ok[a:b] = np.isfinite(disp[a:b])
+
+    run(select, bands)
+    if p.subpixel_window_px > 0:
+        rad = p.subpixel_window_px // 2
+        run(lambda a, b: refine_subpixel(cost, disp, m8, dmin, rad, a, b), bands)
+    # kept: the left-right check holds and there is texture to match (a constant patch has
+    # none: its winner is arbitrary); sure: also a clear margin over the second best
+    kept = ok.astype(bool)
+    if p.min_texture > 0:
+        kept &= energy >= p.min_texture
+    if invalid_r is not None:
+        xr = np.clip(np.arange(x0, x1)[None, :]
+                     - np.rint(np.nan_to_num(disp, nan=0.0)).astype(np.intp), 0, w - 1)
+        kept &= ~invalid_r[np.arange(y0, y1)[:, None], xr]
+    sure = kept & (marg >= p.uniqueness) if p.uniqueness > 0 else kept
+    if p.fill:
+        k8 = kept.astype(np.uint8)
+        run(lambda a, b: fill_rows(disp, k8, m8, a, b, filled), bands)
+    else:
+        filled = np.where(kept, disp, np.float32(np.nan)).astype(np.float32)
+    t4 = time.perf_counter()
+    out = np.full((h, w), np.nan, np.float32)
+    out[y0:y1, x0:x1] = filled
+    conf = np.zeros((h, w), np.float32)
+    conf[y0:y1, x0:x1] = np.where(sure, np.clip(marg * 10.0, 0.1, 1.0),
+                                  np.where(kept, 0.05, 0.0))
+    sure_full = np.zeros((h, w), bool)
+    sure_full[y0:y1, x0:x1] = sure
+    ms = {"filters": (t1 - t0) * 1e3, "cost": (t2 - t1) * 1e3,
+          "aggregate": (t3 - t2) * 1e3, "select": (t4 - t3) * 1e3}
+    return SgmResult(out, conf, sure_full, ms)
+
+
+def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: int,
+             dmax: int, roi: tuple[int, int, int, int], mask: NDArray[np.bool_] | None,
+             invalid_l: NDArray[np.bool_] | None, invalid_r: NDArray[np.bool_] | None,
+             run: BandRunner, threads: int) -> SgmResult:
+    """The match at half resolution, scaled back: each full-resolution pixel takes its
+    reduced pixel's estimate (bilinear where the four nearest agree within 1 reduced px,
+    nearest otherwise, so depth edges stay sharp and never mix)."""
+    t0 = time.perf_counter()
+    h, w = left.shape
+    y0, y1, x0, x1 = roi
+    gl, gr = cv2.pyrDown(left), cv2.pyrDown(right)
+    hs, ws = gl.shape
+    rm = None if mask is None else _reduce_bool(mask, (hs, ws), any_=True)
+    il = None if invalid_l is None else _reduce_bool(invalid_l, (hs, ws), any_=True)
+    ir = None if invalid_r is None else _reduce_bool(invalid_r, (hs, ws), any_=True)
+    r_roi = (y0 // 2, min(hs, (y1 + 1) // 2), x0 // 2, min(ws, (x1 + 1) // 2))
+    lo, hi = int(np.floor(dmin / 2)), int(np.ceil(dmax / 2))
+    lo, hi = max(lo, r_roi[2] - ws + 1), min(hi, r_roi[3] - 1)
+    t1 = time.perf_counter()
+    res = _full(bank, p, gl, gr, lo, hi, r_roi, rm, il, ir, run, threads)
+    t2 = time.perf_counter()
+    d2 = res.disparity * np.float32(2.0)
+    near = cv2.resize(d2, (w, h), interpolation=cv2.INTER_NEAREST)
+    lin = cv2.resize(np.nan_to_num(d2, nan=0.0), (w, h), interpolation=cv2.INTER_LINEAR)
+    nan_near = cv2.resize(np.isnan(d2).astype(np.uint8), (w, h),
+                          interpolation=cv2.INTER_LINEAR) > 0
+    spread = cv2.dilate(np.nan_to_num(d2, nan=-1e6), np.ones((2, 2), np.uint8)) - \
+        cv2.erode(np.nan_to_num(d2, nan=1e6), np.ones((2, 2), np.uint8))
+    smooth = cv2.resize((spread <= 2.0).astype(np.uint8), (w, h),
+                        interpolation=cv2.INTER_NEAREST) > 0
+    disp = np.where(smooth & ~nan_near, lin, near).astype(np.float32)
+    conf = cv2.resize(res.confidence, (w, h), interpolation=cv2.INTER_NEAREST)
+    sure = cv2.resize(res.sure.astype(np.uint8), (w, h),
+                      interpolation=cv2.INTER_NEAREST).astype(bool)
+    outside = ~np.isfinite(disp) | (disp < dmin) | (disp > dmax)
+    keep = np.zeros((h, w), bool)
+    keep[y0:y1, x0:x1] = True
+    if mask is not None:
+        keep &= mask
+    if invalid_l is not None:
+        keep &= ~invalid_l
+    drop = outside | ~keep
+    disp[drop] = np.nan
+    conf[drop] = 0.0
+    sure &= ~drop
+    ms = dict(res.stage_ms)
+    ms["filters"] += (t1 - t0) * 1e3
+    ms["select"] += (time.perf_counter() - t2) * 1e3
+    return SgmResult(disp, conf, sure, ms)
+
+
+def _reduce_bool(a: NDArray[np.bool_], shape: tuple[int, int], any_: bool
+                 ) -> NDArray[np.bool_]:
+    """A full-resolution mask on the half-resolution grid: a reduced pixel is set when any
+    (``any_``) or most of the full-resolution pixels it covers are."""
+    f = cv2.resize(a.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    return f > (0.0 if any_ else 0.5)
+
+
+def _bands(rows: int, threads: int) -> list[tuple[int, int]]:
+    n = max(1, min(threads, rows // 16))
+    edges = [(rows * i) // n for i in range(n + 1)]
+    return [(edges[i], edges[i + 1]) for i in range(n)]
