@@ -94,15 +94,34 @@ def depth_buffer_to_z(depth01: NDArray[np.floating], near_m: float, far_m: float
 class ReliefConfig:
     """Ray-march quality / speed knobs (defaults: the preset to use)."""
 
-    px_per_step: float = 8.0
+    #: linear-search step, as px the ray's segment covers in the input image it moves most
+    #: in: 8 px stepped over thin limbs (the hit then lands on what lies behind them)
+    px_per_step: float = 3.0
     #: 12: thin corners of a short (tight-proxy) segment are still sampled (GL test at 25 deg)
     min_steps: int = 12
-    max_steps: int = 48
+    max_steps: int = 64
     refine_steps: int = 6
-    visible_eps: float = 0.03
+    #: a face sees the hit when a texel next to its projection stores the hit's own height
+    #: within this (height01 units, 2 e = the box depth: 0.007 = 8 mm in the 1.2 m box);
+    #: 0.03 let faces occluded by a surface 3 cm nearer paint it
+    visible_eps: float = 0.007
+    #: texels around a projection whose heights differ more than this from the nearest
+    #: one's lie across a depth edge: left out of the colour's bilinear filter
+    edge_eps: float = 0.015
     blend_power: float = 4.0
     #: faces whose camera is more than ~87 deg from the view direction are not marched
+    #: (only with ``march_all_faces`` off)
     min_facing: float = 0.05
+    #: march every face, also those facing away from the viewer: their relief carves the
+    #: volume the facing cameras cannot see through (the gap between the legs seen between
+    #: two pairs); they never colour a point they see from behind (the fade below)
+    march_all_faces: bool = True
+    #: a face's colour weight fades from full at this angle between the view ray and the
+    #: face camera's ray ...
+    fade_full_deg: float = 65.0
+    #: ... to nothing at this one (grazing), and with it the object's alpha where no face
+    #: sees it better: a lone face seen edge-on fades out instead of smearing its texture
+    fade_zero_deg: float = 85.0
     near_m: float = 0.05
     far_m: float = 100.0
     floor_bgr: tuple[int, int, int] | None = None
@@ -123,6 +142,10 @@ class ReliefConfig:
     def __post_init__(self) -> None:
         if self.proxy not in ("tight", "box"):
             raise ConfigError(f"ReliefConfig.proxy is '{self.proxy}'", hint="use 'tight' or 'box'")
+        if not 0.0 <= self.fade_full_deg < self.fade_zero_deg <= 90.0:
+            raise ConfigError(f"ReliefConfig fade angles are {self.fade_full_deg} (full) and "
+                              f"{self.fade_zero_deg} (zero) deg",
+                              hint="use 0 <= fade_full_deg < fade_zero_deg <= 90")
         if not 0.1 <= self.render_scale <= 1.0:
             raise ConfigError(f"ReliefConfig.render_scale is {self.render_scale}",
                               hint="use a fraction of the output size in [0.1, 1.0]")
@@ -417,7 +440,15 @@ class ReliefRenderer:
             prog[name].write(np.ascontiguousarray(data, dtype="f4").tobytes())  # type: ignore[union-attr]
 
     def active_faces(self, view_camera: PinholeCamera) -> list[int]:
-        """Slots whose camera looks at the box from the viewer's side (these get marched)."""
+        """Slots the shader marches for this view, those facing the viewer first: all of
+        them (``march_all_faces``), or only the facing ones."""
+        facing = self.facing_faces(view_camera)
+        if not self.config.march_all_faces:
+            return facing
+        return facing + [i for i in range(len(self._slots)) if i not in facing]
+
+    def facing_faces(self, view_camera: PinholeCamera) -> list[int]:
+        """Slots whose camera looks at the box from the viewer's side."""
         c = np.asarray(self.box.centre_m, np.float64)
         v = view_camera.center_m - c
         v /= max(np.linalg.norm(v), 1e-12)
@@ -548,6 +579,10 @@ class ReliefRenderer:
     def _draw_relief(self, view: PinholeCamera, vp_bytes: bytes, active: list[int]) -> None:
         cfg = self.config
         n = len(active)
+        # the shader takes the faces facing the viewer first (the others only carve)
+        facing = set(self.facing_faces(view))
+        active = [i for i in active if i in facing] + [i for i in active if i not in facing]
+        n_facing = sum(i in facing for i in active)
         prog, box_vao, proxy_vao = self._relief_program(n)
         M = np.zeros((MAX_FACES, 3, 3))
         m = np.zeros((MAX_FACES, 3))
@@ -570,6 +605,7 @@ class ReliefRenderer:
             centre[j] = cam.center_m
             layers[j] = 2 * i + s.front
         prog["u_view_proj"].write(vp_bytes)  # type: ignore[union-attr]
+        self._set(prog, "u_n_facing", n_facing)
         self._set(prog, "u_eye", tuple(view.center_m))
         tight = cfg.proxy == "tight"
         if tight:
@@ -596,7 +632,10 @@ class ReliefRenderer:
         self._set(prog, "u_max_steps", int(cfg.max_steps))
         self._set(prog, "u_refine_steps", int(cfg.refine_steps))
         self._set(prog, "u_visible_eps", float(cfg.visible_eps))
+        self._set(prog, "u_edge_eps", float(cfg.edge_eps))
         self._set(prog, "u_blend_power", float(cfg.blend_power))
+        self._set(prog, "u_fade_cos_full", math.cos(math.radians(cfg.fade_full_deg)))
+        self._set(prog, "u_fade_cos_zero", math.cos(math.radians(cfg.fade_zero_deg)))
         assert self._colour_tex is not None and self._height_tex is not None
         self._height_tex.use(0)
         self._colour_tex.use(1)
@@ -608,11 +647,15 @@ class ReliefRenderer:
         self.ctx.front_face = "ccw"
         self.ctx.cull_face = "front"
         self.ctx.enable(moderngl.CULL_FACE)
+        # a fragment's alpha is how well the faces see it (grazing faces fade out): blend it
+        # over the background and floor already drawn (one fragment per pixel, so no order)
+        self.ctx.enable(moderngl.BLEND)
+        self.ctx.blend_func = moderngl.SRC_ALPHA, moderngl.ONE_MINUS_SRC_ALPHA
         if tight:
             proxy_vao.render(moderngl.TRIANGLES, vertices=3 * self._proxy_tris)
         else:
             box_vao.render(moderngl.TRIANGLES)
-        self.ctx.disable(moderngl.CULL_FACE)
+        self.ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
 
     # ------------------------------------------------------------------ read back
     def read_rgb(self, fbo: moderngl.Framebuffer | None = None) -> NDArray[np.uint8]:
