@@ -44,8 +44,9 @@ from common.errors import ConfigError
 
 SCENE_DEFAULT = "common/scenes/four_pairs.toml"
 SPLITS = ("tune", "eval")
-#: walker seeds while common.synthetic.looks (named looks with their own seeds) is absent
-FALLBACK_WALK_SEEDS = {"tune": (0,), "eval": (1, 2)}
+#: walker seeds while common.synthetic.looks (named looks with their own seeds) is absent;
+#: the same numbers as its TUNING_SEEDS / EVAL_SEEDS begin with
+FALLBACK_WALK_SEEDS = {"tune": (0, 1), "eval": (1001, 1002)}
 #: dataset groups of the summary and the plot, in order
 GROUPS = ("walk720", "walk256", "realtex", "hard")
 
@@ -577,10 +578,14 @@ def plot(records: Sequence[dict[str, Any]], path: str) -> None:
                                        for r in records)]
     if not groups:
         groups = list(GROUPS[:1])
-    fig, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 4.4), squeeze=False)
+    ncol = min(2, len(groups))
+    nrow = (len(groups) + ncol - 1) // ncol
+    fig, axes = plt.subplots(nrow, ncol, figsize=(6.0 * ncol, 4.6 * nrow), squeeze=False)
+    for ax in axes.ravel()[len(groups):]:
+        ax.set_visible(False)
     style = {"filterbank": ("o", "C0"), "filterbank+post": ("o", "C1"), "cv2_bm": ("s", "C2"),
              "cv2_sgbm_3way": ("s", "C3"), "cv2_sgbm_3way+post": ("s", "C4")}
-    for ax, g in zip(axes[0], groups, strict=True):
+    for ax, g in zip(axes.ravel(), groups, strict=False):
         rs = [r for r in records if group_of(r["dataset"]) == g and r["bad2"] is not None]
         for (m, p), a in _aggregate(rs).items():
             marker, colour = style.get(m, ("^", "C5"))
@@ -592,7 +597,7 @@ def plot(records: Sequence[dict[str, Any]], path: str) -> None:
         ax.set_xscale("log")
         ax.set_xlabel("ms per frame (median; noisy 2-core host)")
         ax.set_ylabel("bad-2 % (missing = bad, same pixels)")
-        ax.set_title(g)
+        ax.set_title(f"{g} ({len({r['dataset'] for r in rs})} datasets)")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=6)
     fig.tight_layout()

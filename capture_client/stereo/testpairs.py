@@ -4,8 +4,10 @@ A textured surface seen by two rectified cameras is built row by row: left pixel
 surface coordinate s = x, the right camera sees s at x_r = s - d(s, y), so the right image is
 the texture resampled through the inverse of that (monotonic) map. Disparity ground truth is
 therefore exact to interpolation precision, for fronto-parallel planes with subpixel shifts,
-slanted planes, and a textured blob ("walker") moving over a flat blue background. The
-benchmark prefers common.groundtruth.stereo_sample when it is available.
+slanted planes, and a textured blob ("walker") moving over a flat blue background. These
+are for unit tests (small, fast, one synthetic texture); ``relief bench stereo`` scores the
+walker renders (common.groundtruth.stereo_sample) and layered photographs
+(common.synthetic.realtex) instead.
 """
 
 from __future__ import annotations
