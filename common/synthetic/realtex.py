@@ -306,9 +306,9 @@ def _scene(photo: str, pool: tuple[str, ...], seed: int, w: int, h: int
     others = [p for p in pool if p != photo]
     n_fg = int(rng.integers(2, 5))
     # foreground disparities 18..62 px at 720 wide, apart enough that the planes never cross
-    levels = np.sort(rng.choice(np.arange(18.0, 63.0, 8.0), size=n_fg + 1, replace=False))
+    levels = np.sort(rng.choice(np.arange(18.0, 63.0, 8.0), size=n_fg, replace=False))
     levels = levels + rng.uniform(-1.5, 1.5, size=levels.size)
-    cloth_at = int(rng.integers(0, n_fg + 1))
+    cloth_at = int(rng.integers(0, n_fg))          # one foreground shape is plain cloth
     for i, lv in enumerate(levels):
         d_c = float(lv) * k
         slanted = rng.random() < 0.6

@@ -117,7 +117,7 @@ def test_fields_range_and_layers(camera: RealtexPair) -> None:
     assert p.min_disparity == np.floor(p.disparity_gt.min())
     assert p.max_disparity == np.ceil(p.disparity_gt.max())
     assert p.max_disparity - p.min_disparity > 10 * w / 720       # foreground far from bg
-    assert 3 <= len(p.planes) <= 5 + 1 and len(p.photos) == len(p.planes)
+    assert 3 <= len(p.planes) <= 5 and len(p.photos) == len(p.planes)   # bg + 2-4 shapes
     assert "cloth" in p.photos
     # several layers are seen, with their own disparities
     assert len(np.unique(p.layer_left)) >= 3
