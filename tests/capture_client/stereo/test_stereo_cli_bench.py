@@ -283,3 +283,30 @@ def test_bench_main_writes_json_table_and_plot(tmp_path: Path,
         bench.main(["--datasets", "walk999"])
     with pytest.raises(ConfigError, match="preset"):
         bench.main(["--presets", "nope"])
+
+
+def test_datasets_of_each_split_are_named_and_disjoint() -> None:
+    import argparse
+
+    from common.scene import load_scene
+    from common.synthetic import HARD_CASES
+    from common.synthetic.realtex import EVAL_PHOTOS, TUNE_PHOTOS
+    scene = load_scene(bench._scene_path(None))
+    names = {}
+    for split in ("eval", "tune"):
+        args = argparse.Namespace(split=split, quick=True, frames=None, datasets=None,
+                                  no_hard_cases=False)
+        ds = bench.build_datasets(args, scene)           # lazy: nothing is rendered yet
+        looks, _, _ = bench.walk_split(split)
+        photos = EVAL_PHOTOS if split == "eval" else TUNE_PHOTOS
+        names[split] = [d.name for d in ds]
+        assert names[split] == ([f"walk720_{lk}" for lk in looks]
+                                + [f"walk256_{lk}" for lk in looks]
+                                + [f"realtex_{p}" for p in photos[:2]]
+                                + [f"hard_{c}" for c in HARD_CASES])
+        assert all(d.roi == (not d.name.startswith("realtex_")) for d in ds)
+    walk_and_photos = [n for n in names["eval"] if not n.startswith("hard_")]
+    if bench.looks_module() is not None:
+        assert not set(walk_and_photos) & set(names["tune"])
+    else:
+        assert not {n for n in walk_and_photos if n.startswith("realtex_")} & set(names["tune"])
