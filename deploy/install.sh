@@ -36,7 +36,9 @@ PY="${PYTHON:-python3}"
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
-.venv/bin/python -m pip install -q --upgrade pip
+# the build requirements of pyproject.toml live in the venv too, so the package can be
+# rebuilt offline (pip install --no-build-isolation; tests/integration/test_install.py)
+.venv/bin/python -m pip install -q --upgrade pip "setuptools>=68" wheel
 if [ "$DEV" = 1 ]; then
   .venv/bin/python -m pip install -q -e ".[dev]"
 else

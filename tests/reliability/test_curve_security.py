@@ -237,3 +237,15 @@ def test_frames_larger_than_the_scene_are_refused_before_decoding(tmp_path: Path
     snap = stats.snapshot()
     assert snap["reject_reasons"].get("size") == 2
     assert snap["pairs"]["front"]["received"] == 2
+
+
+@pytest.mark.parametrize(("endpoint", "local"), [
+    ("tcp://127.0.0.1:5555", True), ("tcp://127.8.9.10:1", True), ("tcp://localhost:5555", True),
+    ("tcp://[::1]:5555", True), ("ipc:///tmp/relief.sock", True), ("inproc://x", True),
+    ("tcp://0.0.0.0:5555", False), ("tcp://*:5555", False), ("tcp://192.168.10.1:5555", False),
+    ("tcp://render-host:5555", False), ("tcp://127.0.0.1;192.168.10.1:5555", False),
+    ("tcp://192.168.10.11;127.0.0.1:5555", True), ("epgm://eth0;239.1.1.1:5555", False),
+])
+def test_loopback_endpoints(endpoint: str, local: bool) -> None:
+    from common.security import is_loopback
+    assert is_loopback(endpoint) is local
