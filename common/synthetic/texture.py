@@ -4,8 +4,14 @@ Colour is a function of the 3D surface point in a body part's own coordinates, n
 the pixel, so every camera sees the same colour at the same point (view-consistent stereo
 ground truth) and the pattern moves with the limb. Value noise on an integer lattice
 hashed into a seeded table gives several octaves of blotchy, isotropic detail - good
-texture for a filter-bank matcher in every direction; stripes, flat colour and grey
-clothes give the hard cases. All functions are vectorised over points (N, 3).
+texture for a filter-bank matcher in every direction (the ``natural`` camouflage); flat
+colour, a checker and grey clothes give the hard cases. ``garment_albedo`` adds what real
+people wear to a studio - plain cloth, stripes, pinstripes, checks, denim, skin and hair -
+laid out in arc-length/along-the-bone coordinates so stripes run round a limb or down a
+leg, and band-limited by the pixel footprint (detail finer than about two pixels fades to
+its mean, as a real lens and sensor area would) so point-sampled renders do not alias and
+the left and right views still agree at true correspondences. All functions are
+vectorised over points (N, 3).
 """
 
 from __future__ import annotations
@@ -19,6 +25,10 @@ F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
 TextureStyle = Literal["natural", "flat", "repetitive", "grey"]
+#: garment styles of ``garment_albedo`` (the looks of common.synthetic.looks use them)
+GarmentStyle = Literal["plain", "stripes", "pinstripe", "check", "denim", "skin", "hair"]
+GARMENT_STYLES: tuple[str, ...] = ("plain", "stripes", "pinstripe", "check", "denim", "skin",
+                                   "hair")
 
 _TABLE_BITS = 12
 
@@ -104,3 +114,122 @@ def albedo(noise: SolidNoise, local_m: F64, colour_a: F64, colour_b: F64,
         return np.repeat(lum[:, None], 3, axis=1)
     mix = _smoothstep(0.38, 0.62, noise.fbm(local_m / (4.0 * cell_m) + 31.0, 2))[:, None]
     return np.clip((a + mix * (b - a)) * shade, 0.0, 1.0)
+
+
+def _fade(cell_m: float | F32, footprint_m: F32) -> F32:
+    """Weight of detail of size ``cell_m``: 1 at >= 4 pixel footprints, 0 at <= 2."""
+    return np.clip(np.float32(cell_m) / (2.0 * footprint_m) - 1.0, 0.0, 1.0).astype(np.float32)
+
+
+def _band_fbm(noise: SolidNoise, p: F64, footprint_m: F32, cell_m: float,
+              octaves: int) -> F32:
+    """fBm of ``octaves`` octaves (cells ``cell_m``, /2, ...) minus 0.5, each faded by the
+    footprint: zero-mean detail in about [-0.5, 0.5] with no aliasing."""
+    total = np.zeros(len(p), dtype=np.float32)
+    norm = 0.0
+    amp = 1.0
+    for k in range(octaves):
+        cell = cell_m / 2.0 ** k
+        w = _fade(cell, footprint_m)
+        if np.any(w > 0):
+            total += np.float32(amp) * w * (noise.value(p / cell + noise._octave_offsets[k])
+                                            - 0.5)
+        norm += amp
+        amp *= 0.6
+    return total / np.float32(norm)
+
+
+def _lines(s_m: F64, period_m: float, width_m: float, footprint_m: F32) -> F32:
+    """Periodic soft lines across coordinate ``s_m``: (N,) coverage in [0, 1].
+
+    A line of width ``width_m`` every ``period_m``, blurred by the footprint with its area
+    kept (a thin line seen from afar is wider and fainter), faded to its mean coverage when
+    the period drops below about 2.5 footprints.
+    """
+    d = (np.abs(((s_m / period_m + 0.5) % 1.0) - 0.5) * period_m).astype(np.float32)
+    sigma = np.sqrt(np.float32((width_m / 2.5) ** 2) + (0.45 * footprint_m) ** 2)
+    profile = np.exp(-0.5 * (d / sigma) ** 2) * np.float32(width_m / 2.5) / sigma
+    mean = np.float32(width_m / period_m)
+    w = np.clip((period_m / footprint_m - 2.5) / 1.5, 0.0, 1.0).astype(np.float32)
+    return np.clip(mean + w * (profile - mean), 0.0, 1.0)
+
+
+def _bands(s_m: F64, period_m: float, duty: float, footprint_m: F32) -> F32:
+    """Periodic bands (square wave of duty ``duty``, soft edges about a footprint wide)."""
+    phase = (s_m / period_m) % 1.0
+    edge = np.maximum(footprint_m / np.float32(period_m), np.float32(0.02))
+    up = np.clip((phase - 0.0) / edge + 0.5, 0.0, 1.0)
+    down = np.clip((duty - phase) / edge + 0.5, 0.0, 1.0)
+    wrap = np.clip((phase - 1.0) / edge + 0.5, 0.0, 1.0)   # the next band's soft start
+    m = (np.minimum(up, down) + wrap).astype(np.float32)
+    w = np.clip((period_m / footprint_m - 2.5) / 1.5, 0.0, 1.0).astype(np.float32)
+    return np.float32(duty) + w * (m - np.float32(duty))
+
+
+def garment_albedo(noise: SolidNoise, style: str, local_m: F64, arc_m: F64, radius_m: float,
+                   offset_m: F64, colour_a: F64, colour_b: F64, footprint_m: F32) -> F32:
+    """Reflectance (N, 3) BGR in [0, 1] of a garment ``style`` (one of ``GARMENT_STYLES``).
+
+    ``local_m`` (N, 3): body coordinates in metres (y along the bone or up the torso);
+    ``arc_m`` (N,): arc length round the part's y axis (m, 0 at the front, +-pi r at the
+    back), so vertical stripes keep their spacing round the body; ``radius_m``: the part's
+    mean radius round that axis; ``offset_m`` (3,): a per-part shift of the noise (parts do not
+    share a pattern); ``footprint_m`` (N,): the surface size of one pixel (m).
+    plain: ``colour_a`` with faint weave and dye variation; stripes: bands of ``colour_b``
+    (2.4 cm period) round the bone axis; pinstripe: thin ``colour_b`` lines 2 cm apart down
+    the bone; check: crossed bands of ``colour_b`` with dark lines (5 cm); denim:
+    ``colour_a`` with streaky slubs along the bone, lighter wear patches and the side
+    seams; skin: ``colour_a`` with soft mottling; hair: ``colour_a`` in strands and clumps
+    running along the bone (down the head).
+    """
+    a = np.asarray(colour_a, dtype=np.float32)
+    b = np.asarray(colour_b, dtype=np.float32)
+    p = local_m + offset_m
+    y = local_m[:, 1]
+    fp = np.maximum(np.asarray(footprint_m, dtype=np.float32), np.float32(1e-5))
+    # weave, pilling, dye: the faint isotropic detail every fabric has (cells 6 mm - 2 cm)
+    weave = _band_fbm(noise, p, fp, 0.02, 2)
+    blotch = noise.fbm(p / 0.12 + 11.0, 2) - np.float32(0.5)
+    if style == "plain":
+        f = 1.0 + 0.22 * weave + 0.10 * blotch
+        return np.clip(a * f[:, None], 0.0, 1.0)
+    if style == "skin":
+        f = 1.0 + 0.06 * blotch + 0.06 * weave
+        red = (0.04 * (noise.fbm(p / 0.05 + 5.0, 2) - 0.5)).astype(np.float32)
+        out = a * f[:, None]
+        out[:, 2] += red
+        return np.clip(out, 0.0, 1.0)
+    if style == "stripes":
+        m = _bands(y + 0.004 * blotch, 0.024, 0.5, fp)[:, None]
+        base = a + m * (b - a)
+        return np.clip(base * (1.0 + 0.15 * weave + 0.06 * blotch)[:, None], 0.0, 1.0)
+    if style == "pinstripe":
+        m = _lines(arc_m, 0.02, 0.0025, fp)[:, None]
+        base = a + m * (b - a)
+        return np.clip(base * (1.0 + 0.25 * weave + 0.08 * blotch)[:, None], 0.0, 1.0)
+    if style == "check":
+        h = _bands(y, 0.05, 0.4, fp)
+        v = _bands(arc_m, 0.05, 0.4, fp)
+        dark = np.maximum(_lines(y + 0.025, 0.05, 0.004, fp), _lines(arc_m + 0.025, 0.05,
+                                                                    0.004, fp))
+        mix = (0.5 * (h + v))[:, None]
+        base = (a + mix * (b - a)) * (1.0 - 0.55 * dark)[:, None]
+        return np.clip(base * (1.0 + 0.15 * weave)[:, None], 0.0, 1.0)
+    if style == "denim":
+        # slubs: yarn thickness varies along the warp, so streaks run down the leg
+        q = np.stack([arc_m, y / 12.0, local_m[:, 2] * 0.0], axis=1) + offset_m
+        slub = _band_fbm(noise, q, fp, 0.03, 3)
+        wear = np.clip(noise.fbm(p / 0.15 + 3.0, 2) - 0.45, 0.0, None)
+        side = 0.5 * np.pi * radius_m                          # the inner and outer seams
+        seam = np.maximum(_lines(arc_m - side, 10.0, 0.006, fp),
+                          _lines(arc_m + side, 10.0, 0.006, fp))
+        f = 1.0 + 0.45 * slub + 0.9 * wear + 0.12 * weave
+        out = a * f[:, None] + np.float32(0.25) * wear[:, None] * (1.0 - a)
+        return np.clip(out * (1.0 - 0.35 * seam)[:, None], 0.0, 1.0)
+    if style == "hair":
+        q = np.stack([arc_m, y / 8.0, local_m[:, 2] * 0.0], axis=1) + offset_m
+        strands = _band_fbm(noise, q, fp, 0.016, 3)
+        clumps = noise.fbm(p / 0.03 + 7.0, 2) - np.float32(0.5)
+        f = 1.0 + 1.1 * strands + 0.35 * clumps
+        return np.clip(a * f[:, None] + 0.04 * strands[:, None], 0.0, 1.0)
+    raise ValueError(f"unknown garment style '{style}' (one of {', '.join(GARMENT_STYLES)})")

@@ -4,11 +4,17 @@
 ellipsoid hits, vectorised over the pixels of each part's projected bounding rectangle)
 through any ``PinholeCamera`` - physical, rectified or virtual, any K - and returns exact
 colour, camera depth, silhouette, part ids and world surface points. Shading is
-Lambertian under fixed world lights (view-independent, so stereo ground truth is exact);
-specular highlights and blue spill are optional view-dependent hard cases. Behind the
-figure is a studio of blue backdrop and blue floor with mild shading and the figure's
-shadow; mild sensor noise is added after the exact render and can be switched off.
-Everything is deterministic from the seed, the time and the camera.
+Lambertian (optionally wrapped, for soft light) under fixed world lights, so stereo ground
+truth is exact; specular highlights (a hard case, or a look's mild sheen on skin) are the
+only view-dependent light. ``SceneOptions`` also dresses the figure: per-material garment
+styles (plain cloth with folds, stripes, pinstripes, checks, denim, skin, hair; see
+``texture.garment_albedo`` and the named looks of ``looks.py``), sleeves and trouser
+length, the blue bounce light of the screen on the figure, and an uneven, wrinkled screen
+(``backdrop.BlueScreen``). With the default options it renders the original camouflage
+look: a studio of blue backdrop and blue floor with mild shading and the figure's shadow.
+Mild sensor noise is added after the exact render and can be switched off (the DV camera
+model of ``dvcamera.py`` replaces it for realistic looks). Everything is deterministic from
+the seed, the time and the camera.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from numpy.typing import NDArray
 
 from common.camera import PinholeCamera
 from common.errors import ConfigError
+from common.synthetic.backdrop import BlueScreen
 from common.synthetic.figure import PART_NAMES, BodyPart, Material, WalkPath, capsule, ellipsoid
 from common.synthetic.hardcases import RENDER_CASES, check_case
 from common.synthetic.raycast import (
@@ -29,7 +36,13 @@ from common.synthetic.raycast import (
     ray_capsule,
     ray_ellipsoid,
 )
-from common.synthetic.texture import SolidNoise, TextureStyle, albedo
+from common.synthetic.texture import (
+    GARMENT_STYLES,
+    SolidNoise,
+    TextureStyle,
+    albedo,
+    garment_albedo,
+)
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -42,6 +55,30 @@ _SKINS = ((0.55, 0.66, 0.86), (0.38, 0.50, 0.72), (0.25, 0.34, 0.50))
 _SHOES = ((0.10, 0.12, 0.16), (0.30, 0.30, 0.32))
 # grey_black_white_clothes: exact greys (R = G = B), so hue is undefined everywhere
 _GREYS: dict[Material, float] = {"shirt": 0.93, "trousers": 0.06, "skin": 0.5, "shoes": 0.22}
+# garment colours (BGR, 0..1) by style: (first colour choices, second colour choices).
+# Nothing here lies in the default key's band (hue 200-240 deg with saturation >= 60/255):
+# the denims are washed, grey or black, as a studio would ask of its talent.
+_GARMENT_COLOURS: dict[str, tuple[tuple[tuple[float, float, float], ...],
+                                  tuple[tuple[float, float, float], ...]]] = {
+    "plain": (_SHIRTS + ((0.55, 0.70, 0.78), (0.35, 0.50, 0.55), (0.10, 0.10, 0.11),
+                         (0.40, 0.40, 0.42), (0.18, 0.28, 0.40), (0.85, 0.87, 0.88)), ()),
+    "stripes": (((0.90, 0.92, 0.93), (0.80, 0.88, 0.92)),
+                ((0.15, 0.15, 0.70), (0.10, 0.10, 0.12), (0.15, 0.35, 0.15))),
+    "pinstripe": (((0.20, 0.20, 0.21), (0.20, 0.24, 0.28), (0.14, 0.14, 0.14)),
+                  ((0.72, 0.72, 0.72), (0.62, 0.66, 0.70))),
+    "check": (((0.12, 0.12, 0.62), (0.20, 0.45, 0.20), (0.20, 0.62, 0.75)),
+              ((0.08, 0.08, 0.10), (0.80, 0.85, 0.88), (0.10, 0.20, 0.32))),
+    "denim": (((0.58, 0.56, 0.54), (0.40, 0.38, 0.37), (0.13, 0.13, 0.14), (0.48, 0.45, 0.43)),
+              ()),
+    "skin": (_SKINS + ((0.45, 0.58, 0.80), (0.18, 0.25, 0.38)), ()),
+    "hair": (((0.05, 0.05, 0.06), (0.07, 0.11, 0.17), (0.12, 0.22, 0.35), (0.35, 0.58, 0.75),
+              (0.08, 0.20, 0.50), (0.55, 0.56, 0.58)), ()),
+}
+#: hard cases that dress every material in one texture, whatever the look
+_TEXTURE_CASES = ("textureless", "repetitive", "grey_black_white_clothes")
+SLEEVES: tuple[str, ...] = ("short", "long", "none")
+LEGS: tuple[str, ...] = ("long", "shorts")
+HAIR: tuple[str, ...] = ("none", "short", "long")
 
 
 @dataclass(frozen=True)
@@ -66,15 +103,49 @@ class SceneOptions:
     texture: TextureStyle = "natural"
     figure_height_m: float | None = None       # None: sized to the box
     limb_scale: float = 1.0                    # radius factor of arms, legs and neck
+    # -- wardrobe (None: every material wears ``texture``, the original camouflage look)
+    shirt_style: str | None = None             # a garment style of texture.GARMENT_STYLES
+    trousers_style: str | None = None
+    skin_style: str | None = None
+    shoes_style: str | None = None
+    sleeves: str = "short"                     # short | long (forearms clothed) | none
+    legs: str = "long"                         # long | shorts (shins bare)
+    hair: str = "none"                         # none | short | long (the head's back)
+    folds: float = 0.0                         # cloth fold relief (0 = none, 1 = strong)
+    # -- light
+    light_wrap: float = 0.0                    # wrapped diffuse (soft light); 0 = Lambert
+    shadow_softness_deg: float = 0.0           # key light's angular radius (soft shadow)
+    skin_specular: float = 0.0                 # sheen on skin and hair (view-dependent)
+    skin_shininess: float = 18.0
+    screen_spill: float = 0.0                  # blue bounce light from the screen (diffuse)
+    # -- the blue screen (both 0: the original smooth studio)
+    screen_unevenness: float = 0.0             # large-scale brightness spread of the screen
+    screen_wrinkles: float = 0.0               # fold strength of the hung cloth
+    screen_radius_m: float = 7.0               # cyclorama radius round the box centre
 
     def __post_init__(self) -> None:
-        nonneg = ("noise_sigma", "ambient", "key_light", "fill_light", "specular", "spill")
+        nonneg = ("noise_sigma", "ambient", "key_light", "fill_light", "specular", "spill",
+                  "folds", "light_wrap", "shadow_softness_deg", "skin_specular",
+                  "screen_spill", "screen_unevenness", "screen_wrinkles")
         for name in nonneg:
             if not float(getattr(self, name)) >= 0.0:
                 raise ConfigError(f"must be >= 0, got {getattr(self, name)!r}", key=name)
         if not 1 <= int(self.texture_octaves) <= 8:
             raise ConfigError(f"must be 1-8, got {self.texture_octaves!r}", key="texture_octaves")
-        for name in ("shininess", "texture_cell_m", "limb_scale", "texture_contrast"):
+        for name in ("shirt_style", "trousers_style", "skin_style", "shoes_style"):
+            v = getattr(self, name)
+            if v is not None and v not in GARMENT_STYLES:
+                raise ConfigError(f"unknown garment style '{v}'", key=name,
+                                  hint="one of " + ", ".join(GARMENT_STYLES))
+        for name, allowed in (("sleeves", SLEEVES), ("legs", LEGS), ("hair", HAIR)):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"unknown value '{getattr(self, name)}'", key=name,
+                                  hint="one of " + ", ".join(allowed))
+        if not float(self.screen_radius_m) > 1.0:
+            raise ConfigError(f"must be > 1 m, got {self.screen_radius_m!r}",
+                              key="screen_radius_m")
+        for name in ("shininess", "skin_shininess", "texture_cell_m", "limb_scale",
+                     "texture_contrast"):
             if not float(getattr(self, name)) > 0.0:
                 raise ConfigError(f"must be > 0, got {getattr(self, name)!r}", key=name)
         if not 0.0 <= self.shadow_strength <= 1.0:
@@ -157,9 +228,42 @@ def _normals(part: BodyPart, p: F64) -> F64:
     return ellipsoid_normal(p, part.centre_m, part.axes, part.radii_m)
 
 
+def _arc(part: BodyPart, local0: F64) -> tuple[F64, float]:
+    """Arc length round the part's own y axis (m, 0 at its front) and the mean radius."""
+    if part.kind == "capsule":
+        radius = part.radius_m / part.texture_scale
+        theta = np.arctan2(local0[:, 0], local0[:, 2])
+    else:
+        rx, rz = part.radii_m[0] / part.texture_scale, part.radii_m[2] / part.texture_scale
+        radius = 0.5 * (rx + rz)
+        theta = np.arctan2(local0[:, 0] / rx, local0[:, 2] / rz)
+    return theta * radius, float(radius)
+
+
+def _light_samples(key_dir: F64, softness_deg: float) -> list[F64]:
+    """The key light as one direction, or as 5 directions over a disc of angular radius
+    ``softness_deg`` (an area light: soft shadow edges)."""
+    if softness_deg <= 0:
+        return [key_dir]
+    a = np.radians(softness_deg)
+    side = np.cross(key_dir, [0.0, 1.0, 0.0])
+    if np.linalg.norm(side) < 1e-6:
+        side = np.cross(key_dir, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    up = np.cross(side, key_dir)
+    out = [key_dir]
+    for ang in (0.0, 0.5 * np.pi, np.pi, 1.5 * np.pi):
+        d = key_dir + np.tan(a) * (np.cos(ang) * side + np.sin(ang) * up)
+        out.append(d / np.linalg.norm(d))
+    return out
+
+
 @dataclass(frozen=True)
-class _Look:
+class _CaseShading:
+    """The options as a hard case changes them (a texture case dresses every material)."""
+
     style: TextureStyle
+    style_forced: bool
     specular: float
     spill: float
     shadow_strength: float
@@ -201,6 +305,21 @@ class WalkerScene:
                 a * 0.45 + 0.08 if lum > 0.35 else a + (1.0 - a) * 0.3)
             self._palette[material] = (a, b)
         self._part_offsets = rng.uniform(-40.0, 40.0, size=(len(PART_NAMES), 3))
+        # garments and folds draw from their own generators: the original look's colours
+        # above stay what they were
+        self._garments: dict[tuple[Material | str, str], tuple[F64, F64]] = {}
+        for material in ("shirt", "trousers", "skin", "shoes", "hair"):
+            for style in GARMENT_STYLES:
+                g = np.random.default_rng([self.seed, 0x6A2, zlib.crc32(
+                    f"{material}/{style}".encode())])
+                firsts, seconds = _GARMENT_COLOURS[style]
+                a = np.asarray(firsts[int(g.integers(len(firsts)))], dtype=np.float64)
+                b = np.asarray(seconds[int(g.integers(len(seconds)))], dtype=np.float64) \
+                    if seconds else a * 0.5
+                self._garments[(material, style)] = (a, b)
+        g = np.random.default_rng([self.seed, 0xF01D])
+        self._fold_angles = g.uniform(-0.5, 0.5, size=len(PART_NAMES))
+        self._screen: BlueScreen | None = None
 
     @property
     def floor_y_m(self) -> float:
@@ -284,7 +403,7 @@ class WalkerScene:
         radius = 0.6 * max(z, 1e-3) / cam.focal_px
         return capsule("torso", "shirt", pos + [0.0, radius, 0.0], top, radius)
 
-    def _look(self, hard_case: str | None) -> _Look:
+    def _case_shading(self, hard_case: str | None) -> _CaseShading:
         o = self.options
         style: TextureStyle = {"textureless": "flat", "repetitive": "repetitive",
                                "grey_black_white_clothes": "grey"}.get(hard_case or "",
@@ -294,7 +413,7 @@ class WalkerScene:
         if hard_case == "shadows":
             key_dir = _unit((0.8, 0.45, 0.4))   # low sun: long shadows
             shadow = max(shadow, 0.65)
-        return _Look(style=style,
+        return _CaseShading(style=style, style_forced=hard_case in _TEXTURE_CASES,
                      specular=max(o.specular, 0.7) if hard_case == "specular" else o.specular,
                      spill=max(o.spill, 0.5) if hard_case == "blue_spill" else o.spill,
                      shadow_strength=shadow, key_dir=key_dir)
@@ -309,10 +428,27 @@ class WalkerScene:
         ``anchor_camera`` (default: ``camera`` itself). ``noise``: add the options' sensor
         noise (seeded by scene seed, time and camera) after the exact render.
         """
+        radiance, view = self.render_radiance(camera, time_s, hard_case=hard_case,
+                                              anchor_camera=anchor_camera, colour=False)
+        if noise and self.options.noise_sigma > 0:
+            rng = self._noise_rng(camera, time_s, hard_case)
+            radiance += np.float32(self.options.noise_sigma) * rng.standard_normal(
+                radiance.shape, dtype=np.float32)
+        out = np.clip(np.rint(radiance), 0, 255).astype(np.uint8)
+        return replace(view, colour=out)
+
+    def render_radiance(self, camera: PinholeCamera, time_s: float, *,
+                        hard_case: str | None = None,
+                        anchor_camera: PinholeCamera | None = None,
+                        colour: bool = True) -> tuple[F32, SynthView]:
+        """The exact, noise-free render: (radiance (H, W, 3) float32 BGR 0..255 before any
+        rounding, the SynthView with its noise-free uint8 colour). A camera model
+        (``dvcamera``) takes the radiance; ``colour=False`` leaves the view's colour empty
+        (0 x 0 x 3) for callers that only want the radiance and the geometry."""
         check_case(hard_case, RENDER_CASES, "WalkerScene.render()")
         anchor = anchor_camera if anchor_camera is not None else camera
         parts = self.parts(time_s, hard_case, anchor)
-        look = self._look(hard_case)
+        look = self._case_shading(hard_case)
         h, w = camera.height, camera.width
         kinv = np.linalg.inv(camera.K)
         M = camera.R.T @ kinv                # world ray direction = M @ (u, v, 1)
@@ -338,15 +474,19 @@ class WalkerScene:
         d = pix @ M.T
         t_hit = t_best[ys, xs]
         pts = eye + t_hit[:, None] * d
+        z_hit = t_hit * (pix @ kinv[2])
         depth = np.full((h, w), np.inf, dtype=np.float32)
-        depth[ys, xs] = t_hit * (pix @ kinv[2])
+        depth[ys, xs] = z_hit
         points = np.full((h, w, 3), np.nan, dtype=np.float32)
         points[ys, xs] = pts
         part_id = np.full((h, w), -1, dtype=np.int16)
 
-        colour = self._background(camera, M, eye, parts, look)
+        radiance = self._background(camera, M, eye, parts, look)
         if len(ys):
             view = -d / np.linalg.norm(d, axis=1, keepdims=True)
+            # surface size of one pixel: what texture detail the pixel can still resolve;
+            # the horizontal focal only, so a half-height field camera sees the same texture
+            footprint = (z_hit / float(camera.K[0, 0])).astype(np.float32)
             rgb = np.empty((len(ys), 3), dtype=np.float32)
             which = idx[ys, xs]
             for k, part in enumerate(parts):
@@ -354,35 +494,89 @@ class WalkerScene:
                 if not len(sel):
                     continue
                 part_id[ys[sel], xs[sel]] = part.part_id
-                rgb[sel] = self._shade(part, pts[sel], view[sel], look)
-            colour[ys, xs] = rgb * 255.0
-        if noise and self.options.noise_sigma > 0:
-            rng = self._noise_rng(camera, time_s, hard_case)
-            colour += np.float32(self.options.noise_sigma) * rng.standard_normal(
-                colour.shape, dtype=np.float32)
-        out = np.clip(np.rint(colour), 0, 255).astype(np.uint8)
-        return SynthView(colour=out, depth_m=depth, silhouette=silhouette, part_id=part_id,
-                         points_m=points, time_s=float(time_s), hard_case=hard_case)
+                rgb[sel] = self._shade(part, pts[sel], view[sel], footprint[sel], look)
+            radiance[ys, xs] = rgb * 255.0
+        shown = np.clip(np.rint(radiance), 0, 255).astype(np.uint8) if colour else \
+            np.zeros((0, 0, 3), np.uint8)
+        return radiance, SynthView(colour=shown, depth_m=depth, silhouette=silhouette,
+                                   part_id=part_id, points_m=points, time_s=float(time_s),
+                                   hard_case=hard_case)
 
-    def _shade(self, part: BodyPart, p: F64, view: F64, look: _Look) -> F32:
+    def _material(self, part: BodyPart) -> Material:
+        """The part's material once the look's sleeves and trouser length are applied."""
+        o = self.options
+        name = part.name
+        if name.startswith("forearm") and o.sleeves == "long":
+            return "shirt"
+        if name.startswith("upper_arm") and o.sleeves == "none":
+            return "skin"
+        if name.startswith("shin") and o.legs == "shorts":
+            return "skin"
+        return part.material
+
+    def _garment_style(self, material: Material) -> str | None:
+        o = self.options
+        return {"shirt": o.shirt_style, "trousers": o.trousers_style, "skin": o.skin_style,
+                "shoes": o.shoes_style}[material]
+
+    def _shade(self, part: BodyPart, p: F64, view: F64, footprint: F32,
+               look: _CaseShading) -> F32:
         o = self.options
         n = _normals(part, p)
-        local = (p - part.origin_m) @ part.frame / part.texture_scale
-        local = local + self._part_offsets[part.part_id]
-        if look.style == "grey":
-            g = _GREYS[part.material]
-            ca = cb = np.array([g, g, g])
+        local0 = (p - part.origin_m) @ part.frame / part.texture_scale
+        local = local0 + self._part_offsets[part.part_id]
+        material = self._material(part)
+        style = None if look.style_forced else self._garment_style(material)
+        sheen = np.zeros(len(p), dtype=np.float32)      # where the skin/hair sheen applies
+        if style is None:
+            if look.style == "grey":
+                g = _GREYS[material]
+                ca = cb = np.array([g, g, g])
+            else:
+                ca, cb = self._palette[material]
+            alb = albedo(self._noise, local, ca, cb, look.style, o.texture_cell_m,
+                         o.texture_octaves, o.texture_contrast)
         else:
-            ca, cb = self._palette[part.material]
-        alb = albedo(self._noise, local, ca, cb, look.style, o.texture_cell_m,
-                     o.texture_octaves, o.texture_contrast)
-        light = (o.ambient + o.key_light * np.clip(n @ look.key_dir, 0.0, None)
-                 + o.fill_light * np.clip(n @ _unit(o.fill_light_dir), 0.0, None))
+            arc, radius = _arc(part, local0)
+            offset = self._part_offsets[part.part_id]
+            ca, cb = self._garments[(material, style)]
+            alb = garment_albedo(self._noise, style, local0, arc, radius, offset, ca, cb,
+                                 footprint)
+            if material == "skin":
+                sheen[:] = 1.0
+            if part.name == "head" and o.hair != "none":
+                hair = self._hair_mask(part, local0)
+                if np.any(hair):
+                    ha, hb = self._garments[("hair", "hair")]
+                    alb[hair] = garment_albedo(self._noise, "hair", local0[hair], arc[hair],
+                                               radius, offset, ha, hb, footprint[hair])
+            if material in ("shirt", "trousers") and o.folds > 0:
+                n = self._folded_normals(part, n, local0, arc, radius, o.folds)
+        wrap = o.light_wrap
+
+        def diffuse(direction: F64) -> F64:
+            return np.clip((n @ direction + wrap) / (1.0 + wrap), 0.0, None)
+
+        light = (o.ambient + o.key_light * diffuse(look.key_dir)
+                 + o.fill_light * diffuse(_unit(o.fill_light_dir)))
         rgb = alb * light.astype(np.float32)[:, None]
-        if look.specular > 0:
+        if o.screen_spill > 0:
+            # the screen all round and the floor below bounce key colour onto the figure:
+            # diffuse (view-independent), strongest on down- and side-facing surfaces
+            ny = n[:, 1].astype(np.float32)
+            w_spill = 0.5 * (1.0 - ny * ny) + 0.5 * np.clip(-ny, 0.0, None)
+            key = np.asarray(o.backdrop_bgr, dtype=np.float32) / 255.0
+            tint = 0.6 * alb + 0.4 * alb.mean(axis=1, keepdims=True)
+            rgb += np.float32(o.screen_spill) * w_spill[:, None] * tint * key
+        if look.specular > 0 or (o.skin_specular > 0 and np.any(sheen > 0)):
             half = look.key_dir + view
             half /= np.linalg.norm(half, axis=1, keepdims=True)
-            spec = look.specular * np.clip(np.einsum("ij,ij->i", n, half), 0, None) ** o.shininess
+            nh = np.clip(np.einsum("ij,ij->i", n, half), 0, None)
+            spec = np.zeros(len(p), dtype=np.float64)
+            if look.specular > 0:
+                spec += look.specular * nh ** o.shininess
+            if o.skin_specular > 0:
+                spec += o.skin_specular * sheen * nh ** o.skin_shininess
             rgb += spec.astype(np.float32)[:, None]
         if look.spill > 0:
             rim = (1.0 - np.abs(np.einsum("ij,ij->i", n, view))) ** 2
@@ -391,9 +585,52 @@ class WalkerScene:
                 + (look.spill * rim).astype(np.float32)[:, None] * key
         return np.clip(rgb, 0.0, 1.0)
 
+    def _hair_mask(self, head: BodyPart, local0: F64) -> NDArray[np.bool_]:
+        """Head points under the hair: the crown and the back of the head, a ragged line."""
+        q = local0 / head.radii_m
+        ragged = 0.12 * (self._noise.fbm(local0 / 0.02 + 77.0, 2) - 0.5)
+        back = -0.95 if self.options.hair == "long" else -0.7
+        # hairline: high on the forehead (front, q_z = 1), low at the nape (q_z = -1)
+        line = 0.5 * (0.4 + back) + 0.5 * (0.4 - back) * q[:, 2]
+        return q[:, 1] > line + ragged
+
+    def _folded_normals(self, part: BodyPart, n: F64, local0: F64, arc: F64, radius: float,
+                        strength: float) -> F64:
+        """Normals tilted by a relief of cloth folds (creases round the limb, drifting
+        diagonally; their strength varies over the garment). Lambertian shading of the
+        tilted normal is still view-independent, so stereo ground truth stays exact."""
+        offset = self._part_offsets[part.part_id]
+        alpha = float(self._fold_angles[part.part_id])
+        ca, sa = np.cos(alpha), np.sin(alpha)
+        y = local0[:, 1]
+        p = local0 + offset
+        warp = 2.5 * (self._noise.fbm(p / 0.15 + 19.0, 2) - 0.5)
+        patch = np.clip((self._noise.fbm(p / 0.2 + 50.0, 1) - 0.3) * 2.5, 0.0, 1.0)
+        slope = np.zeros(len(p))
+        for period, amp in ((0.09, 1.0), (0.05, 0.5)):
+            phase = 2.0 * np.pi * (ca * y + sa * arc) / period + warp * (0.09 / period)
+            slope += amp * (2.0 * np.pi / period) * np.cos(phase)
+        slope *= 0.004 * strength * patch                    # folds ~4 mm deep at 1
+        theta = arc / max(radius, 1e-6)
+        e_theta = np.stack([np.cos(theta), np.zeros_like(theta), -np.sin(theta)], axis=1)
+        e_y = np.array([0.0, 1.0, 0.0])
+        g_local = slope[:, None] * (ca * e_y + sa * e_theta)
+        tilted = n - g_local @ part.frame.T
+        return tilted / np.maximum(np.linalg.norm(tilted, axis=1, keepdims=True), 1e-12)
+
+    def _blue_screen(self) -> BlueScreen:
+        if self._screen is None:
+            o = self.options
+            self._screen = BlueScreen(self.seed, (float(self.box_centre_m[0]),
+                                                  float(self.box_centre_m[2])),
+                                      self.floor_y_m, o.screen_radius_m,
+                                      o.screen_unevenness, o.screen_wrinkles)
+        return self._screen
+
     def _background(self, camera: PinholeCamera, M: F64, eye: F64,
-                    parts: tuple[BodyPart, ...], look: _Look) -> F32:
-        """Studio colour (H, W, 3) float32 0..255: backdrop above the horizon, floor below."""
+                    parts: tuple[BodyPart, ...], look: _CaseShading) -> F32:
+        """Studio colour (H, W, 3) float32 0..255: backdrop above the horizon, floor below
+        (or, with an uneven screen, the cyclorama wall and the floor inside it)."""
         o = self.options
         h, w = camera.height, camera.width
         # ray components as (H, 1) + (1, W) sums: no (H, W, 3) temporaries
@@ -403,10 +640,19 @@ class WalkerScene:
         dx, dy, dz = (m[i, 0] * u + m[i, 1] * v + m[i, 2] for i in range(3))
         norm = np.sqrt(dx * dx + dy * dy + dz * dz)
         backdrop = np.asarray(o.backdrop_bgr, dtype=np.float32)
-        colour = backdrop * (0.94 + 0.1 * dy / norm)[..., None]
+        screen = self._blue_screen() if (o.screen_unevenness > 0 or o.screen_wrinkles > 0) \
+            else None
+        wall_shade = 0.94 + 0.1 * dy / norm
+        t_wall = None
+        if screen is not None:
+            t_wall, arc, height = screen.wall_hit(eye, dx, dy, dz)
+            wall_shade = wall_shade * screen.wall_brightness(arc, height)
+        colour = backdrop * wall_shade[..., None]
         with np.errstate(divide="ignore", invalid="ignore"):
             t_f = np.float32(self.floor_y_m - eye[1]) / dy
         on_floor = np.isfinite(t_f) & (t_f > 0)
+        if t_wall is not None:
+            on_floor &= t_f < t_wall
         fy, fx = np.nonzero(on_floor)
         if not len(fy):
             return colour
@@ -416,10 +662,21 @@ class WalkerScene:
         span = float(np.linalg.norm(self.box_size_m[[0, 2]]))
         r = np.sqrt(px * px + pz * pz)
         shade = (0.97 - 0.12 * np.clip(r / (3.0 * span), 0.0, 1.0)).astype(np.float32)
+        if screen is not None:
+            shade *= screen.floor_brightness((px + self.box_centre_m[0]).astype(np.float32),
+                                             (pz + self.box_centre_m[2]).astype(np.float32))
         if parts and look.shadow_strength > 0:
-            f_xz = np.stack([px + self.box_centre_m[0], pz + self.box_centre_m[2]], axis=1)
-            shadowed = self._shadowed(f_xz.astype(np.float64), parts, look.key_dir)
-            shade[shadowed] *= np.float32(1.0 - look.shadow_strength)
+            f_xz = np.stack([px + self.box_centre_m[0], pz + self.box_centre_m[2]],
+                            axis=1).astype(np.float64)
+            dirs = _light_samples(look.key_dir, o.shadow_softness_deg)
+            if len(dirs) == 1:
+                shadowed = self._shadowed(f_xz, parts, dirs[0])
+                shade[shadowed] *= np.float32(1.0 - look.shadow_strength)
+            else:
+                covered = np.zeros(len(f_xz), dtype=np.float32)
+                for d in dirs:
+                    covered[self._shadowed(f_xz, parts, d)] += np.float32(1.0 / len(dirs))
+                shade *= 1.0 - np.float32(look.shadow_strength) * covered
         colour[fy, fx] = np.asarray(o.floor_bgr, dtype=np.float32) * shade[:, None]
         return colour
 
