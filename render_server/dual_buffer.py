@@ -124,7 +124,8 @@ class DualBuffer:
     ``dead_after_misses``: a pair that missed that many deadline swaps in a row stops being
     waited for (it is 'not live') until it delivers again. ``start_gate``: no front before
     every pair delivered (up to ``start_timeout_s``); ``on_drop(pair, reason)`` hears of every
-    frame not handed on (both in the module docstring).
+    frame not handed on (both in the module docstring); ``on_start()`` is called once when the
+    gate opens (under the buffer's lock: keep it short).
     """
 
     #: fresh frames per pair kept for skip accounting when no reader takes fronts
@@ -135,6 +136,7 @@ class DualBuffer:
                  hold_s: float | None = None, start_gate: bool = False,
                  start_timeout_s: float = 30.0,
                  on_drop: Callable[[str, str], None] | None = None,
+                 on_start: Callable[[], None] | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         if not pairs:
             raise ConfigError("the dual buffer needs at least one pair")
@@ -172,6 +174,7 @@ class DualBuffer:
         self._first_ns: int | None = None
         self.start_timeout_ns = int(start_timeout_s * 1e9)
         self._on_drop = on_drop
+        self._on_start = on_start
         # per pair, the trigger indices of its fresh frames in fronts not yet handed out
         self._unread: dict[str, deque[int]] = {p: deque() for p in self.pairs}
 
@@ -339,6 +342,8 @@ class DualBuffer:
         self._gate_open = True
         self.stats.gate_opened_ns = time.time_ns()
         self.stats.gate_missing = tuple(missing)
+        if self._on_start is not None:
+            self._on_start()
         if missing:
             log.warning("start: no frame of pair(s) %s within %.0f s; showing the others",
                         ", ".join(missing), self.start_timeout_ns / 1e9)

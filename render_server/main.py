@@ -197,7 +197,8 @@ class HudFeed:
 
     def state(self, fs: FrameSet | None, fps: float) -> HudState:
         now = time.monotonic()
-        if now - self._at >= self.refresh_s:
+        # the first set replaces the waiting card at once, not a refresh later
+        if now - self._at >= self.refresh_s or (fs is not None and self._state.waiting_for):
             self._state = _hud_state(fs, self.stats, fps, self.buffer.waiting_for())
             self._at = now
         return self._state
@@ -308,10 +309,15 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
 
     pairs = [p.face for p in scene.pairs]
     stats = ServerStats(pairs)
+    at_start: dict[str, dict[str, int | float]] = {}   # client counters when the run began
+
+    def run_began() -> None:
+        at_start.update({k: dict(v) for k, v in services.receiver.client_stats.items()})
+
     # nothing is shown, saved or counted before every pair has delivered (the start gate)
     buffer = DualBuffer(pairs, scene.server.swap_deadline_ms / 1e3,
                         catch_up_s=scene.server.catch_up_ms / 1e3, start_gate=True,
-                        on_drop=stats.dropped)
+                        on_drop=stats.dropped, on_start=run_began)
     faces = FaceCache(scene)
     services = ServerServices(scene, opts, buffer, stats, faces)
     if opts.out is not None:
@@ -417,6 +423,7 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     snap["frame_sets"] = sets_displayed
     snap["viewer"] = viewer_stats
     snap["client_stats"] = services.receiver.client_stats
+    snap["client_stats_at_start"] = at_start
     if services.clock is not None:
         snap["trigger"] = {"late_ticks": services.clock.late_ticks,
                            "skipped_ticks": services.clock.skipped_ticks}

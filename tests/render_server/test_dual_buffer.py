@@ -319,6 +319,17 @@ def test_no_front_before_every_pair_delivered_even_past_deadlines() -> None:
     assert buf.stats.gate_missing == ()
 
 
+def test_on_start_is_called_once_when_the_gate_opens() -> None:
+    clock, drops, started = FakeClock(), [], []
+    buf = _gated(PAIRS[:2], clock, drops, on_start=lambda: started.append(len(drops)))
+    buf.put("front", 1, "f1", 0)
+    assert started == []
+    buf.put("right", 1, "r1", 0)
+    buf.put("front", 2, "f2", 0)
+    buf.put("right", 2, "r2", 0)
+    assert started == [0] and buf.started   # called when it opened, exactly once
+
+
 def test_first_set_deadline_counts_from_the_gate() -> None:
     clock, drops = FakeClock(), []
     buf = _gated(PAIRS[:2], clock, drops)
