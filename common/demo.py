@@ -4,8 +4,12 @@ Starts the render server, the network simulator (``--net``) and one real capture
 process per synthetic camera pair; each client renders the ground-truth walker through its
 two cameras, rectifies, mattes, matches and streams; the server assembles frame sets and
 renders the novel view on a scripted orbit — in a window when a display exists, otherwise
-headless into ``--out`` (PNG frames, a video and ``stats.json``). It stops after
-``--frames`` displayed frame sets (or ``--duration`` seconds) and says how it went.
+headless into ``--out`` (PNG frames, a video and ``stats.json``). Nothing is saved or
+counted before every pair has delivered its first frame (the server's start gate). It stops
+after ``--frames`` displayed frame sets (or ``--duration`` seconds) and says how it went:
+frame sets, every lost frame by the place it was lost (``common.losses``; ``drops`` is their
+sum), latency, how many saved frames show no object, the exit status of every process, and
+where the video and the stats are. It fails (status 1) when a process did not exit 0.
 """
 
 from __future__ import annotations
@@ -17,11 +21,14 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from common.cli import parse_size
 from common.cli import summary as cli_summary
 from common.errors import ConfigError
 from common.launch import ProcessGroup, free_port, write_run_scene
+from common.losses import client_losses, drops, link_dropped, server_losses, total
+from common.scene import PairConfig
 
 
 def main(argv: Sequence[str]) -> int:
@@ -103,20 +110,69 @@ def main(argv: Sequence[str]) -> int:
         return 1
     stats_path = out / "server" / "stats.json"
     stats = json.loads(stats_path.read_text())
-    pairs = stats.get("pairs", {})
-    summary = {"pairs": len(scene.pairs), "frame_sets": stats.get("frame_sets"),
-               "frames_received": stats["frames_received"],
-               "frames_displayed": stats["frames_displayed"], "drops": stats["drops"],
-               "rejects": stats["rejects"], "latency_ms_p50": stats["latency_ms"]["p50"],
-               "latency_ms_p95": stats["latency_ms"]["p95"], "render_fps": stats["render_fps"],
-               "displayed_per_pair": {k: v["displayed"] for k, v in pairs.items()},
-               "exit_codes": codes, "seconds": round(time.monotonic() - t0, 1)}
+    summary = _summary(stats, scene.pairs, out, codes, time.monotonic() - t0,
+                       scene.background.plate_bgr)
     (out / "stats.json").write_text(json.dumps({"summary": summary, "server": stats},
                                                indent=2))
     print(json.dumps(summary, indent=2))
-    missing = [p.face for p in scene.pairs if pairs.get(p.face, {}).get("displayed", 0) == 0]
+    video = stats.get("viewer", {}).get("video")
+    print(f"relief demo: {summary['frame_sets']} frame sets, {summary['drops']} drops, latency "
+          f"p95 {summary['latency_ms_p95'] or 0:.0f} ms; video {video or '(none)'}, frames "
+          f"{out / 'server' / 'frames'}, stats {out / 'stats.json'}")
+    failed = {k: v for k, v in codes.items() if v != 0}
+    if failed:
+        print(f"relief demo: process(es) did not exit cleanly: {failed}", file=sys.stderr)
+        return 1
+    missing = [p.face for p in scene.pairs
+               if stats.get("pairs", {}).get(p.face, {}).get("displayed", 0) == 0]
     if missing:
         print(f"relief demo: no frame of pair(s) {', '.join(missing)} was displayed",
               file=sys.stderr)
         return 1
     return 0
+
+
+def _summary(stats: dict[str, Any], pairs: Sequence[PairConfig], out: Path,
+             codes: dict[str, int], seconds: float, plate_bgr: tuple[int, int, int]
+             ) -> dict[str, Any]:
+    """The run in a few figures: sets, every loss by place (``drops`` their sum), latency,
+    and how many saved frames show no person."""
+    at_start = stats.get("client_stats_at_start", {})
+    at_end = stats.get("client_stats", {})
+    per_client = [client_losses(at_end.get(p.face, {}), at_start.get(p.face))
+                  for p in pairs]
+    net: dict[str, int] = {}
+    if (out / "netsim.json").exists():
+        n = json.loads((out / "netsim.json").read_text())
+        net = {"network": link_dropped(n.get("link", {})) + int(n.get("dropped_forward", 0))}
+    losses = total(server_losses(stats), *per_client, net)
+    frames = sorted((out / "server" / "frames").glob("frame_*.png"))
+    empty = [f.name for f in frames if not shows_object(f, plate_bgr)]
+    return {"pairs": len(pairs), "frame_sets": stats.get("frame_sets"),
+            "frames_received": stats["frames_received"],
+            "frames_displayed": stats["frames_displayed"],
+            "frames_before_start": stats.get("frames_before_start"),
+            "frames_after_end": stats.get("frames_after_end"),
+            "drops": drops(losses), "losses": losses, "rejects": stats["rejects"],
+            "latency_ms_p50": stats["latency_ms"]["p50"],
+            "latency_ms_p95": stats["latency_ms"]["p95"], "render_fps": stats["render_fps"],
+            "displayed_per_pair": {k: v["displayed"] for k, v in stats.get("pairs", {}).items()},
+            "saved_frames": len(frames), "saved_frames_without_object": len(empty),
+            "first_empty_frames": empty[:5],
+            "exit_codes": codes, "seconds": round(seconds, 1)}
+
+
+def shows_object(png: Path, plate_bgr: tuple[int, int, int], *, min_share: float = 0.002,
+                 tolerance: int = 30) -> bool:
+    """Whether a saved frame shows anything but the plate: at least ``min_share`` of the
+    pixels outside the HUD corner (top-left quarter) differ from the plate colour."""
+    import cv2
+    import numpy as np
+    img = cv2.imread(str(png), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ConfigError("cannot read a saved frame", file=str(png))
+    h, w = img.shape[:2]
+    differs = (np.abs(img.astype(np.int16) - np.asarray(plate_bgr, np.int16)) > tolerance
+               ).any(axis=2)
+    differs[: h // 4, : w // 2] = False
+    return bool(differs.mean() >= min_share)

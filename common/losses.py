@@ -1,0 +1,75 @@
+"""Where frames are lost: one vocabulary for the demo, the e2e bench and the replay.
+
+A frame can be lost at the camera (a pair that never formed: the capture queue dropped it,
+or one camera's frame had no partner), in the client (the pipeline was busy, the frame went
+stale, processing failed), at the send (the socket's queue was full), in the network, or at
+the server (late, superseded, skipped, other: see ``render_server.stats``). Every run
+reports a ``losses`` mapping with one count per place (``PLACES``, in pipeline order) and
+``drops`` as their sum, so a figure never hides a loss that happened elsewhere.
+
+Client counters are cumulative over a client's life; :func:`client_losses` takes the
+counters at the start of the run as well (what the server saw when its start gate opened),
+so frames lost while the other clients were still starting are not counted against the run.
+The server hears those counters once a second, so the run's client losses are known to
+within a second at either end.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+#: the places, in pipeline order
+PLACES = ("camera", "client_busy", "client_stale", "client_error", "send", "network",
+          "server_late", "server_superseded", "server_skipped", "server_other")
+
+_CLIENT_COUNTERS = {"client_busy": ("dropped_busy",), "client_stale": ("dropped_stale",),
+                    "client_error": ("errors",), "send": ("send_dropped",)}
+
+
+def _camera(counters: Mapping[str, Any]) -> int:
+    # a pair lacks a partner on one side only: the larger side's count is the lost pairs
+    return int(counters.get("dropped_pairs", 0)) + max(int(counters.get("unpaired_left", 0)),
+                                                       int(counters.get("unpaired_right", 0)))
+
+
+def client_losses(end: Mapping[str, Any], start: Mapping[str, Any] | None = None
+                  ) -> dict[str, int]:
+    """A client's losses by place between two snapshots of its counters (``start`` None:
+    over its whole life)."""
+    start = start or {}
+    out = {"camera": max(0, _camera(end) - _camera(start))}
+    for place, keys in _CLIENT_COUNTERS.items():
+        out[place] = sum(max(0, int(end.get(k, 0)) - int(start.get(k, 0))) for k in keys)
+    return out
+
+
+def server_losses(server_stats: Mapping[str, Any]) -> dict[str, int]:
+    """The server's losses by place from its ``stats.json``."""
+    lost = server_stats.get("losses", {})
+    return {f"server_{k}": int(lost.get(k, 0))
+            for k in ("late", "superseded", "skipped", "other")}
+
+
+def link_dropped(link_stats: Mapping[str, Any]) -> int:
+    """Messages a simulated link dropped (loss, queue overflow, partition)."""
+    if "dropped" in link_stats:
+        return int(link_stats["dropped"])
+    return sum(int(link_stats.get(k, 0)) for k in ("dropped_loss", "dropped_queue",
+                                                    "dropped_partition"))
+
+
+def total(*parts: Mapping[str, int]) -> dict[str, int]:
+    """Losses by place summed over ``parts``, every place present (0 where none)."""
+    out = dict.fromkeys(PLACES, 0)
+    for part in parts:
+        for place, n in part.items():
+            if place not in out:
+                raise ValueError(f"unknown loss place '{place}' (known: {', '.join(PLACES)})")
+            out[place] += int(n)
+    return out
+
+
+def drops(losses: Mapping[str, int]) -> int:
+    """The run's drops: every loss, wherever it happened."""
+    return sum(int(v) for v in losses.values())
