@@ -2,6 +2,10 @@
 
 Renders the scene's synthetic figure through the pair's *physical* (unrectified) camera, so
 the client rectifies, mattes and matches it exactly as it would a real camera's frames.
+``?look=NAME`` dresses the figure in a named look (common.synthetic.looks) and
+``?camera=ideal|dv|dv_progressive`` picks the camera model (default: dv with a look,
+ideal without), through the same function the ground truth uses
+(common.groundtruth.camera_frames); both cameras of a pair must name the same.
 Ray-casting a frame costs more than a frame period on a small CPU, so one walking cycle is
 rendered once (shared by both cameras of the pair, cached on disk by scene, pair, size and
 length) and then played in a loop at the scene's fps; every frame carries its trigger id
@@ -27,8 +31,9 @@ from common.errors import ConfigError, SourceEnded
 if TYPE_CHECKING:
     from capture_client.sync import TriggerTickListener
 from common.geometry import StereoRig
-from common.groundtruth import walker_for
+from common.groundtruth import camera_frames, resolve_camera
 from common.scene import SceneConfig
+from common.synthetic.looks import check_look
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +52,23 @@ class SyntheticCycleConfig:
     height: int | None = None
     hard_case: str | None = None
     cache_dir: Path | None = None
+    #: None: the ``look`` / ``camera`` parameters of the pair's source URIs
+    look: str | None = None
+    camera: str | None = None
+
+
+def _uri_look(scene: SceneConfig, face: str) -> tuple[str | None, str | None]:
+    """(look, camera) named by the pair's two ``synthetic://`` URIs (they must agree)."""
+    pair = scene.pair(face)
+    found = []
+    for uri in (pair.left, pair.right):
+        u = SourceUri.parse(uri)
+        found.append((u.params.get("look"), u.params.get("camera")))
+    if found[0] != found[1]:
+        raise ConfigError(f"the two cameras of pair '{face}' name different looks/cameras "
+                          f"({pair.left} vs {pair.right})", key=f"pairs.{face}",
+                          hint="give both URIs the same ?look=...&camera=...")
+    return found[0]
 
 
 class SyntheticCycle:
@@ -60,6 +82,12 @@ class SyntheticCycle:
         self.face = face
         self.config = config
         self.rig = StereoRig.from_pair(scene.pair(face), scene, size=size)
+        uri_look, uri_camera = _uri_look(scene, face)
+        self.look = config.look if config.look is not None else uri_look
+        if self.look is not None:
+            check_look(self.look, key=f"pairs.{face}.left")
+        self.camera, _model = resolve_camera(
+            self.look, config.camera if config.camera is not None else uri_camera)
         self._lock = threading.Lock()
         self._frames: tuple[NDArray[np.uint8], NDArray[np.uint8]] | None = None
 
@@ -72,6 +100,8 @@ class SyntheticCycle:
             return None
         key = f"{self.scene.scene_id}-{self.scene.seed}-{self.face}-{self.rig.left.width}x" \
               f"{self.rig.left.height}-{self.config.frames}-{self.config.hard_case}-v1"
+        if self.look is not None or self.camera != "ideal":
+            key += f"-{self.look}-{self.camera}-v1"
         return self.config.cache_dir / (hashlib.sha1(key.encode()).hexdigest()[:16] + ".npy")
 
     def frames(self) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
@@ -91,14 +121,13 @@ class SyntheticCycle:
                     return data[0], data[1]
             except (OSError, ValueError):
                 log.warning("synthetic cache %s is unreadable; rendering again", path)
-        walker = walker_for(self.scene)
         out = np.empty((2, n, h, w, 3), np.uint8)
-        log.info("rendering %d synthetic frames of pair '%s' at %dx%d", n, self.face, w, h)
+        log.info("rendering %d synthetic frames of pair '%s' at %dx%d (look %s, camera %s)",
+                 n, self.face, w, h, self.look or "default", self.camera)
         for i in range(n):
-            t = i / self.fps
-            for side, cam in enumerate((self.rig.left, self.rig.right)):
-                out[side, i] = walker.render(cam, t, hard_case=self.config.hard_case,
-                                             anchor_camera=self.rig.left).colour
+            out[0, i], out[1, i] = camera_frames(
+                self.scene, self.face, i / self.fps, size=(w, h),
+                hard_case=self.config.hard_case, look=self.look, camera=self.camera)
             if (i + 1) % 10 == 0 or i + 1 == n:
                 log.info("pair '%s': rendered %d/%d synthetic frames", self.face, i + 1, n)
         if path is not None:
@@ -140,14 +169,15 @@ class SyntheticSource(ThreadedFrameSource):
                  trigger: TriggerTickListener | None = None) -> SyntheticSource:
         """``synthetic://FACE/SIDE[?frames=N]``; pass the pair's shared ``cycle`` if made."""
         u = SourceUri.parse(uri)
-        u.check_params({"frames"})
+        u.check_params({"frames", "look", "camera"})
         face, _, side = u.location.strip("/").partition("/")
         if cycle is None:
             cfg = cycle_config or SyntheticCycleConfig()
             n = u.get_int("frames", cfg.frames)
             cfg = SyntheticCycleConfig(frames=n or cfg.frames, width=cfg.width,
                                        height=cfg.height, hard_case=cfg.hard_case,
-                                       cache_dir=cfg.cache_dir)
+                                       cache_dir=cfg.cache_dir, look=cfg.look,
+                                       camera=cfg.camera)
             cycle = SyntheticCycle(scene, face, cfg)
         elif cycle.face != face:
             raise ConfigError(f"synthetic source '{uri}' is for pair '{face}', not "

@@ -134,17 +134,17 @@ class BlueScreen:
 
     def wall_brightness(self, arc_m: F32, height_m: F32) -> F32:
         """Brightness factor of the wall at surface coordinates (any shape, float32)."""
-        return _lookup(self.wall, arc_m / np.float32(CELL_M) - 0.5,
+        return lookup(self.wall, arc_m / np.float32(CELL_M) - 0.5,
                        height_m / np.float32(CELL_M) - 0.5)
 
     def floor_brightness(self, x_m: F32, z_m: F32) -> F32:
         """Brightness factor of the floor at world x, z (any shape, float32)."""
         off = np.float32(self.radius_m)
-        return _lookup(self.floor, (x_m - np.float32(self.centre_xz_m[0]) + off) / CELL_M,
+        return lookup(self.floor, (x_m - np.float32(self.centre_xz_m[0]) + off) / CELL_M,
                        (z_m - np.float32(self.centre_xz_m[1]) + off) / CELL_M)
 
 
-def _lookup(texture: F32, col: F32, row: F32) -> F32:
+def lookup(texture: F32, col: F32, row: F32) -> F32:
     """Bilinear samples of ``texture`` at fractional (col, row) of any shape.
 
     cv2.remap takes maps of under 32767 rows and columns, so long point lists are folded

@@ -147,7 +147,7 @@ def _lines(s_m: F64, period_m: float, width_m: float, footprint_m: F32) -> F32:
     the period drops below about 2.5 footprints.
     """
     d = (np.abs(((s_m / period_m + 0.5) % 1.0) - 0.5) * period_m).astype(np.float32)
-    sigma = np.sqrt(np.float32((width_m / 2.5) ** 2) + (0.45 * footprint_m) ** 2)
+    sigma = np.sqrt(np.float32((width_m / 2.5) ** 2) + (0.8 * footprint_m) ** 2)
     profile = np.exp(-0.5 * (d / sigma) ** 2) * np.float32(width_m / 2.5) / sigma
     mean = np.float32(width_m / period_m)
     w = np.clip((period_m / footprint_m - 2.5) / 1.5, 0.0, 1.0).astype(np.float32)
@@ -155,9 +155,9 @@ def _lines(s_m: F64, period_m: float, width_m: float, footprint_m: F32) -> F32:
 
 
 def _bands(s_m: F64, period_m: float, duty: float, footprint_m: F32) -> F32:
-    """Periodic bands (square wave of duty ``duty``, soft edges about a footprint wide)."""
+    """Periodic bands (square wave of duty ``duty``, soft edges 1.5 footprints wide)."""
     phase = (s_m / period_m) % 1.0
-    edge = np.maximum(footprint_m / np.float32(period_m), np.float32(0.02))
+    edge = np.maximum(1.5 * footprint_m / np.float32(period_m), np.float32(0.02))
     up = np.clip((phase - 0.0) / edge + 0.5, 0.0, 1.0)
     down = np.clip((duty - phase) / edge + 0.5, 0.0, 1.0)
     wrap = np.clip((phase - 1.0) / edge + 0.5, 0.0, 1.0)   # the next band's soft start
@@ -167,14 +167,18 @@ def _bands(s_m: F64, period_m: float, duty: float, footprint_m: F32) -> F32:
 
 
 def garment_albedo(noise: SolidNoise, style: str, local_m: F64, arc_m: F64, radius_m: float,
-                   offset_m: F64, colour_a: F64, colour_b: F64, footprint_m: F32) -> F32:
+                   offset_m: F64, colour_a: F64, colour_b: F64, footprint_m: F32,
+                   footprint_y_m: F32 | None = None,
+                   footprint_arc_m: F32 | None = None) -> F32:
     """Reflectance (N, 3) BGR in [0, 1] of a garment ``style`` (one of ``GARMENT_STYLES``).
 
     ``local_m`` (N, 3): body coordinates in metres (y along the bone or up the torso);
     ``arc_m`` (N,): arc length round the part's y axis (m, 0 at the front, +-pi r at the
     back), so vertical stripes keep their spacing round the body; ``radius_m``: the part's
     mean radius round that axis; ``offset_m`` (3,): a per-part shift of the noise (parts do not
-    share a pattern); ``footprint_m`` (N,): the surface size of one pixel (m).
+    share a pattern); ``footprint_m`` (N,): the surface size of one pixel (m), and
+    ``footprint_y_m`` / ``footprint_arc_m`` the same along y / along the arc, where a
+    slanted surface packs more pattern into a pixel (default: ``footprint_m``).
     plain: ``colour_a`` with faint weave and dye variation; stripes: bands of ``colour_b``
     (2.4 cm period) round the bone axis; pinstripe: thin ``colour_b`` lines 2 cm apart down
     the bone; check: crossed bands of ``colour_b`` with dark lines (5 cm); denim:
@@ -185,8 +189,17 @@ def garment_albedo(noise: SolidNoise, style: str, local_m: F64, arc_m: F64, radi
     a = np.asarray(colour_a, dtype=np.float32)
     b = np.asarray(colour_b, dtype=np.float32)
     p = local_m + offset_m
+
+    def round_period(period_m: float) -> float:
+        # a whole number of periods round the part: no seam where the arc wraps (at the back)
+        circumference = 2.0 * np.pi * max(radius_m, 1e-4)
+        return circumference / max(1.0, round(circumference / period_m))
+
     y = local_m[:, 1]
     fp = np.maximum(np.asarray(footprint_m, dtype=np.float32), np.float32(1e-5))
+    fy = fp if footprint_y_m is None else np.maximum(np.asarray(footprint_y_m, np.float32), fp)
+    fa = fp if footprint_arc_m is None else np.maximum(np.asarray(footprint_arc_m, np.float32),
+                                                       fp)
     # weave, pilling, dye: the faint isotropic detail every fabric has (cells 6 mm - 2 cm)
     weave = _band_fbm(noise, p, fp, 0.02, 2)
     blotch = noise.fbm(p / 0.12 + 11.0, 2) - np.float32(0.5)
@@ -200,34 +213,35 @@ def garment_albedo(noise: SolidNoise, style: str, local_m: F64, arc_m: F64, radi
         out[:, 2] += red
         return np.clip(out, 0.0, 1.0)
     if style == "stripes":
-        m = _bands(y + 0.004 * blotch, 0.024, 0.5, fp)[:, None]
+        m = _bands(y + 0.004 * blotch, 0.024, 0.5, fy)[:, None]
         base = a + m * (b - a)
         return np.clip(base * (1.0 + 0.15 * weave + 0.06 * blotch)[:, None], 0.0, 1.0)
     if style == "pinstripe":
-        m = _lines(arc_m, 0.02, 0.0025, fp)[:, None]
+        m = _lines(arc_m, round_period(0.02), 0.0025, fa)[:, None]
         base = a + m * (b - a)
         return np.clip(base * (1.0 + 0.25 * weave + 0.08 * blotch)[:, None], 0.0, 1.0)
     if style == "check":
-        h = _bands(y, 0.05, 0.4, fp)
-        v = _bands(arc_m, 0.05, 0.4, fp)
-        dark = np.maximum(_lines(y + 0.025, 0.05, 0.004, fp), _lines(arc_m + 0.025, 0.05,
-                                                                    0.004, fp))
+        period = round_period(0.05)
+        h = _bands(y, 0.05, 0.4, fy)
+        v = _bands(arc_m, period, 0.4, fa)
+        dark = np.maximum(_lines(y + 0.025, 0.05, 0.004, fy),
+                          _lines(arc_m + 0.5 * period, period, 0.004, fa))
         mix = (0.5 * (h + v))[:, None]
         base = (a + mix * (b - a)) * (1.0 - 0.55 * dark)[:, None]
         return np.clip(base * (1.0 + 0.15 * weave)[:, None], 0.0, 1.0)
     if style == "denim":
         # slubs: yarn thickness varies along the warp, so streaks run down the leg
-        q = np.stack([arc_m, y / 12.0, local_m[:, 2] * 0.0], axis=1) + offset_m
+        q = local_m * np.array([1.0, 1.0 / 12.0, 1.0]) + offset_m
         slub = _band_fbm(noise, q, fp, 0.03, 3)
         wear = np.clip(noise.fbm(p / 0.15 + 3.0, 2) - 0.45, 0.0, None)
         side = 0.5 * np.pi * radius_m                          # the inner and outer seams
-        seam = np.maximum(_lines(arc_m - side, 10.0, 0.006, fp),
-                          _lines(arc_m + side, 10.0, 0.006, fp))
+        seam = np.maximum(_lines(arc_m - side, 10.0, 0.006, fa),
+                          _lines(arc_m + side, 10.0, 0.006, fa))
         f = 1.0 + 0.45 * slub + 0.9 * wear + 0.12 * weave
         out = a * f[:, None] + np.float32(0.25) * wear[:, None] * (1.0 - a)
         return np.clip(out * (1.0 - 0.35 * seam)[:, None], 0.0, 1.0)
     if style == "hair":
-        q = np.stack([arc_m, y / 8.0, local_m[:, 2] * 0.0], axis=1) + offset_m
+        q = local_m * np.array([1.0, 1.0 / 8.0, 1.0]) + offset_m
         strands = _band_fbm(noise, q, fp, 0.016, 3)
         clumps = noise.fbm(p / 0.03 + 7.0, 2) - np.float32(0.5)
         f = 1.0 + 1.1 * strands + 0.35 * clumps

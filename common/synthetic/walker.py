@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from common.camera import PinholeCamera
 from common.errors import ConfigError
-from common.synthetic.backdrop import BlueScreen
+from common.synthetic.backdrop import BlueScreen, lookup
 from common.synthetic.figure import PART_NAMES, BodyPart, Material, WalkPath, capsule, ellipsoid
 from common.synthetic.hardcases import RENDER_CASES, check_case
 from common.synthetic.raycast import (
@@ -320,6 +320,8 @@ class WalkerScene:
         g = np.random.default_rng([self.seed, 0xF01D])
         self._fold_angles = g.uniform(-0.5, 0.5, size=len(PART_NAMES))
         self._screen: BlueScreen | None = None
+        self._shadow_cache: tuple[tuple[float, ...], tuple[float, float, float, F32]] | None \
+            = None
 
     @property
     def floor_y_m(self) -> float:
@@ -539,9 +541,19 @@ class WalkerScene:
         else:
             arc, radius = _arc(part, local0)
             offset = self._part_offsets[part.part_id]
+            # a slanted surface packs more of a pattern into a pixel along the slant only:
+            # widen the footprint along each pattern direction by its foreshortening
+            theta = arc / max(radius, 1e-6)
+            e_arc = np.stack([np.cos(theta), np.zeros_like(theta), -np.sin(theta)],
+                             axis=1) @ part.frame.T
+            fp_dirs = []
+            for e in (np.broadcast_to(part.frame[:, 1], e_arc.shape), e_arc):
+                along = np.einsum("ij,ij->i", e, view)
+                seen = np.sqrt(np.clip(1.0 - along * along, 0.0, 1.0)).astype(np.float32)
+                fp_dirs.append(footprint / np.clip(seen, 0.25, 1.0))
             ca, cb = self._garments[(material, style)]
             alb = garment_albedo(self._noise, style, local0, arc, radius, offset, ca, cb,
-                                 footprint)
+                                 footprint, fp_dirs[0], fp_dirs[1])
             if material == "skin":
                 sheen[:] = 1.0
             if part.name == "head" and o.hair != "none":
@@ -549,7 +561,8 @@ class WalkerScene:
                 if np.any(hair):
                     ha, hb = self._garments[("hair", "hair")]
                     alb[hair] = garment_albedo(self._noise, "hair", local0[hair], arc[hair],
-                                               radius, offset, ha, hb, footprint[hair])
+                                               radius, offset, ha, hb, footprint[hair],
+                                               fp_dirs[0][hair], fp_dirs[1][hair])
             if material in ("shirt", "trousers") and o.folds > 0:
                 n = self._folded_normals(part, n, local0, arc, radius, o.folds)
         wrap = o.light_wrap
@@ -673,12 +686,55 @@ class WalkerScene:
                 shadowed = self._shadowed(f_xz, parts, dirs[0])
                 shade[shadowed] *= np.float32(1.0 - look.shadow_strength)
             else:
-                covered = np.zeros(len(f_xz), dtype=np.float32)
-                for d in dirs:
-                    covered[self._shadowed(f_xz, parts, d)] += np.float32(1.0 / len(dirs))
+                covered = self._soft_shadow(f_xz, parts, dirs)
                 shade *= 1.0 - np.float32(look.shadow_strength) * covered
         colour[fy, fx] = np.asarray(o.floor_bgr, dtype=np.float32) * shade[:, None]
         return colour
+
+    def _soft_shadow(self, f_xz: F64, parts: tuple[BodyPart, ...], dirs: list[F64]) -> F32:
+        """Fraction (N,) of the area key light that the figure hides from floor points.
+
+        The fraction is computed on a 2 cm floor grid round the shadow and looked up
+        bilinearly: a few times fewer shadow rays than floor pixels, and the same grid
+        (cached for the posed parts) serves both cameras of a pair and both fields.
+        """
+        key = tuple(np.concatenate([np.r_[p.a_m, p.b_m, p.centre_m, p.axes.ravel()]
+                                    for p in parts]).round(9).tolist()) + tuple(
+            np.concatenate(dirs).round(9).tolist())
+        cached = self._shadow_cache
+        if cached is None or cached[0] != key:
+            floor_y = self.floor_y_m
+            lo = np.full(2, np.inf)
+            hi = np.full(2, -np.inf)
+            for d in dirs:
+                if d[1] <= 1e-3:
+                    continue
+                for part in parts:
+                    c, r = part.bounding_sphere()
+                    c_floor = (c - (c[1] - floor_y) / d[1] * d)[[0, 2]]
+                    lo = np.minimum(lo, c_floor - r / d[1])
+                    hi = np.maximum(hi, c_floor + r / d[1])
+            if not np.all(np.isfinite(lo)):
+                return np.zeros(len(f_xz), dtype=np.float32)
+            cell = 0.02
+            xs = np.arange(lo[0], hi[0] + cell, cell)
+            zs = np.arange(lo[1], hi[1] + cell, cell)
+            gx, gz = np.meshgrid(xs, zs)
+            grid_xz = np.stack([gx.ravel(), gz.ravel()], axis=1)
+            frac = np.zeros(len(grid_xz), dtype=np.float32)
+            for d in dirs:
+                frac[self._shadowed(grid_xz, parts, d)] += np.float32(1.0 / len(dirs))
+            grid = frac.reshape(gx.shape)
+            cached = (key, (float(lo[0]), float(lo[1]), cell, grid))
+            self._shadow_cache = cached
+        x0, z0, cell, grid = cached[1]
+        col = ((f_xz[:, 0] - x0) / cell).astype(np.float32)
+        row = ((f_xz[:, 1] - z0) / cell).astype(np.float32)
+        inside = (col >= 0) & (row >= 0) & (col <= grid.shape[1] - 1) & (row <= grid.shape[0] - 1)
+        out = np.zeros(len(f_xz), dtype=np.float32)
+        if np.any(inside):
+            out[inside] = lookup(grid, col[inside], row[inside])
+        return out
 
     def _shadowed(self, f_xz: F64, parts: tuple[BodyPart, ...], light: F64) -> NDArray[np.intp]:
         """Indices of the floor points (x, z) whose ray to the key light hits a part."""
