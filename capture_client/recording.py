@@ -2,12 +2,18 @@
 
 Two ways to fill a recording:
 
-- ``--depth estimated`` (default): the real client pipeline (sources -> sync -> rectify ->
-  matte -> stereo -> relief -> encode) runs on its own clock and every frame message is
-  appended to the file instead of (or, with ``--server``, as well as) being sent;
-- ``--depth gt``: for benchmarks of the network and the server, the synthetic scene's
+- ``--depth estimated`` (default): the real client (``capture_client.main.CaptureClient``:
+  sources -> sync -> rectify -> matte -> stereo -> relief -> encode, on its workers) runs in
+  real time on its own clock and every frame message is appended to the file instead of
+  (or, with ``--server``, as well as) being sent. Each frame keeps its real capture instant
+  and the instant it was encoded for sending, so a replay keeps the capture -> send interval
+  (latency from the capture instant); frames the client lost (camera, busy, stale) are
+  missing from the file, and its final counters are appended as a ClientStats record so a
+  replay can say where they went;
+- ``--depth gt``: for benchmarks of the network and the server alone, the synthetic scene's
   exact relief is encoded directly (no stereo), so a small machine can record five
-  720x576 pairs quickly. Records are stamped at the scene's frame period.
+  720x576 pairs quickly. Records are stamped at the scene's frame period with send =
+  capture: a replay of it measures send -> display, and says so.
 
 The file format is ``common.recording`` (length-prefixed, CRC-checked wire messages); a
 recording cut anywhere still replays every complete record.
@@ -18,8 +24,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -29,6 +37,7 @@ from common.cli import parse_size, summary
 from common.errors import ConfigError
 from common.geometry import StereoRig
 from common.groundtruth import walker_for
+from common.losses import client_losses
 from common.recording import RecordingWriter
 from common.scene import SceneConfig, load_scene
 
@@ -75,7 +84,15 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--size", type=parse_size, default=None,
                         help="synthetic sources: frame size WxH (default: the scene's)")
     parser.add_argument("--server", default=None, help="also stream to this server")
-    parser.add_argument("--preset", default="fast", help="stereo preset (estimated depth)")
+    parser.add_argument("--preset", default=None,
+                        help="stereo preset (estimated depth; default: the pair's, as the client)")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="estimated depth: pairs processed in parallel (the client's default)")
+    parser.add_argument("--stereo-threads", type=int, default=1)
+    parser.add_argument("--cache-dir", default=None,
+                        help="synthetic sources: where rendered cycles are cached")
+    parser.add_argument("--synthetic-frames", type=int, default=None,
+                        help="synthetic sources: frames in the walking loop (default: up to 50)")
     args = parser.parse_args(list(argv))
     if args.frames < 1:
         raise ConfigError(f"must be at least 1, got {args.frames}", key="--frames")
@@ -87,12 +104,37 @@ def main(argv: Sequence[str]) -> int:
         print(f"recorded {args.frames} ground-truth frames of '{args.pair}' to {out} "
               f"({n / 1e6:.1f} MB)")
         return 0
+    result = record_pipeline(scene, args.pair, out, args.frames, size=args.size,
+                             preset=args.preset, workers=args.workers,
+                             stereo_threads=args.stereo_threads, server=args.server,
+                             cache_dir=Path(args.cache_dir) if args.cache_dir else None,
+                             synthetic_frames=args.synthetic_frames)
+    lost = client_losses(result)
+    print(f"recorded {result['processed']} of {result['pairs_in']} camera pairs of "
+          f"'{args.pair}' through the client chain to {out}; lost: "
+          + (", ".join(f"{k} {v}" for k, v in lost.items() if v) or "none"))
+    return 0
+
+
+def record_pipeline(scene: SceneConfig, face: str, out: Path, frames: int, *,
+                    size: tuple[int, int] | None = None, preset: str | None = None,
+                    workers: int = 2, stereo_threads: int = 1, server: str | None = None,
+                    cache_dir: Path | None = None, synthetic_frames: int | None = None
+                    ) -> dict[str, Any]:
+    """Record ``frames`` camera pairs of ``face`` through the real client; its final
+    counters are appended to the recording (a ClientStats record) and returned."""
     from capture_client.main import CaptureClient, ClientOptions
     from capture_client.sources.synthetic import default_cache_dir
-    opts = ClientOptions(server=args.server, frames=args.frames, size=args.size,
-                         preset=args.preset, workers=1, record=out, stats_out=None,
-                         cache_dir=default_cache_dir(), synthetic_frames=min(args.frames, 50),
-                         local_clock=args.server is None)
-    result = asyncio.run(CaptureClient(scene, args.pair, opts).run())
-    print(f"recorded {result['processed']} frames of '{args.pair}' to {out}")
-    return 0
+    opts = ClientOptions(server=server, frames=frames, size=size,
+                         preset=preset or scene.pair(face).stereo_preset,
+                         workers=max(1, workers), stereo_threads=max(1, stereo_threads),
+                         record=out, stats_out=None, cache_dir=cache_dir or default_cache_dir(),
+                         synthetic_frames=synthetic_frames or min(frames, 50),
+                         local_clock=server is None)
+    result = asyncio.run(CaptureClient(scene, face, opts).run())
+    counters = {k: v for k, v in result.items()
+                if isinstance(v, int | float) and not isinstance(v, bool)}
+    with RecordingWriter.append(out) as w:
+        w.write(wire.ClientStats(pair=face, sent_ns=time.time_ns(),
+                                 counters=counters).serialize())
+    return result

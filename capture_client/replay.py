@@ -1,13 +1,21 @@
 """``relief replay``: play recordings into a server as if their clients were live.
 
-Each recording (one per pair) gets its own ZeroMQ PUSH socket, like a real client. All
-recordings share one time origin, so their frames keep the original spacing and the
-pairs stay in step; ``--speed`` scales time and ``--loop`` repeats, with trigger indices
-continuing upward so the server never takes a replayed frame for a late one. Every frame
-is re-stamped when it is sent — capture time shifted by the same amount, send time = now
-— so the server measures latency honestly. With ``--net`` the messages go through the
-in-process network simulator: a shared bottleneck (the studio switch) and one link per
-pair. Non-frame records (hello, stats) are passed through unchanged.
+Each recording (one per pair) gets its own ZeroMQ PUSH socket, like a real client. The
+pairs replay as a hardware-triggered studio captures: frame ``k`` of every pair is captured
+at the same instant (``k`` frame periods after a shared origin) and sent as long after it
+as its recording says — a recording made through the real client pipeline keeps each
+frame's real capture -> send interval (rectify, matte, stereo, encode on the recording
+machine), so the server's latency is from the capture instant. A ground-truth recording
+(``relief record --depth gt``) has send = capture: its latency is send -> display, and the
+replay says so (``latency_from`` per pair: ``capture`` or ``send``). ``--speed`` scales time
+and ``--loop`` repeats, with trigger indices continuing upward so the server never takes a
+replayed frame for a late one. Every frame is re-stamped when it is sent — capture time =
+now - its recorded interval, send time = now. Frames the recording lacks (the client lost
+them while recording) are counted as ``recorded_gaps``, with the client's own counters of
+why when the recording carries them (``relief record`` appends them). With ``--net`` the
+messages go through the in-process network simulator: a shared bottleneck (the studio
+switch) and one link per pair. Non-frame records (hello, stats) are passed through
+unchanged, right after the frame before them.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zmq
 
 from common import wire
@@ -36,15 +45,33 @@ from common.recording import RecordingReader
 log = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True)
+class TrackEntry:
+    """One record of a track: a frame (its trigger index and capture -> send interval) or
+    a control message (``trigger`` None, sent right after the frame before it)."""
+
+    trigger: int | None
+    interval_ns: int
+    parts: list[bytes]
+
+
 @dataclass
 class Track:
-    """One recording loaded for replay: (offset from its first record ns, parts) in order."""
+    """One recording loaded for replay."""
 
     name: str
-    records: list[tuple[int, list[bytes]]]
-    first_ns: int
-    trigger_span: int
+    entries: list[TrackEntry]
+    #: where its latency starts: 'capture' (pipeline recording) or 'send' (ground truth)
+    latency_from: str
+    #: frame period of the recording (its header's fps, else the capture instants')
+    period_ns: int
+    #: the recording client's final counters (a ClientStats record), if it carries them
+    client_counters: dict[str, int | float] | None = None
     skipped: int = 0
+
+    @property
+    def triggers(self) -> list[int]:
+        return [e.trigger for e in self.entries if e.trigger is not None]
 
 
 @dataclass
@@ -52,8 +79,11 @@ class ReplayStats:
     sent: dict[str, int] = field(default_factory=dict)
     bytes: dict[str, int] = field(default_factory=dict)
     dropped_busy: dict[str, int] = field(default_factory=dict)
+    recorded_gaps: dict[str, int] = field(default_factory=dict)
     send_times_ns: dict[str, list[int]] = field(default_factory=dict)
     link: dict[str, dict[str, int]] = field(default_factory=dict)
+    latency_from: dict[str, str] = field(default_factory=dict)
+    client_counters: dict[str, dict[str, int | float] | None] = field(default_factory=dict)
     loops: int = 0
     seconds: float = 0.0
 
@@ -61,6 +91,8 @@ class ReplayStats:
         total_bytes = sum(self.bytes.values())
         return {"sent": self.sent, "bytes": self.bytes, "dropped_busy": self.dropped_busy,
                 "frames_sent": sum(self.sent.values()), "bytes_total": total_bytes,
+                "recorded_gaps": self.recorded_gaps, "latency_from": self.latency_from,
+                "client_counters": self.client_counters,
                 "mbit_per_s": total_bytes * 8 / 1e6 / self.seconds if self.seconds else 0.0,
                 "loops": self.loops, "seconds": self.seconds, "link": self.link}
 
@@ -68,32 +100,57 @@ class ReplayStats:
 def load_track(path: Path) -> Track:
     """Read every complete record of a recording (a torn tail is reported and skipped)."""
     reader = RecordingReader(path)
-    records: list[tuple[int, list[bytes]]] = []
+    entries: list[TrackEntry] = []
+    frames: list[wire.FramePacket] = []
+    counters: dict[str, int | float] | None = None
     pair = None
-    triggers: list[int] = []
     skipped = 0
-    for rec in reader:
-        parts = [bytes(p) for p in rec.parts]
-        try:
-            msg = wire.parse(parts)
-        except WireError as exc:
-            skipped += 1
-            log.warning("%s: skipping an unreadable message at byte %d: %s", path, rec.offset,
-                        exc)
-            continue
-        if isinstance(msg, wire.FramePacket):
-            pair = pair or msg.pair
-            triggers.append(msg.trigger_index)
-        records.append((rec.timestamp_ns, parts))
+    try:
+        for rec in reader:
+            parts = [bytes(p) for p in rec.parts]
+            try:
+                msg = wire.parse(parts)
+            except WireError as exc:
+                skipped += 1
+                log.warning("%s: skipping an unreadable message at byte %d: %s", path,
+                            rec.offset, exc)
+                continue
+            if isinstance(msg, wire.FramePacket):
+                pair = pair or msg.pair
+                frames.append(msg)
+                entries.append(TrackEntry(msg.trigger_index,
+                                          max(0, msg.send_ns - msg.capture_ns), parts))
+            else:
+                if isinstance(msg, wire.ClientStats):
+                    counters = dict(msg.counters)
+                entries.append(TrackEntry(None, 0, parts))
+        header = reader.header
+    finally:
+        reader.close()
     if reader.tail_reason:
         log.warning("%s: %s (%d bytes at the end skipped)", path, reader.tail_reason,
                     reader.tail_bytes)
-    if not records:
-        raise ConfigError("recording holds no complete message", file=str(path))
-    first = records[0][0]
-    span = (max(triggers) - min(triggers) + 1) if triggers else 0
-    return Track(name=pair or path.stem, records=[(t - first, p) for t, p in records],
-                 first_ns=first, trigger_span=span, skipped=skipped)
+    if not frames:
+        raise ConfigError("recording holds no frame message", file=str(path),
+                          hint="record one with relief record")
+    gt = header.extra.get("depth") == "gt" or all(f.send_ns == f.capture_ns for f in frames)
+    return Track(name=pair or path.stem, entries=entries,
+                 latency_from="send" if gt else "capture",
+                 period_ns=_period_ns(header.extra.get("fps"), frames, path),
+                 client_counters=counters, skipped=skipped)
+
+
+def _period_ns(fps: Any, frames: list[wire.FramePacket], path: Path) -> int:
+    """The frame period: the header's fps, else the median capture step per trigger."""
+    if isinstance(fps, int | float) and fps > 0:
+        return int(round(1e9 / fps))
+    steps = [(b.capture_ns - a.capture_ns) / (b.trigger_index - a.trigger_index)
+             for a, b in zip(frames, frames[1:], strict=False)
+             if b.trigger_index > a.trigger_index]
+    if not steps:
+        raise ConfigError("cannot tell the recording's frame rate (no fps in its header and "
+                          "fewer than two frames)", file=str(path))
+    return int(round(float(np.median(steps))))
 
 
 class Replayer:
@@ -108,6 +165,11 @@ class Replayer:
                               hint="give one recording per pair")
         if speed <= 0:
             raise ConfigError(f"must be positive, got {speed}", key="--speed")
+        periods = {t.period_ns for t in tracks}
+        if max(periods) - min(periods) > min(periods) // 100:
+            raise ConfigError(f"the recordings have different frame rates "
+                              f"({', '.join(f'{1e9 / p:.2f}' for p in sorted(periods))} fps)",
+                              hint="replay recordings of one scene together")
         self.tracks = tracks
         self.server = server
         self.net = net
@@ -167,22 +229,44 @@ class Replayer:
             capture_ns=now - max(0, msg.send_ns - msg.capture_ns), send_ns=now)
         return fresh.serialize()
 
+    def schedule(self) -> tuple[list[list[tuple[int, int]]], int, int]:
+        """Per track, (due offset ns, entry index) of one pass in order; the pass length in
+        trigger indices (shared, so the pairs stay in step across loops) and in ns."""
+        first = min(min(t.triggers) for t in self.tracks)
+        last = max(max(t.triggers) for t in self.tracks)
+        period = self.tracks[0].period_ns
+        plans = []
+        for t in self.tracks:
+            plan: list[tuple[int, int]] = []
+            due = 0
+            for i, e in enumerate(t.entries):
+                if e.trigger is not None:   # captured on its tick, sent its interval later
+                    due = (e.trigger - first) * period + e.interval_ns
+                plan.append((due, i))
+            plan.sort(key=lambda d: d[0])   # two workers may finish out of order
+            plans.append(plan)
+        span = last - first + 1
+        return plans, span, span * period
+
     async def run(self) -> ReplayStats:
         self._open()
+        for t in self.tracks:
+            self.stats.latency_from[t.name] = t.latency_from
+            self.stats.client_counters[t.name] = t.client_counters
+            self.stats.recorded_gaps[t.name] = 0
         # settle the TCP connections first: frames sent before that would only count as drops
         await asyncio.sleep(0.3)
-        length_ns = max(t.records[-1][0] for t in self.tracks)
-        period_ns = length_ns + min(
-            (t.records[-1][0] - t.records[-2][0]) if len(t.records) > 1 else 40_000_000
-            for t in self.tracks)
+        plans, span, pass_ns = self.schedule()
+        first = min(min(t.triggers) for t in self.tracks)
         start = time.monotonic_ns()
-        heap: list[tuple[int, int, int, int]] = []   # (due ns, track, record, loop)
-        for ti, t in enumerate(self.tracks):
-            heap.append((0 + t.records[0][0], ti, 0, 0))
+        heap: list[tuple[int, int, int, int]] = []   # (due ns, track, plan step, loop)
+        for ti, plan in enumerate(plans):
+            heap.append((plan[0][0], ti, 0, 0))
         heapq.heapify(heap)
+        played: dict[int, set[int]] = {ti: set() for ti in range(len(plans))}
         try:
             while heap and not self._stop.is_set():
-                offset_ns, ti, ri, loop_i = heapq.heappop(heap)
+                offset_ns, ti, step, loop_i = heapq.heappop(heap)
                 due = start + int(offset_ns / self.speed)
                 if self.duration_s is not None and due - start > self.duration_s * 1e9:
                     break
@@ -194,23 +278,31 @@ class Replayer:
                     except TimeoutError:
                         pass
                 track = self.tracks[ti]
-                parts = self._restamp(track.records[ri][1], loop_i, track.trigger_span)
+                entry = track.entries[plans[ti][step][1]]
+                if entry.trigger is not None:
+                    played[ti].add(entry.trigger - first + loop_i * span)
+                parts = self._restamp(entry.parts, loop_i, span)
                 if self._links:
                     self._links[track.name].send_nowait(parts)
                 else:
                     self._push(track.name, parts)
-                ri += 1
-                if ri == len(track.records):
+                step += 1
+                if step == len(plans[ti]):
                     if not self.loop:
                         continue
-                    ri, loop_i = 0, loop_i + 1
+                    step, loop_i = 0, loop_i + 1
                     self.stats.loops = max(self.stats.loops, loop_i)
-                heapq.heappush(heap, (track.records[ri][0] + loop_i * period_ns, ti, ri,
-                                      loop_i))
+                heapq.heappush(heap, (plans[ti][step][0] + loop_i * pass_ns, ti, step, loop_i))
             if self._links:   # let what is in flight arrive
                 await asyncio.sleep(0.2)
         finally:
             self.stats.seconds = (time.monotonic_ns() - start) / 1e9
+            # slots every pair had reached that a pair has no frame for (at the cut the
+            # pairs stand a send interval apart: later slots are not yet due, not missing)
+            top = min((max(v) if v else -1) for v in played.values())
+            for ti, t in enumerate(self.tracks):
+                self.stats.recorded_gaps[t.name] = top + 1 - sum(1 for k in played[ti]
+                                                                 if k <= top)
             for name, link in self._links.items():
                 self.stats.link[name] = link.stats.as_dict()
                 link.close()

@@ -2,10 +2,12 @@
 
 ``relief record`` / ``relief client --record`` append every multipart message (as
 ``common.wire`` serialises it) to a recording, and ``relief replay`` plays it back through
-the network simulator. The file is append-only and survives a crash: each record is
-written with a single unbuffered ``write`` and carries its own CRC32, so a torn or corrupt
-tail is detected, counted and skipped while every earlier record stays readable. All
-integers are little endian::
+the network simulator. A finished recording can be reopened to append to
+(:meth:`RecordingWriter.append`; ``relief record`` adds the client's final counters so a
+replay knows what the client lost while recording). The file is append-only and survives
+a crash: each record is written with a single unbuffered ``write`` and carries its own
+CRC32, so a torn or corrupt tail is detected, counted and skipped while every earlier record
+stays readable. All integers are little endian::
 
     file header
         0   8  magic b"\\x89RELREC\\n"
@@ -108,6 +110,7 @@ class RecordingWriter:
         self.path = Path(path)
         self.fsync = fsync
         self.records_written = 0
+        self.records_before = 0   # records already in the file (append)
         self._failed: str | None = None
         created = time.time_ns() if created_ns is None else created_ns
         meta = msgpack.packb({"protocol": list(PROTOCOL_VERSION), "created_ns": created,
@@ -128,6 +131,32 @@ class RecordingWriter:
         self.bytes_written = 0
         head = FILE_HEADER.pack(MAGIC, *FORMAT_VERSION, len(meta), zlib.crc32(meta)) + meta
         self._append(head, "the file header")
+
+    @classmethod
+    def append(cls, path: str | os.PathLike[str], *, fsync: bool = False) -> RecordingWriter:
+        """Reopen an existing recording to add records after its last complete one (a torn
+        or corrupt tail is cut off first)."""
+        with RecordingReader(path) as reader:
+            end = reader._data_start
+            for rec in reader:
+                end = rec.offset + RECORD_HEADER.size + 1 + 4 * len(rec.parts) \
+                    + sum(len(p) for p in rec.parts)
+            written = reader.records_read
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self.fsync = fsync
+        self.records_written = 0
+        self._failed = None
+        try:
+            self._fd = os.open(self.path, os.O_WRONLY | getattr(os, "O_CLOEXEC", 0))
+            os.ftruncate(self._fd, end)
+            os.lseek(self._fd, end, os.SEEK_SET)
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: cannot reopen the recording to append: "
+                                 f"{exc.strerror} ({_errno_name(exc)})") from None
+        self.bytes_written = end
+        self.records_before = written
+        return self
 
     def _append(self, data: bytes, what: str) -> None:
         if self._fd is None:

@@ -199,3 +199,24 @@ def test_fuzz_garbage_tail_never_raises(tmp_path_factory: pytest.TempPathFactory
     reader, records = read_all(path)
     assert len(records) >= keep
     assert [list(r.parts) for r in records[:keep]] == MESSAGES[:keep]
+
+
+def test_append_adds_after_the_last_complete_record_and_cuts_a_torn_tail(
+        tmp_path: Path) -> None:
+    path = tmp_path / "a.relrec"
+    with RecordingWriter(path, scene="s", pairs=["front"]) as w:
+        w.write([b"one"], timestamp_ns=1)
+        w.write([b"two", b"parts"], timestamp_ns=2)
+    whole = path.stat().st_size
+    with open(path, "ab") as f:   # a crash in the middle of a third record
+        f.write(b"RREC\x10\x00")
+    with RecordingWriter.append(path) as w:
+        assert w.records_before == 2 and w.bytes_written == whole
+        w.write([b"three"], timestamp_ns=3)
+    with RecordingReader(path) as r:
+        recs = list(r)
+        assert [rec.parts for rec in recs] == [(b"one",), (b"two", b"parts"), (b"three",)]
+        assert r.tail_reason is None and r.header.scene == "s"
+    with pytest.raises(RecordingError, match="not a relief recording"):
+        (tmp_path / "x.relrec").write_bytes(b"x" * 40)
+        RecordingWriter.append(tmp_path / "x.relrec")
