@@ -105,12 +105,16 @@ def walk_split(split: str) -> tuple[tuple[str, ...], tuple[int, ...], bool]:
 
 def walking_frames(scene: Any, pair: str, size: tuple[int, int], n: int,
                    hard_case: str | None = None, *, seed: int = 0, look: str | None = None,
-                   times: Sequence[float] | None = None) -> Iterator[Frame]:
-    """``n`` frames of the walker through ``pair`` (times spread over the walk)."""
+                   camera: str | None = None, times: Sequence[float] | None = None
+                   ) -> Iterator[Frame]:
+    """``n`` frames of the walker through ``pair`` (times spread over the walk); ``look`` /
+    ``camera`` go to stereo_sample when given (its defaults otherwise: a named look is seen
+    through the interlaced DV camera)."""
     from common.groundtruth import stereo_sample
     ts = list(times) if times is not None else [0.2 + 1.6 * k / max(1, n) for k in range(n)]
     for t in ts:
-        kw: dict[str, Any] = {} if look is None else {"look": look}
+        kw: dict[str, Any] = {k: v for k, v in (("look", look), ("camera", camera))
+                              if v is not None}
         s = stereo_sample(scene, pair, t, size=size, hard_case=hard_case, seed=seed, **kw)
         yield _sample_frame(s)
 
@@ -127,7 +131,7 @@ def _sample_frame(s: Any) -> Frame:
 
 
 def look_frames(scene: Any, size: tuple[int, int], n: int, look: str | None,
-                seeds: Sequence[int]) -> list[Frame]:
+                seeds: Sequence[int], camera: str | None = None) -> list[Frame]:
     """``n`` frames of one look: the scene's pairs and the split's seeds in turn, each at
     its own instant of the walk."""
     pairs = [p.face for p in scene.pairs]
@@ -136,7 +140,7 @@ def look_frames(scene: Any, size: tuple[int, int], n: int, look: str | None,
         t = 0.2 + 1.6 * (k + 0.5) / max(1, n)
         seed = seeds[(k // len(pairs)) % len(seeds)]     # every pair meets every seed
         out += list(walking_frames(scene, pairs[k % len(pairs)], size, 1, seed=seed,
-                                   look=look, times=[t]))
+                                   look=look, camera=camera, times=[t]))
     return out
 
 
@@ -640,7 +644,8 @@ def build_datasets(args: argparse.Namespace, scene: Any) -> list[_Dataset]:
             continue
         for look in looks:
             out.append(_Dataset(f"{tag}_{look}", n, lambda size=size, n=n, look=look:
-                                look_frames(scene, size, n, look if known else None, seeds),
+                                look_frames(scene, size, n, look if known else None, seeds,
+                                            args.camera),
                                 True))
     if "realtex" in want:
         from common.synthetic.realtex import EVAL_SEEDS, TUNE_SEEDS
@@ -683,6 +688,8 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--datasets", help=f"comma list of groups to run ({','.join(GROUPS)})")
     ap.add_argument("--frames", type=int, help="frames per walker dataset (default 8)")
     ap.add_argument("--repeats", type=int, help="timed runs per frame (default 3, quick 2)")
+    ap.add_argument("--camera", help="camera model of the walker looks (common.synthetic."
+                    "dvcamera: ideal, dv, dv_progressive; default: the generator's, dv)")
     ap.add_argument("--no-hard-cases", action="store_true")
     args = ap.parse_args(list(argv))
     if args.datasets:
@@ -725,7 +732,8 @@ def main(argv: Sequence[str]) -> int:
                                    "meets_target"]))
     looks, _seeds, known = walk_split(args.split)
     write_report(args.json, records, bench="stereo", quick=bool(args.quick), split=args.split,
-                 looks=list(looks), looks_module=known, presets=presets, repeats=repeats,
+                 looks=list(looks), looks_module=known, camera=args.camera or "default",
+                 presets=presets, repeats=repeats,
                  summary=summary, targets=goals, seconds=time.perf_counter() - t_start)
     if args.plot:
         plot(records, args.plot)

@@ -295,7 +295,7 @@ def test_datasets_of_each_split_are_named_and_disjoint() -> None:
     names = {}
     for split in ("eval", "tune"):
         args = argparse.Namespace(split=split, quick=True, frames=None, datasets=None,
-                                  no_hard_cases=False)
+                                  no_hard_cases=False, camera=None)
         ds = bench.build_datasets(args, scene)           # lazy: nothing is rendered yet
         looks, _, _ = bench.walk_split(split)
         photos = EVAL_PHOTOS if split == "eval" else TUNE_PHOTOS
