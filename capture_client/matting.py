@@ -211,20 +211,23 @@ def _grow_spilled_edge(frame: U8, fg: U8, key_bgr: tuple[int, int, int],
 
 def _remove_small(mask: U8, min_area: int, *, keep_border: bool, connectivity: int) -> U8:
     """``mask`` without its components smaller than ``min_area`` (except, if
-    ``keep_border``, those touching the image border)."""
+    ``keep_border``, those touching the image border). Labels, then areas by counting
+    (OpenCV's per-component statistics cost four times the labelling itself)."""
     if min_area <= 1 or not mask.any():
         return mask
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=connectivity)
-    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
+    n, labels = cv2.connectedComponents(mask, connectivity=connectivity)
+    if n <= 1:
+        return mask
+    keep = np.bincount(labels.ravel(), minlength=n) >= min_area
     if keep_border:
-        h, w = mask.shape
-        x, y = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
-        bw, bh = stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]
-        keep |= (x == 0) | (y == 0) | (x + bw == w) | (y + bh == h)
+        keep[labels[0]] = True
+        keep[labels[-1]] = True
+        keep[labels[:, 0]] = True
+        keep[labels[:, -1]] = True
     keep[0] = False
     if keep[1:].all():
         return mask
-    return np.where(keep[labels], 255, 0).astype(np.uint8)
+    return np.where(keep, np.uint8(255), np.uint8(0))[labels]
 
 
 def _despill(frame: U8, fg: U8, key_bgr: tuple[int, int, int], width_px: int) -> U8:

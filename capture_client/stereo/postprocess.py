@@ -93,6 +93,52 @@ def crop_to_silhouette(disparity: F32, silhouette: BoolArray | None) -> F32:
     return out
 
 
+def _value_range(d: F32, valid: BoolArray) -> tuple[float, float]:
+    """(min, max) of the valid values of ``d`` (``valid`` non-empty)."""
+    lo, hi, _, _ = cv2.minMaxLoc(d, mask=valid.view(np.uint8))
+    return float(lo), float(hi)
+
+
+def _fixed_point(d: F32, valid: BoolArray) -> tuple[NDArray[np.int16], float, float]:
+    """``d`` in int16 fixed point relative to its valid minimum, -1 where invalid, with
+    (lo, scale): value = lo + fixed / scale. 1/16 px, coarser only for absurd ranges
+    (the scale keeps every valid value in 0..32000)."""
+    lo, hi = _value_range(d, valid)
+    scale = 16.0 if (hi - lo) * 16.0 < 32000 else 32000.0 / max(hi - lo, 1e-6)
+    # addWeighted rounds half to even like np.rint; invalid pixels are overwritten below
+    fixed = cv2.addWeighted(d, scale, d, 0.0, -lo * scale, dtype=cv2.CV_16S)
+    np.putmask(fixed, ~valid, np.int16(-1))
+    return fixed, lo, scale
+
+
+def _remove_specks(out: F32, valid: BoolArray, max_size_px: int, max_diff_px: float,
+                   sil: BoolArray | None, keep_thin_px: int
+                   ) -> tuple[NDArray[np.int16], float] | None:
+    """:func:`remove_specks` in place on ``out`` / ``valid`` (NaN exactly where not valid).
+    Returns the fixed-point map after the removal and its scale (for the spike test), or
+    None when nothing was examined."""
+    if out.size == 0 or max_size_px <= 0 or not valid.any():
+        return None
+    # an island of a quarter of all estimates is no speck (tiny images, small silhouettes)
+    max_size_px = min(int(max_size_px), int(np.count_nonzero(valid)) // 4)
+    if max_size_px <= 0:
+        return None
+    fixed, _, scale = _fixed_point(out, valid)
+    before = fixed.copy() if sil is not None and keep_thin_px > 1 else None
+    cv2.filterSpeckles(fixed, -1, int(max_size_px), max(1, int(round(max_diff_px * scale))))
+    removed = (fixed < 0) & valid
+    if before is not None and sil is not None:
+        s8 = sil.view(np.uint8)
+        k = cv2.getStructuringElement(cv2.MORPH_RECT, (keep_thin_px, keep_thin_px))
+        thin = s8 > cv2.morphologyEx(s8, cv2.MORPH_OPEN, k)
+        kept = removed & thin
+        removed &= ~thin
+        fixed[kept] = before[kept]
+    out[removed] = np.nan
+    valid &= ~removed
+    return fixed, scale
+
+
 def remove_specks(disparity: F32, max_size_px: int = 100, max_diff_px: float = 1.0,
                   silhouette: BoolArray | None = None, keep_thin_px: int = 0) -> F32:
     """Remove connected islands of <= ``max_size_px`` pixels (neighbours within
@@ -104,61 +150,110 @@ def remove_specks(disparity: F32, max_size_px: int = 100, max_diff_px: float = 1
     removes): a thin limb is small because the silhouette is, not because it is noise
     (thin_limbs hard case: bad-2 after post 1.92 -> see bench)."""
     out = _as_disp(disparity)
-    if out.size == 0 or max_size_px <= 0:
-        return out
-    valid = np.isfinite(out)
-    if not valid.any():
-        return out
-    # an island of a quarter of all estimates is no speck (tiny images, small silhouettes)
-    max_size_px = min(int(max_size_px), int(valid.sum()) // 4)
-    if max_size_px <= 0:
-        return out
-    lo = float(np.min(out[valid]))
-    hi = float(np.max(out[valid]))
-    # fixed point relative to the minimum keeps any range inside int16 (clip absurd ones)
-    scale = 16.0 if (hi - lo) * 16.0 < 32000 else 32000.0 / max(hi - lo, 1e-6)
-    fixed = np.where(valid, np.rint((out - lo) * scale), -1).astype(np.int16)
-    cv2.filterSpeckles(fixed, -1, int(max_size_px), max(1, int(round(max_diff_px * scale))))
-    removed = fixed < 0
-    sil = _as_mask(silhouette, out.shape)
-    if sil is not None and keep_thin_px > 1:
-        s8 = sil.view(np.uint8)
-        k = cv2.getStructuringElement(cv2.MORPH_RECT, (keep_thin_px, keep_thin_px))
-        thin = s8 > cv2.morphologyEx(s8, cv2.MORPH_OPEN, k)
-        removed &= ~thin
-    out[removed] = np.nan
+    _remove_specks(out, np.isfinite(out), max_size_px, max_diff_px,
+                   _as_mask(silhouette, out.shape), keep_thin_px)
     return out
 
 
-def _valid_median5_bounds(d: F32, valid: BoolArray) -> tuple[F32, F32]:
-    """Bounds (lo, hi) on the median of the valid values in each 5x5 window: cv2.medianBlur
-    with the invalid pixels set far below (lo) and far above (hi) every valid value. With
-    all 25 valid both are the median; with fewer the bounds widen (with 12 or fewer valid
-    both are sentinels, so a sparse or thin region is never judged: a 2 px limb beside
-    holes used to be compared with a median of its hole-filling and removed)."""
-    vmin = float(np.min(d[valid]))
-    vmax = float(np.max(d[valid]))
-    span = vmax - vmin + 1.0
-    lo = cv2.medianBlur(np.where(valid, d, np.float32(vmin - 4 * span)).astype(np.float32), 5)
-    hi = cv2.medianBlur(np.where(valid, d, np.float32(vmax + 4 * span)).astype(np.float32), 5)
-    return lo, hi
+def _remove_spikes(out: F32, valid: BoolArray, threshold_px: float,
+                   fixed: tuple[NDArray[np.int16], float] | None = None) -> None:
+    """:func:`remove_spikes` in place on ``out`` / ``valid``; ``fixed`` is the fixed-point
+    map of exactly these valid values if the caller has it (the speck step does).
+
+    The two 5x5 medians run on uint16 codes (OpenCV's vectorised path): the fixed-point
+    values + 1 with 0 for the invalid pixels (the low bound), and the values with 65535
+    for them (the high bound); a pixel is a spike when it is more than the threshold (in
+    codes) above the high bound or below the low one."""
+    if out.size == 0 or min(out.shape) < 5 or not valid.any():
+        return
+    code, scale = fixed if fixed is not None else _fixed_point(out, valid)[::2]
+    hi = cv2.medianBlur(code.view(np.uint16), 5).astype(np.int32)          # invalid: 65535
+    lo = cv2.medianBlur((code + np.int16(1)).view(np.uint16), 5).astype(np.int32) - 1
+    c = code.astype(np.int32)
+    t = threshold_px * scale
+    spike = valid & ((c > hi + t) | ((lo >= 0) & (c < lo - t)))
+    out[spike] = np.nan
+    valid &= ~spike
 
 
 def remove_spikes(disparity: F32, threshold_px: float = 2.0) -> F32:
     """Remove pixels farther than ``threshold_px`` from the median of the valid values of
     their 5x5 neighbourhood (spikes at occlusion edges and lone outliers that touch a valid
     region); a pixel is removed only when it is that far from every median the window's
-    holes could give (invalid neighbours never vote)."""
+    holes could give (invalid neighbours never vote: with invalid pixels set below every
+    valid value the window's median is a lower bound, set above it an upper bound; with 12
+    or fewer valid both are sentinels, so a sparse or thin region is never judged — a 2 px
+    limb beside holes used to be compared with a median of its hole-filling and removed).
+    Compared in 1/16 px fixed point."""
     out = _as_disp(disparity)
-    if out.size == 0 or min(out.shape) < 5:
+    _remove_spikes(out, np.isfinite(out), threshold_px)
+    return out
+
+
+def _fill_holes(out: F32, known: BoolArray, sil: BoolArray | None, max_iters: int) -> F32:
+    """:func:`fill_holes` on a clean map (NaN outside ``sil`` and wherever not ``known``),
+    in place; ``known`` its valid pixels."""
+    if sil is not None:
+        known = known & sil
+    target = ~known if sil is None else (sil & ~known)
+    if not target.any() or not known.any():
         return out
-    valid = np.isfinite(out)
-    if not valid.any():
-        return out
-    lo, hi = _valid_median5_bounds(out, valid)
-    with np.errstate(invalid="ignore"):
-        spike = valid & ((out > hi + threshold_px) | (out < lo - threshold_px))
-    out[spike] = np.nan
+    if sil is None:
+        target = _enclosed(target)
+        if not target.any():
+            return out
+    hh, ww = out.shape
+    # every hole pixel needs its 3x3 neighbours in the flat arrays: pad by 1 px of zeros
+    # only when a hole touches the edge (the post-processor's crop has a margin)
+    pad = bool(target[0].any() or target[-1].any() or target[:, 0].any()
+               or target[:, -1].any())
+    p = 1 if pad else 0
+    pw = ww + 2 * p
+    vals = np.zeros((hh + 2 * p, pw), np.float32)
+    wts = np.zeros((hh + 2 * p, pw), np.float32)
+    inner = (slice(p, p + hh), slice(p, p + ww))
+    np.copyto(vals[inner], out, where=known)
+    wts[inner] = known
+    flat_v, flat_w = vals.ravel(), wts.ravel()
+    ys, xs = np.nonzero(target)
+    idx = (ys + p) * pw + (xs + p)
+    filled_all: list[NDArray[np.intp]] = []
+    # a hole pixel's own value and weight are 0: its 8 neighbours are its whole 3x3 sum
+    offsets = np.array([dy * pw + dx for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
+    # few holes (the usual dense map): their neighbour sums gathered directly; many (a
+    # sparse map): box sums over the holes' bounding box. Holes only shrink, so the choice
+    # made on the first box holds.
+    box = (int(ys.min()), int(ys.max()) + 3, int(xs.min()), int(xs.max()) + 3)
+    gather = idx.size * 8 < (box[1] - box[0]) * (box[3] - box[2])
+    for _ in range(max_iters):
+        if idx.size == 0:
+            break
+        if gather:
+            nb = idx[:, None] + offsets
+            num = flat_v.take(nb).sum(axis=1)
+            den = flat_w.take(nb).sum(axis=1)
+        else:
+            rows = idx // pw
+            cols = idx - rows * pw
+            y0, y1 = max(0, int(rows.min()) - 1), int(rows.max()) + 2
+            x0, x1 = max(0, int(cols.min()) - 1), int(cols.max()) + 2
+            box_v = cv2.boxFilter(vals[y0:y1, x0:x1], -1, (3, 3), normalize=False,
+                                  borderType=cv2.BORDER_CONSTANT)
+            box_w = cv2.boxFilter(wts[y0:y1, x0:x1], -1, (3, 3), normalize=False,
+                                  borderType=cv2.BORDER_CONSTANT)
+            num, den = box_v[rows - y0, cols - x0], box_w[rows - y0, cols - x0]
+        grow = den > 0.5
+        if not grow.any():
+            break
+        filled = idx[grow]
+        flat_v[filled] = num[grow] / den[grow]
+        flat_w[filled] = 1.0
+        filled_all.append(filled)
+        idx = idx[~grow]
+    if filled_all:
+        done = np.concatenate(filled_all)
+        r, c = np.divmod(done, pw)
+        out[r - p, c - p] = flat_v[done]
     return out
 
 
@@ -168,45 +263,15 @@ def fill_holes(disparity: F32, silhouette: BoolArray | None = None, max_iters: i
     come from outside the silhouette. Without a silhouette only enclosed holes are filled
     (invalid regions that do not touch the image border: the unmatched strip beside the
     border of a general pair is no hole, and filling it was most of the 19 ms this step took
-    on a maskless 720x576 frame)."""
+    on a maskless 720x576 frame). Only the hole pixels are visited (their 3x3 sums gathered,
+    or box-filtered over their bounding box when they are many)."""
     out = _as_disp(disparity)
     if out.size == 0:
         return out
     sil = _as_mask(silhouette, out.shape)
-    known = np.isfinite(out)
     if sil is not None:
-        known &= sil
         out[~sil] = np.nan
-    target = ~known if sil is None else (sil & ~known)
-    if not target.any() or not known.any():
-        return out
-    if sil is None:
-        target = _enclosed(target)
-        if not target.any():
-            return out
-    vals = np.where(known, out, 0.0).astype(np.float32)
-    w = known.astype(np.float32)
-    hh, ww = out.shape
-    for _ in range(max_iters):
-        # only the 3x3 neighbours of remaining holes are ever read: work on their box
-        rows, cols = np.flatnonzero(target.any(axis=1)), np.flatnonzero(target.any(axis=0))
-        y0, y1 = max(0, int(rows[0]) - 1), min(hh, int(rows[-1]) + 2)
-        x0, x1 = max(0, int(cols[0]) - 1), min(ww, int(cols[-1]) + 2)
-        v_c, w_c, t_c = vals[y0:y1, x0:x1], w[y0:y1, x0:x1], target[y0:y1, x0:x1]
-        num = cv2.boxFilter(v_c, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        den = cv2.boxFilter(w_c, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        grow = t_c & (den > 0.5)
-        if not grow.any():
-            break
-        v_c[grow] = num[grow] / den[grow]
-        w_c[grow] = 1.0
-        t_c &= ~grow
-        if not target.any():
-            break
-    res = np.where(w > 0, vals, np.nan).astype(np.float32)
-    if sil is not None:
-        res[~sil] = np.nan
-    return res
+    return _fill_holes(out, np.isfinite(out), sil, max_iters)
 
 
 def _enclosed(holes: BoolArray) -> BoolArray:
@@ -219,6 +284,22 @@ def _enclosed(holes: BoolArray) -> BoolArray:
     return inner[labels]
 
 
+def _smooth(out: F32, valid: BoolArray, sigma_px: float, range_px: float) -> F32:
+    """:func:`smooth_within` on a clean map, ``valid`` the pixels to smooth and to use."""
+    if out.size == 0 or not valid.any():
+        res = out.copy()
+        res[~valid] = np.nan
+        return res
+    lo, _ = _value_range(out, valid)
+    # sentinel far below every valid value (in range-sigmas) but close enough that OpenCV's
+    # range lookup table keeps a fine resolution over the valid values
+    src = np.where(valid, out, np.float32(lo - 12.0 * range_px))
+    radius = max(1, int(np.ceil(2 * sigma_px)))
+    sm = cv2.bilateralFilter(src, 2 * radius + 1, float(range_px), float(sigma_px),
+                             borderType=cv2.BORDER_REFLECT_101)
+    return np.where(valid, sm, np.float32(np.nan))
+
+
 def smooth_within(disparity: F32, silhouette: BoolArray | None = None, sigma_px: float = 1.5,
                   range_px: float = 1.0) -> F32:
     """Bilateral smoothing of the valid pixels (inside the silhouette if given): neighbours
@@ -229,19 +310,7 @@ def smooth_within(disparity: F32, silhouette: BoolArray | None = None, sigma_px:
     valid = np.isfinite(out)
     if sil is not None:
         valid &= sil
-    if out.size == 0 or not valid.any():
-        out[~valid] = np.nan
-        return out
-    lo = float(np.min(out[valid]))
-    # sentinel far below every valid value (in range-sigmas) but close enough that OpenCV's
-    # range lookup table keeps a fine resolution over the valid values
-    sentinel = lo - 12.0 * range_px
-    src = np.where(valid, out, sentinel).astype(np.float32)
-    radius = max(1, int(np.ceil(2 * sigma_px)))
-    sm = cv2.bilateralFilter(src, 2 * radius + 1, float(range_px), float(sigma_px),
-                             borderType=cv2.BORDER_REFLECT_101)
-    res = np.where(valid, sm, np.nan).astype(np.float32)
-    return res
+    return _smooth(out, valid, sigma_px, range_px)
 
 
 class DisparityPostprocessor:
@@ -262,41 +331,59 @@ class DisparityPostprocessor:
     def __call__(self, disparity: NDArray[Any], silhouette: NDArray[Any] | None = None
                  ) -> PostprocessResult:
         cfg = self.config
-        d = _as_disp(disparity)
-        sil = _as_mask(silhouette, d.shape)
+        d_in = np.asarray(disparity)
+        if d_in.ndim != 2:
+            raise ValueError(f"disparity must be (H, W), got shape {d_in.shape}")
+        sil = _as_mask(silhouette, d_in.shape)
         ms: dict[str, float] = {}
+        t0 = time.perf_counter()
         # crop works only inside the silhouette's bounding box: the rest is NaN anyway
         box = None
         if sil is not None and cfg.crop:
-            rows = np.flatnonzero(sil.any(axis=1))
-            if rows.size == 0:
-                return PostprocessResult(np.full_like(d, np.nan), {s: 0.0 for s in STEPS})
-            cols = np.flatnonzero(sil.any(axis=0))
+            x, y, w, h = cv2.boundingRect(sil.view(np.uint8))
+            if w == 0 or h == 0:
+                return PostprocessResult(np.full(d_in.shape, np.nan, np.float32),
+                                         {s: 0.0 for s in STEPS})
             m = 4
-            box = (max(0, int(rows[0]) - m), min(d.shape[0], int(rows[-1]) + 1 + m),
-                   max(0, int(cols[0]) - m), min(d.shape[1], int(cols[-1]) + 1 + m))
-        y0, y1, x0, x1 = box if box is not None else (0, d.shape[0], 0, d.shape[1])
-        sub = d[y0:y1, x0:x1]
-        ssub = None if sil is None else sil[y0:y1, x0:x1]
-        steps = [
-            ("crop", cfg.crop, lambda x: crop_to_silhouette(x, ssub)),
-            ("remove_specks", cfg.remove_specks,
-             lambda x: remove_specks(x, cfg.speck_max_px, cfg.speck_diff_px, ssub,
-                                     cfg.speck_keep_thin_px)),
-            ("remove_spikes", cfg.remove_spikes,
-             lambda x: remove_spikes(x, cfg.spike_threshold_px)),
-            ("fill_holes", cfg.fill_holes, lambda x: fill_holes(x, ssub, cfg.fill_max_iters)),
-            ("smooth", cfg.smooth,
-             lambda x: smooth_within(x, ssub, cfg.smooth_sigma_px, cfg.smooth_range_px)),
-        ]
-        for name, enabled, fn in steps:
-            if not enabled:
-                continue
-            t0 = time.perf_counter()
-            sub = fn(sub)
-            ms[name] = (time.perf_counter() - t0) * 1e3
+            box = (max(0, y - m), min(d_in.shape[0], y + h + m),
+                   max(0, x - m), min(d_in.shape[1], x + w + m))
+        y0, y1, x0, x1 = box if box is not None else (0, d_in.shape[0], 0, d_in.shape[1])
+        sub = _as_disp(d_in[y0:y1, x0:x1])
+        ssub = None if sil is None else np.ascontiguousarray(sil[y0:y1, x0:x1])
+        valid = np.isfinite(sub)     # kept equal to isfinite(sub) by every step
+        fixed: tuple[NDArray[np.int16], float] | None = None
+
+        def lap(name: str) -> None:
+            nonlocal t0
+            now = time.perf_counter()
+            ms[name] = (now - t0) * 1e3
+            t0 = now
+
+        if cfg.crop:
+            if ssub is not None:
+                sub[~ssub] = np.nan
+                valid &= ssub
+            lap("crop")
+        if cfg.remove_specks:
+            fixed = _remove_specks(sub, valid, cfg.speck_max_px, cfg.speck_diff_px, ssub,
+                                   cfg.speck_keep_thin_px)
+            lap("remove_specks")
+        if cfg.remove_spikes:
+            _remove_spikes(sub, valid, cfg.spike_threshold_px, fixed)
+            lap("remove_spikes")
+        if cfg.fill_holes:
+            if ssub is not None:
+                sub[~ssub] = np.nan
+                valid &= ssub
+            sub = _fill_holes(sub, valid, ssub, cfg.fill_max_iters)
+            valid = np.isfinite(sub)
+            lap("fill_holes")
+        if cfg.smooth:
+            sub = _smooth(sub, valid if ssub is None else valid & ssub, cfg.smooth_sigma_px,
+                          cfg.smooth_range_px)
+            lap("smooth")
         if box is not None:
-            out = np.full_like(d, np.nan)
+            out = np.full(d_in.shape, np.nan, np.float32)
             out[y0:y1, x0:x1] = sub
         else:
             out = sub

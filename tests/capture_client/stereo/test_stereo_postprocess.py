@@ -146,3 +146,43 @@ def test_thin_limb_survives_specks_and_spikes() -> None:
     assert np.all(remove_spikes(d, 2.0)[5:35, 24:26] == 9.0)
     out = DisparityPostprocessor()(d, sil).disparity
     assert np.all(np.abs(out[5:35, 24:26] - 9.0) < 0.01)
+
+
+def test_postprocessor_is_the_steps_run_one_by_one() -> None:
+    """The post-processor shares work between steps (one valid mask, the speck step's fixed
+    point reused by the spike test, only the silhouette's box): same result as the public
+    step functions chained."""
+    rng = np.random.default_rng(4)
+    d = (_ramp(60, 70) * 3 + rng.normal(0, 0.3, (60, 70))).astype(np.float32)
+    d[rng.random(d.shape) < 0.08] = np.nan
+    d[rng.random(d.shape) < 0.01] += 9.0           # spikes
+    d[30:33, 40:43] = 40.0                          # a speck
+    sil = np.zeros(d.shape, bool)
+    sil[6:55, 8:62] = True
+    sil[20:26, 2:8] = True                          # reaches the left edge
+    cfg = DisparityPostprocessor().config
+    step = crop_to_silhouette(d, sil)
+    step = remove_specks(step, cfg.speck_max_px, cfg.speck_diff_px, sil, cfg.speck_keep_thin_px)
+    step = remove_spikes(step, cfg.spike_threshold_px)
+    step = fill_holes(step, sil, cfg.fill_max_iters)
+    step = smooth_within(step, sil, cfg.smooth_sigma_px, cfg.smooth_range_px)
+    fused = DisparityPostprocessor()(d, sil).disparity
+    np.testing.assert_array_equal(np.isnan(fused), np.isnan(step))
+    assert np.nanmax(np.abs(fused - step)) < 1e-5
+    assert np.all(np.abs(fused[30:33, 40:43] - 40.0) > 5)   # the speck went, then filled
+
+
+def test_holes_at_the_frame_edge_and_wide_ranges() -> None:
+    d = _ramp()
+    sil = np.ones(d.shape, bool)
+    holey = d.copy()
+    holey[0:3, 0:4] = np.nan                        # a hole in the corner, inside the object
+    holey[39, 20:30] = np.nan                       # and along the bottom edge
+    out = fill_holes(holey, sil)
+    assert np.isfinite(out).all()
+    assert np.max(np.abs(out - d)) < 0.6
+    # a range too wide for 1/16 px in int16 still finds its spike and keeps the rest
+    wide = np.tile(np.linspace(-3000, 3000, 50, dtype=np.float32), (40, 1))
+    wide[20, 20] += 2000.0
+    got = remove_spikes(wide, threshold_px=500.0)
+    assert np.isnan(got[20, 20]) and np.isfinite(got).sum() == wide.size - 1
