@@ -102,13 +102,51 @@ def test_colour_quality_and_background_cost() -> None:
     assert psnr_in(mask, back, bgr) >= 38.0
 
 
+def _noisy_background(h: int = 120, w: int = 80) -> tuple[np.ndarray, np.ndarray]:
+    """The blob on a background of uniform noise: a fill that does nothing leaves it."""
+    bgr, mask, _ = blob(h, w)
+    bgr = bgr.copy()
+    bgr[~mask] = np.random.default_rng(5).integers(0, 256, (int((~mask).sum()), 3))
+    return bgr, mask
+
+
 @pytest.mark.parametrize("fill", ["smear", "mean", "none"])
 def test_fill_keeps_foreground(fill: str) -> None:
-    bgr, mask, _ = blob()
+    bgr, mask = _noisy_background()
     out = codecs.fill_background(bgr, mask, fill)  # type: ignore[arg-type]
     np.testing.assert_array_equal(out[mask], bgr[mask])
-    if fill != "none":
-        assert out[~mask].std(axis=0).max() < bgr[~mask].std(axis=0).max() + 1
+    if fill == "none":
+        np.testing.assert_array_equal(out, bgr)
+        return
+    # the noise is gone: (almost) no background pixel keeps its value, and what is there
+    # varies far less than the noise (std ~74) and stays inside the foreground's colours
+    kept = np.all(out[~mask] == bgr[~mask], axis=1).mean()
+    assert kept < 0.01, kept
+    assert out[~mask].std(axis=0).max() < bgr[~mask].std(axis=0).min() / 3
+    lo, hi = bgr[mask].min(axis=0), bgr[mask].max(axis=0)
+    assert np.all(out[~mask] >= lo) and np.all(out[~mask] <= hi)
+
+
+def test_fill_mean_is_the_foreground_mean() -> None:
+    bgr, mask = _noisy_background()
+    out = codecs.fill_background(bgr, mask, "mean")
+    mean = bgr[mask].astype(np.float64).mean(axis=0)
+    assert np.abs(out[~mask].astype(np.float64) - mean).max() <= 0.5 + 1e-9
+
+
+def test_fill_smear_carries_the_nearby_foreground_colour_outwards() -> None:
+    """Left half red, right half green object: the background just outside each half takes
+    that half's colour (so JPEG does not ring a foreign colour into the edge)."""
+    h, w = 64, 96
+    bgr = np.random.default_rng(6).integers(0, 256, (h, w, 3)).astype(np.uint8)
+    mask = np.zeros((h, w), bool)
+    mask[16:48, 16:80] = True
+    bgr[16:48, 16:48] = (0, 0, 200)
+    bgr[16:48, 48:80] = (0, 200, 0)
+    out = codecs.fill_background(bgr, mask, "smear").astype(int)
+    left, right = out[20:44, 12:16], out[20:44, 80:84]   # 1-4 px outside each side
+    assert (left[..., 2] > 150).all() and (left[..., 1] < 50).all()
+    assert (right[..., 1] > 150).all() and (right[..., 2] < 50).all()
 
 
 def test_colour_empty_and_bad_inputs() -> None:

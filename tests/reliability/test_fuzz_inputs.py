@@ -222,6 +222,29 @@ def _recording_bytes() -> bytes:
 RECORDING = _recording_bytes()
 
 
+def _written_records() -> list[tuple[int, tuple[bytes, ...], int, int]]:
+    """(timestamp, parts, offset, end) of each record in RECORDING, read back once."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "r.relrec"
+        path.write_bytes(RECORDING)
+        with RecordingReader(path) as reader:
+            records = list(reader)
+    ends = [r.offset for r in records[1:]] + [len(RECORDING)]
+    out = [(r.timestamp_ns, r.parts, r.offset, end) for r, end in zip(records, ends, strict=True)]
+    assert [(ts, parts) for ts, parts, _, _ in out] == [(1000 + i, tuple(GOLDEN))
+                                                       for i in range(4)]
+    return out
+
+
+WRITTEN = _written_records()
+
+
+def _common_prefix(a: bytes, b: bytes) -> int:
+    n = min(len(a), len(b))
+    diff = np.flatnonzero(np.frombuffer(a[:n], np.uint8) != np.frombuffer(b[:n], np.uint8))
+    return int(diff[0]) if diff.size else n
+
+
 @FUZZ
 @given(data=st.data())
 def test_recording_reader_mutated_files(data: st.DataObject) -> None:
@@ -236,13 +259,18 @@ def test_recording_reader_mutated_files(data: st.DataObject) -> None:
             return
         with reader:
             records = list(reader)
-        assert len(records) <= 4 + len(blob) // 40
-        # every record that came back is byte-identical to one that was written, or its
-        # CRC happened to match a mutation inside (impossible for a real flip)
-        for r in records:
-            assert all(isinstance(p, bytes) for p in r.parts)
-        if reader.tail_reason is None:
+        # what comes back is the written records, byte for byte and in order, up to the
+        # first damaged one (a mutation that keeps a record's CRC is a 2**-32 event)
+        got = [(r.timestamp_ns, r.parts, r.offset) for r in records]
+        assert got == [(ts, parts, off) for ts, parts, off, _ in WRITTEN[:len(got)]]
+        assert all(isinstance(p, bytes) for r in records for p in r.parts)
+        # ... and no intact record is lost: every one the mutation left whole is read
+        intact = _common_prefix(blob, RECORDING)
+        assert len(records) >= sum(end <= intact for _, _, _, end in WRITTEN)
+        if reader.tail_reason is None:   # a clean end: nothing after the last record
             assert reader.tail_bytes == 0
+            if records:
+                assert len(blob) == WRITTEN[len(records) - 1][3]
 
 
 # -------------------------------------------------------------------------- scenes, calibration

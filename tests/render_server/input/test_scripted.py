@@ -9,7 +9,7 @@ import pytest
 
 from common.errors import ConfigError
 from render_server.input.base import Action, ControlState
-from render_server.input.orbit import OrbitController
+from render_server.input.orbit import OrbitConfig, OrbitController
 from render_server.input.scripted import ScriptedControls, ScriptedPath, ScriptedPathConfig
 
 
@@ -24,9 +24,12 @@ def test_path_orbits_at_given_speed_elevation_radius() -> None:
     el = math.radians(15)
     np.testing.assert_allclose(cam.center_m, [3 * math.cos(el), 1 + 3 * math.sin(el), 0],
                                atol=1e-9)
-    # deterministic: the same call gives the same camera
-    again = path.camera_at(4.5, 32, 24)
+    # deterministic: a second path built from the same config gives the same camera
+    again = ScriptedPath(ScriptedPathConfig(start_azimuth_deg=-45, azimuth_speed_deg_s=30,
+                                            elevation_deg=15, radius_m=3.0),
+                         target_m=(0, 1, 0)).camera_at(4.5, 32, 24)
     np.testing.assert_array_equal(cam.R, again.R)
+    np.testing.assert_array_equal(cam.t, again.t)
     assert len(path.cameras(5, 25.0, 32, 24)) == 5
 
 
@@ -66,7 +69,28 @@ def test_scripted_controls_replay_once_and_drive_the_controller() -> None:
 
 
 def test_controller_follows_scripted_path_exactly() -> None:
-    path = ScriptedPath(ScriptedPathConfig(azimuth_speed_deg_s=45, elevation_deg=20))
-    ctl = OrbitController(target_m=(0, 1, 0), width=32, height=24)
+    """After set_pose the controller's camera is the path's camera, and both are where the
+    orbit's geometry puts them (computed here, not by the code under test): at t = 2 s,
+    azimuth 90 deg (+x side), elevation 20 deg, radius 3.5 m, looking at the target."""
+    target = np.array([0.0, 1.0, 0.0])
+    path = ScriptedPath(ScriptedPathConfig(azimuth_speed_deg_s=45, elevation_deg=20),
+                        target_m=target)
+    ctl = OrbitController(OrbitConfig(fov_deg=path.config.fov_deg), target_m=target,
+                          width=32, height=24)
     ctl.set_pose(path.pose_at(2.0))
-    np.testing.assert_allclose(ctl.camera().center_m, path.camera_at(2.0, 32, 24).center_m)
+    el = math.radians(20)
+    eye = target + 3.5 * np.array([math.cos(el), math.sin(el), 0.0])
+    for cam in (ctl.camera(), path.camera_at(2.0, 32, 24)):
+        np.testing.assert_allclose(cam.center_m, eye, atol=1e-9)
+        # the optical axis points from the eye at the target, which lands on the image centre
+        axis = cam.R[2]
+        np.testing.assert_allclose(axis, (target - eye) / np.linalg.norm(target - eye),
+                                   atol=1e-9)
+        uv, z = cam.project(target)
+        np.testing.assert_allclose(uv, [15.5, 11.5], atol=1e-6)
+        assert z == pytest.approx(3.5)
+        # upright: world up projects upwards in the image (smaller v)
+        above, _ = cam.project(target + [0.0, 0.1, 0.0])
+        assert above[1] < uv[1]
+    np.testing.assert_allclose(ctl.camera().R, path.camera_at(2.0, 32, 24).R, atol=1e-12)
+    np.testing.assert_allclose(ctl.camera().K, path.camera_at(2.0, 32, 24).K)

@@ -66,12 +66,22 @@ def test_headless_writes_png_frames_video_and_screenshot(tmp_path: Path) -> None
     assert tuple(last[H - 1, W - 1]) == (0, 0, 100)
     assert last[:20, :20].astype(int).sum() != last[H - 20:, W - 20:].astype(int).sum()
     assert shot.exists() and cv2.imread(str(shot)).shape == (H, W, 3)
-    if stats["video"] is not None:
-        cap = cv2.VideoCapture(str(stats["video"]))
-        n = 0
-        while cap.read()[0]:
-            n += 1
-        assert n == 3
+    # OpenCV always has a video writer (its own MJPG AVI at worst), so the video is there:
+    # every shown frame in order, each with the colour it was shown with (lossy codec)
+    assert stats["video"] is not None, "no video written"
+    video = Path(str(stats["video"]))
+    assert video.parent == tmp_path and video.suffix in (".mp4", ".avi")
+    cap = cv2.VideoCapture(str(video))
+    reds = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        assert frame.shape == (H, W, 3)
+        reds.append(float(frame[H - 20:, W - 20:, 2].mean()))
+    cap.release()
+    assert len(reds) == 3
+    np.testing.assert_allclose(reds, [0, 50, 100], atol=10)
 
 
 def test_hud_lines_and_overlay() -> None:
