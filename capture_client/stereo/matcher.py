@@ -16,6 +16,7 @@ and may be negative (verged rigs).
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -28,7 +29,7 @@ from numpy.typing import NDArray
 
 from capture_client.stereo.filterbank import FilterBankConfig, SteerableFilterBank
 from capture_client.stereo.pyramid import PyramidParams, pyramid_match
-from capture_client.stereo.sgm import SgmParams, sgm_match
+from capture_client.stereo.sgm import SgmParams, Workspace, sgm_match
 
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
@@ -80,12 +81,13 @@ class MatcherConfig:
     edge_band_px: int = 2
     edge_lr_tolerance_px: int = 1
     aggregation: str = "window"
-    sgm_p1: float = 6.0
+    sgm_p1: float = 25.0
     sgm_p2: float = 120.0
     sgm_p2_edge_grey: float = 10.0
     sgm_uniqueness: float = 0.01
     fill: bool = True
     sgm_max_cells: int = 6_000_000
+    sgm_subpixel_window_px: int = 5
 
     def __post_init__(self) -> None:
         if self.window_px < 1 or self.window_px % 2 == 0:
@@ -241,6 +243,8 @@ class FilterBankMatcher:
         self.config = config
         self.bank = SteerableFilterBank(config.filters)
         self._pool: ThreadPoolExecutor | None = None
+        # per thread: two pipeline workers may share one matcher
+        self._workspaces = threading.local()
 
     def close(self) -> None:
         """Stop the worker threads (idempotent)."""
@@ -354,11 +358,19 @@ class FilterBankMatcher:
         cfg = self.config
         params = SgmParams(cfg.sgm_p1, cfg.sgm_p2, cfg.sgm_p2_edge_grey, cfg.sgm_uniqueness,
                            cfg.lr_tolerance_px if cfg.lr_check else -1, cfg.fill,
-                           cfg.sgm_max_cells)
+                           cfg.sgm_max_cells, cfg.subpixel, cfg.min_texture,
+                           cfg.sgm_subpixel_window_px)
         res = sgm_match(self.bank, params, job.left, job.right, job.dmin, job.dmax, roi, m,
-                        job.invalid_l, job.invalid_r, self._map_bands, cfg.threads)
+                        job.invalid_l, job.invalid_r, self._map_bands, cfg.threads,
+                        self._workspace())
         stage_ms.update(res.stage_ms)
         return MatchResult(res.disparity, res.confidence, stage_ms)
+
+    def _workspace(self) -> Workspace:
+        ws = getattr(self._workspaces, "ws", None)
+        if ws is None:
+            ws = self._workspaces.ws = Workspace()
+        return ws
 
     def _run(self, tasks: list[tuple[_Job, int, int]]
              ) -> list[tuple[F32, F32, dict[str, float], _EdgeCosts | None]]:

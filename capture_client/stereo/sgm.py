@@ -21,12 +21,13 @@ mask pixel, so depth never leaks across the background between two limbs.
 Arithmetic is int16 throughout, written with explicit casts and conditional expressions
 so that LLVM keeps 16 lanes per AVX2 register (numba otherwise widens small integers to
 int64 and the loops run scalar: measured 0.08 vs 0.5-2.7 ns per disparity step). Layout:
-descriptors (H, W, C) int16; cost and path-sum volumes (H, W, D) int16, D innermost. Costs
+descriptors (H, C, W) uint8; cost and path-sum volumes (H, W, D) int16, D innermost. Costs
 are capped at COST_CAP and P2 at P2_CAP so that four path sums always fit int16.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -52,45 +53,56 @@ _JIT = dict(nogil=True, cache=True, fastmath=True, error_model="numpy", boundsch
 
 
 @numba.njit(**_JIT)
-def cost_rows(fl: U8, frr: U8, dmin: int, x0: int, ya: int, yb: int,
+def cost_rows(fl: U8, fr: U8, dmin: int, n_real: int, ya: int, yb: int,
               out: I16) -> None:  # pragma: no cover - compiled
     """Matching cost of the rows ``ya:yb`` of ``out``: L1 distance of the descriptors.
 
-    fl: (H, W, C) uint8 left descriptors (full image width); frr: (H, C, W) uint8 right
-    descriptors mirrored in x (frr[y, c, W - 1 - x] = right[y, x, c]), so that one left
-    pixel's candidates x - d, d = dmin..dmax, are a forward contiguous run;
-    out: (H, W_roi, D) for the ROI columns x0:x0 + W_roi: out[y, x, i] =
-    sum_c |left - right| at d = dmin + i, capped at COST_CAP; COST_CAP where x0 + x - d is
-    outside the right image.
+    fl: (H, C, W) uint8 left descriptors of the ROI columns; fr: (H, C, Wr) uint8 right
+    descriptors, right column k = left column k + dmin of candidate 0 (the caller shifts
+    dmin by the crop offsets); out: (H, W, D) int16, out[y, x, i] = sum_c
+    |fl[y, c, x] - fr[y, c, x - dmin - i]|, capped at COST_CAP; COST_CAP where the partner is
+    outside fr and for the padding candidates i >= n_real (D is rounded up to whole SIMD
+    registers: a partial last register runs scalar).
+
+    Each row is computed per candidate over x (contiguous in both images, 16 lanes), then
+    transposed into the (x, d) layout the path sweeps read. Slices, not x - d indices: a
+    possibly negative index makes numba wrap it, and the loop then runs scalar (10x).
     """
-    h, w_roi, nd = out.shape
-    c = fl.shape[2]
-    w = frr.shape[2]
+    h, w, nd = out.shape
+    c = fl.shape[1]
+    wr = fr.shape[2]
+    tmp = np.empty((nd, w), np.int16)
     cap = np.int16(COST_CAP)
     for y in range(ya, yb):
-        for xo in range(w_roi):
-            x = x0 + xo
-            o = out[y, xo]
-            base = w - 1 - x + dmin       # mirrored column of candidate i: base + i
-            lo = max(0, -base)
-            hi = min(nd, w - base)
+        for i in range(nd):
+            d = dmin + i
+            lo = max(0, d)
+            hi = min(w, wr + d)
+            if i >= n_real or hi < lo:
+                lo = w
+                hi = w
+            t = tmp[i]
+            for x in range(w):
+                t[x] = 0
+            if hi > lo:
+                tt = t[lo:hi]
+                for ch in range(c):
+                    av = fl[y, ch, lo:hi]
+                    bv = fr[y, ch, lo - d:hi - d]
+                    for k in range(hi - lo):
+                        u = av[k]
+                        v = bv[k]
+                        dv = np.int16(u - v) if u > v else np.int16(v - u)
+                        tt[k] = np.int16(tt[k] + dv)
+                for k in range(hi - lo):
+                    tt[k] = tt[k] if tt[k] < cap else cap
+            for x in range(lo):
+                t[x] = cap
+            for x in range(hi, w):
+                t[x] = cap
+        for x in range(w):
             for i in range(nd):
-                o[i] = 0
-            if hi <= lo:
-                for i in range(nd):
-                    o[i] = cap
-                continue
-            for ch in range(c):
-                a = fl[y, x, ch]
-                row = frr[y, ch, base + lo:base + hi]
-                oo = o[lo:hi]
-                for i in range(hi - lo):
-                    b = row[i]
-                    dv = np.int16(a - b) if a > b else np.int16(b - a)
-                    oo[i] = np.int16(oo[i] + dv)
-            for i in range(nd):
-                v = o[i]
-                o[i] = cap if (i < lo or i >= hi or v > cap) else v
+                out[y, x, i] = tmp[i, x]
 
 
 @numba.njit(**_JIT)
@@ -121,119 +133,120 @@ def sweep(cost: I16, grey: F32, mask: U8, p1: int, p2: int, p2_edge_grey: float,
     big = np.int16(30000)
     p1s = np.int16(p1)
     p2 = min(p2, P2_CAP)
-    # [path, buffer column (x + 1), d + 1]: vertical, diagonal behind, diagonal ahead
+    p2s = np.int16(p2)
+    # [path, buffer column (x + 1), d + 1]: vertical, diagonal behind, diagonal ahead.
+    # Indexed directly (no per-pixel array views: each view costs a reference count).
     prev = np.zeros((3, w + 1, nd + 2), np.int16)
     cur = np.zeros((3, w + 1, nd + 2), np.int16)
     prev_min = np.zeros((3, w + 1), np.int16)
     cur_min = np.zeros((3, w + 1), np.int16)
-    hb = np.zeros((2, nd + 2), np.int16)
-    zero = np.zeros(nd + 2, np.int16)
-    for buf in (prev, cur):
-        buf[:, :, 0] = big
-        buf[:, :, nd + 1] = big
+    # horizontal path: two alternating rows and the all-zero row 2 (no predecessor)
+    hb = np.zeros((3, nd + 2), np.int16)
+    prev[:, :, 0] = big
+    prev[:, :, nd + 1] = big
+    cur[:, :, 0] = big
+    cur[:, :, nd + 1] = big
     hb[:, 0] = big
     hb[:, nd + 1] = big
-    zero[0] = big
-    zero[nd + 1] = big
     s = -1 if reverse else 1
     for yi in range(h):
         y = h - 1 - yi if reverse else yi
         yp = y - s
         row_ok = yi > 0
-        hp = 0
+        hp = 2
+        hn = 0
         h_min = np.int16(0)
-        h_ok = False
         for xi in range(w):
             x = w - 1 - xi if reverse else xi
             bx = x + 1
-            o = out[y, x]
             if mask[y, x] == 0:
-                cv = cur[0, bx]
-                ca = cur[1, bx]
-                cb = cur[2, bx]
+                for i in range(nd + 2):
+                    cur[0, bx, i] = prev[0, 0, i]
+                    cur[1, bx, i] = prev[0, 0, i]
+                    cur[2, bx, i] = prev[0, 0, i]
                 for i in range(nd):
-                    cv[i + 1] = 0
-                    ca[i + 1] = 0
-                    cb[i + 1] = 0
-                    o[i] = 0
+                    out[y, x, i] = 0
                 cur_min[0, bx] = 0
                 cur_min[1, bx] = 0
                 cur_min[2, bx] = 0
-                h_ok = False
+                hp = 2
+                h_min = np.int16(0)
                 continue
             g = grey[y, x]
             xa = x - s
             xb = x + s
+            h_ok = hp != 2
             va = row_ok and mask[yp, x] != 0
             da = row_ok and 0 <= xa < w and mask[yp, xa] != 0
             db = row_ok and 0 <= xb < w and mask[yp, xb] != 0
             j1 = bx if va else 0
             j2 = xa + 1 if da else 0
             j3 = xb + 1 if db else 0
-            m0 = h_min if h_ok else np.int16(0)
+            m0 = h_min
             m1 = prev_min[0, j1]
             m2 = prev_min[1, j2]
             m3 = prev_min[2, j3]
-            q0 = _p2_at(p1, p2, p2_edge_grey, g, grey[y, xa]) if h_ok else np.int16(p2)
-            q1 = _p2_at(p1, p2, p2_edge_grey, g, grey[yp, x]) if va else np.int16(p2)
-            q2 = _p2_at(p1, p2, p2_edge_grey, g, grey[yp, xa]) if da else np.int16(p2)
-            q3 = _p2_at(p1, p2, p2_edge_grey, g, grey[yp, xb]) if db else np.int16(p2)
+            if p2_edge_grey > 0:
+                q0 = _p2_at(p1, p2, p2_edge_grey, g, grey[y, xa]) if h_ok else p2s
+                q1 = _p2_at(p1, p2, p2_edge_grey, g, grey[yp, x]) if va else p2s
+                q2 = _p2_at(p1, p2, p2_edge_grey, g, grey[yp, xa]) if da else p2s
+                q3 = _p2_at(p1, p2, p2_edge_grey, g, grey[yp, xb]) if db else p2s
+            else:
+                q0 = q1 = q2 = q3 = p2s
             k0 = np.int16(m0 + q0)
             k1 = np.int16(m1 + q1)
             k2 = np.int16(m2 + q2)
             k3 = np.int16(m3 + q3)
-            if h_ok:
-                ph = hb[hp]
-                hn = hb[1 - hp]
-            else:
-                ph = zero
-                hn = hb[hp]
-            pv = prev[0, j1]
-            pa = prev[1, j2]
-            pb = prev[2, j3]
-            cv = cur[0, bx]
-            ca = cur[1, bx]
-            cb = cur[2, bx]
-            c = cost[y, x]
             n0 = big
             n1 = big
             n2 = big
             n3 = big
             for i in range(nd):
-                ci = c[i]
-                a0 = ph[i] if ph[i] < ph[i + 2] else ph[i + 2]
+                ci = cost[y, x, i]
+                u0 = hb[hp, i]
+                u2 = hb[hp, i + 2]
+                a0 = u0 if u0 < u2 else u2
                 a0 = np.int16(a0 + p1s)
-                a0 = a0 if a0 < ph[i + 1] else ph[i + 1]
+                u1 = hb[hp, i + 1]
+                a0 = a0 if a0 < u1 else u1
                 a0 = a0 if a0 < k0 else k0
                 r0 = np.int16(ci + a0 - m0)
-                a1 = pv[i] if pv[i] < pv[i + 2] else pv[i + 2]
+                u0 = prev[0, j1, i]
+                u2 = prev[0, j1, i + 2]
+                a1 = u0 if u0 < u2 else u2
                 a1 = np.int16(a1 + p1s)
-                a1 = a1 if a1 < pv[i + 1] else pv[i + 1]
+                u1 = prev[0, j1, i + 1]
+                a1 = a1 if a1 < u1 else u1
                 a1 = a1 if a1 < k1 else k1
                 r1 = np.int16(ci + a1 - m1)
-                a2 = pa[i] if pa[i] < pa[i + 2] else pa[i + 2]
+                u0 = prev[1, j2, i]
+                u2 = prev[1, j2, i + 2]
+                a2 = u0 if u0 < u2 else u2
                 a2 = np.int16(a2 + p1s)
-                a2 = a2 if a2 < pa[i + 1] else pa[i + 1]
+                u1 = prev[1, j2, i + 1]
+                a2 = a2 if a2 < u1 else u1
                 a2 = a2 if a2 < k2 else k2
                 r2 = np.int16(ci + a2 - m2)
-                a3 = pb[i] if pb[i] < pb[i + 2] else pb[i + 2]
+                u0 = prev[2, j3, i]
+                u2 = prev[2, j3, i + 2]
+                a3 = u0 if u0 < u2 else u2
                 a3 = np.int16(a3 + p1s)
-                a3 = a3 if a3 < pb[i + 1] else pb[i + 1]
+                u1 = prev[2, j3, i + 1]
+                a3 = a3 if a3 < u1 else u1
                 a3 = a3 if a3 < k3 else k3
                 r3 = np.int16(ci + a3 - m3)
-                hn[i + 1] = r0
-                cv[i + 1] = r1
-                ca[i + 1] = r2
-                cb[i + 1] = r3
+                hb[hn, i + 1] = r0
+                cur[0, bx, i + 1] = r1
+                cur[1, bx, i + 1] = r2
+                cur[2, bx, i + 1] = r3
                 n0 = r0 if r0 < n0 else n0
                 n1 = r1 if r1 < n1 else n1
                 n2 = r2 if r2 < n2 else n2
                 n3 = r3 if r3 < n3 else n3
-                o[i] = np.int16(r0 + r1 + r2 + r3)
+                out[y, x, i] = np.int16(r0 + r1 + r2 + r3)
             h_min = n0
-            if h_ok:
-                hp = 1 - hp
-            h_ok = True
+            hp = hn
+            hn = 1 - hn
             cur_min[0, bx] = n1
             cur_min[1, bx] = n2
             cur_min[2, bx] = n3
@@ -242,7 +255,8 @@ def sweep(cost: I16, grey: F32, mask: U8, p1: int, p2: int, p2_edge_grey: float,
 
 
 @numba.njit(**_JIT)
-def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, ya: int, yb: int, disp: F32,
+def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, n_real: int, ya: int, yb: int,
+                disp: F32,
                 rdisp: NDArray[np.int32], best_cost: F32, margin: F32, equiangular: bool
                 ) -> None:  # pragma: no cover - compiled
     """Winner of the summed path costs (s_a + s_b) for rows ``ya:yb`` of the ROI.
@@ -288,7 +302,7 @@ def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, ya: int, yb: int, disp:
                 t = tot[i] if (i < bi - 1 or i > bi + 1) else big
                 sec = t if t < sec else sec
             off = np.float32(0.0)
-            if 0 < bi < nd - 1:
+            if 0 < bi < n_real - 1:
                 cm = np.float32(tot[bi - 1])
                 cp = np.float32(tot[bi + 1])
                 c0 = np.float32(bv)
@@ -319,8 +333,8 @@ def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, ya: int, yb: int, disp:
 
 
 @numba.njit(**_JIT)
-def refine_subpixel(cost: I16, disp: F32, mask: U8, dmin: int, radius: int, ya: int, yb: int
-                    ) -> None:  # pragma: no cover - compiled
+def refine_subpixel(cost: I16, disp: F32, mask: U8, dmin: int, n_real: int, radius: int,
+                    ya: int, yb: int) -> None:  # pragma: no cover - compiled
     """Subpixel offset of the rows ``ya:yb`` re-fitted on the raw matching cost summed over
     a (2r+1)^2 window of mask pixels at the winner and its two neighbours (equiangular fit,
     right for L1 costs). The path penalties pull the aggregated cost towards integer
@@ -332,7 +346,7 @@ def refine_subpixel(cost: I16, disp: F32, mask: U8, dmin: int, radius: int, ya: 
             if mask[y, x] == 0 or not np.isfinite(d):
                 continue
             i = int(np.floor(d - dmin + 0.5))
-            if i <= 0 or i >= nd - 1:
+            if i <= 0 or i >= n_real - 1:
                 continue
             cm = 0.0
             c0 = 0.0
@@ -410,6 +424,57 @@ def fill_rows(disp: F32, ok: U8, mask: U8, ya: int, yb: int,
                 out[y, x] = min(a, nxt)
 
 
+@numba.njit(**_JIT)
+def upsample_rows(d2: F32, c2: F32, s2: U8, keep: U8, dmin: float, dmax: float, ya: int,
+                  yb: int, disp: F32, conf: F32, sure: U8) -> None:  # pragma: no cover
+    """Half-resolution results onto the full grid for the rows ``ya:yb`` of ``disp``.
+
+    d2: (h, w) reduced disparity already in full-resolution units; c2 / s2 its confidence
+    and sure flags; keep (H, W): full-resolution pixels that may carry an estimate. A pixel
+    takes the bilinear blend of its four nearest reduced estimates where all four exist and
+    agree within 2 px (a smooth surface), else the nearest one (an edge or a hole: never
+    mix two surfaces); confidence and sure come from the nearest reduced pixel.
+    """
+    h2, w2 = d2.shape
+    h, w = disp.shape
+    for y in range(ya, yb):
+        fy = (y + 0.5) * 0.5 - 0.5
+        y0 = int(np.floor(fy))
+        wy = fy - y0
+        ya0 = min(max(y0, 0), h2 - 1)
+        ya1 = min(max(y0 + 1, 0), h2 - 1)
+        yn = min(y // 2, h2 - 1)
+        for x in range(w):
+            xn = min(x // 2, w2 - 1)
+            if keep[y, x] == 0:
+                disp[y, x] = np.nan
+                conf[y, x] = 0.0
+                sure[y, x] = 0
+                continue
+            fx = (x + 0.5) * 0.5 - 0.5
+            x0 = int(np.floor(fx))
+            wx = fx - x0
+            xa0 = min(max(x0, 0), w2 - 1)
+            xa1 = min(max(x0 + 1, 0), w2 - 1)
+            a = d2[ya0, xa0]
+            b = d2[ya0, xa1]
+            c = d2[ya1, xa0]
+            e = d2[ya1, xa1]
+            v = d2[yn, xn]
+            lo = min(min(a, b), min(c, e))
+            hi = max(max(a, b), max(c, e))
+            if np.isfinite(lo) and np.isfinite(hi) and hi - lo <= 2.0:
+                v = (a * (1 - wx) + b * wx) * (1 - wy) + (c * (1 - wx) + e * wx) * wy
+            if not np.isfinite(v) or v < dmin or v > dmax:
+                disp[y, x] = np.nan
+                conf[y, x] = 0.0
+                sure[y, x] = 0
+            else:
+                disp[y, x] = v
+                conf[y, x] = c2[yn, xn]
+                sure[y, x] = s2[yn, xn]
+
+
 # ---------------------------------------------------------------------------- driver
 #: map a function over bands (a thread pool or inline): run(fn, [(a, b), ...]) -> results
 BandRunner = Callable[[Callable[[int, int], Any], Sequence[tuple[int, int]]], list[Any]]
@@ -447,10 +512,28 @@ class SgmResult:
     stage_ms: dict[str, float]
 
 
+class Workspace:
+    """Volumes kept between the frames of a stream (a fresh 7-20 MB buffer is paged in on
+    every first touch); one per matcher, not shared between threads that match at once."""
+
+    def __init__(self) -> None:
+        self._bufs: dict[tuple[str, tuple[int, ...]], NDArray[Any]] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: type) -> NDArray[Any]:
+        key = (name, shape)
+        buf = self._bufs.get(key)
+        if buf is None or buf.dtype != dtype:
+            # one shape per name: a new frame size replaces the old buffer
+            for k in [k for k in self._bufs if k[0] == name]:
+                del self._bufs[k]
+            buf = self._bufs[key] = np.empty(shape, dtype)
+        return buf
+
+
 def sgm_match(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: int,
               dmax: int, roi: tuple[int, int, int, int], mask: NDArray[np.bool_] | None,
               invalid_l: NDArray[np.bool_] | None, invalid_r: NDArray[np.bool_] | None,
-              run: BandRunner, threads: int) -> SgmResult:
+              run: BandRunner, threads: int, ws: Workspace | None = None) -> SgmResult:
     """Dense disparity of the ROI (y0, y1, x0, x1) of a rectified grey pair (H, W) float32.
 
     The ROI and range must already be clipped to what can match (see FilterBankMatcher);
@@ -463,19 +546,20 @@ def sgm_match(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dm
     if p.max_cells > 0 and (y1 - y0) * (x1 - x0) * nd > p.max_cells and \
             min(y1 - y0, x1 - x0) >= 32 and nd >= 8:
         return _reduced(bank, p, left, right, dmin, dmax, roi, mask, invalid_l, invalid_r,
-                        run, threads)
+                        run, threads, ws or Workspace())
     return _full(bank, p, left, right, dmin, dmax, roi, mask, invalid_l, invalid_r, run,
-                 threads)
+                 threads, ws or Workspace())
 
 
 def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: int,
           dmax: int, roi: tuple[int, int, int, int], mask: NDArray[np.bool_] | None,
           invalid_l: NDArray[np.bool_] | None, invalid_r: NDArray[np.bool_] | None,
-          run: BandRunner, threads: int) -> SgmResult:
+          run: BandRunner, threads: int, ws: Workspace) -> SgmResult:
     t0 = time.perf_counter()
     h, w = left.shape
     y0, y1, x0, x1 = roi
-    nd = dmax - dmin + 1
+    n_real = dmax - dmin + 1
+    nd = -(-n_real // 16) * 16       # whole int16 registers (AVX2: 16 lanes)
     hr, wroi = y1 - y0, x1 - x0
     margin = bank.margin_px
     # right columns any ROI pixel can reach
@@ -489,11 +573,9 @@ def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: 
         q, e = bank.features(np.ascontiguousarray(img[ia:ib, ja:jb]))
         q = q[:, y0 - ia:y1 - ia, a - ja:b - ja]
         e = e[y0 - ia:y1 - ia, a - ja:b - ja]
-        if k == 0:
-            return np.ascontiguousarray(q.transpose(1, 2, 0)), e        # (H, W, C)
-        return np.ascontiguousarray(q[:, :, ::-1].transpose(1, 0, 2)), e  # (H, C, W) mirrored
+        return np.ascontiguousarray(q.transpose(1, 0, 2)), e      # (H, C, W)
 
-    (fl, energy), (frr, _) = run(describe, [(0, 0), (1, 1)])
+    (fl, energy), (fr, _) = run(describe, [(0, 0), (1, 1)])
     t1 = time.perf_counter()
 
     m8 = np.ones((hr, wroi), np.uint8) if mask is None else \
@@ -501,15 +583,15 @@ def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: 
     if invalid_l is not None:
         m8[invalid_l[y0:y1, x0:x1]] = 0
     grey = np.ascontiguousarray(left[y0:y1, x0:x1])
-    cost = np.empty((hr, wroi, nd), np.int16)
+    cost = ws.get("cost", (hr, wroi, nd), np.int16)
     d_crop = dmin - x0 + rx0
     bands = _bands(hr, threads)
-    run(lambda a, b: cost_rows(fl, frr, d_crop, 0, a, b, cost), bands)
+    run(lambda a, b: cost_rows(fl, fr, d_crop, n_real, a, b, cost), bands)
     t2 = time.perf_counter()
     c = bank.channels
     p1 = int(round(p.p1 * c))
     p2 = int(round(p.p2 * c))
-    vols = [np.empty_like(cost), np.empty_like(cost)]
+    vols = [ws.get("paths_a", cost.shape, np.int16), ws.get("paths_b", cost.shape, np.int16)]
     run(lambda k, _: sweep(cost, grey, m8, p1, p2, p.p2_edge_grey, k == 1, vols[k]),
         [(0, 0), (1, 1)])
     t3 = time.perf_counter()
@@ -521,7 +603,7 @@ def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: 
     filled = np.empty((hr, wroi), np.float32)
 
     def select(a: int, b: int) -> None:
-        select_rows(vols[0], vols[1], m8, dmin, a, b, disp, rdisp, best, marg,
+        select_rows(vols[0], vols[1], m8, dmin, n_real, a, b, disp, rdisp, best, marg,
                     p.subpixel == "equiangular")
         if p.lr_tolerance_px >= 0:
             lr_consistency(disp, rdisp, dmin, float(p.lr_tolerance_px), a, b, ok)
@@ -529,9 +611,12 @@ def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: 
             ok[a:b] = np.isfinite(disp[a:b])
 
     run(select, bands)
+    disp[disp > dmax + 0.5] = np.nan        # a padding candidate won: nothing real matched
+    t3b = time.perf_counter()
     if p.subpixel_window_px > 0:
         rad = p.subpixel_window_px // 2
-        run(lambda a, b: refine_subpixel(cost, disp, m8, dmin, rad, a, b), bands)
+        run(lambda a, b: refine_subpixel(cost, disp, m8, dmin, n_real, rad, a, b), bands)
+    t3c = time.perf_counter()
     # kept: the left-right check holds and there is texture to match (a constant patch has
     # none: its winner is arbitrary); sure: also a clear margin over the second best
     kept = ok.astype(bool)
@@ -556,14 +641,15 @@ def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: 
     sure_full = np.zeros((h, w), bool)
     sure_full[y0:y1, x0:x1] = sure
     ms = {"filters": (t1 - t0) * 1e3, "cost": (t2 - t1) * 1e3,
-          "aggregate": (t3 - t2) * 1e3, "select": (t4 - t3) * 1e3}
+          "aggregate": (t3 - t2) * 1e3, "select": (t3b - t3) * 1e3,
+          "subpixel": (t3c - t3b) * 1e3, "fill": (t4 - t3c) * 1e3}
     return SgmResult(out, conf, sure_full, ms)
 
 
 def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: int,
              dmax: int, roi: tuple[int, int, int, int], mask: NDArray[np.bool_] | None,
              invalid_l: NDArray[np.bool_] | None, invalid_r: NDArray[np.bool_] | None,
-             run: BandRunner, threads: int) -> SgmResult:
+             run: BandRunner, threads: int, ws: Workspace) -> SgmResult:
     """The match at half resolution, scaled back: each full-resolution pixel takes its
     reduced pixel's estimate (bilinear where the four nearest agree within 1 reduced px,
     nearest otherwise, so depth edges stay sharp and never mix)."""
@@ -579,36 +665,28 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
     lo, hi = int(np.floor(dmin / 2)), int(np.ceil(dmax / 2))
     lo, hi = max(lo, r_roi[2] - ws + 1), min(hi, r_roi[3] - 1)
     t1 = time.perf_counter()
-    res = _full(bank, p, gl, gr, lo, hi, r_roi, rm, il, ir, run, threads)
+    # the subpixel re-fit does not pay at half resolution (bad-2 on the tuning pairs
+    # 2.59 % without, 2.73 % with, at ~4 ms)
+    res = _full(bank, dataclasses.replace(p, subpixel_window_px=0), gl, gr, lo, hi, r_roi, rm,
+                il, ir, run, threads, ws)
     t2 = time.perf_counter()
-    d2 = res.disparity * np.float32(2.0)
-    near = cv2.resize(d2, (w, h), interpolation=cv2.INTER_NEAREST)
-    lin = cv2.resize(np.nan_to_num(d2, nan=0.0), (w, h), interpolation=cv2.INTER_LINEAR)
-    nan_near = cv2.resize(np.isnan(d2).astype(np.uint8), (w, h),
-                          interpolation=cv2.INTER_LINEAR) > 0
-    spread = cv2.dilate(np.nan_to_num(d2, nan=-1e6), np.ones((2, 2), np.uint8)) - \
-        cv2.erode(np.nan_to_num(d2, nan=1e6), np.ones((2, 2), np.uint8))
-    smooth = cv2.resize((spread <= 2.0).astype(np.uint8), (w, h),
-                        interpolation=cv2.INTER_NEAREST) > 0
-    disp = np.where(smooth & ~nan_near, lin, near).astype(np.float32)
-    conf = cv2.resize(res.confidence, (w, h), interpolation=cv2.INTER_NEAREST)
-    sure = cv2.resize(res.sure.astype(np.uint8), (w, h),
-                      interpolation=cv2.INTER_NEAREST).astype(bool)
-    outside = ~np.isfinite(disp) | (disp < dmin) | (disp > dmax)
-    keep = np.zeros((h, w), bool)
-    keep[y0:y1, x0:x1] = True
+    keep = np.zeros((h, w), np.uint8)
+    keep[y0:y1, x0:x1] = 1
     if mask is not None:
         keep &= mask
     if invalid_l is not None:
         keep &= ~invalid_l
-    drop = outside | ~keep
-    disp[drop] = np.nan
-    conf[drop] = 0.0
-    sure &= ~drop
+    disp = np.empty((h, w), np.float32)
+    conf = np.empty((h, w), np.float32)
+    sure = np.empty((h, w), np.uint8)
+    d2 = res.disparity * np.float32(2.0)
+    s2 = res.sure.astype(np.uint8)
+    run(lambda a, b: upsample_rows(d2, res.confidence, s2, keep, float(dmin), float(dmax), a,
+                                   b, disp, conf, sure), _bands(h, threads))
     ms = dict(res.stage_ms)
     ms["filters"] += (t1 - t0) * 1e3
-    ms["select"] += (time.perf_counter() - t2) * 1e3
-    return SgmResult(disp, conf, sure, ms)
+    ms["upsample"] = (time.perf_counter() - t2) * 1e3
+    return SgmResult(disp, conf, sure.astype(bool), ms)
 
 
 def _reduce_bool(a: NDArray[np.bool_], shape: tuple[int, int], any_: bool
