@@ -42,6 +42,7 @@ uniform int u_max_steps;
 uniform int u_refine_steps;
 uniform float u_visible_eps;
 uniform float u_edge_eps;
+uniform float u_carve_margin;
 uniform float u_blend_power;
 uniform float u_fade_cos_zero;     // cos(view ray, camera ray) at which a face stops counting
 uniform float u_fade_cos_full;     // ... and from which it counts fully
@@ -76,9 +77,10 @@ bool inside(float t) {
     bool constrained = false;
     for (int i = 0; i < N_FACES; ++i) {
         float own;
-        float hs = stored_height(i, t, i >= u_n_facing, own);
+        bool carver = i >= u_n_facing;
+        float hs = stored_height(i, t, carver, own);
         if (hs < -5.0) continue;
-        if (own > hs) return false;
+        if (own > hs + (carver ? u_carve_margin : 0.0)) return false;
         constrained = true;
     }
     return constrained;
@@ -187,7 +189,7 @@ void main() {
         }
         col /= cw;                                    // cw > 0: the nearest texel counts
         if (fade > 0.0) {
-            float w = pow(cosv, u_blend_power) * fade * cw;
+            float w = pow(cosv, u_blend_power) * fade * cw * (1.0 - max(gap, 0.0) / u_visible_eps);
             acc += w * col;
             wsum += w;
         } else if (cosv > seen_cos) {

@@ -101,10 +101,11 @@ class ReliefConfig:
     min_steps: int = 12
     max_steps: int = 64
     refine_steps: int = 6
-    #: a face sees the hit when a texel next to its projection stores the hit's own height
-    #: within this (height01 units, 2 e = the box depth: 0.007 = 8 mm in the 1.2 m box);
-    #: 0.03 let faces occluded by a surface 3 cm nearer paint it
-    visible_eps: float = 0.007
+    #: a face sees the hit when the texel it projects to stores the hit's own height within
+    #: this (height01 units, 2 e = the box depth: 0.012 = 14 mm in the 1.2 m box), its
+    #: weight falling linearly with the gap; 0.03 let faces occluded by a surface 3.6 cm
+    #: nearer paint it
+    visible_eps: float = 0.012
     #: texels around a projection whose heights differ more than this from the nearest
     #: one's lie across a depth edge: left out of the colour's bilinear filter
     edge_eps: float = 0.015
@@ -116,6 +117,12 @@ class ReliefConfig:
     #: volume the facing cameras cannot see through (the gap between the legs seen between
     #: two pairs); they never colour a point they see from behind (the fade below)
     march_all_faces: bool = True
+    #: a face facing away carves a point only when it lies this far (height01; 0.05 = 6 cm)
+    #: in front of its surface, so mostly with its silhouette: its estimated depth, noisy
+    #: where it sees the surface the viewer sees edge-on, must not eat that surface (bench
+    #: render, estimated relief on a pair: 30.8 dB with 0, 32.3 with 0.05, 33.0 without
+    #: carving; true relief between pairs 32.4, 32.3, 31.0)
+    carve_margin: float = 0.05
     #: a face's colour weight fades from full at this angle between the view ray and the
     #: face camera's ray ...
     fade_full_deg: float = 65.0
@@ -633,6 +640,7 @@ class ReliefRenderer:
         self._set(prog, "u_refine_steps", int(cfg.refine_steps))
         self._set(prog, "u_visible_eps", float(cfg.visible_eps))
         self._set(prog, "u_edge_eps", float(cfg.edge_eps))
+        self._set(prog, "u_carve_margin", float(cfg.carve_margin))
         self._set(prog, "u_blend_power", float(cfg.blend_power))
         self._set(prog, "u_fade_cos_full", math.cos(math.radians(cfg.fade_full_deg)))
         self._set(prog, "u_fade_cos_zero", math.cos(math.radians(cfg.fade_zero_deg)))
