@@ -16,10 +16,11 @@ one waits, and one beyond the backlog is gone, so the lag after a stall stays bo
 (skipped sets are counted); ``wait_newer`` jumps straight to the newest. Frames for a
 trigger index at or below the front's are dropped and counted (never shown after newer
 ones). With ``start_gate`` (the server's choice) no front exists before every pair has
-delivered a frame: a first picture that shows the whole object, not one face while the other
-clients are still starting. Frames that arrive before the gate opens are dropped as
-``before_start`` (only sets from the last pair's first frame on are assembled); if a pair
-has not delivered ``start_timeout_s`` after the first frame arrived, the gate opens without
+delivered a frame (with ``start_settle_s``: consecutive frames for that long, so a client
+still warming up is not taken for a live one): a first picture that shows the whole object,
+not one face while the other clients are still starting. Frames that arrive before the gate
+opens are dropped as ``before_start`` (sets are assembled from the frame that opened it on);
+if a pair has not arrived ``start_timeout_s`` after the first frame, the gate opens without
 it.
 Every frame the buffer does not hand to the renderer is reported to ``on_drop(pair, reason)``
 once, with reason ``before_start``, ``late``, ``duplicate``, ``superseded`` (its set was
@@ -134,7 +135,7 @@ class DualBuffer:
     def __init__(self, pairs: Sequence[str], deadline_s: float, *,
                  dead_after_misses: int = 3, backlog: int = 4, catch_up_s: float = 0.1,
                  hold_s: float | None = None, start_gate: bool = False,
-                 start_timeout_s: float = 30.0,
+                 start_settle_s: float = 0.0, start_timeout_s: float = 30.0,
                  on_drop: Callable[[str, str], None] | None = None,
                  on_start: Callable[[], None] | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
@@ -171,6 +172,10 @@ class DualBuffer:
             raise ConfigError(f"the start timeout must be positive, got {start_timeout_s} s")
         self._gate_open = not start_gate
         self._arrived: set[str] = set()
+        if start_settle_s < 0:
+            raise ConfigError(f"the start settle time must be >= 0, got {start_settle_s} s")
+        self.start_settle_ns = int(start_settle_s * 1e9)
+        self._run: dict[str, tuple[int, int]] = {}   # pair -> (last index, capture_ns of run)
         self._first_ns: int | None = None
         self.start_timeout_ns = int(start_timeout_s * 1e9)
         self._on_drop = on_drop
@@ -205,7 +210,7 @@ class DualBuffer:
             self._unexpect(pair, trigger_index)
             frames[pair] = PairFrame(pair, trigger_index, payload, capture_ns, now)
             if not self._gate_open:
-                self._arrived.add(pair)
+                self._settling(pair, trigger_index, capture_ns)
                 self._first_ns = now if self._first_ns is None else self._first_ns
                 self._prune_before_start(pair, trigger_index)
                 if not self._check_gate(now, trigger_index):
@@ -360,6 +365,16 @@ class DualBuffer:
         for index in self._open:
             self._opened_ns[index] = max(self._opened_ns.get(index, now), now)
         return True
+
+    def _settling(self, pair: str, index: int, capture_ns: int) -> None:
+        """A pair has arrived once it delivered consecutive frames for ``start_settle_s`` of
+        capture time (a client still starting up — compiling, warming caches — skips
+        frames, and its run starts again)."""
+        last = self._run.get(pair)
+        run_start = last[1] if last is not None and index == last[0] + 1 else capture_ns
+        self._run[pair] = (index, run_start)
+        if capture_ns - run_start >= self.start_settle_ns:
+            self._arrived.add(pair)
 
     def _prune_before_start(self, pair: str, index: int) -> None:
         """While the gate is shut each pair keeps only its newest frame (a client that starts

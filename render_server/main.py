@@ -314,10 +314,11 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     def run_began() -> None:
         at_start.update({k: dict(v) for k, v in services.receiver.client_stats.items()})
 
-    # nothing is shown, saved or counted before every pair has delivered (the start gate)
+    # nothing is shown, saved or counted before every pair has delivered a second of
+    # consecutive frames (the start gate: a client compiling its kernels is still starting)
     buffer = DualBuffer(pairs, scene.server.swap_deadline_ms / 1e3,
                         catch_up_s=scene.server.catch_up_ms / 1e3, start_gate=True,
-                        on_drop=stats.dropped, on_start=run_began)
+                        start_settle_s=1.0, on_drop=stats.dropped, on_start=run_began)
     faces = FaceCache(scene)
     services = ServerServices(scene, opts, buffer, stats, faces)
     if opts.out is not None:

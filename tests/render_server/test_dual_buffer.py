@@ -330,6 +330,26 @@ def test_on_start_is_called_once_when_the_gate_opens() -> None:
     assert started == [0] and buf.started   # called when it opened, exactly once
 
 
+def test_a_pair_that_skips_frames_while_starting_has_not_arrived_yet() -> None:
+    clock, drops = FakeClock(), []
+    buf = _gated(PAIRS[:2], clock, drops, start_settle_s=0.1)
+    ms = 1_000_000
+    for k in range(0, 20):           # front streams steadily, 10 ms apart
+        buf.put("front", k, f"f{k}", k * 10 * ms)
+    buf.put("right", 0, "r0", 0)     # right's first frame, then a warm-up stall
+    for k in (9, 10, 14, 15, 16):    # skips: its run starts again at 9 and at 14
+        buf.put("right", k, f"r{k}", k * 10 * ms)
+    assert buf.waiting_for() == ("right",)
+    for k in range(17, 25):
+        buf.put("front", k, f"f{k}", k * 10 * ms)
+        buf.put("right", k, f"r{k}", k * 10 * ms)
+    # right arrived at 24 (100 ms of consecutive frames from 14): sets from 24 on are shown
+    fs = buf.wait_next(-1, timeout_s=0)
+    assert buf.started and fs is not None and fs.trigger_index == 24 and fs.complete
+    with pytest.raises(ConfigError, match="settle"):
+        DualBuffer(PAIRS[:1], 0.05, start_gate=True, start_settle_s=-1)
+
+
 def test_first_set_deadline_counts_from_the_gate() -> None:
     clock, drops = FakeClock(), []
     buf = _gated(PAIRS[:2], clock, drops)
