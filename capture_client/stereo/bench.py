@@ -400,12 +400,20 @@ def _bm_block(rows: int) -> int:
 
 
 def reduced_level(preset: str) -> int:
-    """How many times ``preset`` may halve the images before matching (0 = full resolution)."""
+    """How many times ``preset`` may halve the images before matching (0 = full resolution),
+    read from its public config: coarse-to-fine with ``fine_level`` > 0, or semi-global
+    aggregation with a cell budget (``sgm_max_cells``: above it the pair is matched once
+    pyrDown-ed). Whether a given frame is reduced depends on its size and range, so the
+    reduced SGBM row is added wherever the preset may reduce."""
     from capture_client.stereo import PRESETS
     cfg = PRESETS[preset]
-    if getattr(cfg, "coarse_to_fine", "off") == "off":
-        return 0
-    return int(getattr(cfg, "fine_level", 0) or 0)
+    level = 0
+    if getattr(cfg, "coarse_to_fine", "off") != "off":
+        level = int(getattr(cfg, "fine_level", 0) or 0)
+    if getattr(cfg, "aggregation", "window") == "sgm" and (getattr(cfg, "sgm_max_cells", 0)
+                                                           or 0) > 0:
+        level = max(level, 1)
+    return level
 
 
 def make_methods(presets: Sequence[str], use_roi: bool) -> list[Method]:
