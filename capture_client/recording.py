@@ -9,7 +9,8 @@ Two ways to fill a recording:
   and the instant it was encoded for sending, so a replay keeps the capture -> send interval
   (latency from the capture instant); frames the client lost (camera, busy, stale) are
   missing from the file, and its final counters are appended as a ClientStats record so a
-  replay can say where they went;
+  replay can say where they went. The client warms up first (a short run recorded nowhere),
+  so the recording does not hold its start-up;
 - ``--depth gt``: for benchmarks of the network and the server alone, the synthetic scene's
   exact relief is encoded directly (no stereo), so a small machine can record five
   720x576 pairs quickly. Records are stamped at the scene's frame period with send =
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 import time
 from collections.abc import Sequence
@@ -119,10 +121,16 @@ def main(argv: Sequence[str]) -> int:
 def record_pipeline(scene: SceneConfig, face: str, out: Path, frames: int, *,
                     size: tuple[int, int] | None = None, preset: str | None = None,
                     workers: int = 2, stereo_threads: int = 1, server: str | None = None,
-                    cache_dir: Path | None = None, synthetic_frames: int | None = None
-                    ) -> dict[str, Any]:
+                    cache_dir: Path | None = None, synthetic_frames: int | None = None,
+                    warmup_frames: int = 12) -> dict[str, Any]:
     """Record ``frames`` camera pairs of ``face`` through the real client; its final
-    counters are appended to the recording (a ClientStats record) and returned."""
+    counters are appended to the recording (a ClientStats record) and returned.
+
+    A short run of ``warmup_frames`` goes first in the same process, recorded nowhere: the
+    stereo kernels compile on a client's first frames (over a second here), and a recording
+    should show the client at work, as a studio's clients are after their first seconds."""
+    import tempfile
+
     from capture_client.main import CaptureClient, ClientOptions
     from capture_client.sources.synthetic import default_cache_dir
     opts = ClientOptions(server=server, frames=frames, size=size,
@@ -130,7 +138,13 @@ def record_pipeline(scene: SceneConfig, face: str, out: Path, frames: int, *,
                          workers=max(1, workers), stereo_threads=max(1, stereo_threads),
                          record=out, stats_out=None, cache_dir=cache_dir or default_cache_dir(),
                          synthetic_frames=synthetic_frames or min(frames, 50),
-                         local_clock=server is None)
+                         local_clock=True)
+    if warmup_frames > 0:
+        with tempfile.TemporaryDirectory() as tmp:
+            warm = dataclasses.replace(opts, frames=warmup_frames,
+                                       record=Path(tmp) / "warmup.relrec")
+            asyncio.run(CaptureClient(scene, face, warm).run())
+    opts = dataclasses.replace(opts, local_clock=server is None)
     result = asyncio.run(CaptureClient(scene, face, opts).run())
     counters = {k: v for k, v in result.items()
                 if isinstance(v, int | float) and not isinstance(v, bool)}
