@@ -93,9 +93,9 @@ LOOKS: dict[str, Look] = {look.name: look for look in (
     _look("breton_stripes", "striped long-sleeved top, jeans, long hair; soft light",
           _SOFT, _SCREEN, shirt_style="stripes", trousers_style="denim", skin_style="skin",
           shoes_style="plain", sleeves="long", hair="long", folds=0.6),
-    _look("double_denim", "denim shirt, jeans, short hair; hard light, strong spill",
+    _look("double_denim", "denim shirt, jeans, short hair; hard light, uneven screen",
           _HARD, _SCREEN, shirt_style="denim", trousers_style="denim", skin_style="skin",
-          shoes_style="plain", sleeves="long", hair="short", folds=0.7, screen_spill=0.15,
+          shoes_style="plain", sleeves="long", hair="short", folds=0.7,
           screen_unevenness=0.12),
     _look("check_shorts", "checked short-sleeved shirt, plain shorts, bare shins, short "
           "hair; soft light", _SOFT, _SCREEN, shirt_style="check", trousers_style="plain",
