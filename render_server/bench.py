@@ -5,14 +5,20 @@ with 1, 4 and 5 faces of the five-pair scene (faces carry their silhouette crop,
 server's do), on whatever GL the EGL context gets (Mesa llvmpipe on a CPU machine), with
 the in-run baseline of the whole-box proxy (proxy='box') beside the tight proxy, and the
 process CPU time per frame (less sensitive to a shared machine than wall time). Quality:
-PSNR and SSIM over the object's bounding region of novel views at azimuths on and between
-the four pairs, against the synthetic walker's exact render of the same virtual camera on
-the same plate, with ground-truth relief (depth='gt') and with relief estimated by the
-client's chain (matte, stereo core, post-processing, wire codecs; depth='estimated'), each
-marched in the input cameras' frusta (projection='frustum', the renderer's way) and, for
-ground truth, also as orthographic height fields per face (projection='ortho', DESIGN.md
-step 9's alternative). Writes the bench JSON, a plot, and a picture grid (ground truth |
-ours | error x4) a person can look at.
+PSNR and SSIM of novel views at azimuths on and between the four pairs against the
+synthetic walker's exact render of the same virtual camera on the same plate, scored over
+the object itself (``region: "object"``: the union of the true silhouette and the pixels
+the renderer drew the object on, so both a missed limb and a phantom one count), with the
+old figure over that region's bounding rectangle beside it (``psnr_bbox_db``, mostly
+plate). With ground-truth relief (depth='gt') and with the relief the product's real path
+estimates (depth='estimated'): each pair's raw camera frames, rendered as the synthetic
+camera source renders them, through the client's own ``PairProcessor`` (rectify, matte,
+stereo core, post-processing, relief, encode), the wire, and the server's decode and face
+building. Each marched in the input cameras' frusta (projection='frustum', the renderer's
+way) and, for ground truth, also as orthographic height fields per face
+(projection='ortho', DESIGN.md step 9's alternative). Writes the bench JSON, a plot, and a
+picture grid (ground truth | ours | error x4, missed object red, phantom green) a person
+can look at.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from common import wire
 from common.bench import format_table, time_call, write_report
 from common.camera import PinholeCamera
 from common.cli import summary
+from common.errors import ConfigError
 from common.geometry import StereoRig, scene_rigs
 from common.scene import SceneConfig, load_scene
 from render_server.render import (
@@ -68,46 +75,45 @@ def ground_truth_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
 
 def estimated_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
                     ) -> list[FaceTexture] | None:
-    """Faces as the server gets them from the clients: each pair's rendered, rectified
-    stereo frame (with sensor noise) through the client's chain — blue-screen matte,
-    filter-bank stereo, post-processing, relief height, wire packet — decoded the way the
-    ingest does. None when the capture client is not installed. (The bench may use the
-    client package; the server itself never imports it.)"""
+    """Faces as the server gets them from the clients, through the product's real path:
+    each pair's raw (unrectified) left and right frames at ``time_s``, rendered the way the
+    synthetic camera source renders them (sensor noise included), through the client's
+    ``PairProcessor.process`` (rectify, blue-screen matte, stereo core, post-processing,
+    relief height, wire packet), parsed and decoded as the ingest does and turned into a
+    face by the server's ``FaceCache``. None when the capture client is not installed.
+    (The bench may use the client package; the server itself never imports it.)"""
     try:
         from capture_client.pipeline import PairProcessor, PipelineConfig
-        from common.groundtruth import stereo_sample
     except ImportError as exc:
         log.warning("estimated depth skipped: %s", exc)
         return None
+    from common.groundtruth import walker_for
+    from render_server.ingest import IngestedFrame
+    from render_server.main import FaceCache
+
+    walker = walker_for(scene)
+    cache = FaceCache(scene)
     faces = []
     for pair in scene.pairs:
-        s = stereo_sample(scene, pair.face, time_s, size=size, noise=True)
-        rig: StereoRig = s.rig
+        rig = StereoRig.from_pair(pair, scene, size=size)
+        left, right = (walker.render(cam, time_s, anchor_camera=rig.left).colour
+                       for cam in (rig.left, rig.right))
         proc = PairProcessor(rig, PipelineConfig())
         try:
-            # PairProcessor.process minus rectification (the sample is rectified already)
-            proc.matte.fit(s.left)
-            matte = proc.matte.apply(s.left)
-            sil = np.asarray(matte.silhouette, dtype=bool)
-            res = proc.matcher.match_full(s.left, s.right, proc.dmin, proc.dmax, mask=sil)
-            disparity = proc.postprocessor(res.disparity, sil).disparity
+            out = proc.process(left, right, trigger_index=0, capture_ns=0)
         finally:
             proc.close()
-        h = rig.disparity_to_height(disparity)
-        h[~sil] = np.nan
-        pkt = wire.FramePacket.from_images(
-            pair=pair.face, trigger_index=0, capture_ns=0, send_ns=0,
-            calibration_id=rig.calibration_id, bgr=np.ascontiguousarray(matte.object_bgr),
-            mask=sil, height01=h, quality=proc.config.jpeg_quality)
-        img = wire.parse(pkt.serialize()).decode()  # type: ignore[union-attr]
-        faces.append(FaceTexture(camera=rig.rect_left, colour=img.bgr, alpha=img.mask,
-                                 height01=img.height01.astype(np.float32, copy=False),
-                                 face=pair.face, box=scene.box, crop=img.crop))
+        msg = wire.parse(out.packet.serialize())
+        assert isinstance(msg, wire.FramePacket)
+        faces.append(cache.face(IngestedFrame(
+            pair=msg.pair, trigger_index=msg.trigger_index, capture_ns=msg.capture_ns,
+            receive_ns=msg.send_ns, calibration_id=msg.calibration_id, image=msg.decode())))
     return faces
 
 
-def _ssim(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
-    """Mean SSIM (Wang et al. 2004, Gaussian 11x11, sigma 1.5) of two grey images 0-255."""
+def _ssim_map(a: NDArray[np.floating], b: NDArray[np.floating]) -> NDArray[np.float64]:
+    """Per-pixel SSIM (Wang et al. 2004, Gaussian 11x11, sigma 1.5) of two grey images
+    0-255, (H, W) float."""
     c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
     blur = lambda x: cv2.GaussianBlur(x, (11, 11), 1.5)  # noqa: E731
     mu_a, mu_b = blur(a), blur(b)
@@ -116,43 +122,99 @@ def _ssim(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
     sab = blur(a * b) - mu_a * mu_b
     num = (2 * mu_a * mu_b + c1) * (2 * sab + c2)
     den = (mu_a ** 2 + mu_b ** 2 + c1) * (saa + sbb + c2)
-    return float(np.mean(num / den))
+    return np.asarray(num / den, np.float64)
+
+
+def object_region(truth_silhouette: NDArray[np.bool_], rendered_depth_m: NDArray[np.floating]
+                  ) -> NDArray[np.bool_]:
+    """The pixels a novel view is scored on: the union of the object's true silhouette in
+    the virtual view and the pixels the renderer drew the object on (finite depth), both
+    (H, W). A limb the render misses and a phantom it draws outside the object both count."""
+    sil = np.asarray(truth_silhouette, dtype=bool)
+    depth = np.asarray(rendered_depth_m)
+    if sil.shape != depth.shape:
+        raise ConfigError(f"object region: silhouette is {sil.shape}, rendered depth is "
+                          f"{depth.shape}; render the view at the truth's size")
+    return sil | np.isfinite(depth)
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewQuality:
+    """How close a rendered view is to the truth: PSNR (dB) and mean SSIM over the object
+    region, PSNR over its bounding rectangle (8 px margin), and the region's size (px)."""
+
+    psnr_db: float
+    ssim: float
+    psnr_bbox_db: float
+    region_px: int
+
+
+def _psnr(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
+    mse = float(np.mean((a - b) ** 2))
+    return 99.0 if mse == 0 else float(10 * np.log10(255.0 ** 2 / mse))
 
 
 def view_quality(ours_bgr: NDArray[np.uint8], gt_bgr: NDArray[np.uint8],
-                 region: NDArray[np.bool_]) -> tuple[float, float]:
-    """(PSNR dB, SSIM) over the bounding rectangle of ``region`` (8 px margin)."""
+                 region: NDArray[np.bool_]) -> ViewQuality:
+    """Score ``ours_bgr`` against ``gt_bgr`` (both (H, W, 3) uint8) over ``region`` ((H, W)
+    bool, ``object_region``): PSNR over the region's pixels (all three channels), SSIM of
+    the grey images averaged over the region's pixels (windows may reach outside it), and
+    the PSNR over its bounding rectangle. NaN figures for an empty region."""
+    if ours_bgr.shape != gt_bgr.shape or gt_bgr.shape[:2] != region.shape:
+        raise ConfigError(f"view quality: ours {ours_bgr.shape}, truth {gt_bgr.shape}, "
+                          f"region {region.shape} must be the same size")
     ys, xs = np.nonzero(region)
     if len(ys) == 0:
-        return float("nan"), float("nan")
+        return ViewQuality(float("nan"), float("nan"), float("nan"), 0)
+    a = ours_bgr.astype(np.float64)
+    b = gt_bgr.astype(np.float64)
+    psnr = _psnr(a[region], b[region])
+    ga = cv2.cvtColor(ours_bgr, cv2.COLOR_BGR2GRAY).astype(np.float64)
+    gb = cv2.cvtColor(gt_bgr, cv2.COLOR_BGR2GRAY).astype(np.float64)
+    ssim = float(np.mean(_ssim_map(ga, gb)[region]))
     m = 8
     y0, y1 = max(0, ys.min() - m), min(region.shape[0], ys.max() + m + 1)
     x0, x1 = max(0, xs.min() - m), min(region.shape[1], xs.max() + m + 1)
-    a = ours_bgr[y0:y1, x0:x1].astype(np.float64)
-    b = gt_bgr[y0:y1, x0:x1].astype(np.float64)
-    mse = float(np.mean((a - b) ** 2))
-    psnr = 99.0 if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
-    ga = cv2.cvtColor(ours_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float64)
-    gb = cv2.cvtColor(gt_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float64)
-    return psnr, _ssim(ga, gb)
-
+    return ViewQuality(psnr_db=psnr, ssim=ssim, psnr_bbox_db=_psnr(a[y0:y1, x0:x1],
+                                                                    b[y0:y1, x0:x1]),
+                       region_px=int(region.sum()))
 
 
 def _quality_record(ctx: moderngl.Context, r: ReliefRenderer, view: PinholeCamera,
                     sil: NDArray[np.bool_], gt: NDArray[np.uint8], repeats: int,
                     **fields: Any) -> tuple[dict[str, Any], NDArray[np.uint8]]:
-    """Render ``view``, score it against the ground truth over the object's region and time
-    it: one 'quality' record (``fields`` name the configuration) and the rendered image."""
+    """Render ``view``, score it against the ground truth over the object and time it: one
+    'quality' record (``fields`` name the configuration) and the picture-grid row."""
     ours = _render(r, view)
     covered = np.isfinite(r.read_depth_m())
-    psnr, ssim = view_quality(ours, gt, sil | covered)
+    q = view_quality(ours, gt, object_region(sil, r.read_depth_m()))
     ms, _, cpu_ms = _frame_times(ctx, r, view, repeats)
     rec = {"kind": "quality", "width": r.width, "height": r.height, **fields,
-           "active_faces": len(r.active_faces(view)), "proxy": "tight",
-           "psnr_db": psnr, "ssim": ssim, "ms_median": ms, "cpu_ms_median": cpu_ms,
+           "active_faces": len(r.active_faces(view)), "proxy": "tight", "region": "object",
+           "psnr_db": q.psnr_db, "ssim": q.ssim, "psnr_bbox_db": q.psnr_bbox_db,
+           "region_px": q.region_px, "missed_px": int((sil & ~covered).sum()),
+           "phantom_px": int((covered & ~sil).sum()), "ms_median": ms, "cpu_ms_median": cpu_ms,
            "fps": 1e3 / ms,
            "coverage_iou": float((sil & covered).sum() / max(1, (sil | covered).sum()))}
-    return rec, ours
+    return rec, _grid_row(gt, ours, sil, covered,
+                          f"{fields.get('depth')} {fields.get('projection')} az "
+                          f"{fields.get('azimuth_deg'):g}: {q.psnr_db:.1f} dB over the object")
+
+
+def _grid_row(gt: NDArray[np.uint8], ours: NDArray[np.uint8], sil: NDArray[np.bool_],
+              covered: NDArray[np.bool_], title: str) -> NDArray[np.uint8]:
+    """ground truth | ours | error x4 with the missed object red and the phantom green."""
+    err = np.clip(np.abs(ours.astype(int) - gt.astype(int)) * 4, 0, 255).astype(np.uint8)
+    err[sil & ~covered] = (0, 0, 255)
+    err[covered & ~sil] = (0, 255, 0)
+    row = np.concatenate([gt, ours, err], axis=1)
+    cv2.putText(row, title, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                cv2.LINE_AA)
+    cv2.putText(row, "ground truth | ours | error x4 (missed red, phantom green)",
+                (6, gt.shape[0] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (200, 200, 200), 1,
+                cv2.LINE_AA)
+    return row
+
 
 def _render(renderer: ReliefRenderer, view: Any) -> NDArray[np.uint8]:
     renderer.render(view)
@@ -204,11 +266,11 @@ def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int
             for n in counts:
                 r.set_faces(faces[:n])
                 ours = _render(r, view)
-                region = truth.silhouette | np.isfinite(r.read_depth_m())
-                psnr, ssim = view_quality(ours, gt, region)
+                region = object_region(truth.silhouette, r.read_depth_m())
+                q = view_quality(ours, gt, region)
                 if proxy == "tight" and scale == 1.0:
                     full[n] = ours
-                psnr_full = view_quality(ours, full[n], region)[0] if n in full else \
+                psnr_full = view_quality(ours, full[n], region).psnr_db if n in full else \
                     float("nan")
                 ms, spread, cpu_ms = _frame_times(ctx, r, view, repeats)
                 t0 = time.perf_counter()
@@ -218,7 +280,8 @@ def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int
                             "active_faces": len(r.active_faces(view)), "proxy": proxy,
                             "render_scale": scale, "psnr_vs_full_db": psnr_full,
                             "projection": "frustum", "azimuth_deg": az, "elevation_deg": el,
-                            "depth": "gt", "psnr_db": psnr, "ssim": ssim, "ms_median": ms,
+                            "depth": "gt", "region": "object", "psnr_db": q.psnr_db,
+                            "ssim": q.ssim, "psnr_bbox_db": q.psnr_bbox_db, "ms_median": ms,
                             "ms_spread": spread, "cpu_ms_median": cpu_ms, "fps": 1e3 / ms,
                             "upload_ms_per_face": upload_ms,
                             "gl_renderer": ctx.info["GL_RENDERER"]})
@@ -259,19 +322,12 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
         r.set_faces(faces)
         for az in azimuths:
             view, sil, gt = truths[az]
-            rec, ours = _quality_record(ctx, r, view, sil, gt, repeats, faces=len(faces),
+            rec, row = _quality_record(ctx, r, view, sil, gt, repeats, faces=len(faces),
                                         render_scale=1.0, projection=projection,
                                         azimuth_deg=az, depth=depth,
                                         convert_ms_per_face=ortho_ms
                                         if projection == "ortho" else 0.0)
             records.append(rec)
-            psnr = rec["psnr_db"]
-            err = np.clip(np.abs(ours.astype(int) - gt.astype(int)) * 4, 0, 255).astype(np.uint8)
-            row = np.concatenate([gt, ours, err], axis=1)
-            cv2.putText(row, f"{depth} {projection} az {az:g}: {psnr:.1f} dB", (6, 18),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-            cv2.putText(row, "ground truth | ours | error x4", (6, h - 8),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.4, (200, 200, 200), 1, cv2.LINE_AA)
             rows.append(row)
     r.release()
     # render_scale: ground-truth relief drawn smaller and upscaled, against the same truth
@@ -308,13 +364,14 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
     a.legend()
     for depth, projection in (("gt", "frustum"), ("gt", "ortho"), ("estimated", "frustum")):
         q = [x for x in results if x["kind"] == "quality" and x["depth"] == depth
-             and x["projection"] == projection]
+             and x["projection"] == projection and x.get("render_scale", 1.0) == 1.0]
         if q:
             b.plot([x["azimuth_deg"] for x in q], [x["psnr_db"] for x in q], "o-",
                    label=f"{depth} relief, {projection}")
-    b.axhline(30, color="r", ls="--", label="30 dB target")
+    b.axhline(30, color="r", ls="--", label="30 dB target (true relief)")
     b.set_xlabel("view azimuth (deg; pairs at 0 and 90)")
-    b.set_ylabel("PSNR over object region (dB)")
+    b.axhline(27, color="r", ls=":", label="27 dB target (estimated)")
+    b.set_ylabel("PSNR over the object (dB)")
     b.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -346,8 +403,8 @@ def main(argv: Sequence[str]) -> int:
                         "upload_ms_per_face"]))
     print()
     print(format_table(q, ["width", "height", "depth", "projection", "render_scale",
-                           "azimuth_deg", "psnr_db",
-                           "ssim", "coverage_iou", "ms_median", "convert_ms_per_face"]))
+                           "azimuth_deg", "region", "psnr_db", "ssim", "psnr_bbox_db",
+                           "missed_px", "phantom_px", "ms_median", "convert_ms_per_face"]))
     write_report(args.json, results, bench="render", gl_renderer=ctx.info["GL_RENDERER"],
                  quick=args.quick)
     grid_path = args.grid or (args.json.with_name(args.json.stem + "_grid.png")

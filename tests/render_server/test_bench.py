@@ -1,33 +1,142 @@
-"""``relief bench render`` pieces: the quality metric and the faces it renders."""
+"""``relief bench render`` pieces: the object region, the quality metric over it, the faces
+it renders (ground truth and the client's real path), and the quality a known-good render
+of the walker must keep."""
 
 from __future__ import annotations
 
+import dataclasses
+from functools import lru_cache
+
+import moderngl
 import numpy as np
 import pytest
 
-from common.scene import load_scene
-from render_server.bench import SCENES, ground_truth_faces, view_quality
+from common.errors import ConfigError
+from common.groundtruth import walker_for
+from common.scene import SceneConfig, load_scene
+from render_server.bench import (
+    SCENES,
+    estimated_faces,
+    ground_truth_faces,
+    object_region,
+    view_quality,
+)
+from render_server.render import ReliefRenderer, offscreen_target, orbit_camera
 
 
-def test_view_quality_psnr_and_ssim() -> None:
+@lru_cache(maxsize=1)
+def _scene() -> SceneConfig:
+    return load_scene(SCENES / "four_pairs.toml")
+
+
+def test_view_quality_is_over_the_region_and_its_rectangle() -> None:
     rng = np.random.default_rng(1)
     gt = rng.integers(0, 256, (64, 80, 3), dtype=np.uint8)
     region = np.zeros((64, 80), bool)
     region[20:40, 30:50] = True
-    assert view_quality(gt, gt, region) == (99.0, pytest.approx(1.0))
+    q = view_quality(gt, gt, region)
+    assert (q.psnr_db, q.psnr_bbox_db, q.region_px) == (99.0, 99.0, 400)
+    assert q.ssim == pytest.approx(1.0)
     noisy = np.clip(gt.astype(int) + rng.normal(0, 8, gt.shape), 0, 255).astype(np.uint8)
-    psnr, ssim = view_quality(noisy, gt, region)
-    assert 28.0 < psnr < 31.5          # sigma 8 noise: 20 log10(255 / 8) = 30.1 dB
-    assert 0.9 < ssim < 0.999
-    # only the region's bounding rectangle (+ 8 px) counts
-    far = gt.copy()
-    far[:5, :5] = 0
-    assert view_quality(far, gt, region)[0] == 99.0
-    assert np.isnan(view_quality(gt, gt, np.zeros((64, 80), bool))[0])
+    q = view_quality(noisy, gt, region)
+    assert 28.0 < q.psnr_db < 31.5          # sigma 8 noise: 20 log10(255 / 8) = 30.1 dB
+    assert 0.9 < q.ssim < 0.999
+    # errors outside the region: none in the object figure; in the rectangle's, those
+    # within 8 px of the region
+    off = gt.copy()
+    off[:5, :5] = 0                          # far away: neither
+    off[15:18, 30:50] = 0                    # in the rectangle's margin, outside the region
+    q = view_quality(off, gt, region)
+    assert q.psnr_db == 99.0 and q.ssim > 0.9
+    assert q.psnr_bbox_db < 30.0
+    assert np.isnan(view_quality(gt, gt, np.zeros((64, 80), bool)).psnr_db)
+    with pytest.raises(ConfigError, match="same size"):
+        view_quality(gt, gt, region[:10])
+
+
+def test_object_region_is_the_union_of_silhouette_and_coverage() -> None:
+    sil = np.zeros((6, 8), bool)
+    sil[1:4, 1:4] = True
+    depth = np.full((6, 8), np.inf)
+    depth[2:5, 2:6] = 3.0
+    region = object_region(sil, depth)
+    assert np.array_equal(region, sil | np.isfinite(depth))
+    assert region.sum() == 9 + 12 - 4
+    with pytest.raises(ConfigError, match="rendered depth"):
+        object_region(sil, depth[:3])
+
+
+@pytest.mark.gl
+def test_a_phantom_drawn_outside_the_silhouette_is_scored(gl_ctx: moderngl.Context) -> None:
+    """Faces whose silhouettes are 3 px too wide draw the walker fatter than it is: those
+    pixels lie outside the true silhouette, and the object region counts them (with the
+    plate they should show), so the score drops against the faithful faces' render."""
+    import cv2
+    scene = _scene()
+    w, h = 192, 160
+    faces = ground_truth_faces(scene, (w, h), 0.5)
+    kernel = np.ones((7, 7), np.uint8)
+    fat = []
+    for f in faces:
+        alpha = cv2.dilate(np.asarray(f.alpha, np.uint8), kernel).astype(bool)
+        grown = cv2.dilate(np.nan_to_num(f.height01, nan=-1.0), kernel)
+        height = np.where(np.isfinite(f.height01), f.height01, grown).astype(np.float32)
+        fat.append(dataclasses.replace(f, alpha=alpha, height01=np.where(alpha, height, np.nan)
+                                       .astype(np.float32), crop=None))
+    view = orbit_camera(scene.box, 45.0, 0.0, 3.5, w, h, 50.0)
+    truth = walker_for(scene).render(view, 0.5, noise=False)
+    plate = np.array(scene.background.plate_bgr, np.uint8)
+    gt = np.where(truth.silhouette[..., None], truth.colour, plate).astype(np.uint8)
+    fbo = offscreen_target(gl_ctx, w, h)
+    fbo.use()
+    r = ReliefRenderer(gl_ctx, w, h, scene.box, background=scene.background.plate_bgr)
+    scores = {}
+    for name, fs in (("faithful", faces), ("fat", fat)):
+        r.set_faces(fs)
+        r.render(view)
+        ours = r.read_rgb()[..., ::-1].copy()
+        depth = r.read_depth_m()
+        region = object_region(truth.silhouette, depth)
+        phantom = np.isfinite(depth) & ~truth.silhouette
+        scores[name] = (view_quality(ours, gt, region), phantom.sum(),
+                        view_quality(ours, gt, truth.silhouette).psnr_db)
+    r.release()
+    fbo.release()
+    (good, good_phantom, _), (bad, bad_phantom, bad_on_sil) = scores["faithful"], scores["fat"]
+    assert bad_phantom > 4 * max(good_phantom, 50)
+    assert bad.region_px >= int(truth.silhouette.sum()) + bad_phantom
+    # the phantom costs: scored over the silhouette only, most of that cost would be hidden
+    assert bad.psnr_db < good.psnr_db - 2.0
+    assert bad.psnr_db < bad_on_sil - 1.0
+
+
+@pytest.mark.gl
+def test_true_relief_between_pairs_keeps_its_quality(gl_ctx: moderngl.Context) -> None:
+    """The walker's ground-truth relief seen at 45 deg between two pairs, 360x288: over
+    the object at least 28 dB (this renderer: 28.9 dB; the blend of before, 2 faces
+    marched, 8 px steps, 3.6 cm visibility: 26.7 dB; resampling the inputs alone bounds
+    it near 29 dB at this size) and SSIM 0.9 (before: 0.876)."""
+    scene = _scene()
+    w, h = 360, 288
+    view = orbit_camera(scene.box, 45.0, 0.0, 3.5, w, h, 50.0)
+    truth = walker_for(scene).render(view, 0.5, noise=False)
+    plate = np.array(scene.background.plate_bgr, np.uint8)
+    gt = np.where(truth.silhouette[..., None], truth.colour, plate).astype(np.uint8)
+    fbo = offscreen_target(gl_ctx, w, h)
+    fbo.use()
+    r = ReliefRenderer(gl_ctx, w, h, scene.box, background=scene.background.plate_bgr)
+    r.set_faces(ground_truth_faces(scene, (w, h), 0.5))
+    r.render(view)
+    q = view_quality(r.read_rgb()[..., ::-1].copy(), gt,
+                     object_region(truth.silhouette, r.read_depth_m()))
+    r.release()
+    fbo.release()
+    assert q.psnr_db > 28.0, q
+    assert q.ssim > 0.9, q
 
 
 def test_ground_truth_faces_carry_their_crop() -> None:
-    scene = load_scene(SCENES / "four_pairs.toml")
+    scene = _scene()
     faces = ground_truth_faces(scene, (96, 80), 0.5)
     assert [f.face for f in faces] == [p.face for p in scene.pairs]
     for f in faces:
@@ -36,3 +145,23 @@ def test_ground_truth_faces_carry_their_crop() -> None:
         sil = np.asarray(f.alpha) != 0
         assert sil.sum() > 0 and sil[y:y + h, x:x + w].sum() == sil.sum()
         assert not sil[:, :x].any() and not sil[:y].any()
+
+
+def test_estimated_faces_come_through_the_client_path() -> None:
+    """Raw camera frames through the client's PairProcessor, the wire and the server's
+    face building: faces in the rectified left cameras whose silhouettes and relief match
+    the ground truth's (loosely: this is the stereo core's estimate at 192x160)."""
+    scene = _scene()
+    size = (192, 160)
+    est = estimated_faces(scene, size, 0.5)
+    assert est is not None
+    gt = ground_truth_faces(scene, size, 0.5)
+    for e, g in zip(est, gt, strict=True):
+        assert e.face == g.face
+        assert np.allclose(e.camera.K, g.camera.K) and np.allclose(e.camera.R, g.camera.R)
+        se, sg = np.asarray(e.alpha) != 0, np.asarray(g.alpha) != 0
+        assert (se & sg).sum() / (se | sg).sum() > 0.8
+        both = se & sg & np.isfinite(e.height01) & np.isfinite(g.height01)
+        assert both.sum() > 0.7 * sg.sum()
+        assert np.median(np.abs(e.height01[both] - g.height01[both])) < 0.03
+        assert e.crop is not None   # as the wire carries it

@@ -206,3 +206,36 @@ def test_face_from_depth_and_bad_inputs() -> None:
     with pytest.raises(ConfigError, match="unknown face"):
         FaceTexture(cam, np.zeros((N, N, 3), np.uint8), sil, np.zeros((N, N), np.float32),
                     "side", BOX)
+
+
+def _object_energy(r: ReliefRenderer, view: PinholeCamera) -> float:
+    """How much the drawn object changes the image: the sum over pixels of |image - bg|."""
+    r.render(view)
+    img = r.read_rgb()[..., ::-1].astype(float)
+    return float(np.abs(img - np.array(BG_BGR, float)).max(axis=-1).sum())
+
+
+def test_a_face_seen_at_grazing_angles_fades_out(gl_ctx) -> None:  # type: ignore[no-untyped-def]
+    """The lone face seen 84 deg off its camera (inside the fade's range, 65-85 deg) puts
+    almost nothing on screen: no texture stretched along its rays. The blend of before
+    drew the whole smear there (its energy was 105 % of the 30 deg view's)."""
+    renderer = ReliefRenderer(gl_ctx, N, N, BOX, background=BG_BGR)
+    fbo = offscreen_target(gl_ctx, N, N)
+    fbo.use()
+    renderer.set_faces([make_face()])
+    near = _object_energy(renderer, orbit_camera(BOX, 30.0, 0.0, 3.2, N, N, 32.0))
+    assert near > 1000 * 150                   # the object is there, at full strength
+    grazing = _object_energy(renderer, orbit_camera(BOX, 84.0, 0.0, 3.2, N, N, 32.0))
+    assert grazing < 0.05 * near
+    # and it fades in as the view turns towards the camera, not all at once
+    mid = _object_energy(renderer, orbit_camera(BOX, 75.0, 0.0, 3.2, N, N, 32.0))
+    assert 0.1 * near < mid < 0.8 * near
+    assert _object_energy(renderer, orbit_camera(BOX, 87.0, 0.0, 3.2, N, N, 32.0)) < 0.01 * near
+    renderer.release()
+    fbo.release()
+
+
+def test_fade_angles_are_checked() -> None:
+    from render_server.render import ReliefConfig
+    with pytest.raises(ConfigError, match="fade angles"):
+        ReliefConfig(fade_full_deg=80.0, fade_zero_deg=70.0)
