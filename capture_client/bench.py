@@ -146,8 +146,9 @@ async def _stream(cfg: PipelineConfig, rig: StereoRig,
 
     runner = make_runner(rig, cfg, send)
     try:
-        # warm-up: every worker processes a frame once (first-call allocations, the 'auto'
-        # key fit of its matte) before anything is timed
+        # warm-up as relief client does it, then every worker processes a real frame once
+        # (the 'auto' key fit of its matte) before anything is timed
+        await runner.warm_up()
         for i in range(runner.workers):
             left, right = frames[i % len(frames)]
             await runner.submit_wait(left, right, i, time.time_ns())

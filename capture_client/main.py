@@ -184,6 +184,10 @@ class CaptureClient:
                                  fps=float(self.scene.frames.fps), software="relief")
         if self.sender is not None:
             await self.sender.send_when_connected(hello.serialize())
+        # first-call costs (compiled kernels, buffers) before the cameras run, not as drops
+        t_warm = time.perf_counter()
+        await self.runner.warm_up()
+        log.info("pipeline warmed up in %.0f ms", (time.perf_counter() - t_warm) * 1e3)
         reporter = asyncio.create_task(self._report(hello))
         log.info("client '%s' streaming to %s (range %d..%d px, preset %s)", self.pair.face,
                  self.opts.server or "nowhere (recording only)", self.runner.processors[0].dmin,

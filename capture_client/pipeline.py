@@ -7,7 +7,8 @@ scene's disparity range, post-processing, disparity -> relief height of the pair
 and encoding into a wire ``FramePacket``. ``PipelineRunner`` overlaps it with capture and
 sending: at most ``workers`` pairs are in flight; a newer pair replaces one still waiting
 (latest wins, counted), so a slow stage drops frames instead of queueing without bound,
-and frames are sent in trigger order (an older one finishing late is dropped).
+and frames are sent in trigger order (a frame that finishes first waits for the older one
+still being processed rather than getting it dropped).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
@@ -263,6 +265,30 @@ class PairProcessor:
     def close(self) -> None:
         self.matcher.close()
 
+    def warm_up(self) -> None:
+        """Run stereo, post-processing, relief and encoding once on a made-up textured pair
+        (an object-sized ellipse at the middle of the range) so that first-call costs —
+        compiled kernels loading, buffers, thread pools — are paid before the cameras
+        start, not as dropped frames. The matte's key is left alone (it is fitted on the
+        first real frame)."""
+        h, w = self.rig.left.height, self.rig.left.width
+        rng = np.random.default_rng(0)
+        texture = cv2.GaussianBlur(rng.integers(0, 256, (h, w + 64), dtype=np.uint8), (3, 3), 0)
+        shift = int(np.clip((self.dmin + self.dmax) // 2, -32, 32))
+        left = cv2.cvtColor(np.ascontiguousarray(texture[:, 32:32 + w]), cv2.COLOR_GRAY2BGR)
+        right = cv2.cvtColor(np.ascontiguousarray(texture[:, 32 + shift:32 + shift + w]),
+                             cv2.COLOR_GRAY2BGR)
+        mask = np.zeros((h, w), np.uint8)
+        cv2.ellipse(mask, (w // 2, h // 2), (max(1, w // 10), max(1, h // 3)), 0, 0, 360, 1, -1)
+        sil = mask.astype(bool)
+        result = self.matcher.match_full(left, right, self.dmin, self.dmax, mask=sil)
+        disparity = self.postprocessor(result.disparity, sil).disparity
+        height = self.relief(disparity, sil)
+        wire.FramePacket.from_images(
+            pair=self.rig.face, trigger_index=0, capture_ns=0, send_ns=0,
+            calibration_id=self.rig.calibration_id, bgr=left, mask=sil, height01=height,
+            quality=self.config.jpeg_quality).serialize()
+
     def process(self, left_raw: NDArray[np.uint8], right_raw: NDArray[np.uint8], *,
                 trigger_index: int, capture_ns: int) -> ProcessedPair:
         ms: dict[str, float] = {}
@@ -324,7 +350,15 @@ def make_runner(rig: StereoRig, config: PipelineConfig,
 
 
 class PipelineRunner:
-    """Overlaps processing of consecutive pairs on ``workers`` threads, latest wins."""
+    """Overlaps processing of consecutive pairs on ``workers`` threads, latest wins, and
+    sends what they make in trigger order.
+
+    Each worker takes a whole pair-frame, so with two workers frame n+1 is matched while
+    frame n is still in post-processing or encoding. A frame that finishes before an older
+    one still in flight waits for it (a reorder step, at most one frame's processing time)
+    instead of overtaking it and getting the older one dropped as stale; the worker itself
+    is free again as soon as its frame is processed.
+    """
 
     def __init__(self, processors: list[PairProcessor],
                  send: Callable[[ProcessedPair], Awaitable[None]]) -> None:
@@ -339,10 +373,18 @@ class PipelineRunner:
         self._inflight = 0
         self._pending: tuple[NDArray[np.uint8], NDArray[np.uint8], int, int] | None = None
         self._last_sent = -1
+        self._order: deque[int] = deque()                      # launched, not yet sent
+        self._done: dict[int, ProcessedPair | None] = {}        # processed (None: failed)
+        self._send_lock = asyncio.Lock()
         self._tasks: set[asyncio.Task[None]] = set()
         self._idle = asyncio.Event()
         self._idle.set()
         self._slot = asyncio.Event()   # set whenever a worker may have come free
+
+    async def warm_up(self) -> None:
+        """Every processor's :meth:`PairProcessor.warm_up`, on the workers, in parallel."""
+        loop = asyncio.get_running_loop()
+        await asyncio.gather(*(loop.run_in_executor(None, p.warm_up) for p in self.processors))
 
     def submit(self, left: NDArray[np.uint8], right: NDArray[np.uint8], trigger_index: int,
                capture_ns: int) -> None:
@@ -369,6 +411,7 @@ class PipelineRunner:
                 capture_ns: int) -> None:
         self._inflight += 1
         self._idle.clear()
+        self._order.append(trigger_index)
         task = asyncio.create_task(self._work(left, right, trigger_index, capture_ns))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
@@ -377,37 +420,56 @@ class PipelineRunner:
                     capture_ns: int) -> None:
         loop = asyncio.get_running_loop()
         proc = self._free.pop()
+        out: ProcessedPair | None = None
         try:
-            try:
-                out = await loop.run_in_executor(
-                    None, lambda: proc.process(left, right, trigger_index=trigger_index,
-                                               capture_ns=capture_ns))
-            finally:
-                self._free.append(proc)
-            if trigger_index <= self._last_sent:
-                self.stats.dropped_stale += 1
-            else:
-                self._last_sent = trigger_index
-                self.stats.processed += 1
-                self.stats.add_stages(out.stage_ms)
-                await self.send(out)
+            out = await loop.run_in_executor(
+                None, lambda: proc.process(left, right, trigger_index=trigger_index,
+                                           capture_ns=capture_ns))
         except asyncio.CancelledError:
+            self._done[trigger_index] = None
             raise
         except Exception:
             self.stats.errors += 1
             log.exception("pair frame %d failed in the pipeline", trigger_index)
         finally:
+            self._free.append(proc)
             self._inflight -= 1
             if self._pending is not None:
                 pending, self._pending = self._pending, None
                 self._launch(*pending)
-            elif self._inflight == 0:
-                self._idle.set()
             self._slot.set()
+        self._done[trigger_index] = out
+        try:
+            await self._send_in_order()
+        finally:
+            if self._inflight == 0 and not self._order:
+                self._idle.set()
+
+    async def _send_in_order(self) -> None:
+        """Send every processed frame whose older ones are all sent (or failed)."""
+        async with self._send_lock:
+            while self._order and self._order[0] in self._done:
+                k = self._order.popleft()
+                out = self._done.pop(k)
+                if out is None:
+                    continue
+                if k <= self._last_sent:   # submitted out of order by the caller
+                    self.stats.dropped_stale += 1
+                    continue
+                self._last_sent = k
+                self.stats.processed += 1
+                self.stats.add_stages(out.stage_ms)
+                try:
+                    await self.send(out)
+                except asyncio.CancelledError:
+                    raise
+                except Exception:
+                    self.stats.errors += 1
+                    log.exception("pair frame %d could not be sent", k)
 
     async def drain(self) -> None:
-        """Wait until every submitted pair has been processed or dropped."""
-        while self._inflight or self._pending is not None:
+        """Wait until every submitted pair has been processed and sent, or dropped."""
+        while self._inflight or self._pending is not None or self._order:
             await self._idle.wait()
             await asyncio.sleep(0)
 
