@@ -76,8 +76,8 @@ def ground_truth_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
 def estimated_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
                     ) -> list[FaceTexture] | None:
     """Faces as the server gets them from the clients, through the product's real path:
-    each pair's raw (unrectified) left and right frames at ``time_s``, rendered the way the
-    synthetic camera source renders them (sensor noise included), through the client's
+    each pair's raw (unrectified) left and right frames at ``time_s`` from the function the
+    synthetic camera source renders them with (sensor noise included), through the client's
     ``PairProcessor.process`` (rectify, blue-screen matte, stereo core, post-processing,
     relief height, wire packet), parsed and decoded as the ingest does and turned into a
     face by the server's ``FaceCache``. None when the capture client is not installed.
@@ -87,17 +87,16 @@ def estimated_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
     except ImportError as exc:
         log.warning("estimated depth skipped: %s", exc)
         return None
-    from common.groundtruth import walker_for
+    from common.groundtruth import camera_frames
     from render_server.ingest import IngestedFrame
     from render_server.main import FaceCache
 
-    walker = walker_for(scene)
     cache = FaceCache(scene)
     faces = []
     for pair in scene.pairs:
         rig = StereoRig.from_pair(pair, scene, size=size)
-        left, right = (walker.render(cam, time_s, anchor_camera=rig.left).colour
-                       for cam in (rig.left, rig.right))
+        # the synthetic camera source's own frames (default look, as the truth views have)
+        left, right = camera_frames(scene, pair.face, time_s, size=size)
         proc = PairProcessor(rig, PipelineConfig())
         try:
             out = proc.process(left, right, trigger_index=0, capture_ns=0)
