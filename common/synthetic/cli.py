@@ -11,6 +11,8 @@ truth (common.groundtruth) and writes::
     DIR/<pair>/NNNN_occluded.png          255 = object pixel hidden from the right camera
 
 The walker moves at the scene's frame rate, so consecutive frames form a dynamic stream.
+``--look NAME`` dresses it in a named look (common.synthetic.looks; seen through the DV
+camera model unless ``--camera ideal``), ``--camera`` picks ideal | dv | dv_progressive.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ from common.errors import ConfigError
 from common.groundtruth import stereo_sample
 from common.scene import default_scene_path, load_scene
 from common.synthetic import HARD_CASES
+from common.synthetic.dvcamera import CAMERAS
+from common.synthetic.looks import LOOKS
 
 
 def main(argv: Sequence[str]) -> int:
@@ -43,6 +47,10 @@ def main(argv: Sequence[str]) -> int:
                         help="render one of the hard cases")
     parser.add_argument("--pairs", default=None, help="comma-separated pair names (default all)")
     parser.add_argument("--no-noise", action="store_true", help="exact images, no sensor noise")
+    parser.add_argument("--look", choices=list(LOOKS), default=None,
+                        help="a named studio look (default: the original camouflage)")
+    parser.add_argument("--camera", choices=CAMERAS, default=None,
+                        help="camera model (default: dv with --look, else ideal)")
     args = parser.parse_args(list(argv))
     if args.frames < 1:
         raise ConfigError(f"must be at least 1, got {args.frames}", key="--frames")
@@ -54,14 +62,17 @@ def main(argv: Sequence[str]) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     calib: dict[str, object] = {"scene": scene.name, "scene_id": scene.scene_id,
-                                "fps": scene.frames.fps, "pairs": {}}
+                                "fps": scene.frames.fps, "look": args.look,
+                                "camera": args.camera or ("dv" if args.look else "ideal"),
+                                "pairs": {}}
     t0 = time.perf_counter()
     with tqdm(total=args.frames * len(names), desc="synth", unit="pair-frame") as bar:
         for i in range(args.frames):
             time_s = i / scene.frames.fps
             for name in names:
                 s = stereo_sample(scene, name, time_s, size=args.size, hard_case=args.hard_case,
-                                  seed=scene.seed, noise=not args.no_noise)
+                                  seed=scene.seed, noise=not args.no_noise, look=args.look,
+                                  camera=args.camera)
                 d = out / name
                 d.mkdir(exist_ok=True)
                 stem = f"{i:04d}"

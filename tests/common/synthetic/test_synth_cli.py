@@ -40,3 +40,18 @@ def test_synth_rejects_bad_options(tmp_path: Path) -> None:
         from common.cli import parse_size
         parse_size("720-576")
     assert relief(["synth", "--pairs", "middle", "--out", str(tmp_path)]) == 2
+
+
+def test_synth_writes_a_named_look_through_the_dv_camera(tmp_path: Path) -> None:
+    out = tmp_path / "look"
+    assert relief(["synth", "--frames", "1", "--size", "128x96", "--out", str(out),
+                   "--pairs", "front", "--look", "breton_stripes"]) == 0
+    calib = json.loads((out / "calibration.json").read_text())
+    assert calib["look"] == "breton_stripes" and calib["camera"] == "dv"
+    look = cv2.imread(str(out / "front" / "0000_left.png"))
+    plain = tmp_path / "plain"
+    assert relief(["synth", "--frames", "1", "--size", "128x96", "--out", str(plain),
+                   "--pairs", "front"]) == 0
+    assert not np.array_equal(look, cv2.imread(str(plain / "front" / "0000_left.png")))
+    np.testing.assert_array_equal(np.load(out / "front" / "0000_disparity.npy"),
+                                  np.load(plain / "front" / "0000_disparity.npy"))
