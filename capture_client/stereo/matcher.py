@@ -81,7 +81,9 @@ class MatcherConfig:
     edge_band_px: int = 2
     edge_lr_tolerance_px: int = 1
     aggregation: str = "window"
-    sgm_p1: float = 25.0
+    sgm_p1: float = 10.0
+    sgm_reduced_p1: float = 25.0
+    sgm_min_texture: float = 0.05
     sgm_p2: float = 120.0
     sgm_p2_edge_grey: float = 10.0
     sgm_uniqueness: float = 0.01
@@ -358,8 +360,8 @@ class FilterBankMatcher:
         cfg = self.config
         params = SgmParams(cfg.sgm_p1, cfg.sgm_p2, cfg.sgm_p2_edge_grey, cfg.sgm_uniqueness,
                            cfg.lr_tolerance_px if cfg.lr_check else -1, cfg.fill,
-                           cfg.sgm_max_cells, cfg.subpixel, cfg.min_texture,
-                           cfg.sgm_subpixel_window_px)
+                           cfg.sgm_max_cells, cfg.subpixel, cfg.sgm_min_texture,
+                           cfg.sgm_subpixel_window_px, cfg.sgm_reduced_p1)
         res = sgm_match(self.bank, params, job.left, job.right, job.dmin, job.dmax, roi, m,
                         job.invalid_l, job.invalid_r, self._map_bands, cfg.threads,
                         self._workspace())

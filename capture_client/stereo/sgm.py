@@ -39,6 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from capture_client.stereo.filterbank import SteerableFilterBank
+from capture_client.stereo.postprocess import fill_holes
 
 I16 = NDArray[np.int16]
 F32 = NDArray[np.float32]
@@ -367,31 +368,45 @@ def refine_subpixel(cost: I16, disp: F32, mask: U8, dmin: int, n_real: int, radi
                 disp[y, x] = np.float32(i + dmin + off)
 
 
+#: lr_consistency verdicts
+LR_MISMATCH, LR_OK, LR_OCCLUDED = 0, 1, 2
+
+
 @numba.njit(**_JIT)
 def lr_consistency(disp: F32, rdisp: NDArray[np.int32], dmin: int, tol: float, ya: int,
                    yb: int, ok: U8) -> None:  # pragma: no cover - compiled
-    """ok[y, x] = 1 where the right view's winner at x - d points back within ``tol``."""
+    """Left-right check of the rows ``ya:yb``: ok[y, x] = LR_OK where the right view's winner
+    at x - d points back within ``tol``; LR_OCCLUDED where it points to a larger disparity
+    (the right camera sees a nearer surface there: this pixel is hidden from it); else
+    LR_MISMATCH (Hirschmüller's distinction, so the two get different fills)."""
     h, w = disp.shape
     nd = rdisp.shape[1] - w + 1
     for y in range(ya, yb):
         for x in range(w):
             d = disp[y, x]
             if not np.isfinite(d):
-                ok[y, x] = 0
+                ok[y, x] = LR_MISMATCH
                 continue
             i = int(np.floor(d - dmin + 0.5))
             i = min(max(i, 0), nd - 1)
             r = rdisp[y, x + nd - 1 - i]
-            ok[y, x] = 1 if (r >= 0 and abs(r - i) <= tol) else 0
+            if r >= 0 and abs(r - i) <= tol:
+                ok[y, x] = LR_OK
+            elif r > i:
+                ok[y, x] = LR_OCCLUDED
+            else:
+                ok[y, x] = LR_MISMATCH
 
 
 @numba.njit(**_JIT)
 def fill_rows(disp: F32, ok: U8, mask: U8, ya: int, yb: int,
               out: F32) -> None:  # pragma: no cover - compiled
-    """Occlusion-aware fill along rows: a pixel that failed the check takes the smaller
-    (farther: x_right = x_left - d) of the nearest good disparities left and right of it in
-    the same mask run, because a pixel one view cannot see is hidden by the nearer surface
-    and belongs to the one behind it. A run with no good pixel stays NaN."""
+    """Occlusion fill along rows: a pixel marked LR_OCCLUDED takes the smaller (farther:
+    x_right = x_left - d) of the nearest LR_OK disparities left and right of it in the same
+    mask run, because a pixel one view cannot see is hidden by the nearer surface and
+    belongs to the one behind it. LR_OK pixels are copied; every other pixel is NaN (the
+    mismatches are filled afterwards from all their neighbours), as is a run with no good
+    pixel."""
     h, w = disp.shape
     left = np.empty(w, np.float32)
     for y in range(ya, yb):
@@ -401,7 +416,7 @@ def fill_rows(disp: F32, ok: U8, mask: U8, ya: int, yb: int,
                 last = np.float32(np.nan)
                 left[x] = np.nan
                 continue
-            if ok[y, x] != 0:
+            if ok[y, x] == LR_OK:
                 last = disp[y, x]
             left[x] = last
         nxt = np.float32(np.nan)
@@ -411,9 +426,12 @@ def fill_rows(disp: F32, ok: U8, mask: U8, ya: int, yb: int,
                 nxt = np.float32(np.nan)
                 out[y, x] = np.nan
                 continue
-            if ok[y, x] != 0:
+            if ok[y, x] == LR_OK:
                 nxt = disp[y, x]
                 out[y, x] = disp[y, x]
+                continue
+            if ok[y, x] != LR_OCCLUDED:
+                out[y, x] = np.nan
                 continue
             a = left[x]
             if np.isnan(a):
@@ -488,8 +506,10 @@ class SgmParams:
     1-px step and for a larger jump; p2_edge_grey: P2 is scaled by e / (e + |dI|) across an
     intensity step dI (0 = constant P2); uniqueness: least (second - best) / second margin
     for a winner to count as sure; lr_tolerance_px: left-right check; fill: occlusion-aware
-    fill of the pixels that fail either; max_cells: ROI pixels x disparities above which the
-    match runs at half resolution (then the disparity is scaled back).
+    fill of the pixels that fail it; max_cells: ROI pixels x disparities above which the
+    match runs at half resolution (then the disparity is scaled back), with P1 reduced_p1;
+    min_texture: filter energy below which a pixel has no evidence of its own (filled);
+    subpixel_window_px: window of the subpixel re-fit on the raw cost (0 = off).
     """
 
     p1: float
@@ -502,6 +522,7 @@ class SgmParams:
     subpixel: str = "equiangular"
     min_texture: float = 1.0
     subpixel_window_px: int = 5
+    reduced_p1: float = 25.0
 
 
 @dataclass
@@ -619,17 +640,20 @@ def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: 
     t3c = time.perf_counter()
     # kept: the left-right check holds and there is texture to match (a constant patch has
     # none: its winner is arbitrary); sure: also a clear margin over the second best
-    kept = ok.astype(bool)
+    verdict = ok
     if p.min_texture > 0:
-        kept &= energy >= p.min_texture
+        verdict[(energy < p.min_texture) & (verdict == LR_OK)] = LR_MISMATCH
     if invalid_r is not None:
         xr = np.clip(np.arange(x0, x1)[None, :]
                      - np.rint(np.nan_to_num(disp, nan=0.0)).astype(np.intp), 0, w - 1)
-        kept &= ~invalid_r[np.arange(y0, y1)[:, None], xr]
+        verdict[invalid_r[np.arange(y0, y1)[:, None], xr] & (verdict == LR_OK)] = LR_MISMATCH
+    kept = verdict == LR_OK
     sure = kept & (marg >= p.uniqueness) if p.uniqueness > 0 else kept
     if p.fill:
-        k8 = kept.astype(np.uint8)
-        run(lambda a, b: fill_rows(disp, k8, m8, a, b, filled), bands)
+        # occlusions from the surface behind (rows), then mismatches and textureless
+        # pixels from all their neighbours (grown inward, never from outside the mask)
+        run(lambda a, b: fill_rows(disp, verdict, m8, a, b, filled), bands)
+        filled = fill_holes(filled, m8.astype(bool), max_iters=max(hr, wroi))
     else:
         filled = np.where(kept, disp, np.float32(np.nan)).astype(np.float32)
     t4 = time.perf_counter()
@@ -657,18 +681,19 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
     h, w = left.shape
     y0, y1, x0, x1 = roi
     gl, gr = cv2.pyrDown(left), cv2.pyrDown(right)
-    hs, ws = gl.shape
-    rm = None if mask is None else _reduce_bool(mask, (hs, ws), any_=True)
-    il = None if invalid_l is None else _reduce_bool(invalid_l, (hs, ws), any_=True)
-    ir = None if invalid_r is None else _reduce_bool(invalid_r, (hs, ws), any_=True)
-    r_roi = (y0 // 2, min(hs, (y1 + 1) // 2), x0 // 2, min(ws, (x1 + 1) // 2))
+    h2, w2 = gl.shape
+    rm = None if mask is None else _reduce_bool(mask, (h2, w2), any_=True)
+    il = None if invalid_l is None else _reduce_bool(invalid_l, (h2, w2), any_=True)
+    ir = None if invalid_r is None else _reduce_bool(invalid_r, (h2, w2), any_=True)
+    r_roi = (y0 // 2, min(h2, (y1 + 1) // 2), x0 // 2, min(w2, (x1 + 1) // 2))
     lo, hi = int(np.floor(dmin / 2)), int(np.ceil(dmax / 2))
-    lo, hi = max(lo, r_roi[2] - ws + 1), min(hi, r_roi[3] - 1)
+    lo, hi = max(lo, r_roi[2] - w2 + 1), min(hi, r_roi[3] - 1)
     t1 = time.perf_counter()
     # the subpixel re-fit does not pay at half resolution (bad-2 on the tuning pairs
-    # 2.59 % without, 2.73 % with, at ~4 ms)
-    res = _full(bank, dataclasses.replace(p, subpixel_window_px=0), gl, gr, lo, hi, r_roi, rm,
-                il, ir, run, threads, ws)
+    # 2.59 % without, 2.73 % with, at ~4 ms); P1 of its own (tuning pairs: 25 per channel
+    # here against 10 at full resolution on the walker's tuning looks)
+    res = _full(bank, dataclasses.replace(p, subpixel_window_px=0, p1=p.reduced_p1), gl, gr,
+                lo, hi, r_roi, rm, il, ir, run, threads, ws)
     t2 = time.perf_counter()
     keep = np.zeros((h, w), np.uint8)
     keep[y0:y1, x0:x1] = 1
