@@ -1,13 +1,27 @@
 """``relief bench e2e``: the whole system against its latency and bandwidth targets.
 
-Two runs, real processes on this machine:
+Real processes on this machine, latency from the capture instant, every loss counted:
 
-1. **replay**: the synthetic walker recorded for N pairs (ground-truth depth, so the stereo
-   cost of a small machine is not what is measured), replayed at the scene rate through the
-   simulated studio network (default ``rate=100mbit,delay=2ms,jitter=1ms``) into a headless
-   server; frames sent / displayed, drops, Mbit/s, capture -> display latency, render fps.
-2. **live**: one synthetic pair (256x256 by default) end to end — capture, rectify, matte,
-   stereo, encode, stream, decode, render.
+1. **replay** (default ``--replay-depth estimated``): each pair recorded with ``relief record``
+   through the real client chain (rectify, matte, stereo, post-processing, relief, encode;
+   pairs one after another, as each studio pair has its own PC), then all pairs replayed
+   together at the scene rate through the simulated studio network (default
+   ``rate=100mbit,delay=2ms,jitter=1ms``) into a headless server. Each frame keeps its
+   recorded capture -> send interval, so the latency is capture -> display. With
+   ``--replay-depth gt`` the recordings are the scene's exact relief (no stereo, send =
+   capture): that run is ``replay_gt`` and its latency is reported as ``send -> display``
+   (``send_to_display_ms_*``; ``latency_ms_*`` stay empty), a figure of network and server
+   alone.
+2. **live**: one synthetic pair per ``--live-sizes`` entry (default 256x256 and 720x576) end
+   to end — capture, the client chain, stream, decode, render — client and server sharing
+   this machine's cores. The client is stopped first and the server after a drain, so
+   every frame it captured is either displayed or lost somewhere.
+
+Every record carries ``lost_<place>`` for each place of ``common.losses.PLACES`` (camera,
+client busy/stale/error, send, network, server late/superseded/skipped/other; frames a
+recording lacks count at the client places its counters name) and ``drops`` is their sum;
+the server counts from its start gate (every pair delivering) to its end, and the live
+``displayed_fps`` is the capture rate times the share of the run's frames displayed.
 
 A host-jitter probe (``common.host_jitter``) runs beside each run: the stalls it sees are
 reported (count, longest, share of the run) with the latency of the frames that no stall
@@ -16,12 +30,18 @@ shows as what it is. ``--inject-stall-ms MS --inject-every-s S`` adds stalls of 
 (``common.stall_injector``: every process of the run frozen together), so what a stall
 costs can be measured on a quiet host too. Writes the bench JSON
 (``common.bench.write_report``) and a plot of latency and bandwidth over time.
+
+To reproduce (recordings are kept in the work folder, keyed by scene, frames and commit)::
+
+    relief bench e2e --json out/e2e.json --plot out/e2e.png             # 20 s runs
+    relief bench e2e --json out/e2e.json --quick --repeat 3             # 6 s runs, 3 times
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -36,20 +56,26 @@ from common.cli import parse_size, summary
 from common.host_jitter import HostJitter
 from common.host_jitter import load as load_jitter
 from common.launch import ProcessGroup, free_port, write_run_scene
+from common.losses import PLACES, client_losses, drops, link_dropped, server_losses, total
 from common.stall_injector import StallInjector, StallPlan
 
-COLUMNS = ("run", "repeat", "pairs", "fps", "width", "height", "net", "frames_sent",
-           "frames_displayed", "drops", "mbit_per_s", "latency_ms_p50", "latency_ms_p95",
-           "latency_ms_p99", "latency_ms_p95_clear", "host_stalls", "host_stall_max_ms",
-           "injected_stalls", "render_fps", "meets_target")
+COLUMNS = ("run", "repeat", "pairs", "fps", "width", "height", "net", "latency",
+           "frames_sent", "frames_displayed", "drops", "mbit_per_s", "latency_ms_p50",
+           "latency_ms_p95", "latency_ms_p99", "send_to_display_ms_p95", "latency_ms_p95_clear",
+           "displayed_fps", "host_stalls", "host_stall_max_ms", "injected_stalls", "render_fps",
+           "meets_target")
+LOSS_COLUMNS = ("run", "repeat", "drops", *(f"lost_{p}" for p in PLACES))
 
 #: the issue's targets, as each run is judged (``meets_target`` in the JSON)
-TARGETS = {"replay": "no drops, < 100 Mbit/s, latency p95 <= 80 ms",
+TARGETS = {"replay": "no drops, < 100 Mbit/s, latency p95 <= 80 ms (from capture)",
+           "replay_gt": "not judged: send -> display only (no capture instant)",
            "live": ">= 25 fps displayed, latency p95 <= 100 ms"}
 
 
-def meets_target(rec: dict[str, Any]) -> bool:
-    """Whether one run's record meets its target (``TARGETS``)."""
+def meets_target(rec: dict[str, Any]) -> bool | None:
+    """Whether one run's record meets its target (``TARGETS``; None: not judged)."""
+    if rec.get("latency") == "send -> display":   # no capture instant: not the target's figure
+        return None
     p95 = rec.get("latency_ms_p95")
     if p95 is None:
         return False
@@ -61,22 +87,82 @@ def meets_target(rec: dict[str, Any]) -> bool:
         and p95 <= 100.0
 
 
-def _record_all(scene_path: Path, faces: list[str], rec_dir: Path, frames: int) -> list[Path]:
-    """Ground-truth recordings, one per pair (kept between runs: same scene, same frames)."""
+def _record_all(scene_path: Path, faces: list[str], rec_dir: Path, frames: int, *,
+                depth: str, preset: str | None = None) -> list[Path]:
+    """One recording per pair, kept between runs (same scene, frames, depth and commit).
+
+    ``estimated``: ``relief record`` through the real client chain, one process per pair,
+    one pair after another. ``gt``: the scene's exact relief (no stereo)."""
     from capture_client.recording import record_ground_truth
+    from common.bench import git_commit
     from common.scene import load_scene
     scene = load_scene(scene_path)
-    key = f"{scene.scene_id}-{frames}"
-    stamp = rec_dir / "key.txt"
-    paths = [rec_dir / f"{f}.relrec" for f in faces]
+    key = f"{scene.scene_id}-{frames}-{depth}-{preset}-{git_commit()}"
+    folder = rec_dir / depth
+    stamp = folder / "key.txt"
+    paths = [folder / f"{f}.relrec" for f in faces]
     if stamp.exists() and stamp.read_text() == key and all(p.exists() for p in paths):
         return paths
-    rec_dir.mkdir(parents=True, exist_ok=True)
-    for face, path in tqdm(list(zip(faces, paths, strict=True)), desc="record pairs",
+    folder.mkdir(parents=True, exist_ok=True)
+    stamp.unlink(missing_ok=True)
+    logs = folder / "logs"
+    logs.mkdir(exist_ok=True)
+    for face, path in tqdm(list(zip(faces, paths, strict=True)), desc=f"record ({depth})",
                            unit="pair"):
-        record_ground_truth(scene, face, path, frames, progress=False)
+        if depth == "gt":
+            record_ground_truth(scene, face, path, frames, progress=False)
+            continue
+        path.unlink(missing_ok=True)
+        args = [sys.executable, "-m", "common.cli", "record", "--scene", str(scene_path),
+                "--pair", face, "--out", str(path), "--frames", str(frames),
+                "--depth", "estimated", "--cache-dir", str(rec_dir / "cache")]
+        if preset:
+            args += ["--preset", preset]
+        with open(logs / f"{face}.log", "wb") as log:
+            rc = subprocess.run(args, stdout=log, stderr=subprocess.STDOUT, check=False,
+                                timeout=600 + frames).returncode
+        if rc != 0:
+            raise RuntimeError(f"relief record for '{face}' failed ({rc}):\n"
+                               + (logs / f"{face}.log").read_text(errors="replace")[-2000:])
     stamp.write_text(key)
     return paths
+
+
+def _recorded_losses(gaps: int, counters: dict[str, Any] | None) -> dict[str, int]:
+    """Frames missing from a recording, at the client places its counters name (in their
+    proportions when the replay played more or less than the whole recording)."""
+    if gaps <= 0:
+        return {}
+    named = client_losses(counters or {})
+    total_named = sum(named.values())
+    if total_named == 0:   # a recording without counters (or they name nothing): the client
+        return {"client_busy": gaps}
+    out = {k: gaps * v // total_named for k, v in named.items()}
+    rest = gaps - sum(out.values())
+    out[max(named, key=lambda k: named[k])] += rest
+    return out
+
+
+def name_latency(rec: dict[str, Any], latency_from: dict[str, str]) -> None:
+    """Name a replay record's latency by where its recordings start it (the replay's
+    ``latency_from`` per pair): capture -> display, or send -> display for ground-truth
+    recordings, whose figures move to ``send_to_display_ms_*`` (``latency_ms_*`` empty) so
+    they are never read as latency from the capture instant."""
+    origins = set(latency_from.values())
+    if len(origins) != 1:
+        raise RuntimeError(f"the recordings start their latency at different points "
+                           f"({latency_from}): replay pipeline and ground-truth recordings apart")
+    origin = origins.pop()
+    rec["latency"] = f"{origin} -> display"
+    if origin == "send":
+        for q in ("p50", "p95", "p99"):
+            rec[f"send_to_display_ms_{q}"] = rec.get(f"latency_ms_{q}")
+            rec[f"latency_ms_{q}"] = None
+
+
+def _loss_fields(losses: dict[str, int]) -> dict[str, int]:
+    """The flat record's ``lost_<place>`` fields and ``drops`` (their sum)."""
+    return {"drops": drops(losses), **{f"lost_{k}": v for k, v in losses.items()}}
 
 
 def _server_record(stats: dict[str, Any], **extra: Any) -> dict[str, Any]:
@@ -86,7 +172,24 @@ def _server_record(stats: dict[str, Any], **extra: Any) -> dict[str, Any]:
             "server_drops": stats["drops"], "rejects": stats["rejects"],
             "latency_ms_p50": lat["p50"], "latency_ms_p95": lat["p95"],
             "latency_ms_p99": lat["p99"], "render_fps": stats["render_fps"],
-            "deadline_swaps": stats.get("dual_buffer", {}).get("deadline_swaps")}
+            "deadline_swaps": stats.get("dual_buffer", {}).get("deadline_swaps"),
+            "frames_before_start": stats.get("frames_before_start"),
+            "frames_after_end": stats.get("frames_after_end")}
+
+
+def _wait_listening(group: ProcessGroup, timeout_s: float = 60.0) -> None:
+    """Until the server says it listens (its renderer warms up first, seconds on a loaded
+    host): a replay sending before that would count start-up as send drops."""
+    end = time.monotonic() + timeout_s
+    log = group.log_dir / "server.log"
+    while time.monotonic() < end:
+        if group.procs["server"].poll() is not None:
+            raise RuntimeError(f"the server exited at start:\n{group.tail('server')}")
+        if log.exists() and "server listening on" in log.read_text(errors="replace"):
+            return
+        time.sleep(0.2)
+    raise RuntimeError(f"the server did not listen within {timeout_s:g} s:\n"
+                       f"{group.tail('server')}")
 
 
 def _start_probe(group: ProcessGroup, work: Path, name: str, seconds: float) -> Path:
@@ -147,6 +250,7 @@ def _host_figures(rec: dict[str, Any], stats: dict[str, Any],
 
 def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net: str,
                duration_s: float, record_frames: int, view: tuple[int, int],
+               depth: str = "estimated", preset: str | None = None,
                catch_up_ms: float | None = None,
                stalls: StallPlan | None = None) -> dict[str, Any]:
     port, tport = free_port(), free_port()
@@ -155,22 +259,27 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
                             trigger_port=tport, trigger_mode="hardware",
                             catch_up_ms=catch_up_ms)
     faces = [p.face for p in scene.pairs]
-    recs = _record_all(scene_path, faces, work / "recordings", record_frames)
+    # a pipeline recording covers the whole run once (what the client lost is in it once);
+    # a ground-truth one is short and loops
+    frames = int(round((duration_s + 1) * fps)) if depth == "estimated" else record_frames
+    recs = _record_all(scene_path, faces, work / "recordings", frames, depth=depth,
+                       preset=preset)
     group = ProcessGroup(work / "logs-replay")
     out = work / "replay_server"
     group.start("server", "server", "--scene", str(scene_path), "--headless", "--out",
-                str(out), "--duration", str(duration_s + 4), "--no-video", "--save-every", "50",
+                str(out), "--duration", str(duration_s + 6), "--no-video", "--save-every", "50",
                 "--size", f"{view[0]}x{view[1]}", "--no-trigger", "--display-fps",
                 str(fps))
-    time.sleep(2.0)
+    _wait_listening(group)
     probe = _start_probe(group, work, "replay", duration_s + 2)
     group.start("replay", "replay", *map(str, recs), "--server", scene.server.address,
-                "--net", net, "--loop", "--duration", str(duration_s), "--stats",
-                str(work / "replay.json"))
+                "--net", net, *(["--loop"] if depth == "gt" else []), "--duration",
+                str(duration_s), "--stats", str(work / "replay.json"))
     inj = _injector(group, stalls)
-    for _ in tqdm(range(int(duration_s + 6)), desc="replay e2e", unit="s"):
-        if group.wait("server", 1.0) is not None:
+    for _ in tqdm(range(int(duration_s + 3)), desc="replay e2e", unit="s"):
+        if group.wait("replay", 1.0) is not None:
             break
+    time.sleep(1.0)   # drain: what is in flight is displayed before the server stops
     injected = _end_injection(inj)
     codes = group.stop()
     if codes.get("server") != 0 or codes.get("replay") != 0:
@@ -179,66 +288,81 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
     stats = json.loads((out / "stats.json").read_text())
     rep = json.loads((work / "replay.json").read_text())
     sent = rep["frames_sent"]
-    rec = _server_record(stats, run="replay", pairs=pairs, fps=fps, width=size[0],
-                         height=size[1], net=net, frames_sent=sent,
-                         mbit_per_s=rep["mbit_per_s"],
+    gt = depth == "gt"
+    losses = total(server_losses(stats),
+                   {"send": sum(rep["dropped_busy"].values()),
+                    "network": sum(link_dropped(v) for v in rep["link"].values())},
+                   *(_recorded_losses(rep["recorded_gaps"].get(f, 0),
+                                      rep["client_counters"].get(f)) for f in faces))
+    rec = _server_record(stats, run="replay_gt" if gt else "replay", pairs=pairs, fps=fps,
+                         width=size[0], height=size[1], net=net, frames_sent=sent,
+                         recording=depth, mbit_per_s=rep["mbit_per_s"],
                          mbit_per_s_per_pair=rep["mbit_per_s"] / pairs,
                          kb_per_pair_frame=rep["bytes_total"] / max(1, sent) / 1e3,
-                         **injected)
-    rec["drops"] = sent - stats["frames_displayed"]
+                         recorded_gaps=sum(rep["recorded_gaps"].values()),
+                         **_loss_fields(losses), **injected)
+    name_latency(rec, rep["latency_from"])
     rec["sets_skipped"] = stats.get("dual_buffer", {}).get("skipped_sets")
-    rec["net_dropped"] = sum(v.get("dropped_loss", 0) + v.get("dropped_queue", 0)
-                             + v.get("dropped_partition", 0) for v in rep["link"].values())
     return _run_result(rec, stats, json.loads((out / "timeline.json").read_text()), probe)
 
 
 def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float,
-             view: tuple[int, int], preset: str, workers: int = 2,
+             view: tuple[int, int], preset: str | None, workers: int = 2,
              stereo_threads: int = 1, stalls: StallPlan | None = None) -> dict[str, Any]:
     port, tport = free_port(), free_port()
-    scene_path = work / "live_scene.toml"
+    tag = f"{size[0]}x{size[1]}"
+    scene_path = work / f"live_scene_{tag}.toml"
     scene = write_run_scene(scene_path, pairs=1, fps=fps, size=size, server_port=port,
                             trigger_port=tport)
-    group = ProcessGroup(work / "logs-live")
-    out = work / "live_server"
+    group = ProcessGroup(work / f"logs-live-{tag}")
+    out = work / f"live_server_{tag}"
+    client_json = work / f"live_client_{tag}.json"
+    client_json.unlink(missing_ok=True)
     group.start("server", "server", "--scene", str(scene_path), "--headless", "--out",
-                str(out), "--duration", str(duration_s + 5), "--no-video", "--save-every",
+                str(out), "--duration", str(duration_s + 60), "--no-video", "--save-every",
                 "50", "--size", f"{view[0]}x{view[1]}", "--display-fps", str(fps))
     group.start("client", "client", "--scene", str(scene_path), "--pair",
-                scene.pairs[0].face, "--preset", preset, "--synthetic-frames", "25",
-                "--workers", str(workers), "--stereo-threads", str(stereo_threads),
-                "--cache-dir", str(work / "cache"), "--stats", str(work / "live_client.json"))
-    probe = _start_probe(group, work, "live", duration_s + 5)
+                scene.pairs[0].face, *(["--preset", preset] if preset else []),
+                "--synthetic-frames", "25", "--workers", str(workers), "--stereo-threads",
+                str(stereo_threads), "--cache-dir", str(work / "cache"), "--stats",
+                str(client_json))
+    probe = _start_probe(group, work, f"live_{tag}", duration_s + 5)
     inj = _injector(group, stalls)
-    for _ in tqdm(range(int(duration_s + 7)), desc="live e2e", unit="s"):
+    # the run: the client's start-up (its first frames compile the stereo kernels) is before
+    # the server's start gate, so give it a few seconds more than the duration
+    for _ in tqdm(range(int(duration_s + 4)), desc=f"live e2e {tag}", unit="s"):
         if group.wait("server", 1.0) is not None:
             break
     injected = _end_injection(inj)
+    # the client first (it drains what it has in flight), then the server after a drain:
+    # every frame the client captured is then displayed or lost at a named place
+    client_rc = group.stop(["client"], grace_s=10.0).get("client")
+    time.sleep(1.5)
     codes = group.stop()
-    if codes.get("server") != 0:
-        raise RuntimeError(f"e2e live run failed {codes}:\n{group.tail('server')}")
+    codes["client"] = client_rc if client_rc is not None else -1
+    if codes.get("server") != 0 or codes.get("client") != 0:
+        raise RuntimeError(f"e2e live run failed {codes}:\n{group.tail('server')}\n"
+                           f"{group.tail('client')}")
     stats = json.loads((out / "stats.json").read_text())
-    client = json.loads((work / "live_client.json").read_text()) \
-        if (work / "live_client.json").exists() else {}
-    pair = next(iter(stats["pairs"].values()), {})
-    span = stats.get("frame_sets") or 0
+    client = json.loads(client_json.read_text()) if client_json.exists() else {}
+    face = scene.pairs[0].face
+    pair = stats["pairs"].get(face, {})
+    trig = stats.get("trigger", {})
+    losses = total(client_losses(client, stats.get("client_stats_at_start", {}).get(face)),
+                   {"camera": int(trig.get("skipped_ticks", 0))}, server_losses(stats))
+    fields = _loss_fields(losses)
+    in_run = pair.get("displayed", 0) + fields["drops"] + pair.get("after_end", 0)
     rec = _server_record(stats, run="live", pairs=1, fps=fps, width=size[0], height=size[1],
-                         net="loopback", frames_sent=client.get("frames_sent"),
-                         mbit_per_s=pair.get("bytes", 0) * 8 / 1e6 / max(1.0, duration_s + 5),
-                         displayed_fps=pair.get("displayed", 0) / max(1.0, duration_s + 5),
-                         client_processed=client.get("processed"),
-                         client_dropped_busy=client.get("dropped_busy"),
+                         net="loopback", latency="capture -> display",
+                         frames_sent=client.get("frames_sent"),
+                         mbit_per_s=pair.get("bytes", 0) * 8 / 1e6 / max(1.0, in_run / fps),
+                         # over the whole run: every capture instant counts, shown or not
+                         displayed_fps=fps * pair.get("displayed", 0) / max(1, in_run),
+                         run_s=in_run / fps, client_processed=client.get("processed"),
                          stage_ms={k[3:]: v for k, v in client.items() if k.startswith("ms_")},
-                         frame_sets=span, **injected)
-    sent = client.get("frames_sent") or 0
-    rec["drops"] = max(0, sent - stats["frames_displayed"]) if sent else stats["drops"]
-    # the first seconds include the client's start-up (rendering its loop): count from the
-    # first displayed frame
-    lat = json.loads((out / "timeline.json").read_text())
-    times = [t for p in lat.values() for t, _ in p["latency"]]
-    if len(times) > 1:
-        rec["displayed_fps"] = (len(times) - 1) / (max(times) - min(times))
-    return _run_result(rec, stats, lat, probe)
+                         frame_sets=stats.get("frame_sets"), preset=preset or "default",
+                         **fields, **injected)
+    return _run_result(rec, stats, json.loads((out / "timeline.json").read_text()), probe)
 
 
 def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
@@ -265,8 +389,8 @@ def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
                                label="host stall (probe)" if i == 0 else None)
         row[0].axhline(80 if rec["run"] == "replay" else 100, color="r", ls="--", lw=1,
                        label="p95 target")
-        row[0].set(title=f"{name}: capture -> display latency (p95 "
-                         f"{(rec['latency_ms_p95'] or 0):.0f} ms)",
+        p95 = rec.get("latency_ms_p95") or rec.get("send_to_display_ms_p95") or 0
+        row[0].set(title=f"{name}: {rec['latency']} latency (p95 {p95:.0f} ms)",
                    xlabel="server time (s)", ylabel="ms")
         row[1].set(title=f"{name}: received Mbit/s per pair (total {rec['mbit_per_s']:.1f})",
                    xlabel="server time (s)", ylabel="Mbit/s")
@@ -289,8 +413,15 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--view-size", type=parse_size, default=(720, 576))
     parser.add_argument("--net", default="rate=100mbit,delay=2ms,jitter=1ms")
     parser.add_argument("--duration", type=float, default=None, help="seconds per run")
-    parser.add_argument("--live-size", type=parse_size, default=(256, 256))
-    parser.add_argument("--live-preset", default="fast")
+    parser.add_argument("--replay-depth", choices=("estimated", "gt"), default="estimated",
+                        help="recordings through the client chain (latency from capture) or "
+                             "the exact relief (send -> display; network and server only)")
+    parser.add_argument("--record-preset", default=None,
+                        help="stereo preset of the recording clients (default: the client's)")
+    parser.add_argument("--live-sizes", default="256x256,720x576",
+                        help="one live one-pair run per size, comma-separated")
+    parser.add_argument("--live-preset", default=None,
+                        help="stereo preset of the live client (default: the client's)")
     parser.add_argument("--live-workers", type=int, default=2)
     parser.add_argument("--live-stereo-threads", type=int, default=1)
     parser.add_argument("--catch-up-ms", type=float, default=None,
@@ -311,21 +442,25 @@ def main(argv: Sequence[str]) -> int:
     work.mkdir(parents=True, exist_ok=True)
     if args.repeat < 1:
         parser.error(f"--repeat must be >= 1, got {args.repeat}")
+    live_sizes = [parse_size(t.strip()) for t in args.live_sizes.split(",") if t.strip()]
     runs: dict[str, dict[str, Any]] = {}
     for k in range(args.repeat):
         tag = f" #{k + 1}" if args.repeat > 1 else ""
         plan = StallPlan(args.inject_stall_ms, args.inject_every_s, seed=k) \
             if args.inject_stall_ms else None
         if not args.no_replay:
-            runs["replay" + tag] = run_replay(
+            name = "replay" if args.replay_depth == "estimated" else "replay_gt"
+            runs[name + tag] = run_replay(
                 work, pairs=args.pairs, fps=args.fps, size=args.size, net=args.net,
                 duration_s=duration, record_frames=25 if args.quick else 50,
-                view=args.view_size, catch_up_ms=args.catch_up_ms, stalls=plan)
+                view=args.view_size, depth=args.replay_depth, preset=args.record_preset,
+                catch_up_ms=args.catch_up_ms, stalls=plan)
         if not args.no_live:
-            runs["live" + tag] = run_live(
-                work, size=args.live_size, fps=args.fps, duration_s=duration,
-                view=args.view_size, preset=args.live_preset, workers=args.live_workers,
-                stereo_threads=args.live_stereo_threads, stalls=plan)
+            for live_size in live_sizes:
+                runs[f"live {live_size[0]}x{live_size[1]}{tag}"] = run_live(
+                    work, size=live_size, fps=args.fps, duration_s=duration,
+                    view=args.view_size, preset=args.live_preset, workers=args.live_workers,
+                    stereo_threads=args.live_stereo_threads, stalls=plan)
         for run in runs.values():
             run["record"].setdefault("repeat", k + 1)
     results = [r["record"] for r in runs.values()]
@@ -333,6 +468,8 @@ def main(argv: Sequence[str]) -> int:
     if args.plot:
         plot(Path(args.plot), runs)
     print(format_table(results, COLUMNS))
+    print("\nwhere frames were lost (drops = their sum):")
+    print(format_table(results, LOSS_COLUMNS))
     return 0
 
 

@@ -8,10 +8,17 @@ from pathlib import Path
 
 import pytest
 
-from common.e2e_bench import _host_figures, meets_target
+from common.e2e_bench import (
+    _host_figures,
+    _loss_fields,
+    _recorded_losses,
+    meets_target,
+    name_latency,
+)
 from common.errors import ConfigError
 from common.host_jitter import HostJitter
 from common.launch import write_run_scene
+from common.losses import PLACES, client_losses, server_losses, total
 
 
 def test_latency_of_frames_no_stall_touched(tmp_path: Path) -> None:
@@ -59,3 +66,48 @@ def test_run_scene_carries_catch_up_and_refuses_a_bad_one(tmp_path: Path) -> Non
 ])
 def test_each_run_is_judged_against_the_issue_targets(rec: dict[str, object], ok: bool) -> None:
     assert meets_target(rec) is ok
+
+
+def test_ground_truth_replay_latency_is_named_send_to_display_and_not_judged() -> None:
+    rec: dict[str, object] = {"run": "replay_gt", "drops": 0, "mbit_per_s": 30.0,
+                              "latency_ms_p50": 20.0, "latency_ms_p95": 30.0,
+                              "latency_ms_p99": 35.0}
+    name_latency(rec, {"front": "send", "right": "send"})
+    assert rec["latency"] == "send -> display"
+    assert rec["send_to_display_ms_p95"] == 30.0 and rec["latency_ms_p95"] is None
+    assert meets_target(rec) is None
+    pipe: dict[str, object] = {"run": "replay", "drops": 0, "mbit_per_s": 30.0,
+                               "latency_ms_p95": 70.0}
+    name_latency(pipe, {"front": "capture"})
+    assert pipe["latency"] == "capture -> display" and pipe["latency_ms_p95"] == 70.0
+    assert "send_to_display_ms_p95" not in pipe and meets_target(pipe) is True
+    with pytest.raises(RuntimeError, match="different points"):
+        name_latency({}, {"front": "capture", "right": "send"})
+
+
+def test_every_place_counts_and_drops_is_their_sum() -> None:
+    at_start = {"dropped_busy": 3, "dropped_stale": 1, "unpaired_left": 2, "send_dropped": 1}
+    at_end = {"dropped_busy": 5, "dropped_stale": 1, "unpaired_left": 2, "unpaired_right": 4,
+              "dropped_pairs": 1, "errors": 1, "send_dropped": 4}
+    client = client_losses(at_end, at_start)
+    # camera: 1 pair dropped + the wider unpaired side grew from 2 to 4
+    assert client == {"camera": 3, "client_busy": 2, "client_stale": 0, "client_error": 1,
+                      "send": 3}
+    server = server_losses({"losses": {"late": 2, "superseded": 1, "skipped": 0, "other": 1}})
+    losses = total(client, server, {"network": 2})
+    assert list(losses) == list(PLACES)
+    fields = _loss_fields(losses)
+    assert fields["drops"] == 3 + 2 + 1 + 3 + 2 + 2 + 1 + 1 == sum(
+        fields[f"lost_{p}"] for p in PLACES)
+    with pytest.raises(ValueError, match="unknown loss place"):
+        total({"gremlins": 1})
+
+
+def test_frames_missing_from_a_recording_go_where_its_client_lost_them() -> None:
+    counters = {"dropped_busy": 6, "dropped_stale": 2}
+    assert _recorded_losses(8, counters) == {"camera": 0, "client_busy": 6, "client_stale": 2,
+                                             "client_error": 0, "send": 0}
+    half = _recorded_losses(5, counters)   # the replay played part of the recording
+    assert sum(half.values()) == 5 and half["client_busy"] >= half["client_stale"]
+    assert _recorded_losses(3, None) == {"client_busy": 3}
+    assert _recorded_losses(0, counters) == {}
