@@ -19,21 +19,26 @@ module turns the walker's exact radiance into such a frame, in the order a camco
 ``CAMERAS`` names the models a caller may ask for: ``ideal`` (the walker's own mild
 Gaussian noise, no camera), ``dv`` (all of the above) and ``dv_progressive`` (the same
 with both fields at ``t``, to measure what interlacing costs). Everything is seeded: the
-same seed, camera and time give the same bytes.
+same seed, camera and time give the same bytes. ``write_dv_file`` puts 720 x 576 frames
+into a real DV-PAL stream (FFmpeg's DV encoder, bottom field first), so the
+``dv1394:///file.dv`` source and its ``deinterlace`` option can be measured on them.
 """
 
 from __future__ import annotations
 
+import shutil
+import subprocess
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from common.camera import PinholeCamera
-from common.errors import ConfigError
+from common.errors import ConfigError, DeviceError
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
@@ -310,3 +315,27 @@ def capture(render: RadianceFn, camera: PinholeCamera, time_s: float, model: DvC
     frame = defocus(np.asarray(frame, dtype=np.float32), model.defocus_sigma_px,
                     model.interlaced)
     return dv_codec(expose(frame, response, model, rng), model)
+
+
+def write_dv_file(frames: Sequence[U8], path: str | Path, *, ffmpeg: str | None = None) -> Path:
+    """Encode BGR frames (each 576 x 720 x 3 uint8) as a DV-PAL file (25 fps, 4:2:0,
+    interlaced DCT, bottom field first) with FFmpeg's DV encoder; returns the path."""
+    exe = ffmpeg or shutil.which("ffmpeg")
+    if exe is None:
+        raise DeviceError("ffmpeg is needed to write a DV file and was not found on PATH; "
+                          "install it (Debian: apt install ffmpeg)")
+    for i, f in enumerate(frames):
+        if f.shape != (576, 720, 3) or f.dtype != np.uint8:
+            raise ConfigError(f"frame {i} is {f.shape} {f.dtype}; DV-PAL needs 576 x 720 x 3 "
+                              "uint8", key="frames", hint="render at --size 720x576")
+    out = Path(path)
+    cmd = [exe, "-hide_banner", "-loglevel", "error", "-nostdin", "-y", "-f", "rawvideo",
+           "-pix_fmt", "bgr24", "-s", "720x576", "-r", "25", "-i", "pipe:0",
+           "-vf", "setfield=bff", "-c:v", "dvvideo", "-pix_fmt", "yuv420p",
+           "-flags", "+ilme+ildct", "-top", "0", "-f", "dv", str(out)]
+    data = b"".join(np.ascontiguousarray(f).tobytes() for f in frames)
+    res = subprocess.run(cmd, input=data, capture_output=True, check=False)
+    if res.returncode != 0:
+        raise DeviceError(f"ffmpeg could not write the DV file {out}: "
+                          f"{res.stderr.decode(errors='replace').strip()[:300]}")
+    return out

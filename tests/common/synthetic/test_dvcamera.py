@@ -209,3 +209,36 @@ def test_scene_toml_with_look_uris_loads(four_pair_scene: SceneConfig) -> None:
     scene = parse_scene(data)
     cycle = SyntheticCycle(scene, "front", SyntheticCycleConfig(frames=1, width=64, height=48))
     assert (cycle.look, cycle.camera) == (LOOK, "dv")
+
+
+@pytest.mark.slow
+def test_dv_file_feeds_the_dv_source_decoder_and_its_deinterlace(
+        four_pair_scene: SceneConfig, tmp_path) -> None:
+    """Synthetic DV frames written as a real DV-PAL stream decode through the DV source's
+    own decoder command; its ``deinterlace`` option takes the comb out."""
+    import shutil
+    import subprocess
+
+    from capture_client.sources.dv1394 import decoder_command
+    from common.synthetic.dvcamera import write_dv_file
+    ffmpeg = shutil.which("ffmpeg")
+    if ffmpeg is None:
+        pytest.skip("ffmpeg is not installed")
+    frames = [camera_frames(four_pair_scene, "front", 0.9 + i / 25, size=(720, 576),
+                            look=LOOK, seed=1)[0] for i in range(2)]
+    path = write_dv_file(frames, tmp_path / "walk.dv")
+    assert path.stat().st_size == 2 * 144_000                    # DV-PAL frames
+    decoded = {}
+    for deint in (False, True):
+        raw = subprocess.run(decoder_command(ffmpeg, deinterlace=deint), input=path.read_bytes(),
+                             capture_output=True, check=True).stdout
+        decoded[deint] = np.frombuffer(raw, np.uint8).reshape(-1, 576, 720, 3)
+    plain = decoded[False][1].astype(float)
+    psnr = 10 * np.log10(255 ** 2 / np.mean((plain - frames[1]) ** 2))
+    assert psnr > 30.0
+
+    def comb(img):
+        g = img.astype(float).sum(axis=2)
+        # rows that disagree with both neighbours the same way: interlace combing
+        return np.mean(np.abs(2 * g[1:-1] - g[:-2] - g[2:]))
+    assert comb(decoded[True][1]) < 0.8 * comb(plain)
