@@ -10,6 +10,15 @@ quantisation error (height error x ``--px-per-height``: disparity px per unit of
 height; default 30 = a 1 m deep box at ~30 px disparity per metre, which matches the
 default scene's front pair at 720x576, fitted value 28.7) and colour PSNR inside the
 silhouette. The budget is 100 kB per pair-frame (5 pairs x 25 fps in 100 Mbit/s).
+
+Each size is measured twice (``depth`` in every record): on the scene's exact relief
+(``gt``) and on the relief the client actually streams (``estimated``: frames recorded with
+``relief record --depth estimated`` through the real client chain, decoded from its packets
+and coded again with every variant). Estimated depth is noisier and its silhouette rougher,
+so it costs more bytes; that is the figure the 100 kB budget is about. The estimated
+frames' colour was JPEG-coded once already by the client, so their ``color_psnr_db`` is a
+second-generation figure; their ``depth_max_err_px`` is the codec's error on the estimate
+(what quantisation adds to the matcher's own error).
 """
 
 from __future__ import annotations
@@ -37,6 +46,7 @@ class Frame:
     mask: npt.NDArray[np.bool_]
     height01: npt.NDArray[np.float32]
     source: str
+    depth: str = "gt"
 
 
 def synthetic_frames(width: int, height: int, count: int) -> list[Frame]:
@@ -52,6 +62,45 @@ def synthetic_frames(width: int, height: int, count: int) -> list[Frame]:
     for i in range(count):
         s = stereo_sample(scene, "front", 0.4 * i + 0.2, size=(width, height))
         out.append(Frame(s.left, s.silhouette, s.height01.astype(np.float32), "walker"))
+    return out
+
+
+def estimated_frames(width: int, height: int, count: int) -> list[Frame]:
+    """``count`` frames of the front pair as the client streams them: recorded through the
+    real client chain (``relief record --depth estimated``, a subprocess: the CLI is the
+    contract) and decoded from its packets, spread over a short recording."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from capture_client.replay import load_track
+    from common.launch import free_port, write_run_scene
+    with tempfile.TemporaryDirectory(prefix="codec-bench-") as tmp:
+        folder = Path(tmp)
+        scene = folder / "scene.toml"
+        write_run_scene(scene, pairs=1, fps=25.0, size=(width, height),
+                        server_port=free_port(), trigger_port=free_port())
+        rec = folder / "front.relrec"
+        n = max(12, 6 * count)
+        run = subprocess.run([sys.executable, "-m", "common.cli", "record", "--scene",
+                              str(scene), "--pair", "front", "--out", str(rec), "--frames",
+                              str(n), "--depth", "estimated", "--cache-dir",
+                              str(folder / "cache")], capture_output=True, text=True,
+                             timeout=900, check=False)
+        if run.returncode != 0:
+            raise RuntimeError(f"relief record failed ({run.returncode}): {run.stderr[-2000:]}")
+        track = load_track(rec)
+    packets = [wire.parse(e.parts) for e in track.entries if e.trigger is not None]
+    if not packets:
+        raise RuntimeError(f"the client recorded no frame at {width}x{height}")
+    picks = [packets[round(i * (len(packets) - 1) / max(1, count - 1))] for i in range(count)]
+    out = []
+    for pkt in picks:
+        assert isinstance(pkt, wire.FramePacket)
+        dec = pkt.decode()
+        out.append(Frame(dec.bgr, dec.mask.astype(bool), dec.height01.astype(np.float32),
+                         "walker-client", depth="estimated"))
     return out
 
 
@@ -110,7 +159,8 @@ def measure(frame: Frame, quality: int, depth_codec: DepthCodec, fill: codecs.Fi
     total = sum(len(p) for p in parts)
     hgt, wid = frame.mask.shape
     return {
-        "width": wid, "height": hgt, "source": frame.source, "crop_w": w, "crop_h": h,
+        "width": wid, "height": hgt, "source": frame.source, "depth": frame.depth,
+        "crop_w": w, "crop_h": h,
         "codec_color": f"jpeg-q{quality}-{fill}", "codec_depth": depth_codec.name,
         "codec_mask": pkt.codecs[1], "quality": quality, "fill": fill,
         "bytes_color": len(pkt.color), "bytes_mask": len(pkt.mask), "bytes_depth": len(pkt.depth),
@@ -164,13 +214,16 @@ def colour_variants(quick: bool) -> list[tuple[int, codecs.Fill]]:
 
 
 def run(sizes: Sequence[tuple[int, int]], frames_per_size: int, repeats: int, quick: bool,
-        px_per_height: float, progress: bool = True) -> list[dict[str, Any]]:
+        px_per_height: float, progress: bool = True, estimated: bool = True
+        ) -> list[dict[str, Any]]:
     from tqdm import tqdm
 
     results: list[dict[str, Any]] = []
     default_quality = 90
     for width, height in sizes:
         frames = synthetic_frames(width, height, frames_per_size)
+        if estimated:
+            frames += estimated_frames(width, height, frames_per_size)
         jobs: list[tuple[int, codecs.Fill, DepthCodec]] = \
             [(default_quality, "smear", d) for d in depth_variants(quick)] + \
             [(q, f, codecs.DEFAULT_DEPTH_CODEC) for q, f in colour_variants(quick)
@@ -194,8 +247,8 @@ def summarise(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Median over frames per (size, colour codec, depth codec)."""
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for r in results:
-        groups.setdefault((r["width"], r["height"], r["codec_color"], r["codec_depth"]),
-                          []).append(r)
+        groups.setdefault((r["width"], r["height"], r["depth"], r["codec_color"],
+                           r["codec_depth"]), []).append(r)
     out = []
     for recs in groups.values():
         row = dict(recs[0])
@@ -213,14 +266,15 @@ def plot(rows: list[dict[str, Any]], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    sizes = sorted({(r["width"], r["height"]) for r in rows})
+    sizes = sorted({(r["width"], r["height"], r["depth"]) for r in rows})
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
     ax = axes[0]
-    for (w, h), marker in zip(sizes, "os^", strict=False):
-        sub = [r for r in rows if (r["width"], r["height"]) == (w, h)
+    for (w, h, depth), marker in zip(sizes, "os^vD<", strict=False):
+        sub = [r for r in rows if (r["width"], r["height"], r["depth"]) == (w, h, depth)
                and r["codec_color"] == "jpeg-q90-smear"]
         ax.scatter([r["depth_encode_ms"] + r["depth_decode_ms"] for r in sub],
-                   [r["bytes_depth"] / 1e3 for r in sub], marker=marker, label=f"{w}x{h}")
+                   [r["bytes_depth"] / 1e3 for r in sub], marker=marker,
+                   label=f"{w}x{h} {depth} depth")
         for r in sub:
             ax.annotate(r["codec_depth"], (r["depth_encode_ms"] + r["depth_decode_ms"],
                                            r["bytes_depth"] / 1e3), fontsize=7)
@@ -236,10 +290,10 @@ def plot(rows: list[dict[str, Any]], path: str) -> None:
     ax.set_title("Depth coders (silhouette crop)")
     ax.legend()
     ax = axes[1]
-    for (w, h), marker in zip(sizes, "os^", strict=False):
-        sub = [r for r in rows if (r["width"], r["height"]) == (w, h)]
+    for (w, h, depth), marker in zip(sizes, "os^vD<", strict=False):
+        sub = [r for r in rows if (r["width"], r["height"], r["depth"]) == (w, h, depth)]
         ax.scatter([r["encode_ms"] for r in sub], [r["bytes_total"] / 1e3 for r in sub],
-                   marker=marker, label=f"{w}x{h}")
+                   marker=marker, label=f"{w}x{h} {depth} depth")
         for r in sub:
             ax.annotate(f"{r['codec_color']}/{r['codec_depth']}",
                         (r["encode_ms"], r["bytes_total"] / 1e3), fontsize=6)
@@ -272,15 +326,18 @@ def main(argv: Sequence[str]) -> int:
                         help="disparity px per unit relief height (default 30: 1 m box, "
                              "~30 px/m)")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--gt-only", action="store_true",
+                        help="exact relief only (no client recording: faster)")
     args = parser.parse_args(list(argv))
     frames = args.frames or (1 if args.quick else 3)
     repeats = args.repeats or (3 if args.quick else 7)
     results = run(args.sizes, frames, repeats, args.quick, args.px_per_height,
-                  progress=not args.no_progress)
+                  progress=not args.no_progress, estimated=not args.gt_only)
     rows = summarise(results)
     write_report(args.json, results, bench="codec", budget_bytes=BUDGET_BYTES,
                  default_depth_codec=codecs.DEFAULT_DEPTH_CODEC.name, summary=rows)
-    cols = ["width", "height", "codec_color", "codec_depth", "bytes_color", "bytes_mask",
+    cols = ["width", "height", "depth", "codec_color", "codec_depth", "bytes_color",
+            "bytes_mask",
             "bytes_depth", "bytes_total", "encode_ms", "decode_ms", "depth_encode_ms",
             "depth_decode_ms", "depth_bytes_vs_png16", "depth_encode_speedup_vs_png16",
             "depth_max_err_px", "color_psnr_db"]

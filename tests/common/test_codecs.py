@@ -316,7 +316,7 @@ def test_codec_bench_writes_contract_records(tmp_path) -> None:
 
     out = tmp_path / "codec.json"
     assert codec_bench.main(["--quick", "--sizes", "96x80", "--repeats", "1", "--frames", "1",
-                             "--json", str(out), "--no-progress"]) == 0
+                             "--json", str(out), "--no-progress", "--gt-only"]) == 0
     report = json.loads(out.read_text())
     assert {"commit", "machine", "versions", "results"} <= set(report)
     rows = report["results"]
