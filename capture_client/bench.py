@@ -6,8 +6,9 @@ very worker setup ``relief client`` runs (:func:`capture_client.pipeline.make_ru
 rectify, matte, stereo, post-processing, relief, encode on ``workers`` threads), fed as
 fast as a worker comes free. It reports the throughput (``fps``), the per-stage medians
 (``ms_*``, as the workers measured them, so two workers sharing two cores show their
-contention), the latency from hand-over to encoded packet, and the error of what is
-streamed: each packet is parsed and decoded as the server does, its relief height turned
+contention), the latency from hand-over to encoded packet, the process's CPU time per
+frame (``cpu_ms_per_frame``: what a shared, noisy host distorts least), and the error of
+what is streamed: each packet is parsed and decoded as the server does, its relief height turned
 back into disparity through the rig, and scored against the exact ground truth of the
 same instant (common.groundtruth.stereo_sample; bad-1/2 with a missing estimate counted as
 bad, MAE over the estimates, missing %). ``bad2_pre_encode`` scores the disparity just
@@ -156,19 +157,21 @@ async def _stream(cfg: PipelineConfig, rig: StereoRig,
         timed = True
         base = runner.workers
         t0 = time.perf_counter()
+        cpu0 = time.process_time()
         for k in range(repeat * len(frames)):
             left, right = frames[k % len(frames)]
             await runner.submit_wait(left, right, base + k, time.time_ns())
             submitted[base + k] = time.perf_counter()
         await runner.drain()
         wall_s = time.perf_counter() - t0
+        cpu_s = time.process_time() - cpu0
     finally:
         bar.close()
         runner.close()
     stats = runner.stats
     lost = stats.dropped_busy + stats.dropped_stale + stats.errors
-    return {"sent": sent, "submitted": submitted, "wall_s": wall_s, "base": base,
-            "lost": lost, "errors": stats.errors}
+    return {"sent": sent, "submitted": submitted, "wall_s": wall_s, "cpu_s": cpu_s,
+            "base": base, "lost": lost, "errors": stats.errors}
 
 
 def run_row(scene: SceneConfig, cfg: ClientBenchConfig, *, progress: bool = True
@@ -204,6 +207,9 @@ def run_row(scene: SceneConfig, cfg: ClientBenchConfig, *, progress: bool = True
         "scene": scene.name, "pair": cfg.face, "workers": cfg.workers,
         "stereo_threads": cfg.stereo_threads, "frames": cfg.frames, "frames_timed": n,
         "frames_lost": run["lost"], "fps": n / run["wall_s"],
+        # CPU time of the whole process per frame (every thread): on a host shared with
+        # other work the wall-clock fps says more about the neighbours than about the chain
+        "cpu_ms_per_frame": 1e3 * run["cpu_s"] / n,
         **{f"ms_{s}": float(np.nanmedian(v)) for s, v in stage.items()},
         "ms_total": float(np.median(total)),
         "latency_ms_p50": 1e3 * float(np.percentile(latency, 50)),
@@ -244,8 +250,8 @@ def plot(records: list[dict[str, Any]], path: str) -> None:
     plt.close(fig)
 
 
-COLUMNS = ("width", "height", "preset", "workers", "fps", "ms_rectify", "ms_matte",
-           "ms_stereo", "ms_postprocess", "ms_relief", "ms_encode", "ms_total",
+COLUMNS = ("width", "height", "preset", "workers", "fps", "cpu_ms_per_frame", "ms_rectify",
+           "ms_matte", "ms_stereo", "ms_postprocess", "ms_relief", "ms_encode", "ms_total",
            "latency_ms_p95", "bad2", "bad2_pre_encode", "mae_px", "missing_pct")
 
 

@@ -29,7 +29,7 @@ def test_record_shape_and_values(tmp_path: Path) -> None:
     assert (rec["width"], rec["height"]) == (192, 160)
     assert rec["preset"] == bench.DEFAULT_PRESET and rec["workers"] == 2
     assert rec["frames_timed"] == 6 and rec["frames_lost"] == 0
-    assert rec["fps"] > 0
+    assert rec["fps"] > 0 and rec["cpu_ms_per_frame"] > 0
     for stage in bench.STAGES:
         assert rec[f"ms_{stage}"] > 0, stage
     assert rec["ms_total"] >= rec["ms_stereo"]
