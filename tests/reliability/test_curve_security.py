@@ -249,3 +249,20 @@ def test_frames_larger_than_the_scene_are_refused_before_decoding(tmp_path: Path
 def test_loopback_endpoints(endpoint: str, local: bool) -> None:
     from common.security import is_loopback
     assert is_loopback(endpoint) is local
+
+
+@pytest.mark.parametrize("name", ["one_pair", "four_pairs", "five_pairs"])
+def test_loopback_scenes_run_without_keys_and_refuse_off_loopback(name: str) -> None:
+    """common/scenes (the demo's base) run out of the box on loopback; the same scene
+    bound on every interface (--bind tcp://0.0.0.0:P) or sent to another host refuses."""
+    from common.scene import default_scene_path, load_scene
+    scene = load_scene(default_scene_path().with_name(f"{name}.toml"))
+    sec = SecurityConfig.from_scene(scene)
+    assert sec.mode is None and not scene.server.security_explicit
+    sec.check_endpoint(scene.server.address, role="server")
+    sec.check_endpoint(scene.server.address, role="client")
+    with pytest.raises(ConfigError, match=rf"{name}\.toml: key 'server\.keys_dir'.*relief keys"):
+        ZmqFrameReceiver(IngestConfig.for_scene(scene, "tcp://0.0.0.0:5555"),
+                         ServerStats([p.face for p in scene.pairs]), lambda frame: None)
+    with pytest.raises(ConfigError, match="server.keys_dir"):
+        ZmqFrameSender(SenderConfig(server="tcp://192.168.10.1:5555", security=sec))
