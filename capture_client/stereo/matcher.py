@@ -1,7 +1,10 @@
 """Filter-bank stereo matcher: rectified pair -> float32 disparity map (NaN = no estimate).
 
 Stage 5 of the client pipeline. Both images are described per pixel by the steerable
-filter bank (filterbank.py); for each disparity of the scene's range only, the L1 distance
+filter bank (filterbank.py). The default preset aggregates the L1 distance of those
+descriptors semi-globally (sgm.py: dense, filled, with a separate confidence); the
+``window`` preset and the thesis presets use the window matcher below. For each
+disparity of the scene's range only, the L1 distance
 between left and right descriptors is computed for the silhouette's bounding box only
 (uint8 SIMD absdiff over all channels in one call), aggregated over a square window
 (running-sum box filter), and the winner taken per pixel; equiangular subpixel refinement,
@@ -60,6 +63,18 @@ class MatcherConfig:
     only. Hard cases, bad-2 after post-processing at 256x256: textureless 2.31 -> 2.09 %,
     grey/black/white clothes 3.20 -> 2.59 %, thin limbs 1.24 -> 1.20 %; the walker at
     720x576: 0.866 -> 0.875 % at +10-25 % time, so the presets leave it off.
+
+    ``aggregation``: ``"sgm"`` (the default preset) aggregates the filter-bank cost along 8
+    paths (sgm.py) instead of over a window: ``sgm_p1`` / ``sgm_p2`` are the penalties per
+    descriptor channel for a 1-px step and a larger jump (``sgm_reduced_p1`` at half
+    resolution), ``sgm_p2_edge_grey`` lowers P2 across intensity steps,
+    ``sgm_uniqueness`` is the margin a winner needs to count as sure, ``sgm_min_texture``
+    the filter energy below which a pixel has no evidence of its own, ``fill`` fills the
+    pixels that fail the left-right check (occlusions from the surface behind, mismatches
+    from their neighbours) so the map is dense, ``sgm_max_cells`` (ROI pixels x
+    disparities) switches to half resolution, ``sgm_subpixel_window_px`` the window of the
+    subpixel re-fit. The window-only options above (``window_px``, coarse-to-fine, edge
+    band, ``uniqueness``, ``min_texture``) belong to ``aggregation="window"``.
     """
 
     filters: FilterBankConfig = field(default_factory=FilterBankConfig)

@@ -257,9 +257,8 @@ def sweep(cost: I16, grey: F32, mask: U8, p1: int, p2: int, p2_edge_grey: float,
 
 @numba.njit(**_JIT)
 def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, n_real: int, ya: int, yb: int,
-                disp: F32,
-                rdisp: NDArray[np.int32], best_cost: F32, margin: F32, equiangular: bool
-                ) -> None:  # pragma: no cover - compiled
+                disp: F32, rdisp: NDArray[np.int32], best_cost: F32, margin: F32,
+                peak: F32, equiangular: bool) -> None:  # pragma: no cover - compiled
     """Winner of the summed path costs (s_a + s_b) for rows ``ya:yb`` of the ROI.
 
     disp (H, W) float32: winner + subpixel offset (equiangular or parabola fit of the three
@@ -267,7 +266,9 @@ def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, n_real: int, ya: int, y
     the mask; rdisp (H, W + D - 1) int32: the right view's winning candidate index at right
     column xr, stored at (xr - x0) + dmin + D - 1 (the diagonal minimum of the same
     volume), -1 where none; best_cost: the winning sum; margin: (second - best) / second,
-    the second best taken more than one candidate from the winner (1 where there is none).
+    the second best taken more than one candidate from the winner (1 where there is none);
+    peak: 1 - best / mean over the real candidates, how far the winner stands out of the
+    whole cost curve (near 0 when no candidate fits: a range that misses the truth).
     """
     h, w, nd = s_a.shape
     tot = np.empty(nd, np.int32)
@@ -285,14 +286,20 @@ def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, n_real: int, ya: int, y
                 disp[y, x] = np.nan
                 best_cost[y, x] = 0.0
                 margin[y, x] = 0.0
+                peak[y, x] = 0.0
                 continue
             a = s_a[y, x]
             b = s_b[y, x]
             bv = big
+            tsum = np.int64(0)
             for i in range(nd):
                 t = np.int32(a[i]) + np.int32(b[i])
                 tot[i] = t
                 bv = t if t < bv else bv
+            for i in range(n_real):
+                tsum += tot[i]
+            mean = np.float32(tsum) / np.float32(max(1, n_real))
+            peak[y, x] = np.float32(1.0) - np.float32(bv) / mean if mean > 0 else np.float32(0)
             bi = 0
             for i in range(nd):
                 if tot[i] == bv:
@@ -620,11 +627,12 @@ def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: 
     rdisp = np.empty((hr, wroi + nd - 1), np.int32)
     best = np.empty((hr, wroi), np.float32)
     marg = np.empty((hr, wroi), np.float32)
+    peak = np.empty((hr, wroi), np.float32)
     ok = np.empty((hr, wroi), np.uint8)
     filled = np.empty((hr, wroi), np.float32)
 
     def select(a: int, b: int) -> None:
-        select_rows(vols[0], vols[1], m8, dmin, n_real, a, b, disp, rdisp, best, marg,
+        select_rows(vols[0], vols[1], m8, dmin, n_real, a, b, disp, rdisp, best, marg, peak,
                     p.subpixel == "equiangular")
         if p.lr_tolerance_px >= 0:
             lr_consistency(disp, rdisp, dmin, float(p.lr_tolerance_px), a, b, ok)
@@ -649,19 +657,25 @@ def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: 
         verdict[invalid_r[np.arange(y0, y1)[:, None], xr] & (verdict == LR_OK)] = LR_MISMATCH
     kept = verdict == LR_OK
     sure = kept & (marg >= p.uniqueness) if p.uniqueness > 0 else kept
+    # a winner on the range's first or last candidate may be a minimum that lies outside
+    # the range: kept, but not sure (a range that misses the truth ends there everywhere)
+    if n_real > 2:
+        sure &= (disp > dmin + 0.5) & (disp < dmax - 0.5)
     if p.fill:
         # occlusions from the surface behind (rows), then mismatches and textureless
         # pixels from all their neighbours (grown inward, never from outside the mask)
         run(lambda a, b: fill_rows(disp, verdict, m8, a, b, filled), bands)
-        filled = fill_holes(filled, m8.astype(bool), max_iters=max(hr, wroi))
+        filled = fill_holes(filled, m8.astype(bool), max_iters=64)
     else:
         filled = np.where(kept, disp, np.float32(np.nan)).astype(np.float32)
     t4 = time.perf_counter()
     out = np.full((h, w), np.nan, np.float32)
     out[y0:y1, x0:x1] = filled
     conf = np.zeros((h, w), np.float32)
-    conf[y0:y1, x0:x1] = np.where(sure, np.clip(marg * 10.0, 0.1, 1.0),
-                                  np.where(kept, 0.05, 0.0))
+    # confidence: how far the winner stands out of its whole cost curve (walker tuning
+    # looks: median peak 0.89 where right, 0.66 where wrong; 0.38 when the range misses)
+    conf[y0:y1, x0:x1] = np.where(sure, np.clip((peak - 0.4) * 2.0, 0.02, 1.0),
+                                  np.where(kept, 0.01, 0.0))
     sure_full = np.zeros((h, w), bool)
     sure_full[y0:y1, x0:x1] = sure
     ms = {"filters": (t1 - t0) * 1e3, "cost": (t2 - t1) * 1e3,

@@ -38,6 +38,15 @@ def _check(left, right, dmin, dmax, mask=None, **opts):  # type: ignore[no-untyp
     return d1
 
 
+#: bad-2 (%) after post-processing that each hard case may reach at 96x96 (default 3 %).
+#: Measured 2026-12-15 with the default preset: 0 % on most cases, specular 0.3, sensor
+#: noise 0.6, 1 px vertical misalignment 0.6, all-foreground 0.2, nan_inf 0.0 (2.4 raw),
+#: thin limbs 4.7 (a limb a few pixels wide loses its edge pixels to the filter support),
+#: 2 px vertical misalignment 18.6 (rows no longer correspond: no matcher on rectified
+#: rows can recover it; the bound only catches a collapse).
+HARD_CASE_BAD2_PCT = {"thin_limbs": 8.0, "vertical_misalignment_2px": 30.0}
+
+
 @pytest.mark.parametrize("case", HARD_CASES)
 def test_scene_hard_cases(case: str, four_pair_scene) -> None:  # type: ignore[no-untyped-def]
     from common.groundtruth import stereo_sample
@@ -46,13 +55,14 @@ def test_scene_hard_cases(case: str, four_pair_scene) -> None:  # type: ignore[n
     mask = s.silhouette if s.silhouette.shape == left.shape[:2] else None
     d = _check(left, right, s.min_disparity, s.max_disparity, mask)
     _check(left, right, s.min_disparity, s.max_disparity, None, preset="fast")
-    if case == "constant":
-        # no signal at all: nothing may be claimed
+    if case in ("constant", "empty"):
+        # no signal, or no object: nothing may be claimed
         assert np.all(np.isnan(d))
-    if case in ("sensor_noise", "brightness_contrast_mismatch", "specular", "shadows"):
-        v = s.valid
-        err = np.nan_to_num(np.abs(d[v] - s.disparity_gt[v]), nan=99.0)
-        assert np.mean(err <= 2.0) > 0.8, case
+        return
+    v = s.valid if s.valid.shape == d.shape else np.zeros(d.shape, bool)
+    assert v.sum() > 0, case
+    bad2 = 100.0 * np.mean(~(np.abs(postprocess(d, mask)[v] - s.disparity_gt[v]) <= 2.0))
+    assert bad2 <= HARD_CASE_BAD2_PCT.get(case, 3.0), (case, bad2)
 
 
 def test_constant_and_saturated_images_give_nan() -> None:

@@ -44,12 +44,19 @@ def test_output_convention_and_mask() -> None:
 
 
 def test_range_is_only_what_is_given() -> None:
-    """A range that excludes the true shift gives no confident match (NaN or at the
-    range), never a value outside it."""
+    """Only the given range is searched: the same pair is found when its shift is inside
+    the range (so an all-NaN matcher fails here), and a range that excludes it gives no
+    value outside the range and no confident match."""
     p = plane_pair(128, 64, 10.0, seed=3)
-    d = match(p.left, p.right, -5, 3)
-    fin = d[np.isfinite(d)]
-    assert fin.size == 0 or (fin.min() >= -5.5 and fin.max() <= 3.5)
+    with FilterBankMatcher() as m:
+        inside = m.match(p.left, p.right, 6, 14)
+        assert np.isfinite(inside[p.valid]).mean() > 0.95
+        assert np.nanmedian(np.abs(inside - 10.0)[p.valid]) < 0.15
+        r = m.match_full(p.left, p.right, -5, 3)
+    fin = r.disparity[np.isfinite(r.disparity)]
+    assert fin.size > 0 and fin.min() >= -5.5 and fin.max() <= 3.5
+    # nothing in the range fits: the left-right check and the margin reject most pixels
+    assert np.mean(r.confidence[p.valid] > 0.5) < 0.2
 
 
 def test_invalid_inputs_raise_value_error() -> None:
@@ -122,22 +129,35 @@ def test_grey_and_colour_inputs() -> None:
 
 
 def test_walker_bad2_regression_guard(four_pair_scene) -> None:  # type: ignore[no-untyped-def]
-    """Guard set from `relief bench stereo` (walk256, 4 pairs x 20 frames: balanced 0.68 %
-    bad-2 raw, 0.35 % with post-processing; SGBM_3WAY 0.39 %). On these two frames the
-    matcher measured 0.08 % raw and 0.0 % post-processed; fail above 1.5 % / 1.0 %."""
+    """Two 720x576 walker frames of tuning looks (interlaced DV camera), default preset +
+    the product's post-processing against SGBM_3WAY with the same post-processing, same
+    pixels. Measured 2026-12-15: ours 6.2 % bad-2 (raw 6.8 %), SGBM 6.8 % (raw 7.9 %); the
+    guard fails above 7.5 % or above SGBM + 0.5 points (a regression to the window
+    preset's sparse output or a broken fill scores 8-20 %)."""
+    import cv2
+
     from capture_client.stereo.postprocess import postprocess
     from common.groundtruth import stereo_sample
 
-    bad, bad_post, n = 0, 0, 0
+    bad, bad_sgbm, n = 0, 0, 0
     with FilterBankMatcher() as m:
-        for pair, t in (("front", 0.4), ("right", 1.1)):
-            s = stereo_sample(four_pair_scene, pair, t, size=(256, 256))
-            d = m.match(s.left, s.right, s.min_disparity, s.max_disparity, s.silhouette)
-            dp = postprocess(d, s.silhouette)
+        for look, pair, t in (("tee_jeans", "front", 0.4), ("flannel_check", "right", 1.1)):
+            s = stereo_sample(four_pair_scene, pair, t, size=(720, 576), look=look, seed=3)
+            d = postprocess(m.match(s.left, s.right, s.min_disparity, s.max_disparity,
+                                    s.silhouette), s.silhouette)
+            num = -(-(s.max_disparity - s.min_disparity + 1) // 16) * 16
+            sgbm = cv2.StereoSGBM_create(minDisparity=s.min_disparity, numDisparities=num,
+                                         blockSize=5, P1=600, P2=2400, disp12MaxDiff=1,
+                                         uniquenessRatio=10,
+                                         mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+            ds = sgbm.compute(s.left, s.right).astype(np.float32) / 16.0
+            ds[ds < s.min_disparity - 0.5] = np.nan
+            ds = postprocess(ds, s.silhouette)
             v = s.valid
             bad += int(np.sum(~(np.abs(d[v] - s.disparity_gt[v]) <= 2.0)))
-            bad_post += int(np.sum(~(np.abs(dp[v] - s.disparity_gt[v]) <= 2.0)))
+            bad_sgbm += int(np.sum(~(np.abs(ds[v] - s.disparity_gt[v]) <= 2.0)))
             n += int(v.sum())
-    assert n > 1000
-    assert 100.0 * bad / n < 1.5
-    assert 100.0 * bad_post / n < 1.0
+    assert n > 40000
+    ours, peer = 100.0 * bad / n, 100.0 * bad_sgbm / n
+    assert ours < 7.5, (ours, peer)
+    assert ours < peer + 0.5, (ours, peer)

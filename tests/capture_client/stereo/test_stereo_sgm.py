@@ -1,0 +1,146 @@
+"""Semi-global aggregation (capture_client/stereo/sgm.py), the default preset: dense in weak
+texture, occlusions filled from the surface behind, paths cut by the mask, int16 arithmetic
+safe at the cost and penalty caps, the half-resolution path, confidence apart from the map."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from capture_client.stereo import FilterBankMatcher, match
+from capture_client.stereo.sgm import COST_CAP, P2_CAP
+from capture_client.stereo.testpairs import plane_pair, texture
+
+
+def _bad2(d: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    return float(np.mean(~(np.abs(d[valid] - gt[valid]) <= 2.0)))
+
+
+def _layered(width: int = 192, height: int = 128, d_bg: float = 4.0, d_fg: float = 12.0,
+             flat: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A textured background at d_bg and a nearer rectangle at d_fg (x_right = x_left - d);
+    with ``flat`` the rectangle is a plain grey card with a textured 6 px border."""
+    bg = texture(height, width + 64, seed=1)
+    fg = texture(height, width, seed=2)
+    if flat:
+        inner = np.zeros_like(fg, bool)
+        inner[46:86, 86:146] = True
+        fg = np.where(inner, np.float32(140.0), fg)
+    rect = (slice(40, 92), slice(80, 152))
+
+    def view(shift: float) -> tuple[np.ndarray, np.ndarray]:
+        # left: shift 0; right: every surface moves left by its disparity
+        img = np.empty((height, width), np.float32)
+        gt = np.empty((height, width), np.float32)
+        xs = np.arange(width, dtype=np.float32)
+        for y in range(height):
+            img[y] = np.interp(xs + d_bg * shift, np.arange(width + 64), bg[y])
+            gt[y] = d_bg
+        ys, xsl = rect
+        for y in range(ys.start, ys.stop):
+            # the rectangle occupies left columns xsl; in the right view xsl - d_fg
+            lo, hi = xsl.start - d_fg * shift, xsl.stop - d_fg * shift
+            cols = (xs >= lo) & (xs < hi)
+            img[y, cols] = np.interp(xs[cols] + d_fg * shift, np.arange(width), fg[y])
+            gt[y, cols] = d_fg
+        return img, gt
+
+    left, gt = view(0.0)
+    right, _ = view(1.0)
+    # left pixels whose partner is hidden behind the rectangle in the right view
+    occluded = np.zeros_like(gt, bool)
+    occluded[rect[0], int(rect[1].start - (d_fg - d_bg)):rect[1].start] = True
+    return (np.clip(left, 0, 255).astype(np.uint8), np.clip(right, 0, 255).astype(np.uint8),
+            gt, occluded)
+
+
+def test_dense_where_the_window_matcher_gives_up() -> None:
+    left, right, gt, occ = _layered(flat=True)
+    card = np.zeros_like(occ)
+    card[50:82, 90:142] = True                                 # the plain card's inside
+    d = match(left, right, 0, 20)
+    assert np.isfinite(d[card]).all()
+    assert _bad2(d, gt, card) < 0.05
+    window = match(left, right, 0, 20, preset="window")
+    assert np.isnan(window[card]).mean() > 0.3                 # what the default fixes
+
+
+def test_occlusions_take_the_surface_behind() -> None:
+    left, right, gt, occ = _layered()
+    d = match(left, right, 0, 20)
+    assert np.isfinite(d[occ]).all()
+    # the band the right camera cannot see belongs to the background (d 4), not the card
+    # (d 12); its pixel next to the card's edge and the card's corners blend
+    assert np.mean(np.abs(d[occ] - 4.0) <= 1.0) > 0.6
+    assert abs(float(np.median(d[occ])) - 4.0) < 1.0
+    visible = ~occ
+    visible[:, :20] = False                                    # partner outside the image
+    assert _bad2(d, gt, visible) < 0.02
+
+
+def test_confidence_is_separate_and_marks_fills() -> None:
+    left, right, gt, occ = _layered()
+    with FilterBankMatcher() as m:
+        r = m.match_full(left, right, 0, 20)
+    c = r.confidence
+    assert c.dtype == np.float32 and c.shape == left.shape[:2]
+    assert np.all((c >= 0) & (c <= 1))
+    # filled occlusions carry no confidence of their own; matched texture does
+    assert np.mean(c[occ] == 0.0) > 0.7
+    assert np.mean(c[40:92, 100:150] > 0.05) > 0.9
+    np.testing.assert_array_equal(r.disparity, match(left, right, 0, 20))
+
+
+def test_mask_cuts_the_paths() -> None:
+    """Two silhouettes 24 px apart: what is in one cannot change the other's estimates."""
+    p = plane_pair(160, 96, 5.0, seed=3)
+    mask = np.zeros((96, 160), bool)
+    mask[10:86, 20:70] = True
+    mask[10:86, 94:150] = True
+    base = match(p.left, p.right, p.min_disparity, p.max_disparity, mask)
+    left2, right2 = p.left.copy(), p.right.copy()
+    rng = np.random.default_rng(0)
+    left2[:, 90:] = rng.integers(0, 255, left2[:, 90:].shape, dtype=np.uint8)
+    right2[:, 86:] = rng.integers(0, 255, right2[:, 86:].shape, dtype=np.uint8)
+    other = match(left2, right2, p.min_disparity, p.max_disparity, mask)
+    np.testing.assert_array_equal(base[:, :70], other[:, :70])
+    assert np.all(np.isnan(base[~mask]))
+
+
+def test_no_overflow_at_the_caps() -> None:
+    """Binary noise at full contrast drives the costs to the cap with the 18-channel bank;
+    the int16 path sums must not wrap (a wrap shows up as garbage winners)."""
+    rng = np.random.default_rng(4)
+    base = (rng.integers(0, 2, (80, 200)) * 255).astype(np.uint8)
+    left = base[:, 20:180]
+    right = base[:, 27:187]                                    # true disparity 7
+    for preset_opts in ({}, {"sigmas_px": (2.0, 1.0), "sgm_p2": 500.0, "sgm_p1": 200.0}):
+        d = match(left, right, -30, 30, **preset_opts)
+        v = np.zeros(d.shape, bool)
+        v[6:-6, 40:-6] = True
+        assert np.isfinite(d[v]).all()
+        assert np.mean(np.abs(d[v] - 7.0) <= 1.0) > 0.95
+    assert 4 * (COST_CAP + P2_CAP) < 32768
+
+
+def test_half_resolution_path_for_large_frames() -> None:
+    p = plane_pair(720, 288, 21.5, slant=6.0, seed=7, noise=1.0)
+    with FilterBankMatcher(sgm_max_cells=1_000_000) as m:
+        r = m.match_full(p.left, p.right, 0, 60)
+    assert "upsample" in r.stage_ms
+    d = r.disparity
+    fin = d[np.isfinite(d)]
+    assert fin.min() >= -0.5 and fin.max() <= 60.5
+    assert _bad2(d, p.disparity_gt, p.valid) < 0.02
+    assert np.nanmedian(np.abs(d - p.disparity_gt)[p.valid]) < 0.35
+    with FilterBankMatcher(sgm_max_cells=1_000_000, threads=1) as m1:
+        np.testing.assert_array_equal(m1.match(p.left, p.right, 0, 60), d)
+
+
+@pytest.mark.parametrize("dmin,dmax", [(-20, 20), (-3, 40), (5, 9)])
+def test_signed_ranges_and_limits(dmin: int, dmax: int) -> None:
+    p = plane_pair(128, 64, 7.0, seed=8)
+    d = match(p.left, p.right, dmin, dmax)
+    fin = d[np.isfinite(d)]
+    assert fin.min() >= dmin - 0.5 and fin.max() <= dmax + 0.5
+    assert np.nanmedian(np.abs(d - 7.0)[p.valid]) < 0.15
