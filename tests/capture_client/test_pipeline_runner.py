@@ -108,3 +108,23 @@ def test_a_source_that_cannot_wait_loses_frames_as_busy_only() -> None:
         assert runner.stats.dropped_stale == 0
     finally:
         runner.close()
+
+
+def test_warm_up_leaves_nothing_behind() -> None:
+    """Warming a processor up before the cameras start fits no key and changes no result:
+    its first real frame gives the packet a cold processor gives."""
+    rig, frames = _frames()
+    warm = PairProcessor(rig, PipelineConfig())
+    cold = PairProcessor(rig, PipelineConfig())
+    try:
+        warm.warm_up()
+        assert warm.matte.key_bgr is None            # 'auto' still waits for a real frame
+        (left, right), _ = frames
+        a = warm.process(left, right, trigger_index=0, capture_ns=0)
+        b = cold.process(left, right, trigger_index=0, capture_ns=0)
+        assert a.silhouette_px > 300
+        assert (a.packet.color, a.packet.mask, a.packet.depth) == \
+            (b.packet.color, b.packet.mask, b.packet.depth)
+    finally:
+        warm.close()
+        cold.close()
