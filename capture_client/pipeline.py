@@ -1,10 +1,14 @@
 """The per-pair processing chain: raw pair -> rectified, matted, matched, encoded frame.
 
 ``PairProcessor`` is the pure, synchronous part (one call per synchronised pair, safe to run
-on worker threads; OpenCV releases the GIL): rectify on the precomputed maps, blue-screen
-matte of the left (reference) camera, filter-bank stereo inside the silhouette over the
-scene's disparity range, post-processing, disparity -> relief height of the pair's face,
-and encoding into a wire ``FramePacket``. ``PipelineRunner`` overlaps it with capture and
+on worker threads; OpenCV and the compiled stereo kernels release the GIL): rectify on the
+precomputed maps (only the windows the chain reads: :class:`WindowRectifier`), blue-screen
+matte of the left (reference) camera, where pixels the maps take from outside the camera
+image are never foreground (:func:`rectified_valid_mask`, built once: the black wedges of a
+verged pair's rectified frame used to join the silhouette and stretch its box over the
+frame), filter-bank stereo inside the silhouette over the scene's disparity range,
+post-processing, disparity -> relief height of the pair's face (:class:`ReliefMapper`), and
+encoding into a wire ``FramePacket``. ``PipelineRunner`` overlaps it with capture and
 sending: at most ``workers`` pairs are in flight; a newer pair replaces one still waiting
 (latest wins, counted), so a slow stage drops frames instead of queueing without bound,
 and frames are sent in trigger order (a frame that finishes first waits for the older one
