@@ -364,10 +364,12 @@ def cv2_method(kind: str, *, level: int = 0, use_roi: bool = False) -> Method:
             left = cv2.copyMakeBorder(left, edge, edge, pad, edge, cv2.BORDER_REFLECT_101)
             right = cv2.copyMakeBorder(right, edge, edge, pad, edge, cv2.BORDER_REFLECT_101)
         mask = f.silhouette if use_roi else None
-        try:
-            m = matcher(mind, num, rows)
-        except cv2.error:
-            m = None
+        m = None
+        if opencv_fits(left.shape[1], left.shape[0], mind, num, block):
+            try:
+                m = matcher(mind, num, rows)
+            except cv2.error:
+                m = None
 
         def finish(raw: NDArray[np.int16] | None) -> F32:
             if raw is None:
@@ -393,6 +395,15 @@ def cv2_method(kind: str, *, level: int = 0, use_roi: bool = False) -> Method:
     if level:
         name += {1: "_half", 2: "_quarter"}.get(level, f"_level{level}")
     return Method(name, "default", prepare, call, scale=1.0 / s)
+
+
+def opencv_fits(width: int, height: int, mind: int, num: int, block_px: int) -> bool:
+    """Whether OpenCV's matchers may be called on a (padded) image this size: SGBM_3WAY
+    (4.x) segfaults on an image with (almost) no column where the whole range fits
+    (e.g. 15 px wide, range -3..12). Below these sizes the row gets no estimate instead
+    (the 'tiny' hard case); probed from the matchable width w - max(0, maxD) + min(0, minD)."""
+    matchable = width - max(0, mind + num) + min(0, mind)
+    return matchable >= 2 * block_px + 8 and height >= max(3, block_px)
 
 
 def _bm_block(rows: int) -> int:

@@ -310,3 +310,20 @@ def test_datasets_of_each_split_are_named_and_disjoint() -> None:
         assert not set(walk_and_photos) & set(names["tune"])
     else:
         assert not {n for n in walk_and_photos if n.startswith("realtex_")} & set(names["tune"])
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_opencv_is_not_called_where_it_would_crash(level: int) -> None:
+    # OpenCV 4.x SGBM_3WAY segfaults on a 15 px wide image with range -3..12 (the 'tiny'
+    # hard case at half resolution): such rows get no estimate, and the process lives on
+    rng = np.random.default_rng(0)
+    for h, w, lo, hi in ((7, 9, -31, 2), (8, 30, -3, 12), (4, 15, -3, 12)):
+        img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+        f = bench.Frame(img, img, np.zeros((h, w), np.float32), np.ones((h, w), bool), None,
+                        lo, hi)
+        for kind in ("sgbm", "bm"):
+            m = bench.cv2_method(kind, level=level)
+            prep = m.prepare(f)
+            d = prep.finish(m.call(*prep.args))
+            assert d.shape == (h, w) and np.isnan(d).all()
+    assert bench.opencv_fits(200, 64, 0, 32, 5) and not bench.opencv_fits(15, 8, -3, 16, 5)
