@@ -27,7 +27,14 @@ from common.cli import parse_size
 from common.cli import summary as cli_summary
 from common.errors import ConfigError
 from common.launch import ProcessGroup, free_port, write_run_scene
-from common.losses import client_losses, drops, link_dropped, server_losses, total
+from common.losses import (
+    attribute,
+    client_losses,
+    drops,
+    link_dropped,
+    server_losses,
+    total,
+)
 from common.scene import PairConfig
 
 
@@ -139,13 +146,15 @@ def _summary(stats: dict[str, Any], pairs: Sequence[PairConfig], out: Path,
     and how many saved frames show no person."""
     at_start = stats.get("client_stats_at_start", {})
     at_end = stats.get("client_stats", {})
-    per_client = [client_losses(at_end.get(p.face, {}), at_start.get(p.face))
-                  for p in pairs]
     net: dict[str, int] = {}
     if (out / "netsim.json").exists():
         n = json.loads((out / "netsim.json").read_text())
         net = {"network": link_dropped(n.get("link", {})) + int(n.get("dropped_forward", 0))}
-    losses = total(server_losses(stats), *per_client, net)
+    # the frames lost before the server, exactly (trigger gaps), where the counters say
+    upstream = [attribute(stats["pairs"].get(p.face, {}).get("upstream_gaps", 0),
+                          client_losses(at_end.get(p.face, {}), at_start.get(p.face)), net)
+                for p in pairs]
+    losses = total(server_losses(stats), *upstream)
     frames = sorted((out / "server" / "frames").glob("frame_*.png"))
     empty = [f.name for f in frames if not shows_object(f, plate_bgr)]
     return {"pairs": len(pairs), "frame_sets": stats.get("frame_sets"),

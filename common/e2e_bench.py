@@ -56,7 +56,15 @@ from common.cli import parse_size, summary
 from common.host_jitter import HostJitter
 from common.host_jitter import load as load_jitter
 from common.launch import ProcessGroup, free_port, write_run_scene
-from common.losses import PLACES, client_losses, drops, link_dropped, server_losses, total
+from common.losses import (
+    PLACES,
+    attribute,
+    client_losses,
+    drops,
+    link_dropped,
+    server_losses,
+    total,
+)
 from common.stall_injector import StallInjector, StallPlan
 
 COLUMNS = ("run", "repeat", "pairs", "fps", "width", "height", "net", "latency",
@@ -126,21 +134,6 @@ def _record_all(scene_path: Path, faces: list[str], rec_dir: Path, frames: int, 
                                + (logs / f"{face}.log").read_text(errors="replace")[-2000:])
     stamp.write_text(key)
     return paths
-
-
-def _recorded_losses(gaps: int, counters: dict[str, Any] | None) -> dict[str, int]:
-    """Frames missing from a recording, at the client places its counters name (in their
-    proportions when the replay played more or less than the whole recording)."""
-    if gaps <= 0:
-        return {}
-    named = client_losses(counters or {})
-    total_named = sum(named.values())
-    if total_named == 0:   # a recording without counters (or they name nothing): the client
-        return {"client_busy": gaps}
-    out = {k: gaps * v // total_named for k, v in named.items()}
-    rest = gaps - sum(out.values())
-    out[max(named, key=lambda k: named[k])] += rest
-    return out
 
 
 def name_latency(rec: dict[str, Any], latency_from: dict[str, str]) -> None:
@@ -292,8 +285,10 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
     losses = total(server_losses(stats),
                    {"send": sum(rep["dropped_busy"].values()),
                     "network": sum(link_dropped(v) for v in rep["link"].values())},
-                   *(_recorded_losses(rep["recorded_gaps"].get(f, 0),
-                                      rep["client_counters"].get(f)) for f in faces))
+                   # frames missing from a recording: where its client's counters say
+                   *(attribute(rep["recorded_gaps"].get(f, 0),
+                               client_losses(rep["client_counters"].get(f) or {}))
+                     for f in faces))
     rec = _server_record(stats, run="replay_gt" if gt else "replay", pairs=pairs, fps=fps,
                          width=size[0], height=size[1], net=net, frames_sent=sent,
                          recording=depth, mbit_per_s=rep["mbit_per_s"],
@@ -348,8 +343,11 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
     face = scene.pairs[0].face
     pair = stats["pairs"].get(face, {})
     trig = stats.get("trigger", {})
-    losses = total(client_losses(client, stats.get("client_stats_at_start", {}).get(face)),
-                   {"camera": int(trig.get("skipped_ticks", 0))}, server_losses(stats))
+    # the frames lost before the server, exactly (trigger gaps), where the counters say
+    upstream = attribute(pair.get("upstream_gaps", 0),
+                         client_losses(client, stats.get("client_stats_at_start", {}).get(face)),
+                         {"camera": int(trig.get("skipped_ticks", 0))})
+    losses = total(upstream, server_losses(stats))
     fields = _loss_fields(losses)
     in_run = pair.get("displayed", 0) + fields["drops"] + pair.get("after_end", 0)
     rec = _server_record(stats, run="live", pairs=1, fps=fps, width=size[0], height=size[1],

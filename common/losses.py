@@ -7,11 +7,11 @@ the server (late, superseded, skipped, other: see ``render_server.stats``). Ever
 reports a ``losses`` mapping with one count per place (``PLACES``, in pipeline order) and
 ``drops`` as their sum, so a figure never hides a loss that happened elsewhere.
 
-Client counters are cumulative over a client's life; :func:`client_losses` takes the
-counters at the start of the run as well (what the server saw when its start gate opened),
-so frames lost while the other clients were still starting are not counted against the run.
-The server hears those counters once a second, so the run's client losses are known to
-within a second at either end.
+How many frames were lost before the server is known exactly: the trigger indices of the
+run that no frame arrived for (the server's ``upstream_gaps``). Where they were lost comes
+from the clients' counters (and the network simulator's), which are cumulative and reach
+the server once a second, so they may include a client's start-up losses just before the
+run: :func:`attribute` shares the exact count out in the counters' proportions.
 """
 
 from __future__ import annotations
@@ -73,3 +73,22 @@ def total(*parts: Mapping[str, int]) -> dict[str, int]:
 def drops(losses: Mapping[str, int]) -> int:
     """The run's drops: every loss, wherever it happened."""
     return sum(int(v) for v in losses.values())
+
+
+def attribute(lost: int, *named: Mapping[str, int]) -> dict[str, int]:
+    """``lost`` frames shared out over the places ``named`` counts (in their proportions,
+    largest remainders first), so the total is exact whatever the counters' resolution;
+    with no counts at all they go to ``camera`` (capture instants that never became a
+    frame: a tick the trigger clock skipped, a camera that delivered nothing)."""
+    if lost <= 0:
+        return {}
+    counts = total(*named)
+    whole = sum(counts.values())
+    if whole == 0:
+        return {"camera": lost}
+    shares = {k: lost * v / whole for k, v in counts.items()}
+    out = {k: int(v) for k, v in shares.items()}
+    short = lost - sum(out.values())
+    for k in sorted(shares, key=lambda k: shares[k] - out[k], reverse=True)[:short]:
+        out[k] += 1
+    return {k: v for k, v in out.items() if v}

@@ -16,7 +16,7 @@ one waits, and one beyond the backlog is gone, so the lag after a stall stays bo
 (skipped sets are counted); ``wait_newer`` jumps straight to the newest. Frames for a
 trigger index at or below the front's are dropped and counted (never shown after newer
 ones). With ``start_gate`` (the server's choice) no front exists before every pair has
-delivered a frame (with ``start_settle_s``: consecutive frames for that long, so a client
+delivered a frame (with ``start_settle_frames``: that many consecutive frames, so a client
 still warming up is not taken for a live one): a first picture that shows the whole object,
 not one face while the other clients are still starting. Frames that arrive before the gate
 opens are dropped as ``before_start`` (sets are assembled from the frame that opened it on);
@@ -125,8 +125,9 @@ class DualBuffer:
     ``dead_after_misses``: a pair that missed that many deadline swaps in a row stops being
     waited for (it is 'not live') until it delivers again. ``start_gate``: no front before
     every pair delivered (up to ``start_timeout_s``); ``on_drop(pair, reason)`` hears of every
-    frame not handed on (both in the module docstring); ``on_start()`` is called once when the
-    gate opens (under the buffer's lock: keep it short).
+    frame not handed on (both in the module docstring); ``on_start(index)`` is called once when
+    the gate opens, with the first trigger index of the run (under the buffer's lock: keep it
+    short).
     """
 
     #: fresh frames per pair kept for skip accounting when no reader takes fronts
@@ -135,9 +136,9 @@ class DualBuffer:
     def __init__(self, pairs: Sequence[str], deadline_s: float, *,
                  dead_after_misses: int = 3, backlog: int = 4, catch_up_s: float = 0.1,
                  hold_s: float | None = None, start_gate: bool = False,
-                 start_settle_s: float = 0.0, start_timeout_s: float = 30.0,
+                 start_settle_frames: int = 1, start_timeout_s: float = 30.0,
                  on_drop: Callable[[str, str], None] | None = None,
-                 on_start: Callable[[], None] | None = None,
+                 on_start: Callable[[int], None] | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         if not pairs:
             raise ConfigError("the dual buffer needs at least one pair")
@@ -172,10 +173,11 @@ class DualBuffer:
             raise ConfigError(f"the start timeout must be positive, got {start_timeout_s} s")
         self._gate_open = not start_gate
         self._arrived: set[str] = set()
-        if start_settle_s < 0:
-            raise ConfigError(f"the start settle time must be >= 0, got {start_settle_s} s")
-        self.start_settle_ns = int(start_settle_s * 1e9)
-        self._run: dict[str, tuple[int, int]] = {}   # pair -> (last index, capture_ns of run)
+        if start_settle_frames < 1:
+            raise ConfigError(f"the start settle must be at least 1 frame, got "
+                              f"{start_settle_frames}")
+        self.start_settle_frames = start_settle_frames
+        self._run: dict[str, tuple[int, int]] = {}   # pair -> (last index, frames in a row)
         self._first_ns: int | None = None
         self.start_timeout_ns = int(start_timeout_s * 1e9)
         self._on_drop = on_drop
@@ -210,7 +212,7 @@ class DualBuffer:
             self._unexpect(pair, trigger_index)
             frames[pair] = PairFrame(pair, trigger_index, payload, capture_ns, now)
             if not self._gate_open:
-                self._settling(pair, trigger_index, capture_ns)
+                self._settling(pair, trigger_index)
                 self._first_ns = now if self._first_ns is None else self._first_ns
                 self._prune_before_start(pair, trigger_index)
                 if not self._check_gate(now, trigger_index):
@@ -347,14 +349,14 @@ class DualBuffer:
         self._gate_open = True
         self.stats.gate_opened_ns = time.time_ns()
         self.stats.gate_missing = tuple(missing)
+        first = newest_index if newest_index is not None else max(self._open, default=0)
         if self._on_start is not None:
-            self._on_start()
+            self._on_start(first)
         if missing:
             log.warning("start: no frame of pair(s) %s within %.0f s; showing the others",
                         ", ".join(missing), self.start_timeout_ns / 1e9)
             for p in missing:   # not waited for until they deliver
                 self.stats.pairs[p].live = False
-        first = newest_index if newest_index is not None else max(self._open, default=0)
         for index in sorted(k for k in self._open if k < first):
             for p in self._open.pop(index):
                 self.stats.pairs[p].dropped_before_start += 1
@@ -366,14 +368,14 @@ class DualBuffer:
             self._opened_ns[index] = max(self._opened_ns.get(index, now), now)
         return True
 
-    def _settling(self, pair: str, index: int, capture_ns: int) -> None:
-        """A pair has arrived once it delivered consecutive frames for ``start_settle_s`` of
-        capture time (a client still starting up — compiling, warming caches — skips
-        frames, and its run starts again)."""
+    def _settling(self, pair: str, index: int) -> None:
+        """A pair has arrived once it delivered ``start_settle_frames`` consecutive frames (a
+        client still starting up — compiling its kernels on its first frames — skips the
+        frames behind them, and its run starts again)."""
         last = self._run.get(pair)
-        run_start = last[1] if last is not None and index == last[0] + 1 else capture_ns
-        self._run[pair] = (index, run_start)
-        if capture_ns - run_start >= self.start_settle_ns:
+        in_row = last[1] + 1 if last is not None and index == last[0] + 1 else 1
+        self._run[pair] = (index, in_row)
+        if in_row >= self.start_settle_frames:
             self._arrived.add(pair)
 
     def _prune_before_start(self, pair: str, index: int) -> None:

@@ -311,14 +311,15 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     stats = ServerStats(pairs)
     at_start: dict[str, dict[str, int | float]] = {}   # client counters when the run began
 
-    def run_began() -> None:
+    def run_began(index: int) -> None:
         at_start.update({k: dict(v) for k, v in services.receiver.client_stats.items()})
+        stats.run_started(index)
 
-    # nothing is shown, saved or counted before every pair has delivered a second of
-    # consecutive frames (the start gate: a client compiling its kernels is still starting)
+    # nothing is shown, saved or counted before every pair has delivered a few consecutive
+    # frames (the start gate: a client compiling its kernels is still starting)
     buffer = DualBuffer(pairs, scene.server.swap_deadline_ms / 1e3,
                         catch_up_s=scene.server.catch_up_ms / 1e3, start_gate=True,
-                        start_settle_s=1.0, on_drop=stats.dropped, on_start=run_began)
+                        start_settle_frames=3, on_drop=stats.dropped, on_start=run_began)
     faces = FaceCache(scene)
     services = ServerServices(scene, opts, buffer, stats, faces)
     if opts.out is not None:

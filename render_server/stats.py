@@ -60,6 +60,9 @@ class PairStats:
     bytes: int = 0
     last_trigger: int | None = None
     last_displayed_trigger: int | None = None
+    run_first_trigger: int | None = None   # the run's first trigger index (start gate)
+    run_received: int = 0                  # frames received with an index in the run
+    run_last_trigger: int | None = None
     recent_triggers: deque[int] = field(default_factory=lambda: deque(maxlen=512))
     last_receive_ns: int | None = None
     first_receive_ns: int | None = None
@@ -93,7 +96,11 @@ def _pair_losses(s: PairStats) -> dict[str, int]:
     tail = sum(1 for t in s.recent_triggers if last is None or t > last)
     after_end = min(rest, tail)
     other = rest - after_end
-    return {"before_start": s.before_start, "after_end": after_end,
+    if s.run_first_trigger is None or s.run_last_trigger is None:
+        gaps = 0
+    else:   # indices of the run that never arrived: lost upstream (camera ... network)
+        gaps = max(0, s.run_last_trigger - s.run_first_trigger + 1 - s.run_received)
+    return {"before_start": s.before_start, "after_end": after_end, "upstream_gaps": gaps,
             "dropped_late": s.dropped_late, "dropped_superseded": s.dropped_superseded,
             "dropped_skipped": s.dropped_skipped, "dropped_other": other,
             "drops": s.dropped_late + s.dropped_superseded + s.dropped_skipped + other,
@@ -130,11 +137,25 @@ class ServerStats:
             s.bytes += nbytes
             s.last_trigger = trigger
             s.recent_triggers.append(trigger)
+            if s.run_first_trigger is not None and trigger >= s.run_first_trigger:
+                s.run_received += 1
+                s.run_last_trigger = max(s.run_last_trigger or trigger, trigger)
             s.last_receive_ns = now
             if s.first_receive_ns is None:
                 s.first_receive_ns = now
             s.transit_ns.append(now - send_ns)
             s.timeline.append(((now - self.started_ns) / 1e9, nbytes * 8 / 1e6, trigger))
+
+    def run_started(self, first_trigger: int) -> None:
+        """The run begins at ``first_trigger`` (the start gate opened): from here on every
+        trigger index a pair's frames skip is a frame lost before the server (see
+        ``upstream_gaps``)."""
+        with self._lock:
+            for s in self.pairs.values():
+                s.run_first_trigger = first_trigger
+                mine = [t for t in s.recent_triggers if t >= first_trigger]
+                s.run_received = len(mine)
+                s.run_last_trigger = max(mine) if mine else None
 
     def decoded(self, pair: str) -> None:
         with self._lock:
@@ -233,6 +254,9 @@ class ServerStats:
             "dropped_late": total("dropped_late"),
             "dropped_superseded": total("dropped_superseded"),
             "frames_before_start": total("before_start"),
+            # trigger indices of the run no frame arrived for: lost before the server (the
+            # clients' and network's counters say where; see common.losses)
+            "upstream_gaps": total("upstream_gaps"),
             "frames_after_end": total("after_end"),
             "rejects": sum(rejects.values()),
             "reject_reasons": rejects,

@@ -11,14 +11,13 @@ import pytest
 from common.e2e_bench import (
     _host_figures,
     _loss_fields,
-    _recorded_losses,
     meets_target,
     name_latency,
 )
 from common.errors import ConfigError
 from common.host_jitter import HostJitter
 from common.launch import write_run_scene
-from common.losses import PLACES, client_losses, server_losses, total
+from common.losses import PLACES, attribute, client_losses, server_losses, total
 
 
 def test_latency_of_frames_no_stall_touched(tmp_path: Path) -> None:
@@ -103,11 +102,12 @@ def test_every_place_counts_and_drops_is_their_sum() -> None:
         total({"gremlins": 1})
 
 
-def test_frames_missing_from_a_recording_go_where_its_client_lost_them() -> None:
-    counters = {"dropped_busy": 6, "dropped_stale": 2}
-    assert _recorded_losses(8, counters) == {"camera": 0, "client_busy": 6, "client_stale": 2,
-                                             "client_error": 0, "send": 0}
-    half = _recorded_losses(5, counters)   # the replay played part of the recording
-    assert sum(half.values()) == 5 and half["client_busy"] >= half["client_stale"]
-    assert _recorded_losses(3, None) == {"client_busy": 3}
-    assert _recorded_losses(0, counters) == {}
+def test_an_exact_loss_count_is_shared_out_where_the_counters_say() -> None:
+    counters = client_losses({"dropped_busy": 6, "dropped_stale": 2})
+    assert attribute(8, counters) == {"client_busy": 6, "client_stale": 2}
+    # counters that include start-up losses before the run: the exact count wins
+    part = attribute(5, counters, {"network": 2})
+    assert sum(part.values()) == 5 and part["client_busy"] >= part["client_stale"]
+    assert set(part) <= {"client_busy", "client_stale", "network"}
+    assert attribute(3, {}) == {"camera": 3}      # nothing named: a capture that never was
+    assert attribute(0, counters) == {}

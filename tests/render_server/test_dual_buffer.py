@@ -321,33 +321,32 @@ def test_no_front_before_every_pair_delivered_even_past_deadlines() -> None:
 
 def test_on_start_is_called_once_when_the_gate_opens() -> None:
     clock, drops, started = FakeClock(), [], []
-    buf = _gated(PAIRS[:2], clock, drops, on_start=lambda: started.append(len(drops)))
+    buf = _gated(PAIRS[:2], clock, drops, on_start=started.append)
     buf.put("front", 1, "f1", 0)
     assert started == []
     buf.put("right", 1, "r1", 0)
     buf.put("front", 2, "f2", 0)
     buf.put("right", 2, "r2", 0)
-    assert started == [0] and buf.started   # called when it opened, exactly once
+    assert started == [1] and buf.started   # once, with the run's first trigger index
 
 
 def test_a_pair_that_skips_frames_while_starting_has_not_arrived_yet() -> None:
     clock, drops = FakeClock(), []
-    buf = _gated(PAIRS[:2], clock, drops, start_settle_s=0.1)
-    ms = 1_000_000
-    for k in range(0, 20):           # front streams steadily, 10 ms apart
-        buf.put("front", k, f"f{k}", k * 10 * ms)
-    buf.put("right", 0, "r0", 0)     # right's first frame, then a warm-up stall
-    for k in (9, 10, 14, 15, 16):    # skips: its run starts again at 9 and at 14
-        buf.put("right", k, f"r{k}", k * 10 * ms)
+    buf = _gated(PAIRS[:2], clock, drops, start_settle_frames=3)
+    for k in range(0, 20):           # front streams steadily
+        buf.put("front", k, f"f{k}", 0)
+    buf.put("right", 0, "r0", 0)     # right's first frames, then a warm-up stall
+    buf.put("right", 1, "r1", 0)
+    for k in (9, 10, 14, 15):        # skips: its run starts again at 9 and at 14
+        buf.put("right", k, f"r{k}", 0)
     assert buf.waiting_for() == ("right",)
-    for k in range(17, 25):
-        buf.put("front", k, f"f{k}", k * 10 * ms)
-        buf.put("right", k, f"r{k}", k * 10 * ms)
-    # right arrived at 24 (100 ms of consecutive frames from 14): sets from 24 on are shown
+    buf.put("right", 16, "r16", 0)   # three in a row: right has arrived, the run starts
+    assert buf.started
+    buf.put("front", 16, "f16", 0)   # (front kept only its newest, 19, while waiting)
     fs = buf.wait_next(-1, timeout_s=0)
-    assert buf.started and fs is not None and fs.trigger_index == 24 and fs.complete
+    assert fs is not None and fs.trigger_index == 16 and fs.complete
     with pytest.raises(ConfigError, match="settle"):
-        DualBuffer(PAIRS[:1], 0.05, start_gate=True, start_settle_s=-1)
+        DualBuffer(PAIRS[:1], 0.05, start_gate=True, start_settle_frames=0)
 
 
 def test_first_set_deadline_counts_from_the_gate() -> None:

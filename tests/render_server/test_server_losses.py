@@ -61,3 +61,19 @@ def test_losses_sum_to_drops_and_outside_frames_are_not_drops() -> None:
 def test_unknown_drop_reason_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown drop reason"):
         ServerStats(["front"]).dropped("front", "because")
+
+
+def test_trigger_indices_missing_from_the_run_are_upstream_gaps() -> None:
+    stats = ServerStats(["front", "right"])
+    for k in range(0, 5):
+        stats.received("front", 10, 0, k)
+    stats.run_started(3)                  # frames 3 and 4 already here count for the run
+    for k in (5, 7, 8, 11, 10):           # 6 and 9 never arrive; 10 arrives after 11 (the
+        stats.received("front", 10, 0, k)  # ingest drops it as late: a server loss)
+    for k in (3, 4, 5):
+        stats.received("right", 10, 0, k)
+    snap = stats.snapshot()
+    assert snap["pairs"]["front"]["upstream_gaps"] == 2
+    assert snap["pairs"]["right"]["upstream_gaps"] == 0
+    assert snap["upstream_gaps"] == 2
+    assert ServerStats(["front"]).snapshot()["upstream_gaps"] == 0   # no run yet
