@@ -210,6 +210,9 @@ def run_row(scene: SceneConfig, cfg: ClientBenchConfig, *, progress: bool = True
         # CPU time of the whole process per frame (every thread): on a host shared with
         # other work the wall-clock fps says more about the neighbours than about the chain
         "cpu_ms_per_frame": 1e3 * run["cpu_s"] / n,
+        # what two cores give at that CPU cost if nothing else runs (an upper bound: it
+        # assumes the workers scale perfectly)
+        "fps_cpu_bound_2cores": 2e3 * n / max(1e3 * run["cpu_s"], 1e-9),
         **{f"ms_{s}": float(np.nanmedian(v)) for s, v in stage.items()},
         "ms_total": float(np.median(total)),
         "latency_ms_p50": 1e3 * float(np.percentile(latency, 50)),
@@ -233,8 +236,12 @@ def plot(records: list[dict[str, Any]], path: str) -> None:
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 4.2))
     for r in records:
-        ax.plot([r["fps"]], [r["bad2"]], "o", markersize=8,
-                label=f"{r['width']}x{r['height']} {r['preset']}")
+        line, = ax.plot([r["fps"]], [r["bad2"]], "o", markersize=8,
+                        label=f"{r['width']}x{r['height']} {r['preset']}")
+        ax.plot([r["fps_cpu_bound_2cores"]], [r["bad2"]], "o", markersize=8, mfc="none",
+                color=line.get_color(), label="  same, CPU-time bound on 2 cores")
+        ax.plot([r["fps"], r["fps_cpu_bound_2cores"]], [r["bad2"]] * 2, ":",
+                color=line.get_color(), linewidth=1)
         ax.annotate(f"{r['width']}x{r['height']}", (r["fps"], r["bad2"]),
                     textcoords="offset points", xytext=(6, 4), fontsize=8)
     ax.axvline(TARGET_FPS, color="grey", linestyle="--", linewidth=1)
@@ -250,7 +257,8 @@ def plot(records: list[dict[str, Any]], path: str) -> None:
     plt.close(fig)
 
 
-COLUMNS = ("width", "height", "preset", "workers", "fps", "cpu_ms_per_frame", "ms_rectify",
+COLUMNS = ("width", "height", "preset", "workers", "fps", "cpu_ms_per_frame",
+           "fps_cpu_bound_2cores", "ms_rectify",
            "ms_matte", "ms_stereo", "ms_postprocess", "ms_relief", "ms_encode", "ms_total",
            "latency_ms_p95", "bad2", "bad2_pre_encode", "mae_px", "missing_pct")
 

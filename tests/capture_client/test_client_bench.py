@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from capture_client import bench
 from common import wire
@@ -30,6 +31,7 @@ def test_record_shape_and_values(tmp_path: Path) -> None:
     assert rec["preset"] == bench.DEFAULT_PRESET and rec["workers"] == 2
     assert rec["frames_timed"] == 6 and rec["frames_lost"] == 0
     assert rec["fps"] > 0 and rec["cpu_ms_per_frame"] > 0
+    assert rec["fps_cpu_bound_2cores"] == pytest.approx(2000.0 / rec["cpu_ms_per_frame"])
     for stage in bench.STAGES:
         assert rec[f"ms_{stage}"] > 0, stage
     assert rec["ms_total"] >= rec["ms_stereo"]
