@@ -44,4 +44,9 @@ if [ "$DEV" = 1 ]; then
 else
   .venv/bin/python -m pip install -q -e .
 fi
+# compile the stereo core's numba kernels once (about 20 s on a fresh machine), so the
+# first client, test or bench does not pay for it, and parallel client processes do not
+# all compile at the same time
+echo "compiling the stereo kernels (numba, cached on disk)"
+.venv/bin/python -c "from capture_client.stereo.sgm import warm_up; warm_up()"
 echo "relief installed in $(pwd)/.venv (activate with: source .venv/bin/activate)"

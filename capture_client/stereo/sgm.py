@@ -740,3 +740,17 @@ def _bands(rows: int, threads: int) -> list[tuple[int, int]]:
     n = max(1, min(threads, rows // 16))
     edges = [(rows * i) // n for i in range(n + 1)]
     return [(edges[i], edges[i + 1]) for i in range(n)]
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) every kernel on a tiny pair, both the
+    full- and the half-resolution paths, so the first real frame does not pay for it. The
+    install script runs it once: a fresh machine compiles for ~20 s, later starts load the
+    cache in ~0.3 s."""
+    from capture_client.stereo.matcher import FilterBankMatcher
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 255, (48, 96), dtype=np.uint8)
+    b = np.roll(a, -3, axis=1)
+    with FilterBankMatcher(sgm_max_cells=10_000) as m:
+        m.match(a, b, 0, 16)                      # half resolution
+        m.match(a, b, -2, 6, np.ones(a.shape, bool))   # full resolution, masked
