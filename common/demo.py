@@ -68,8 +68,11 @@ def main(argv: Sequence[str]) -> int:
 
     server_port, trigger_port = free_port(), free_port()
     scene_path = out / "scene.toml"
+    # the catch-up bound skips frame sets older than it when a newer one waits; at the demo's
+    # rate a host hiccup of one period would cost a set, so it gets three periods
     scene = write_run_scene(scene_path, pairs=args.pairs, fps=args.fps, size=size,
-                            server_port=server_port, trigger_port=trigger_port)
+                            server_port=server_port, trigger_port=trigger_port,
+                            catch_up_ms=max(100.0, 3000.0 / args.fps))
     group = ProcessGroup(out / "logs")
     server_args = ["server", "--scene", str(scene_path), "--out", str(out / "server"),
                    "--frames", str(args.frames), "--size", f"{view[0]}x{view[1]}",

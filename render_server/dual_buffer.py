@@ -362,7 +362,8 @@ class DualBuffer:
                 self.stats.pairs[p].dropped_before_start += 1
                 self._dropped(p, "before_start")
             self._opened_ns.pop(index, None)
-            self._expected.pop(index, None)
+        for index in [k for k in self._expected if k < first]:
+            del self._expected[index]
         # the first set's deadline counts from the gate, not from its first frame's arrival
         for index in self._open:
             self._opened_ns[index] = max(self._opened_ns.get(index, now), now)
