@@ -131,11 +131,17 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
 def main(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="relief bench", description=summary(__doc__))
     parser.add_argument("kind", choices=sorted(BENCHES), help="which benchmark")
-    args, rest = parser.parse_known_args(list(argv))
+    argv = list(argv)
+    # the kind is the first word; everything after it (``--help`` included) is that
+    # bench's own, so `relief bench stereo --help` lists the stereo bench's options
+    if argv and argv[0] in BENCHES:
+        kind, rest = argv[0], argv[1:]
+    else:
+        kind, rest = parser.parse_args(argv[:1] or argv).kind, argv[1:]
     try:
-        module = importlib.import_module(BENCHES[args.kind])
+        module = importlib.import_module(BENCHES[kind])
     except ModuleNotFoundError as exc:
-        raise ReliefError(f"'relief bench {args.kind}' is not built yet") from exc
+        raise ReliefError(f"'relief bench {kind}' is not built yet") from exc
     return int(module.main(rest) or 0)
 
 
