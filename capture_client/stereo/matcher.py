@@ -226,6 +226,34 @@ def to_grey(img: NDArray[Any], name: str) -> tuple[F32, BoolArray | None]:
     return np.ascontiguousarray(f), bad
 
 
+def _check_image(a: NDArray[Any], name: str) -> None:
+    """The checks of :func:`to_grey`, without converting (shape and dtype)."""
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3, 4)):
+        raise ValueError(f"{name} image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4); "
+                         f"got shape {a.shape}")
+    if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.integer)
+                                   or np.issubdtype(a.dtype, np.floating)):
+        raise ValueError(f"{name} image must be an integer or float array, got {a.dtype}")
+
+
+def _grey_region(a: NDArray[Any], name: str, region: tuple[int, int, int, int]
+                 ) -> tuple[F32, BoolArray | None]:
+    """:func:`to_grey` of ``a[y0:y1, x0:x1]`` placed in a zero (H, W) frame (the matcher
+    never reads outside the region), and its non-finite mask in the same frame."""
+    y0, y1, x0, x1 = region
+    h, w = a.shape[:2]
+    if (y0, y1, x0, x1) == (0, h, 0, w):
+        return to_grey(a, name)
+    crop, bad_c = to_grey(a[y0:y1, x0:x1], name)
+    grey = np.zeros((h, w), np.float32)
+    grey[y0:y1, x0:x1] = crop
+    bad = None
+    if bad_c is not None:
+        bad = np.zeros((h, w), bool)
+        bad[y0:y1, x0:x1] = bad_c
+    return grey, bad
+
+
 def _fill_nonfinite(f: F32, bad: BoolArray) -> F32:
     """Give non-finite pixels the mean of their finite neighbours (growing inward), so one
     bad pixel spoils only itself rather than every filter window around it."""
@@ -300,9 +328,9 @@ class FilterBankMatcher:
             raise ValueError(f"left and right images differ in shape: {left_a.shape} vs "
                              f"{right_a.shape}")
         dmin, dmax = _check_range(min_disparity, max_disparity)
-        gl, bad_l = to_grey(left_a, "left")
-        gr, bad_r = to_grey(right_a, "right")
-        h, w = gl.shape
+        _check_image(left_a, "left")
+        _check_image(right_a, "right")
+        h, w = left_a.shape[:2]
         disp = np.full((h, w), np.nan, dtype=np.float32)
         conf = np.zeros((h, w), dtype=np.float32)
         if mask is not None:
@@ -329,6 +357,17 @@ class FilterBankMatcher:
         if dmin_e > dmax_e:
             stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
             return MatchResult(disp, conf, stage_ms)
+        # grey only where a descriptor is read: the ROI and every right column it can
+        # reach, with the filters' and the window's context (a silhouette's box is a
+        # fifth of a 720x576 frame: the whole-frame conversion cost more than its match)
+        ctx = self.bank.margin_px + self.config.window_px // 2 + 2
+        pyramid = self.config.aggregation == "window" and self._use_coarse_to_fine(
+            y1 - y0, x1 - x0, dmax_e - dmin_e + 1, m is not None)
+        region = (0, h, 0, w) if pyramid else (
+            max(0, y0 - ctx), min(h, y1 + ctx),
+            max(0, min(x0, x0 - dmax_e) - ctx), min(w, max(x1, x1 - dmin_e) + ctx))
+        gl, bad_l = _grey_region(left_a, "left", region)
+        gr, bad_r = _grey_region(right_a, "right", region)
         # a non-finite input pixel has no measurement, but its neighbours' descriptors are
         # sound (it was filled from them): invalidate it alone (nan_inf hard case: dilating
         # by 1 px lost ~31 % of the estimates and cost bad-2 2.71 vs 0.76 % after post)
@@ -338,7 +377,7 @@ class FilterBankMatcher:
         stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
         if self.config.aggregation == "sgm":
             return self._match_sgm(job, (y0, y1, x0, x1), m, stage_ms)
-        if self._use_coarse_to_fine(y1 - y0, x1 - x0, dmax_e - dmin_e + 1, m is not None):
+        if pyramid:
             return self._match_pyramid(job, m, stage_ms)
         tasks = [(job, a, b) for a, b in self._split_rows(y0, y1)]
         outs = self._run(tasks)
