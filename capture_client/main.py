@@ -22,7 +22,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from capture_client.pipeline import PipelineConfig, ProcessedPair, make_runner
+from capture_client.pipeline import (
+    PipelineConfig,
+    ProcessedPair,
+    check_camera_frame,
+    make_runner,
+)
 from capture_client.sender import SenderConfig, ZmqFrameSender
 from capture_client.sources import FrameSource, SourceConfig, SourceUri, open_source
 from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig, SyntheticSource
@@ -195,6 +200,7 @@ class CaptureClient:
         try:
             await self.capture.start()
             stop_wait = asyncio.create_task(self._stop.wait())
+            checked = False
             while not self._stop.is_set():
                 recv = asyncio.create_task(self.capture.recv())
                 done, _ = await asyncio.wait({recv, stop_wait},
@@ -206,6 +212,16 @@ class CaptureClient:
                     pair = recv.result()
                 except SourceEnded:
                     break
+                if not checked:
+                    # a camera the calibration does not fit ends the run with one line,
+                    # not an error per frame from the workers
+                    try:
+                        check_camera_frame(self.rig, "left", pair.left.image)
+                        check_camera_frame(self.rig, "right", pair.right.image)
+                    except ConfigError:
+                        stop_wait.cancel()
+                        raise
+                    checked = True
                 self.runner.submit(pair.left.image, pair.right.image, pair.trigger_index,
                                    mono_to_wall_ns(pair.left.timestamp_ns))
             stop_wait.cancel()

@@ -124,6 +124,21 @@ class Window:
         return self.y1 <= self.y0 or self.x1 <= self.x0
 
 
+def check_camera_frame(rig: StereoRig, side: str, img: NDArray[np.uint8]) -> None:
+    """A clear error for a camera frame the pair's calibration does not fit: not BGR
+    (H, W, 3), or another size than the rig's."""
+    want = (rig.left.height, rig.left.width)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ConfigError(f"the {side} camera delivers frames of shape {img.shape}, the chain "
+                          "needs BGR (H, W, 3)", key=f"pairs.{rig.face}")
+    if img.shape[:2] != want:
+        raise ConfigError(
+            f"the {side} camera delivers {img.shape[1]}x{img.shape[0]} frames, the pair is "
+            f"calibrated for {want[1]}x{want[0]}", key=f"pairs.{rig.face}",
+            hint="set the scene's frames.width/height (or --size) to the camera's size, or "
+                 "calibrate at this size")
+
+
 class WindowRectifier:
     """Rectifies a raw pair on the rig's precomputed maps, only where the chain reads.
 
@@ -161,21 +176,9 @@ class WindowRectifier:
         return Window(max(0, win.y0 - c), min(f.y1, win.y1 + c),
                       max(0, win.x0 - left_px - c), min(f.x1, win.x1 + right_px + c))
 
-    def _check(self, name: str, img: NDArray[np.uint8]) -> None:
-        want = (self.rig.left.height, self.rig.left.width)
-        if img.ndim != 3 or img.shape[2] != 3:
-            raise ConfigError(f"the {name} camera delivers frames of shape {img.shape}, the "
-                              "chain needs BGR (H, W, 3)", key=f"pairs.{self.rig.face}")
-        if img.shape[:2] != want:
-            raise ConfigError(
-                f"the {name} camera delivers {img.shape[1]}x{img.shape[0]} frames, the pair "
-                f"is calibrated for {want[1]}x{want[0]}", key=f"pairs.{self.rig.face}",
-                hint="set the scene's frames.width/height (or --size) to the camera's size, "
-                     "or calibrate at this size")
-
     def left(self, raw: NDArray[np.uint8]) -> NDArray[np.uint8]:
         """The rectified left frame (H, W, 3) uint8 over the object region's window."""
-        self._check("left", raw)
+        check_camera_frame(self.rig, "left", raw)
         win = self.left_window
         if not win.empty:
             self._left[win.slices] = cv2.remap(raw, *self._left_maps, cv2.INTER_LINEAR)
@@ -190,7 +193,7 @@ class WindowRectifier:
 
     def right(self, raw: NDArray[np.uint8], silhouette: NDArray[np.bool_]) -> NDArray[np.uint8]:
         """The rectified right frame (H, W, 3) uint8 over ``silhouette``'s window."""
-        self._check("right", raw)
+        check_camera_frame(self.rig, "right", raw)
         win = self.right_window(silhouette)
         if win.empty:
             return self._right
