@@ -66,6 +66,7 @@ class MatteConfig:
     close_px: int = 0
     despill_px: int = 2
     edge_chroma_dist: float = 0.07
+    edge_coverage: bool = True
 
     def __post_init__(self) -> None:
         if self.key_bgr != "auto":
@@ -209,6 +210,52 @@ def _grow_spilled_edge(frame: U8, fg: U8, key_bgr: tuple[int, int, int],
     return out
 
 
+def _edge_coverage(frame: U8, fg: U8, key_bgr: tuple[int, int, int], window_px: int = 5
+                   ) -> U8:
+    """Re-decide the pixels on the silhouette's edge by how much of them the object covers.
+
+    An edge pixel mixes object and screen colour. The HSV key calls it foreground as soon
+    as it leaves the key's band, so the matte came out about 1 px too wide all round (and
+    the spill rim grow made it so everywhere): on the synthetic walker 500-800 extra pixels
+    per 720x576 frame, against 10-40 missing. Here each pixel within 1 px of the edge is
+    unmixed against the mean colours of the sure object (F) and sure screen (B) pixels in
+    its window: coverage alpha = (c - B).(F - B) / |F - B|^2, and it is object when
+    alpha >= 0.5, which is where the exact silhouette (the pixel centre) puts it. Where
+    the window has no sure object pixel (a limb 1-2 px wide) or object and screen look
+    alike, the key's decision stays.
+    """
+    if not fg.any():
+        return fg
+    k3 = np.ones((3, 3), np.uint8)
+    sure_fg = cv2.erode(fg, k3, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    sure_bg = cv2.erode(cv2.bitwise_not(fg), k3, borderType=cv2.BORDER_CONSTANT,
+                        borderValue=255)
+    band = cv2.subtract(cv2.dilate(fg, k3), sure_fg)
+    ys, xs = np.nonzero(band)
+    if not len(ys):
+        return fg
+    win = (window_px, window_px)
+    f32 = frame.astype(np.float32)
+    wf = (sure_fg > 0).astype(np.float32)
+    wb = (sure_bg > 0).astype(np.float32)
+    nf = cv2.boxFilter(wf, -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT)[ys, xs]
+    nb = cv2.boxFilter(wb, -1, win, normalize=False, borderType=cv2.BORDER_CONSTANT)[ys, xs]
+    sf = cv2.boxFilter(f32 * wf[..., None], -1, win, normalize=False,
+                       borderType=cv2.BORDER_CONSTANT)[ys, xs]
+    sb = cv2.boxFilter(f32 * wb[..., None], -1, win, normalize=False,
+                       borderType=cv2.BORDER_CONSTANT)[ys, xs]
+    key = np.asarray(key_bgr, np.float32)
+    fmean = sf / np.maximum(nf, 1.0)[:, None]
+    bmean = np.where((nb > 0)[:, None], sb / np.maximum(nb, 1.0)[:, None], key)
+    diff = fmean - bmean
+    norm2 = np.einsum("ij,ij->i", diff, diff)
+    alpha = np.einsum("ij,ij->i", f32[ys, xs] - bmean, diff) / np.maximum(norm2, 1.0)
+    decide = (nf > 0) & (norm2 >= 20.0 ** 2)
+    out = fg.copy()
+    out[ys[decide], xs[decide]] = np.where(alpha[decide] >= 0.5, 255, 0).astype(np.uint8)
+    return out
+
+
 def _remove_small(mask: U8, min_area: int, *, keep_border: bool, connectivity: int) -> U8:
     """``mask`` without its components smaller than ``min_area`` (except, if
     ``keep_border``, those touching the image border). Labels, then areas by counting
@@ -304,6 +351,8 @@ def _matte(frame: U8, key_bgr: tuple[int, int, int], config: MatteConfig,
     ax1, ay1 = min(x1, vx + vw), min(y1, vy + vh)
     fg[ay0 - y0:ay1 - y0, ax0 - x0:ax1 - x0] = fg_area[ay0 - vy:ay1 - vy, ax0 - vx:ax1 - vx]
     fg = _grow_spilled_edge(roi, fg, key_bgr, config.edge_chroma_dist)
+    if config.edge_coverage:
+        fg = _edge_coverage(roi, fg, key_bgr)
     fg = _remove_small(fg, config.speck_area_px, keep_border=False, connectivity=8)
     fg = cv2.bitwise_not(_remove_small(cv2.bitwise_not(fg), config.hole_area_px,
                                        keep_border=True, connectivity=4))

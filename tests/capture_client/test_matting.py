@@ -207,3 +207,25 @@ def test_pixels_outside_the_valid_area_are_never_foreground():
         m.apply(np.full((40, 40, 3), key, np.uint8))
     with pytest.raises(ValueError, match="valid mask"):
         matte_frame(frame, key, valid=valid[:10])
+
+
+def test_edge_pixels_follow_coverage_not_the_key_band():
+    """An anti-aliased disc on the screen: edge pixels that the object covers less than half
+    are screen. The key alone (and its spill-rim grow) made the matte ~1 px too wide all
+    round; by coverage it is within a fraction of a pixel of the true disc."""
+    h, w, r = 160, 200, 40.0
+    ss = 8                                                  # supersampling of the edge
+    yy, xx = np.mgrid[0:h * ss, 0:w * ss]
+    inside = ((xx + 0.5) / ss - 100.0) ** 2 + ((yy + 0.5) / ss - 80.0) ** 2 <= r * r
+    cover = cv2.resize(inside.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    key = np.array([185, 80, 25], np.float32)
+    obj = np.array([90, 150, 200], np.float32)               # skin-like, far from the key
+    frame = (cover[..., None] * obj + (1 - cover[..., None]) * key).astype(np.uint8)
+    truth = cover >= 0.5
+    perimeter = 2 * np.pi * r
+    keyed = matte_frame(frame, (185, 80, 25), MatteConfig(edge_coverage=False)).silhouette
+    covered = matte_frame(frame, (185, 80, 25), MatteConfig()).silhouette
+    assert (keyed & ~truth).sum() > 0.3 * perimeter          # the old matte's outer ring
+    assert (covered ^ truth).sum() < 0.5 * (keyed ^ truth).sum()
+    assert (covered ^ truth).sum() < 0.15 * perimeter
+    assert covered[80, 100] and not covered[80, 100 + 45]
