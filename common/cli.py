@@ -35,9 +35,12 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "depth": ("capture_client.stereo.cli", "main",
               "disparity map of an already rectified image pair"),
     "synth": ("common.synthetic.cli", "main", "write a synthetic ground-truth dataset"),
-    "bench": ("common.bench", "main", "benchmarks: stereo | client | codec | render | e2e"),
+    "bench": ("common.bench", "main",
+              "benchmarks: stereo | client | codec | render | e2e | transport | export"),
     "netsim": ("common.netsim_proxy", "main", "network-simulator proxy between clients and server"),
     "keys": ("common.keys", "main", "generate CURVE key pairs for clients and the server"),
+    "export": ("common.export.cli", "main",
+               "export a take for other tools: ply | glb | mcap (Foxglove) | mkv"),
 }
 
 
