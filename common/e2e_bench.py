@@ -170,18 +170,20 @@ def _server_record(stats: dict[str, Any], **extra: Any) -> dict[str, Any]:
             "frames_after_end": stats.get("frames_after_end")}
 
 
-def _wait_listening(group: ProcessGroup, timeout_s: float = 60.0) -> None:
-    """Until the server says it listens (its renderer warms up first, seconds on a loaded
-    host): a replay sending before that would count start-up as send drops."""
+def _wait_log(group: ProcessGroup, line: str, timeout_s: float = 60.0) -> None:
+    """Until the server's log says ``line`` (it listens only after its renderer warmed up,
+    seconds on a loaded host; its run starts when every pair has delivered)."""
     end = time.monotonic() + timeout_s
     log = group.log_dir / "server.log"
     while time.monotonic() < end:
-        if group.procs["server"].poll() is not None:
-            raise RuntimeError(f"the server exited at start:\n{group.tail('server')}")
-        if log.exists() and "server listening on" in log.read_text(errors="replace"):
+        for name, proc in group.procs.items():
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited ({proc.returncode}) while the bench waited "
+                                   f"for '{line}':\n{group.tail(name)}")
+        if log.exists() and line in log.read_text(errors="replace"):
             return
         time.sleep(0.2)
-    raise RuntimeError(f"the server did not listen within {timeout_s:g} s:\n"
+    raise RuntimeError(f"the server did not say '{line}' within {timeout_s:g} s:\n"
                        f"{group.tail('server')}")
 
 
@@ -263,7 +265,7 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
                 str(out), "--duration", str(duration_s + 6), "--no-video", "--save-every", "50",
                 "--size", f"{view[0]}x{view[1]}", "--no-trigger", "--display-fps",
                 str(fps))
-    _wait_listening(group)
+    _wait_log(group, "server listening on")
     probe = _start_probe(group, work, "replay", duration_s + 2)
     group.start("replay", "replay", *map(str, recs), "--server", scene.server.address,
                 "--net", net, *(["--loop"] if depth == "gt" else []), "--duration",
@@ -314,18 +316,19 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
     client_json = work / f"live_client_{tag}.json"
     client_json.unlink(missing_ok=True)
     group.start("server", "server", "--scene", str(scene_path), "--headless", "--out",
-                str(out), "--duration", str(duration_s + 60), "--no-video", "--save-every",
+                str(out), "--duration", str(duration_s + 700), "--no-video", "--save-every",
                 "50", "--size", f"{view[0]}x{view[1]}", "--display-fps", str(fps))
     group.start("client", "client", "--scene", str(scene_path), "--pair",
                 scene.pairs[0].face, *(["--preset", preset] if preset else []),
-                "--synthetic-frames", "25", "--workers", str(workers), "--stereo-threads",
-                str(stereo_threads), "--cache-dir", str(work / "cache"), "--stats",
-                str(client_json))
-    probe = _start_probe(group, work, f"live_{tag}", duration_s + 5)
+                "--synthetic-frames", "50", "--workers", str(workers), "--stereo-threads",
+                str(stereo_threads), "--cache-dir", str(work / "recordings" / "cache"),
+                "--stats", str(client_json))
+    # the run starts at the server's start gate: the client's start-up (rendering its
+    # synthetic loop the first time, compiling its kernels on the first frames) is not in it
+    _wait_log(group, "run starts at trigger index", 600.0)
+    probe = _start_probe(group, work, f"live_{tag}", duration_s + 2)
     inj = _injector(group, stalls)
-    # the run: the client's start-up (its first frames compile the stereo kernels) is before
-    # the server's start gate, so give it a few seconds more than the duration
-    for _ in tqdm(range(int(duration_s + 4)), desc=f"live e2e {tag}", unit="s"):
+    for _ in tqdm(range(int(duration_s)), desc=f"live e2e {tag}", unit="s"):
         if group.wait("server", 1.0) is not None:
             break
     injected = _end_injection(inj)
@@ -350,6 +353,8 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
     losses = total(upstream, server_losses(stats))
     fields = _loss_fields(losses)
     in_run = pair.get("displayed", 0) + fields["drops"] + pair.get("after_end", 0)
+    if not pair.get("displayed"):
+        raise RuntimeError(f"the live {tag} run displayed no frame:\n{group.tail('client')}")
     rec = _server_record(stats, run="live", pairs=1, fps=fps, width=size[0], height=size[1],
                          net="loopback", latency="capture -> display",
                          frames_sent=client.get("frames_sent"),
@@ -392,8 +397,9 @@ def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
                    xlabel="server time (s)", ylabel="ms")
         row[1].set(title=f"{name}: received Mbit/s per pair (total {rec['mbit_per_s']:.1f})",
                    xlabel="server time (s)", ylabel="Mbit/s")
-        row[0].legend(fontsize=7, markerscale=4)
-        row[1].legend(fontsize=7)
+        for ax in row:
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7, markerscale=4)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -16,7 +16,7 @@ one waits, and one beyond the backlog is gone, so the lag after a stall stays bo
 (skipped sets are counted); ``wait_newer`` jumps straight to the newest. Frames for a
 trigger index at or below the front's are dropped and counted (never shown after newer
 ones). With ``start_gate`` (the server's choice) no front exists before every pair has
-delivered a frame (with ``start_settle_frames``: that many consecutive frames, so a client
+delivered a frame (with ``start_settle_frames``: that many without a pause, so a client
 still warming up is not taken for a live one): a first picture that shows the whole object,
 not one face while the other clients are still starting. Frames that arrive before the gate
 opens are dropped as ``before_start`` (sets are assembled from the frame that opened it on);
@@ -136,7 +136,8 @@ class DualBuffer:
     def __init__(self, pairs: Sequence[str], deadline_s: float, *,
                  dead_after_misses: int = 3, backlog: int = 4, catch_up_s: float = 0.1,
                  hold_s: float | None = None, start_gate: bool = False,
-                 start_settle_frames: int = 1, start_timeout_s: float = 30.0,
+                 start_settle_frames: int = 1, start_settle_gap_s: float = 0.5,
+                 start_timeout_s: float = 30.0,
                  on_drop: Callable[[str, str], None] | None = None,
                  on_start: Callable[[int], None] | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
@@ -177,7 +178,8 @@ class DualBuffer:
             raise ConfigError(f"the start settle must be at least 1 frame, got "
                               f"{start_settle_frames}")
         self.start_settle_frames = start_settle_frames
-        self._run: dict[str, tuple[int, int]] = {}   # pair -> (last index, frames in a row)
+        self.start_settle_gap_ns = int(start_settle_gap_s * 1e9)
+        self._run: dict[str, tuple[int, int]] = {}   # pair -> (last capture ns, frames in run)
         self._first_ns: int | None = None
         self.start_timeout_ns = int(start_timeout_s * 1e9)
         self._on_drop = on_drop
@@ -212,7 +214,7 @@ class DualBuffer:
             self._unexpect(pair, trigger_index)
             frames[pair] = PairFrame(pair, trigger_index, payload, capture_ns, now)
             if not self._gate_open:
-                self._settling(pair, trigger_index)
+                self._settling(pair, capture_ns)
                 self._first_ns = now if self._first_ns is None else self._first_ns
                 self._prune_before_start(pair, trigger_index)
                 if not self._check_gate(now, trigger_index):
@@ -349,6 +351,9 @@ class DualBuffer:
         self._gate_open = True
         self.stats.gate_opened_ns = time.time_ns()
         self.stats.gate_missing = tuple(missing)
+        log.info("run starts at trigger index %d: %s", newest_index if newest_index is not None
+                 else max(self._open, default=0),
+                 "every pair delivered" if not missing else f"without {', '.join(missing)}")
         first = newest_index if newest_index is not None else max(self._open, default=0)
         if self._on_start is not None:
             self._on_start(first)
@@ -369,14 +374,17 @@ class DualBuffer:
             self._opened_ns[index] = max(self._opened_ns.get(index, now), now)
         return True
 
-    def _settling(self, pair: str, index: int) -> None:
-        """A pair has arrived once it delivered ``start_settle_frames`` consecutive frames (a
-        client still starting up — compiling its kernels on its first frames — skips the
-        frames behind them, and its run starts again)."""
+    def _settling(self, pair: str, capture_ns: int) -> None:
+        """A pair has arrived once it delivered ``start_settle_frames`` frames none of which
+        was captured more than ``start_settle_gap_s`` after the one before: a client still
+        starting up (compiling its kernels on its first frames) pauses for a second or more
+        and its count starts again, while a client that is merely slower than the frame rate
+        arrives after a few frames."""
         last = self._run.get(pair)
-        in_row = last[1] + 1 if last is not None and index == last[0] + 1 else 1
-        self._run[pair] = (index, in_row)
-        if in_row >= self.start_settle_frames:
+        steady = last is not None and 0 <= capture_ns - last[0] <= self.start_settle_gap_ns
+        in_run = last[1] + 1 if steady and last is not None else 1
+        self._run[pair] = (capture_ns, in_run)
+        if in_run >= self.start_settle_frames:
             self._arrived.add(pair)
 
     def _prune_before_start(self, pair: str, index: int) -> None:

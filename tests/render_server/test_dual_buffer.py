@@ -330,21 +330,22 @@ def test_on_start_is_called_once_when_the_gate_opens() -> None:
     assert started == [1] and buf.started   # once, with the run's first trigger index
 
 
-def test_a_pair_that_skips_frames_while_starting_has_not_arrived_yet() -> None:
+def test_a_pair_that_pauses_while_starting_has_not_arrived_yet() -> None:
     clock, drops = FakeClock(), []
-    buf = _gated(PAIRS[:2], clock, drops, start_settle_frames=3)
-    for k in range(0, 20):           # front streams steadily
-        buf.put("front", k, f"f{k}", 0)
-    buf.put("right", 0, "r0", 0)     # right's first frames, then a warm-up stall
-    buf.put("right", 1, "r1", 0)
-    for k in (9, 10, 14, 15):        # skips: its run starts again at 9 and at 14
-        buf.put("right", k, f"r{k}", 0)
+    buf = _gated(PAIRS[:2], clock, drops, start_settle_frames=3, start_settle_gap_s=0.5)
+    ms = 1_000_000
+    for k in range(0, 40):           # front streams steadily, 40 ms apart
+        buf.put("front", k, f"f{k}", k * 40 * ms)
+    buf.put("right", 0, "r0", 0)     # right's first two frames, then a 1.2 s warm-up pause
+    buf.put("right", 1, "r1", 40 * ms)
+    buf.put("right", 31, "r31", 31 * 40 * ms)
+    buf.put("right", 33, "r33", 33 * 40 * ms)   # slower than the rate is fine: no pause
     assert buf.waiting_for() == ("right",)
-    buf.put("right", 16, "r16", 0)   # three in a row: right has arrived, the run starts
+    buf.put("right", 36, "r36", 36 * 40 * ms)   # three without a pause: arrived
     assert buf.started
-    buf.put("front", 16, "f16", 0)   # (front kept only its newest, 19, while waiting)
+    buf.put("front", 36, "f36", 36 * 40 * ms)   # (front kept only its newest, 39, meanwhile)
     fs = buf.wait_next(-1, timeout_s=0)
-    assert fs is not None and fs.trigger_index == 16 and fs.complete
+    assert fs is not None and fs.trigger_index == 36 and fs.complete
     with pytest.raises(ConfigError, match="settle"):
         DualBuffer(PAIRS[:1], 0.05, start_gate=True, start_settle_frames=0)
 
