@@ -63,7 +63,7 @@ def relief_depth_m(camera: PinholeCamera, xs: NDArray[np.integer] | NDArray[np.f
     denom = _rays(camera, xs, ys) @ n
     with np.errstate(divide="ignore", invalid="ignore"):
         z = (plane_d - float(n @ camera.center_m)) / denom
-    return np.where(np.isfinite(z), z, np.nan)
+    return np.where(np.isfinite(z) & (np.abs(denom) > 1e-9), z, np.nan)
 
 
 def lift_heights(camera: PinholeCamera, xs: NDArray[np.integer] | NDArray[np.floating],

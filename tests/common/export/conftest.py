@@ -1,0 +1,59 @@
+"""A small synthetic take for the export tests: three pairs, ground-truth relief, made once
+through ``relief record --depth gt`` (the recording contract, not the exporter's code)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import wire
+from common.cli import main as relief
+from common.codecs import DecodedFrame
+from common.launch import write_run_scene
+from common.recording import RecordingReader
+from common.scene import SceneConfig
+
+FRAMES = 4
+SIZE = (160, 128)
+
+
+@dataclass(frozen=True)
+class SmallTake:
+    scene_path: Path
+    scene: SceneConfig
+    recordings: list[Path]
+    frames: int = FRAMES
+    size: tuple[int, int] = SIZE
+
+    def decoded(self, rec: Path) -> list[tuple[wire.FramePacket, DecodedFrame]]:
+        """Every frame of one recording, decoded straight through wire + codecs."""
+        out = []
+        with RecordingReader(rec) as r:
+            for record in r:
+                msg = wire.parse(record.parts)
+                if isinstance(msg, wire.FramePacket):
+                    out.append((msg, msg.decode()))
+        return out
+
+    def box_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        c = np.asarray(self.scene.box.centre_m)
+        h = np.asarray(self.scene.box.half_m)
+        return c - h, c + h
+
+
+@pytest.fixture(scope="session")
+def small_take(tmp_path_factory: pytest.TempPathFactory) -> SmallTake:
+    d = tmp_path_factory.mktemp("take")
+    scene_path = d / "scene.toml"
+    scene = write_run_scene(scene_path, pairs=3, fps=25, size=SIZE, server_port=5599,
+                            trigger_port=5598)
+    recs = []
+    for pair in scene.pairs:
+        rec = d / f"{pair.face}.relrec"
+        assert relief(["record", "--scene", str(scene_path), "--pair", pair.face, "--out",
+                       str(rec), "--frames", str(FRAMES), "--depth", "gt"]) == 0
+        recs.append(rec)
+    return SmallTake(scene_path, scene, recs)
