@@ -60,6 +60,8 @@ class ServerOptions:
     control: str = "scripted"
     video: bool = True
     render_scale: float = 1.0
+    #: --foxglove HOST:PORT: the live Foxglove view (render_server.foxglove_live), or None
+    foxglove: str | None = None
 
 
 def load_plate(scene: SceneConfig) -> tuple[int, int, int] | np.ndarray:
@@ -322,6 +324,10 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                         start_settle_frames=3, on_drop=stats.dropped, on_start=run_began)
     faces = FaceCache(scene)
     services = ServerServices(scene, opts, buffer, stats, faces)
+    live = None
+    if opts.foxglove is not None:   # security checked before a window or socket opens
+        from render_server.foxglove_live import open_live
+        live = open_live(scene, opts.foxglove)
     if opts.out is not None:
         opts.out.mkdir(parents=True, exist_ok=True)
     viewer = open_viewer(ViewerConfig(width=opts.width, height=opts.height,
@@ -356,6 +362,8 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     fs: FrameSet | None = None
     try:
         services.start()   # inside: a bind error still closes the viewer and the renderer
+        if live is not None:
+            live.start()
         t_start = last_t = disk_checked = time.monotonic()
         while not stop.is_set() and not viewer.should_close:
             now = time.monotonic()
@@ -383,6 +391,8 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                         shown[name] = pf.trigger_index
                         newly.append((name, pf.capture_ns, pf.trigger_index))
                 have_faces = True
+                if live is not None:
+                    live.offer(newer)   # O(1) hand-over; its own thread publishes
             elif fs is None:
                 fs = buffer.front()
             dt = now - last_t
@@ -416,6 +426,8 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                     stop.set()
     finally:
         services.stop()
+        if live is not None:
+            live.stop()
         control.close()
         renderer.release()
         viewer_stats = viewer.stats()
@@ -426,6 +438,8 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
     snap["viewer"] = viewer_stats
     snap["client_stats"] = services.receiver.client_stats
     snap["client_stats_at_start"] = at_start
+    if live is not None:
+        snap["foxglove"] = live.stats()
     if services.clock is not None:
         snap["trigger"] = {"late_ticks": services.clock.late_ticks,
                            "skipped_ticks": services.clock.skipped_ticks}
@@ -491,6 +505,11 @@ def main(argv: Sequence[str]) -> int:
                              "and halves the render time on a CPU; else 1)")
     parser.add_argument("--no-video", action="store_true",
                         help="headless: PNG frames only, no video file")
+    parser.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
+                        metavar="HOST:PORT",
+                        help="also serve a live Foxglove WebSocket view (colour, depth, fused "
+                             "points) on HOST:PORT (default 127.0.0.1:8765; off loopback only "
+                             "with security = \"plain\")")
     args = parser.parse_args(list(argv))
     scene = load_scene(args.scene)
     if args.out is None and args.headless:
@@ -504,7 +523,8 @@ def main(argv: Sequence[str]) -> int:
                          control=args.control or ("scripted" if args.headless
                                                   else "keyboard+wheel"),
                          video=not args.no_video,
-                         render_scale=_render_scale(args.render_scale, w))
+                         render_scale=_render_scale(args.render_scale, w),
+                         foxglove=args.foxglove)
     snap = run_server(scene, opts)
     print(json.dumps({k: snap[k] for k in ("frames_received", "frames_displayed", "drops",
                                            "rejects", "render_fps")}))
