@@ -25,7 +25,7 @@ def test_band_changes_only_band_pixels_and_is_split_independent() -> None:
         with FilterBankMatcher("window", edge_window_px=3, threads=threads) as m:
             outs.append(m.match(left, right, dmin, dmax, mask))
             np.testing.assert_array_equal(outs[-1], m.match(left, right, dmin, dmax, mask))
-            band = m._edge_band(base, mask)
+            band = m._window.edge_band(base, mask)
     for d in outs[1:]:
         np.testing.assert_array_equal(d, outs[0])
     d = outs[0]
