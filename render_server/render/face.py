@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from common.camera import PinholeCamera
 from common.errors import ConfigError
 from common.geometry import height_along
+from common.points import lift_heights
 from common.scene import FACE_NORMALS, BoxConfig
 
 #: outward normal of every box face the renderer accepts (the scene's five plus the floor side)
@@ -193,7 +194,6 @@ def orthographic_face(face: FaceTexture) -> FaceTexture:
     w, h = cam.width, cam.height
     c = np.asarray(face.box.centre_m, np.float64)
     size = np.asarray(face.box.size_m, np.float64)
-    e = face.half_extent_m
     # texel axes: the camera's image axes flattened onto the face plane
     ax_u = cam.R[0] - (cam.R[0] @ n) * n
     ax_u /= np.linalg.norm(ax_u)
@@ -213,14 +213,7 @@ def orthographic_face(face: FaceTexture) -> FaceTexture:
     ok = sil & np.isfinite(hgt)
     ys, xs = np.nonzero(ok)
     hv = hgt[ys, xs].astype(np.float64)
-    rays = np.stack([xs, ys, np.ones_like(xs)], axis=-1).astype(np.float64) @ \
-        np.linalg.inv(cam.K).T @ cam.R
-    C = cam.center_m
-    hn = n / (2 * e)
-    hb = (e - c @ n) / (2 * e)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (hv - hb - C @ hn) / (rays @ hn)
-    X = C + t[:, None] * rays
+    X, t = lift_heights(cam, xs, ys, hv, face.box, n)   # each pixel's ray meets its height
     uo = np.floor(X @ P[0, :3] + P[0, 3] + 0.5).astype(np.int64)
     vo = np.floor(X @ P[1, :3] + P[1, 3] + 0.5).astype(np.int64)
     keep = np.isfinite(t) & (uo >= 0) & (vo >= 0) & (uo < w) & (vo < h)
