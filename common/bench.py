@@ -31,6 +31,7 @@ BENCHES: dict[str, str] = {
     "render": "render_server.bench",
     "e2e": "common.e2e_bench",
     "transport": "common.transport_bench",
+    "export": "common.export.bench",
 }
 
 _VERSIONED = ("numpy", "opencv-contrib-python-headless", "pyzmq", "msgpack", "moderngl",

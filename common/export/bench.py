@@ -1,0 +1,129 @@
+"""``relief bench export``: export speed and size of every format on a synthetic take.
+
+Records the 5-pair 720x576 synthetic take (``five_pairs`` scene, ``relief record --depth gt``
+through the CLI, cached by scene, frames and size), then exports it once per format after an
+untimed warm-up export of two frame sets (imports, first ffmpeg start). Each record: format,
+pairs, width, height, frame_sets, ``sets_per_s`` (wall clock), ``cpu_s_per_set`` (this
+process and its ffmpeg children), ``bytes_per_set`` and ``points_per_set`` (the fused cloud).
+On a shared 2-core host the wall clock mostly measures the neighbours: read the CPU figure
+beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from common.bench import format_table, write_report
+from common.cli import parse_size
+from common.errors import ReliefError
+from common.export import FORMATS, export_take
+from common.export.take import Take
+from common.scene import load_scene
+
+SCENE = Path(__file__).resolve().parents[1] / "scenes" / "five_pairs.toml"
+COLUMNS = ("format", "pairs", "width", "height", "frame_sets", "sets_per_s", "cpu_s_per_set",
+           "bytes_per_set", "points_per_set")
+
+
+def record_take(scene_path: Path, frames: int, size: tuple[int, int], cache: Path
+                ) -> list[Path]:
+    """One ground-truth recording per pair of the scene (reused when already there)."""
+    scene = load_scene(scene_path)
+    folder = cache / f"{scene.name}-{size[0]}x{size[1]}-{frames}"
+    folder.mkdir(parents=True, exist_ok=True)
+    recs = []
+    for pair in scene.pairs:
+        rec = folder / f"{pair.face}.relrec"
+        if not rec.exists():
+            part = rec.with_name(rec.name + ".part")
+            done = subprocess.run([sys.executable, "-m", "common.cli", "record", "--scene",
+                                   str(scene_path), "--pair", pair.face, "--out", str(part),
+                                   "--frames", str(frames), "--depth", "gt", "--size",
+                                   f"{size[0]}x{size[1]}"], capture_output=True, text=True,
+                                  check=False)
+            if done.returncode != 0:
+                raise ReliefError(f"relief record failed for pair '{pair.face}': "
+                                  f"{done.stderr.strip()[-300:]}")
+            os.replace(part, rec)
+        recs.append(rec)
+    return recs
+
+
+def _cpu_s() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def bench_format(take: Take, fmt: str, out: Path) -> dict[str, Any]:
+    export_take(take, fmt, out / f"warm-{fmt}", stop=2, progress=False)
+    cpu0 = _cpu_s()
+    res = export_take(take, fmt, out / fmt, progress=False)
+    cpu = _cpu_s() - cpu0
+    points = 0
+    if fmt == "ply":
+        import json
+        index = json.loads((out / fmt / "frames_ply.json").read_text())["frame_sets"]
+        points = sum(s["points"] for s in index)
+    first = take.rig(take.pairs[0], *_size(take))
+    return {"format": fmt, "pairs": len(take.pairs), "width": first.left.width,
+            "height": first.left.height, "frame_sets": res.frame_sets,
+            "seconds": res.seconds, "sets_per_s": res.sets_per_s,
+            "cpu_s_per_set": cpu / max(1, res.frame_sets),
+            "bytes_per_set": res.bytes / max(1, res.frame_sets),
+            "points_per_set": points / max(1, res.frame_sets) if points else None,
+            "depth": "gt"}
+
+
+def _size(take: Take) -> tuple[int, int]:
+    from common import wire
+    from common.recording import RecordingReader
+    with RecordingReader(take.tracks[0].path) as r:
+        for rec in r:
+            msg = wire.parse(rec.parts)
+            if isinstance(msg, wire.FramePacket):
+                return msg.width, msg.height
+    raise ReliefError(f"{take.tracks[0].path}: no frames")
+
+
+def main(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="relief bench export",
+                                     description="export speed and bytes per frame set")
+    parser.add_argument("--json", default=None, help="write the bench JSON here")
+    parser.add_argument("--scene", default=str(SCENE), help="scene TOML (default five_pairs)")
+    parser.add_argument("--frames", type=int, default=10, help="frame sets in the take")
+    parser.add_argument("--size", default="720x576", help="frame size WxH")
+    parser.add_argument("--formats", default=",".join(FORMATS),
+                        help=f"comma-separated subset of {','.join(FORMATS)}")
+    parser.add_argument("--cache-dir", default=None,
+                        help="where the recorded take is kept (default: a temp folder)")
+    args = parser.parse_args(list(argv))
+    formats = [f.strip() for f in args.formats.split(",") if f.strip()]
+    unknown = [f for f in formats if f not in FORMATS]
+    if unknown:
+        raise ReliefError(f"--formats: unknown {unknown}, use {', '.join(FORMATS)}")
+    size = parse_size(args.size)
+    cache = Path(args.cache_dir) if args.cache_dir else \
+        Path(tempfile.gettempdir()) / "relief-export-bench"
+    t0 = time.perf_counter()
+    recs = record_take(Path(args.scene), args.frames, size, cache)
+    take = Take(recs, load_scene(args.scene))
+    print(f"take: {len(recs)} pairs x {len(take.triggers)} frame sets at {size[0]}x{size[1]} "
+          f"(recorded / cached in {time.perf_counter() - t0:.1f} s)")
+    results = []
+    with tempfile.TemporaryDirectory(prefix="relief-export-bench-") as tmp:
+        for fmt in formats:
+            results.append(bench_format(take, fmt, Path(tmp)))
+            print(format_table(results[-1:], COLUMNS).splitlines()[-1])
+    write_report(args.json, results, bench="export", scene=take.scene.name)
+    print(format_table(results, COLUMNS))
+    return 0
