@@ -11,7 +11,7 @@ edges usually sit on intensity edges).
 The path recursions are sequential along each path, which numpy cannot vectorise; numba
 compiles them (SIMD over the disparity axis). The 8 paths split into two sweeps that run at
 the same time on two threads with no synchronisation: top-down (left-right, top, top-left,
-top-right) and bottom-up (the four opposite paths), each into its own uint16 volume. The
+top-right) and bottom-up (the four opposite paths), each into its own int16 volume. The
 winner, subpixel offset (equiangular fit on the summed cost), right-view winner for the
 left-right check and a uniqueness margin are then taken from their sum.
 
