@@ -210,3 +210,16 @@ def test_server_keeps_rendering_with_a_live_client(tmp_path: Path) -> None:
     # the render loop keeps its rate (noisy shared host: a generous bound)
     assert with_live["render_fps"] >= 0.6 * base["render_fps"]
     assert with_live["frames_displayed"] >= 0.6 * base["frames_displayed"]
+
+
+def test_server_refuses_foxglove_off_loopback_in_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from common.cli import main as relief
+    scene = tmp_path / "scene.toml"
+    write_run_scene(scene, pairs=1, fps=25, size=(96, 80), server_port=free_port(),
+                    trigger_port=free_port())
+    status = relief(["server", "--scene", str(scene), "--headless", "--out",
+                     str(tmp_path / "out"), "--foxglove", "0.0.0.0:8765"])
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1
+    assert "--foxglove" in err and "no CURVE encryption" in err
