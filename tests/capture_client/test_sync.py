@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from tick_publisher import TriggerTickPublisher
 
 from capture_client.sources import SourceConfig, open_source
 from capture_client.sources.base import Frame
@@ -19,7 +20,6 @@ from capture_client.sync import (
     TickTimeline,
     TriggerPairer,
     TriggerTickListener,
-    TriggerTickPublisher,
     parse_tick,
     serialize_tick,
 )
