@@ -244,3 +244,17 @@ def test_generic_config_errors_name_the_field(path, value, match) -> None:
 def test_unknown_profile_is_rejected() -> None:
     with pytest.raises(ConfigError, match="g92"):
         WheelConfig.from_mapping({"profile": "g92"})
+
+
+@pytest.mark.parametrize("key, value", [
+    ("steering_deadzone", 0.495), ("pedal_deadzone", 0.5), ("steering_gain", 0.005),
+    ("steering_gain", 101.0), ("interface", 256), ("read_timeout_ms", 0),
+])
+def test_config_built_in_code_obeys_the_scene_bounds(key, value) -> None:
+    # one set of bounds: a WheelConfig made in code fails exactly as the scene table does
+    with pytest.raises(ConfigError) as in_code:
+        WheelConfig(**{key: value})
+    with pytest.raises(ConfigError) as in_scene:
+        WheelConfig.from_mapping({key: value}, file="scene.toml")
+    assert str(in_scene.value) == f"scene.toml: {in_code.value}"
+    assert f"input.wheel.{key}" in str(in_code.value)
