@@ -47,6 +47,7 @@ from render_server.render import (
     FaceTexture,
     ReliefConfig,
     ReliefRenderer,
+    face_from_decoded,
     face_from_points,
     offscreen_target,
     orbit_camera,
@@ -80,7 +81,8 @@ def estimated_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
     synthetic camera source renders them with (sensor noise included), through the client's
     ``PairProcessor.process`` (rectify, blue-screen matte, stereo core, post-processing,
     relief height, wire packet), parsed and decoded as the ingest does and turned into a
-    face by the server's ``FaceCache``. None when the capture client is not installed.
+    face by ``face_from_decoded``, as the server's ``FaceCache`` does. None when the
+    capture client is not installed.
     (The bench may use the client package; the server itself never imports it.)"""
     try:
         from capture_client.pipeline import PairProcessor, PipelineConfig
@@ -88,10 +90,7 @@ def estimated_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
         log.warning("estimated depth skipped: %s", exc)
         return None
     from common.groundtruth import camera_frames
-    from render_server.ingest import IngestedFrame
-    from render_server.main import FaceCache
 
-    cache = FaceCache(scene)
     faces = []
     for pair in scene.pairs:
         rig = StereoRig.from_pair(pair, scene, size=size)
@@ -104,9 +103,7 @@ def estimated_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
             proc.close()
         msg = wire.parse(out.packet.serialize())
         assert isinstance(msg, wire.FramePacket)
-        faces.append(cache.face(IngestedFrame(
-            pair=msg.pair, trigger_index=msg.trigger_index, capture_ns=msg.capture_ns,
-            receive_ns=msg.send_ns, calibration_id=msg.calibration_id, image=msg.decode())))
+        faces.append(face_from_decoded(rig.rect_left, msg.decode(), msg.pair, scene.box))
     return faces
 
 

@@ -6,13 +6,15 @@ plane nearest the camera, 0 at the opposite face of the box, NaN where depth is 
 renderer marches every view ray in each camera's frustum (a world point X lies behind the
 surface seen by camera f when its own height is below the height stored at its projection),
 so no CPU resampling is needed; ``texel_heights`` packs silhouette and unknown depth into the
-one float texture the shader reads. ``face_from_points`` / ``face_from_depth`` build a face
-from ground-truth renders or estimated depth.
+one float texture the shader reads. ``face_from_decoded`` builds the face of a frame as the
+wire decodes it (the server's path), ``face_from_points`` / ``face_from_depth`` one from
+ground-truth renders or estimated depth.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -23,6 +25,9 @@ from common.errors import ConfigError
 from common.geometry import height_along
 from common.points import lift_heights
 from common.scene import FACE_NORMALS, BoxConfig
+
+if TYPE_CHECKING:
+    from common.codecs import DecodedFrame
 
 #: outward normal of every box face the renderer accepts (the scene's five plus the floor side)
 RELIEF_FACE_NORMALS: dict[str, tuple[float, float, float]] = {
@@ -156,6 +161,17 @@ def height_of_points(points_m: NDArray[np.floating], box: BoxConfig,
     """Relief height (dot(X - c, n) + e) / (2 e) of world points (..., 3); NaN stays NaN.
     The rig geometry's formula, also for the 'bottom' face no camera pair looks at."""
     return height_along(points_m, box, RELIEF_FACE_NORMALS[face])
+
+
+def face_from_decoded(camera: PinholeCamera, frame: DecodedFrame, face: str, box: BoxConfig
+                      ) -> FaceTexture:
+    """The face of one pair-frame as the wire decodes it (``FramePacket.decode``): colour,
+    mask and relief height as they are (height cast to float32, without a copy when it is),
+    and the frame's crop, so uploads touch only the silhouette's box. ``camera``: the pair's
+    rectified left camera at the frame's size."""
+    return FaceTexture(camera=camera, colour=frame.bgr, alpha=frame.mask,
+                       height01=frame.height01.astype(np.float32, copy=False), face=face,
+                       box=box, crop=frame.crop)
 
 
 def face_from_points(camera: PinholeCamera, colour: NDArray[np.uint8],

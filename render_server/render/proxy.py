@@ -8,16 +8,22 @@ relief height the face stores. Intersecting these half-spaces with the box gives
 polytope, usually a small fraction of the box on screen; the renderer draws its back faces
 as the proxy and starts each ray at its bounding box. Everything here is conservative: a
 constraint is only used where the shader's own inside test implies it, so the image is the
-one the whole box would give, minus the empty rays.
+one the whole box would give, minus the empty rays. ``TightProxy`` keeps the current
+polytope for the renderer and rebuilds it only when the shown faces or the marched set
+change.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import combinations
 
 import numpy as np
 from numpy.typing import NDArray
+
+from render_server.render.face import FaceTexture
+from render_server.render.projection import height_plane
 
 #: a half-space n . X <= d as a row (nx, ny, nz, d)
 Planes = NDArray[np.float64]
@@ -209,3 +215,79 @@ def polytope_triangles(planes: Planes, eps: float = 1e-6,
         for i in range(1, len(ring) - 1):
             tris.append([ring[0], ring[i], ring[i + 1]])
     return np.array(tris, np.float32).reshape(-1, 3, 3), planes[used]
+
+
+class TightProxy:
+    """The tight proxy of the faces on show inside the box ``box_min``-``box_max`` (m).
+
+    ``refresh`` rebuilds it when the shown faces (by identity) or the marched set changed
+    since the last call; the polytope's centre seeds the next build's Qhull, since the next
+    frame's proxy is nearly the same body. ``box_planes`` is the whole box, the reference
+    proxy.
+    """
+
+    #: slack around the polytope's bounding box, where the shader starts its rays (m)
+    BOUNDS_PAD_M = 1e-4
+
+    def __init__(self, box_min: NDArray[np.float64], box_max: NDArray[np.float64]) -> None:
+        self.box_min = box_min
+        self.box_max = box_max
+        self.box_planes = box_planes(box_min, box_max)
+        self._corners = box_corners(box_min, box_max)
+        #: the current polytope: triangle count, the planes carrying its faces, its bounds
+        self.n_triangles = 0
+        self.planes: Planes = np.zeros((0, 4))
+        self.lo = box_min
+        self.hi = box_max
+        self._key: tuple[object, ...] | None = None
+        self._centre: NDArray[np.float64] | None = None
+
+    def triangles(self, shown: Sequence[tuple[FaceTexture, FaceBounds | None]],
+                  active: Sequence[int], carve_inactive: bool, box_centre_m: NDArray[np.float64]
+                  ) -> tuple[NDArray[np.float32], Planes]:
+        """(T, 3, 3) world triangles of the tight proxy for the ``shown`` (face, bounds)
+        with the ``active`` ones marched (outward CCW; empty when the faces prove there is
+        no object) and its (P, 4) face planes n . X <= d. A face that is not marched cuts
+        the box only with ``carve_inactive``; ``box_centre_m`` is the box the faces' relief
+        heights are measured in."""
+        planes = [self.box_planes]
+        for i, (f, bounds) in enumerate(shown):
+            marched = i in active
+            if bounds is None or not (marched or carve_inactive):
+                continue
+            hn, hb = height_plane(f.normal, f.half_extent_m, box_centre_m)
+            rows = face_planes(f.texel_projection, (f.camera.width, f.camera.height), bounds,
+                               hn, hb, self._corners, use_height=marched)
+            if rows is None:
+                return np.zeros((0, 3, 3), np.float32), np.zeros((0, 4))
+            planes.append(rows)
+        tris, used = polytope_triangles(np.concatenate(planes, axis=0), interior=self._centre)
+        self._centre = tris.reshape(-1, 3).mean(axis=0) if len(tris) else None
+        return tris, used
+
+    def refresh(self, shown: Sequence[tuple[FaceTexture, FaceBounds | None]],
+                active: Sequence[int], carve_inactive: bool, box_centre_m: NDArray[np.float64]
+                ) -> NDArray[np.float32] | None:
+        """The new triangles when the proxy had to be rebuilt and is not empty, else None
+        (unchanged, or empty: ``n_triangles`` is 0 then)."""
+        key = (tuple(id(f) for f, _ in shown), tuple(active))
+        if key == self._key:
+            return None
+        self._key = key
+        tris, self.planes = self.triangles(shown, active, carve_inactive, box_centre_m)
+        self.n_triangles = len(tris)
+        if len(tris) == 0:
+            return None
+        flat = tris.reshape(-1, 3).astype(np.float64)
+        self.lo = np.maximum(flat.min(axis=0) - self.BOUNDS_PAD_M, self.box_min)
+        self.hi = np.minimum(flat.max(axis=0) + self.BOUNDS_PAD_M, self.box_max)
+        return tris
+
+    def invalidate(self) -> None:
+        """Rebuild at the next ``refresh`` (a face's texture or bounds changed)."""
+        self._key = None
+
+    def forget(self) -> None:
+        """Start over: no current polytope and no Qhull seed (the faces were forgotten)."""
+        self._key = None
+        self._centre = None

@@ -1,18 +1,19 @@
 """The relief renderer: the server's pipeline step 9, drawing the object from any viewpoint.
 
-``ReliefRenderer`` keeps up to six relief faces in two GPU texture sets (one layer pair per
-face slot), uploads a new face into the set the shader is not reading through a pixel-buffer
-object that is orphaned first, and swaps the face in atomically (texture + camera) on the
-next ``render``. ``render(view_camera)`` draws into the bound framebuffer: the background
-(colour or plate image), an optional floor, then the back faces of the box as proxy geometry
-whose fragment shader (relief.frag) ray-marches the faces facing the viewer and writes true
-depth. Shaders are the .glsl files next to this module, loaded with importlib.resources.
+``ReliefRenderer`` wires the parts together and owns the draw passes. Its faces live in a
+``FaceStore`` (face_store.py: texture layers, PBO uploads, the atomic swap at the next
+``render``), the proxy geometry in a ``TightProxy`` (proxy.py), the camera math in
+projection.py. ``render(view_camera)`` draws into the bound framebuffer: the background
+(colour or plate image), an optional floor, then the back faces of the proxy (the box, or
+the box cut to what the faces can see) whose fragment shader (relief.frag) ray-marches the
+faces and writes true depth; with ``render_scale`` < 1 into a smaller frame that is then
+upscaled. Shaders are the .glsl files next to this module, loaded with importlib.resources.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 
 import moderngl
@@ -22,17 +23,18 @@ from numpy.typing import NDArray
 from common.camera import PinholeCamera
 from common.errors import ConfigError
 from common.scene import BoxConfig
-from render_server.render.face import HEIGHT_EMPTY, FaceTexture, union_rect
-from render_server.render.proxy import (
-    FaceBounds,
-    box_corners,
-    box_planes,
-    face_bounds,
-    face_planes,
-    polytope_triangles,
+from render_server.gl import GilFreeFinish, offscreen_target, release_target
+from render_server.render.face import FaceTexture
+from render_server.render.face_store import MAX_FACES, FaceStore
+from render_server.render.projection import (
+    depth_buffer_to_z,
+    facing_faces,
+    gl_projection,
+    height_plane,
+    scaled_camera,
 )
+from render_server.render.proxy import FaceBounds, TightProxy
 
-MAX_FACES = 6
 #: proxy planes the shader clips rays with (box + 5 per face)
 MAX_PLANES = 6 + 5 * MAX_FACES
 
@@ -51,43 +53,6 @@ _CUBE_TRIS = np.array([
 def load_shader(name: str) -> str:
     """Text of a .glsl file shipped next to this module."""
     return resources.files("render_server.render").joinpath(name).read_text(encoding="utf-8")
-
-
-def gl_projection(camera: PinholeCamera, near_m: float, far_m: float) -> NDArray[np.float64]:
-    """4x4 world -> clip matrix reproducing ``camera``'s pixels exactly (pixel centres at
-    integers, image row 0 at the top of the framebuffer after ``read_rgb``'s flip)."""
-    w, h = camera.width, camera.height
-    fx, fy, s = camera.K[0, 0], camera.K[1, 1], camera.K[0, 1]
-    cx, cy = camera.K[0, 2], camera.K[1, 2]
-    a = (far_m + near_m) / (far_m - near_m)
-    b = -2.0 * far_m * near_m / (far_m - near_m)
-    P = np.array([[2 * fx / w, 2 * s / w, 2 * (cx + 0.5) / w - 1, 0],
-                  [0, -2 * fy / h, 1 - 2 * (cy + 0.5) / h, 0],
-                  [0, 0, a, b],
-                  [0, 0, 1, 0]])
-    Rt = np.eye(4)
-    Rt[:3, :3] = camera.R
-    Rt[:3, 3] = camera.t
-    return P @ Rt
-
-
-def scaled_camera(camera: PinholeCamera, width: int, height: int) -> PinholeCamera:
-    """``camera`` with its image resampled to ``width`` x ``height`` px: the same rays through
-    the same normalised image positions (pixel centres at integers, so the principal point
-    moves by half a pixel's change in size)."""
-    sx, sy = width / camera.width, height / camera.height
-    S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
-    return PinholeCamera(K=S @ camera.K, R=camera.R, t=camera.t, width=width, height=height,
-                         dist=camera.dist)
-
-
-def depth_buffer_to_z(depth01: NDArray[np.floating], near_m: float, far_m: float
-                      ) -> NDArray[np.float64]:
-    """Window depth in [0, 1] -> camera z (m); 1.0 (cleared) -> inf."""
-    ndc = 2.0 * np.asarray(depth01, np.float64) - 1.0
-    with np.errstate(divide="ignore"):
-        z = 2.0 * far_m * near_m / ((far_m + near_m) - ndc * (far_m - near_m))
-    return np.where(depth01 >= 1.0, np.inf, z)
 
 
 @dataclass(frozen=True)
@@ -158,38 +123,6 @@ class ReliefConfig:
                               hint="use a fraction of the output size in [0.1, 1.0]")
 
 
-@dataclass
-class _Slot:
-    face: FaceTexture
-    front: int                      # which of the slot's two layers the shader reads
-    pending: FaceTexture | None = None
-    bounds: FaceBounds | None = None
-    pending_bounds: FaceBounds | None = None
-    pbo_colour: moderngl.Buffer | None = None
-    pbo_height: moderngl.Buffer | None = None
-    uploads: int = 0
-    extra: dict[str, float] = field(default_factory=dict)
-    #: per layer: the region that may hold content (None = the whole layer may)
-    dirty: list[tuple[int, int, int, int] | None] = field(default_factory=lambda: [None, None])
-
-
-def _region_texels(face: FaceTexture, region: tuple[int, int, int, int]
-                   ) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
-    """Texels of ``region`` from the face's precomputed crop texels (empty elsewhere)."""
-    cx, cy, cw, ch = face.crop if face.crop is not None else \
-        (0, 0, face.camera.width, face.camera.height)
-    colour_c, height_c = face.crop_texels
-    if region == (cx, cy, cw, ch):
-        return np.ascontiguousarray(colour_c), np.ascontiguousarray(height_c)
-    rx, ry, rw, rh = region
-    colour = np.zeros((rh, rw, 4), np.uint8)
-    height = np.full((rh, rw), HEIGHT_EMPTY, np.float32)
-    if cw > 0 and ch > 0:
-        colour[cy - ry:cy - ry + ch, cx - rx:cx - rx + cw] = colour_c
-        height[cy - ry:cy - ry + ch, cx - rx:cx - rx + cw] = height_c
-    return colour, height
-
-
 class ReliefRenderer:
     """Relief-texture renderer for one output size.
 
@@ -206,13 +139,9 @@ class ReliefRenderer:
         self.height = height
         self.box = box
         self.config = config or ReliefConfig()
-        self._slots: list[_Slot] = []
-        self._tex_size = (0, 0)
-        self._colour_tex: moderngl.TextureArray | None = None
-        self._height_tex: moderngl.TextureArray | None = None
+        self._faces = FaceStore(ctx)
         self.frames_rendered = 0
         self._gil_free_finish = GilFreeFinish(ctx)
-        self._proxy_centre: NDArray[np.float64] | None = None
 
         # one relief program per marched-face count (N_FACES is a compile-time constant)
         self._relief_src = (load_shader("relief.vert"), load_shader("relief.frag"))
@@ -220,19 +149,12 @@ class ReliefRenderer:
                                      moderngl.VertexArray]] = {}
         c = np.asarray(box.centre_m, np.float64)
         half = np.asarray(box.size_m, np.float64) / 2
+        self._box_centre = c
         verts = (c + _CUBE * half).astype("f4")
-        self._box_min = c - half
-        self._box_max = c + half
         self._box_vbo = ctx.buffer(verts.tobytes())
         self._box_ibo = ctx.buffer(_CUBE_TRIS.astype("i4").tobytes())
-        self._box_planes = box_planes(self._box_min, self._box_max)
-        self._box_corners = box_corners(self._box_min, self._box_max)
         # tight proxy (proxy.py): rebuilt when the shown faces or the marched set change
-        self._proxy_key: tuple[object, ...] | None = None
-        self._proxy_tris = 0
-        self._proxy_planes = np.zeros((0, 4))
-        self._proxy_min = self._box_min
-        self._proxy_max = self._box_max
+        self._proxy = TightProxy(c - half, c + half)
         self._proxy_vbo = ctx.buffer(reserve=256 * 36, dynamic=True)
 
         self._plate_prog = ctx.program(vertex_shader=load_shader("plate.vert"),
@@ -294,29 +216,15 @@ class ReliefRenderer:
     @property
     def faces(self) -> list[FaceTexture]:
         """The faces the next ``render`` shows (pending updates included)."""
-        return [s.pending or s.face for s in self._slots]
+        return self._faces.faces
 
     @property
     def uploads(self) -> int:
-        return sum(s.uploads for s in self._slots)
+        return self._faces.uploads
 
     def set_faces(self, faces: list[FaceTexture]) -> None:
         """Replace the whole face set (1-6 faces, at most one per box face)."""
-        if not 1 <= len(faces) <= MAX_FACES:
-            raise ConfigError(f"the renderer takes 1-{MAX_FACES} faces, got {len(faces)}")
-        names = [f.face for f in faces]
-        if len(set(names)) != len(names):
-            raise ConfigError(f"two relief textures for the same box face: {names}")
-        w = max(f.camera.width for f in faces)
-        h = max(f.camera.height for f in faces)
-        self._ensure_textures(w, h)
-        for s in self._slots:
-            for pbo in (s.pbo_colour, s.pbo_height):
-                if pbo is not None:
-                    pbo.release()
-        self._slots = [_Slot(face=f, front=1) for f in faces]
-        for i, f in enumerate(faces):
-            self._upload(i, f)
+        self._faces.set_faces(faces)
 
     def warm_up(self, faces: list[FaceTexture], view_camera: PinholeCamera) -> None:
         """Compile every relief program ``faces`` can need (1 to all of them marched) and
@@ -350,92 +258,20 @@ class ReliefRenderer:
         self.ctx.finish()
         target.use()
         if scratch is not None:
-            for obj in (*scratch.color_attachments, scratch.depth_attachment, scratch):
-                obj.release()
-        for slot in self._slots:
-            for pbo in (slot.pbo_colour, slot.pbo_height):
-                if pbo is not None:
-                    pbo.release()
-        self._slots = []
-        self._proxy_key = None
-        self._proxy_centre = None
+            release_target(scratch)
+        self._faces.clear()
+        self._proxy.forget()
 
     def update_face(self, face: FaceTexture) -> None:
         """Upload a new frame for the slot of ``face.face``; shown from the next ``render``.
 
         The upload goes to the slot's back layer through an orphaned PBO, so the texture the
         current frame reads is never written (no stall, never a half-updated face)."""
-        for i, s in enumerate(self._slots):
-            if s.face.face == face.face:
-                if face.camera.width > self._tex_size[0] or \
-                        face.camera.height > self._tex_size[1]:
-                    self.set_faces([face if f.face == face.face else f for f in self.faces])
-                    return
-                self._upload(i, face)
-                return
-        if len(self._slots) >= MAX_FACES:
-            raise ConfigError(f"no slot for face '{face.face}': {MAX_FACES} faces already set")
-        self.set_faces([*self.faces, face])
-
-    def _ensure_textures(self, w: int, h: int) -> None:
-        if self._colour_tex is not None and self._tex_size[0] >= w and self._tex_size[1] >= h:
-            return
-        for t in (self._colour_tex, self._height_tex):
-            if t is not None:
-                t.release()
-        layers = 2 * MAX_FACES
-        self._colour_tex = self.ctx.texture_array((w, h, layers), 4, dtype="f1")
-        self._colour_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
-        self._colour_tex.repeat_x = self._colour_tex.repeat_y = False
-        self._height_tex = self.ctx.texture_array((w, h, layers), 1, dtype="f4")
-        self._height_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        self._tex_size = (w, h)
-
-    def _upload(self, slot_index: int, face: FaceTexture) -> None:
-        slot = self._slots[slot_index]
-        assert self._colour_tex is not None and self._height_tex is not None
-        back = 1 - slot.front  # the layer the shader does not read until the next swap
-        layer = 2 * slot_index + back
-        w, h = face.camera.width, face.camera.height
-        # only what can differ from the layer's old content: old and new object regions
-        region: tuple[int, int, int, int] | None = (0, 0, w, h)
-        old = slot.dirty[back]
-        if face.crop is not None and old is not None:
-            region = union_rect(old, face.crop)
-        slot.dirty[back] = face.crop if face.crop is not None else (0, 0, w, h)
-        if region is None:   # empty before and after: nothing to write
-            slot.pending = face
-            slot.pending_bounds = FaceBounds(crop=None, height_max=0.0)
-            slot.uploads += 1
-            return
-        colour, height = _region_texels(face, region)
-        rx, ry, rw, rh = region
-        # the layer holds exactly `height` inside region and empty texels outside it
-        slot.pending_bounds = face_bounds(height, (rx, ry))
-        if slot.pbo_colour is None:
-            slot.pbo_colour = self.ctx.buffer(reserve=colour.nbytes, dynamic=True)
-        if slot.pbo_height is None:
-            slot.pbo_height = self.ctx.buffer(reserve=height.nbytes, dynamic=True)
-        # orphan to exactly what this upload needs: a whole-frame buffer would be
-        # reallocated (and held under the GIL) on every upload for a crop-sized write
-        slot.pbo_colour.orphan(colour.nbytes)
-        slot.pbo_colour.write(colour)
-        slot.pbo_height.orphan(height.nbytes)
-        slot.pbo_height.write(height)
-        self._colour_tex.write(slot.pbo_colour, viewport=(rx, ry, layer, rw, rh, 1))
-        self._height_tex.write(slot.pbo_height, viewport=(rx, ry, layer, rw, rh, 1))
-        slot.pending = face
-        slot.uploads += 1
+        self._faces.update_face(face)
 
     def _swap_pending(self) -> None:
-        for s in self._slots:
-            if s.pending is not None:
-                s.face = s.pending
-                s.bounds = s.pending_bounds
-                s.pending = None
-                s.pending_bounds = None
-                s.front ^= 1
-                self._proxy_key = None
+        if self._faces.swap_pending():
+            self._proxy.invalidate()
 
     # ------------------------------------------------------------------ drawing
     def _set(self, prog: moderngl.Program, name: str, value: object) -> None:
@@ -452,63 +288,33 @@ class ReliefRenderer:
         facing = self.facing_faces(view_camera)
         if not self.config.march_all_faces:
             return facing
-        return facing + [i for i in range(len(self._slots)) if i not in facing]
+        return facing + [i for i in range(len(self._faces.slots)) if i not in facing]
 
     def facing_faces(self, view_camera: PinholeCamera) -> list[int]:
         """Slots whose camera looks at the box from the viewer's side."""
-        c = np.asarray(self.box.centre_m, np.float64)
-        v = view_camera.center_m - c
-        v /= max(np.linalg.norm(v), 1e-12)
-        out = []
-        for i, s in enumerate(self._slots):
-            d = s.face.camera.center_m - c
-            d /= max(np.linalg.norm(d), 1e-12)
-            if float(d @ v) > self.config.min_facing:
-                out.append(i)
-        return out
+        return facing_faces(view_camera.center_m,
+                            [s.face.camera.center_m for s in self._faces.slots],
+                            self._box_centre, self.config.min_facing)
 
     def proxy_triangles(self, active: list[int]) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
         """(T, 3, 3) world triangles of the tight proxy for the shown faces with ``active``
         marched (outward CCW; empty when the faces prove there is no object) and its
         (P, 4) face planes n . X <= d."""
-        planes = [self._box_planes]
-        for i, s in enumerate(self._slots):
-            marched = i in active
-            if s.bounds is None or not (marched or self.config.carve_inactive):
-                continue
-            f = s.face
-            e = f.half_extent_m
-            hn = f.normal / (2 * e)
-            hb = (e - float(np.asarray(self.box.centre_m, np.float64) @ f.normal)) / (2 * e)
-            rows = face_planes(f.texel_projection, (f.camera.width, f.camera.height), s.bounds,
-                               hn, hb, self._box_corners, use_height=marched)
-            if rows is None:
-                return np.zeros((0, 3, 3), np.float32), np.zeros((0, 4))
-            planes.append(rows)
-        tris, used = polytope_triangles(np.concatenate(planes, axis=0),
-                                        interior=self._proxy_centre)
-        # the next frame's proxy is nearly the same body: its centre seeds Qhull
-        self._proxy_centre = tris.reshape(-1, 3).mean(axis=0) if len(tris) else None
-        return tris, used
+        return self._proxy.triangles(self._shown(), active, self.config.carve_inactive,
+                                     self._box_centre)
+
+    def _shown(self) -> list[tuple[FaceTexture, FaceBounds | None]]:
+        return [(s.face, s.bounds) for s in self._faces.slots]
 
     def _update_proxy(self, active: list[int]) -> None:
-        key = (tuple(id(s.face) for s in self._slots), tuple(active))
-        if key == self._proxy_key:
-            return
-        self._proxy_key = key
-        tris, planes = self.proxy_triangles(active)
-        self._proxy_tris = len(tris)
-        self._proxy_planes = planes[:MAX_PLANES]
-        if len(tris) == 0:
+        tris = self._proxy.refresh(self._shown(), active, self.config.carve_inactive,
+                                   self._box_centre)
+        if tris is None:
             return
         data = tris.tobytes()
         if self._proxy_vbo.size < len(data):
             self._proxy_vbo.orphan(len(data))
         self._proxy_vbo.write(data)
-        flat = tris.reshape(-1, 3).astype(np.float64)
-        pad = 1e-4
-        self._proxy_min = np.maximum(flat.min(axis=0) - pad, self._box_min)
-        self._proxy_max = np.minimum(flat.max(axis=0) + pad, self._box_max)
 
     def render(self, view_camera: PinholeCamera) -> None:
         """Draw the scene as ``view_camera`` sees it into the bound framebuffer (viewport =
@@ -598,32 +404,30 @@ class ReliefRenderer:
         size = np.zeros((MAX_FACES, 2))
         centre = np.zeros((MAX_FACES, 3))
         layers = np.zeros(MAX_FACES, np.int32)
-        box_c = np.asarray(self.box.centre_m, np.float64)
         for j, i in enumerate(active):
-            s = self._slots[i]
+            s = self._faces.slots[i]
             cam, f = s.face.camera, s.face
             P = f.texel_projection
             M[j] = P[:, :3]
             m[j] = P[:, 3]
-            e = f.half_extent_m
-            hn[j] = f.normal / (2 * e)
-            hb[j] = (e - float(box_c @ f.normal)) / (2 * e)
+            hn[j], hb[j] = height_plane(f.normal, f.half_extent_m, self._box_centre)
             size[j] = (cam.width, cam.height)
             centre[j] = cam.center_m
-            layers[j] = 2 * i + s.front
+            layers[j] = s.layer
         prog["u_view_proj"].write(vp_bytes)  # type: ignore[union-attr]
         self._set(prog, "u_n_facing", n_facing)
         self._set(prog, "u_eye", tuple(view.center_m))
         tight = cfg.proxy == "tight"
         if tight:
             self._update_proxy(active)
-            if self._proxy_tris == 0:
+            if self._proxy.n_triangles == 0:
                 return
-        planes = self._proxy_planes if tight else self._box_planes
+        proxy = self._proxy
+        planes = proxy.planes[:MAX_PLANES] if tight else proxy.box_planes
         self._set(prog, "u_n_planes", len(planes))
         self._write(prog, "u_planes", np.resize(planes, (MAX_PLANES, 4)))
-        self._set(prog, "u_box_min", tuple(self._proxy_min if tight else self._box_min))
-        self._set(prog, "u_box_max", tuple(self._proxy_max if tight else self._box_max))
+        self._set(prog, "u_box_min", tuple(proxy.lo if tight else proxy.box_min))
+        self._set(prog, "u_box_max", tuple(proxy.hi if tight else proxy.box_max))
         if "u_layer" in prog:
             prog["u_layer"].write(layers.astype("i4").tobytes())  # type: ignore[union-attr]
         # mat3 uniforms are column-major: write each K R transposed
@@ -633,7 +437,8 @@ class ReliefRenderer:
         self._write(prog, "u_hb", hb)
         self._write(prog, "u_size_px", size)
         self._write(prog, "u_cam_centre", centre)
-        self._set(prog, "u_inv_tex_size", (1.0 / self._tex_size[0], 1.0 / self._tex_size[1]))
+        tex_w, tex_h = self._faces.tex_size
+        self._set(prog, "u_inv_tex_size", (1.0 / tex_w, 1.0 / tex_h))
         self._set(prog, "u_px_per_step", float(cfg.px_per_step))
         self._set(prog, "u_min_steps", int(cfg.min_steps))
         self._set(prog, "u_max_steps", int(cfg.max_steps))
@@ -644,9 +449,7 @@ class ReliefRenderer:
         self._set(prog, "u_blend_power", float(cfg.blend_power))
         self._set(prog, "u_fade_cos_full", math.cos(math.radians(cfg.fade_full_deg)))
         self._set(prog, "u_fade_cos_zero", math.cos(math.radians(cfg.fade_zero_deg)))
-        assert self._colour_tex is not None and self._height_tex is not None
-        self._height_tex.use(0)
-        self._colour_tex.use(1)
+        self._faces.use(height_unit=0, colour_unit=1)
         self._set(prog, "u_height", 0)
         self._set(prog, "u_colour", 1)
         # keep only the box's back faces: one fragment per pixel, eye may be inside the box.
@@ -660,7 +463,7 @@ class ReliefRenderer:
         self.ctx.enable(moderngl.BLEND)
         self.ctx.blend_func = moderngl.SRC_ALPHA, moderngl.ONE_MINUS_SRC_ALPHA
         if tight:
-            proxy_vao.render(moderngl.TRIANGLES, vertices=3 * self._proxy_tris)
+            proxy_vao.render(moderngl.TRIANGLES, vertices=3 * self._proxy.n_triangles)
         else:
             box_vao.render(moderngl.TRIANGLES)
         self.ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
@@ -682,57 +485,13 @@ class ReliefRenderer:
         return depth_buffer_to_z(d, self.config.near_m, self.config.far_m)
 
     def release(self) -> None:
-        for s in self._slots:
-            for pbo in (s.pbo_colour, s.pbo_height):
-                if pbo is not None:
-                    pbo.release()
+        self._faces.release()
         for prog, box_vao, proxy_vao in self._progs.values():
             for obj in (box_vao, proxy_vao, prog):
                 obj.release()
         self._progs.clear()
-        for obj in (self._colour_tex, self._height_tex, self._plate_tex, self._box_vbo,
-                    self._proxy_vbo, self._box_ibo, self._floor_vao, self._floor_vbo,
-                    self._plate_vao, self._plate_prog, self._floor_prog, self._up_vao,
-                    self._up_prog, *(self._inner or ())):
+        for obj in (self._plate_tex, self._box_vbo, self._proxy_vbo, self._box_ibo,
+                    self._floor_vao, self._floor_vbo, self._plate_vao, self._plate_prog,
+                    self._floor_prog, self._up_vao, self._up_prog, *(self._inner or ())):
             if obj is not None:
                 obj.release()
-
-
-def offscreen_target(ctx: moderngl.Context, width: int, height: int) -> moderngl.Framebuffer:
-    """An RGBA8 + float depth framebuffer for headless rendering and tests."""
-    return ctx.framebuffer(color_attachments=[ctx.renderbuffer((width, height), 4)],
-                           depth_attachment=ctx.depth_renderbuffer((width, height)))
-
-
-def orbit_camera(box: BoxConfig, azimuth_deg: float, elevation_deg: float, distance_m: float,
-                 width: int, height: int, fov_deg: float) -> PinholeCamera:
-    """A view camera on a sphere around the box centre (azimuth 0 = +z side, 90 = +x)."""
-    c = np.asarray(box.centre_m, np.float64)
-    az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
-    eye = c + distance_m * np.array([math.sin(az) * math.cos(el), math.sin(el),
-                                     math.cos(az) * math.cos(el)])
-    return PinholeCamera.looking_at(eye, c, width, height, fov_deg)
-
-
-class GilFreeFinish:
-    """``glFinish`` called through ctypes, which releases the GIL while the GPU (or Mesa's
-    llvmpipe threads) completes the frame — moderngl's ``ctx.finish()`` holds the GIL, which
-    starves the server's decode threads for the whole render time. Falls back to
-    ``ctx.finish()`` where no GL library can be loaded this way."""
-
-    def __init__(self, ctx: moderngl.Context) -> None:
-        import ctypes
-        self.ctx = ctx
-        self._fn = None
-        for name in ("libOpenGL.so.0", "libGL.so.1"):
-            try:
-                self._fn = ctypes.CDLL(name).glFinish
-                break
-            except (OSError, AttributeError):
-                continue
-
-    def __call__(self) -> None:
-        if self._fn is not None:
-            self._fn()
-        else:
-            self.ctx.finish()

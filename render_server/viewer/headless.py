@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import moderngl
 
-from common.errors import DeviceError
+from render_server.gl import GilFreeFinish, headless_context
 from render_server.viewer.base import Viewer, ViewerConfig
 
 log = logging.getLogger(__name__)
@@ -26,16 +26,9 @@ class HeadlessViewer(Viewer):
     def __init__(self, config: ViewerConfig, ctx: moderngl.Context | None = None) -> None:
         super().__init__(config)
         self._own_ctx = ctx is None
-        if ctx is None:
-            try:
-                ctx = moderngl.create_standalone_context(backend="egl")
-            except Exception as exc:  # noqa: BLE001 - moderngl raises plain Exception
-                raise DeviceError(f"cannot create a headless EGL OpenGL context ({exc})"
-                                  ) from exc
-        self.ctx = ctx
+        self.ctx = headless_context() if ctx is None else ctx
         self._init_gl()
-        from render_server.render.renderer import GilFreeFinish
-        self._gl_finish = GilFreeFinish(ctx)
+        self._gl_finish = GilFreeFinish(self.ctx)
         # encoding PNG / video happens on a writer thread (cv2 releases the GIL), so the
         # render loop never waits for it; the bounded queue pushes back, nothing is dropped
         self._writes: queue.Queue[tuple[str, object] | None] = queue.Queue(maxsize=8)

@@ -13,7 +13,7 @@ import pytest
 
 from common.errors import ConfigError
 from render_server.render import ReliefConfig, ReliefRenderer, offscreen_target, orbit_camera
-from render_server.render.renderer import scaled_camera
+from render_server.render.projection import scaled_camera
 from tests.render_server.render.test_relief import BG_BGR, BOX, face_camera, make_face
 
 W, H = 96, 80
