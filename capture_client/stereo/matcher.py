@@ -77,6 +77,8 @@ class MatcherConfig:
     """
 
     filters: FilterBankConfig = field(default_factory=FilterBankConfig)
+    #: the bank for a match inside a silhouette (SGM only; None = ``filters``)
+    mask_filters: FilterBankConfig | None = None
     window_px: int = 7
     subpixel: str = "equiangular"
     lr_check: bool = True
@@ -149,8 +151,14 @@ PRESETS: dict[str, MatcherConfig] = {
         window_px=5, uniqueness=0.0, coarse_to_fine="auto", fine_level=1),
     # dense by default: semi-global aggregation of the filter-bank cost (sgm.py), with the
     # sigma 1.5 (9x9 taps) bank; half resolution above sgm_max_cells (a full frame with a
-    # wide range), full resolution inside a silhouette's box
-    "balanced": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), aggregation="sgm"),
+    # wide range), full resolution inside a silhouette's box. Inside a silhouette the bank
+    # drops the third-order filters (5 channels): on the walker's tuning looks at 720x576
+    # bad-2 after post-processing 6.6 vs 7.2 % and ~30 % less stereo CPU; on a full frame
+    # (the realtex tuning pairs) nine channels do better, 2.35 vs 2.69 %
+    "balanced": MatcherConfig(
+        filters=FilterBankConfig(sigmas_px=(1.5,)), aggregation="sgm",
+        mask_filters=FilterBankConfig(sigmas_px=(1.5,), orders=(1, 2),
+                                      orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0)))),
     # the window matcher of the earlier releases (sparse: NaN where the window cannot decide)
     "window": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), window_px=5,
                             coarse_to_fine="auto", fine_level=1),
@@ -163,7 +171,7 @@ DEFAULT_PRESET = "balanced"
 PRESET_ALIASES = {"default": DEFAULT_PRESET}
 
 _FILTER_KEYS = {f.name for f in dataclasses.fields(FilterBankConfig)}
-_MATCHER_KEYS = {f.name for f in dataclasses.fields(MatcherConfig)} - {"filters"}
+_MATCHER_KEYS = {f.name for f in dataclasses.fields(MatcherConfig)} - {"filters", "mask_filters"}
 
 
 def make_config(preset: str = DEFAULT_PRESET, **options: Any) -> MatcherConfig:
@@ -182,7 +190,11 @@ def make_config(preset: str = DEFAULT_PRESET, **options: Any) -> MatcherConfig:
         raise ValueError(f"Invalid stereo option {unknown[0]!r}; valid options: "
                          f"{', '.join(sorted(_MATCHER_KEYS | _FILTER_KEYS))}")
     filters = dataclasses.replace(base.filters, **filt) if filt else base.filters
-    return dataclasses.replace(base, filters=filters, **mat)
+    # a filter option applies to both banks (a preset may keep a smaller one for silhouettes)
+    mask_filters = base.mask_filters
+    if filt and mask_filters is not None:
+        mask_filters = dataclasses.replace(mask_filters, **filt)
+    return dataclasses.replace(base, filters=filters, mask_filters=mask_filters, **mat)
 
 
 @dataclass
@@ -209,6 +221,8 @@ class FilterBankMatcher:
             config = dataclasses.replace(config, **options)
         self.config = config
         self.bank = SteerableFilterBank(config.filters)
+        self.mask_bank = (self.bank if config.mask_filters is None
+                          else SteerableFilterBank(config.mask_filters))
         self._window = WindowAggregator(config, self.bank)
         self._pool: ThreadPoolExecutor | None = None
         # per thread: two pipeline workers may share one matcher
@@ -283,7 +297,7 @@ class FilterBankMatcher:
         # grey only where a descriptor is read: the ROI and every right column it can
         # reach, with the filters' and the window's context (a silhouette's box is a
         # fifth of a 720x576 frame: the whole-frame conversion cost more than its match)
-        ctx = self.bank.margin_px + self.config.window_px // 2 + 2
+        ctx = max(self.bank.margin_px, self.mask_bank.margin_px) + self.config.window_px // 2 + 2
         pyramid = self.config.aggregation == "window" and self._use_coarse_to_fine(
             y1 - y0, x1 - x0, dmax_e - dmin_e + 1, m is not None)
         region = (0, h, 0, w) if pyramid else (
@@ -340,7 +354,8 @@ class FilterBankMatcher:
                            cfg.lr_tolerance_px if cfg.lr_check else -1, cfg.fill,
                            cfg.sgm_max_cells, cfg.subpixel, cfg.sgm_min_texture,
                            cfg.sgm_subpixel_window_px, cfg.sgm_reduced_p1)
-        res = sgm_match(self.bank, params, job.left, job.right, job.dmin, job.dmax, roi, m,
+        bank = self.bank if m is None else self.mask_bank
+        res = sgm_match(bank, params, job.left, job.right, job.dmin, job.dmax, roi, m,
                         job.invalid_l, job.invalid_r, self._map_bands, cfg.threads,
                         self._workspace())
         stage_ms.update(res.stage_ms)

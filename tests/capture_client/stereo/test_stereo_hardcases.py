@@ -40,9 +40,9 @@ def _check(left, right, dmin, dmax, mask=None, **opts):  # type: ignore[no-untyp
 
 #: bad-2 (%) after post-processing that each hard case may reach at 96x96 (default 3 %).
 #: Measured 2026-12-15 with the default preset: 0 % on most cases, specular 0.3, sensor
-#: noise 0.6, 1 px vertical misalignment 0.6, all-foreground 0.2, nan_inf 0.0 (2.4 raw),
-#: thin limbs 4.7 (a limb a few pixels wide loses its edge pixels to the filter support),
-#: 2 px vertical misalignment 18.6 (rows no longer correspond: no matcher on rectified
+#: noise 0.8, 1 px vertical misalignment 0.3, all-foreground 0.3, nan_inf 0.0 (2.4 raw),
+#: thin limbs 4.4 (a limb a few pixels wide loses its edge pixels to the filter support),
+#: 2 px vertical misalignment 16.8 (rows no longer correspond: no matcher on rectified
 #: rows can recover it; the bound only catches a collapse).
 HARD_CASE_BAD2_PCT = {"thin_limbs": 8.0, "vertical_misalignment_2px": 30.0}
 

@@ -131,9 +131,9 @@ def test_grey_and_colour_inputs() -> None:
 def test_walker_bad2_regression_guard(four_pair_scene) -> None:  # type: ignore[no-untyped-def]
     """Two 720x576 walker frames of tuning looks (interlaced DV camera), default preset +
     the product's post-processing against SGBM_3WAY with the same post-processing, same
-    pixels. Measured 2026-12-15: ours 6.2 % bad-2 (raw 6.8 %), SGBM 6.8 % (raw 7.9 %); the
-    guard fails above 7.5 % or above SGBM + 0.5 points (a regression to the window
-    preset's sparse output or a broken fill scores 8-20 %)."""
+    pixels. Measured 2026-12-15: ours 5.7 % bad-2, SGBM 6.8 % (raw 7.9 %); the guard fails
+    above 7.5 % or above SGBM + 0.5 points (a regression to the window preset's sparse
+    output or a broken fill scores 8-20 %)."""
     import cv2
 
     from capture_client.stereo.postprocess import postprocess
