@@ -64,6 +64,28 @@ class BindError(ConfigError):
         super().__init__(message, file=file, key=key, hint=hint)
 
 
+class NetSpecError(ConfigError):
+    """A network-simulator spec (``--net``, a Mahimahi trace, a link or bottleneck spec) has an
+    unknown field, a malformed value or a contradiction; ``key`` is the field."""
+
+
+class StereoInputError(ReliefError, ValueError):
+    """An image, disparity range, mask or option given to the stereo core is unusable (wrong
+    shape or dtype, min > max, a mask of another size, an unknown preset or option).
+    ``field`` names the argument or option; ``hint`` says what to give instead."""
+
+    def __init__(self, message: str, *, field: str | None = None,
+                 hint: str | None = None) -> None:
+        self.field = field
+        self.hint = hint
+        super().__init__(f"{message} (hint: {hint})" if hint else message)
+
+
+class UsageError(ReliefError, RuntimeError):
+    """An object is called in a state that does not allow the call (a network link used after
+    it was closed, a callback link read with ``recv()``); the message says which and how."""
+
+
 class CalibrationError(ReliefError):
     """A calibration could not be computed, or is too poor to use."""
 

@@ -19,6 +19,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import StereoInputError
+
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
@@ -40,9 +42,11 @@ def gaussian_derivative_1d(order: int, sigma_px: float, radius_px: int, *,
     polynomials of lower degree (brightness offsets, gradients) exactly, not to 1%.
     """
     if order < 0 or order > 4:
-        raise ValueError(f"Gaussian derivative order must be 0..4, got {order}")
+        raise StereoInputError(f"Gaussian derivative order must be 0..4, got {order}",
+                               field="orders")
     if sigma_px <= 0 or radius_px < 1:
-        raise ValueError(f"need sigma_px > 0 and radius_px >= 1, got {sigma_px}, {radius_px}")
+        raise StereoInputError(f"need sigma_px > 0 and radius_px >= 1, got {sigma_px}, "
+                               f"{radius_px}", field="sigma_px" if sigma_px <= 0 else "radius_px")
     x = np.arange(-radius_px, radius_px + 1, dtype=np.float64)
     s2 = sigma_px * sigma_px
     g = np.exp(-0.5 * x * x / s2) / (math.sqrt(2 * math.pi) * sigma_px)
@@ -113,11 +117,17 @@ class FilterBankConfig:
 
     def __post_init__(self) -> None:
         if len(self.orders) != len(self.orientations_deg):
-            raise ValueError("FilterBankConfig: one orientation tuple per derivative order")
+            raise StereoInputError(f"FilterBankConfig: one orientation tuple per derivative "
+                                   f"order, got {len(self.orders)} orders and "
+                                   f"{len(self.orientations_deg)} tuples",
+                                   field="orientations_deg",
+                                   hint="give orientations_deg as many tuples as orders")
         if not self.sigmas_px or min(self.sigmas_px) <= 0:
-            raise ValueError(f"FilterBankConfig.sigmas_px must be positive, got {self.sigmas_px}")
+            raise StereoInputError(f"FilterBankConfig.sigmas_px must be positive, got "
+                                   f"{self.sigmas_px}", field="sigmas_px")
         if self.norm_window_px < 1:
-            raise ValueError("FilterBankConfig.norm_window_px must be >= 1")
+            raise StereoInputError(f"FilterBankConfig.norm_window_px must be >= 1, got "
+                                   f"{self.norm_window_px}", field="norm_window_px")
 
 
 class SteerableFilterBank:

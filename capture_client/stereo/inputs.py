@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import StereoInputError
+
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
 
@@ -28,11 +30,14 @@ def to_grey(img: NDArray[Any], name: str) -> tuple[F32, BoolArray | None]:
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[:, :, 0]
     if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (3, 4)):
-        raise ValueError(f"{name} image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4); "
-                         f"got shape {a.shape}")
+        raise StereoInputError(f"{name} image must be (H, W), (H, W, 1), (H, W, 3) or "
+                               f"(H, W, 4); got shape {a.shape}", field=name,
+                               hint="give a grey, BGR or BGRA image")
     if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.integer)
                                    or np.issubdtype(a.dtype, np.floating)):
-        raise ValueError(f"{name} image must be an integer or float array, got {a.dtype}")
+        raise StereoInputError(f"{name} image must be an integer or float array, got "
+                               f"{a.dtype}", field=name,
+                               hint="give uint8 / uint16 / float pixels on the 0-255 scale")
     bad: BoolArray | None = None
     if np.issubdtype(a.dtype, np.floating):
         finite = np.isfinite(a)
@@ -52,11 +57,14 @@ def to_grey(img: NDArray[Any], name: str) -> tuple[F32, BoolArray | None]:
 def check_image(a: NDArray[Any], name: str) -> None:
     """The checks of :func:`to_grey`, without converting (shape and dtype)."""
     if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3, 4)):
-        raise ValueError(f"{name} image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4); "
-                         f"got shape {a.shape}")
+        raise StereoInputError(f"{name} image must be (H, W), (H, W, 1), (H, W, 3) or "
+                               f"(H, W, 4); got shape {a.shape}", field=name,
+                               hint="give a grey, BGR or BGRA image")
     if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.integer)
                                    or np.issubdtype(a.dtype, np.floating)):
-        raise ValueError(f"{name} image must be an integer or float array, got {a.dtype}")
+        raise StereoInputError(f"{name} image must be an integer or float array, got "
+                               f"{a.dtype}", field=name,
+                               hint="give uint8 / uint16 / float pixels on the 0-255 scale")
 
 
 def grey_region(a: NDArray[Any], name: str, region: tuple[int, int, int, int]

@@ -32,6 +32,7 @@ from capture_client.stereo.inputs import check_image, grey_region
 from capture_client.stereo.pyramid import PyramidParams, pyramid_match
 from capture_client.stereo.sgm import SgmParams, Workspace, sgm_match
 from capture_client.stereo.window import EdgeCosts, MatchJob, WindowAggregator
+from common.errors import StereoInputError
 
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
@@ -109,39 +110,51 @@ class MatcherConfig:
 
     def __post_init__(self) -> None:
         if self.window_px < 1 or self.window_px % 2 == 0:
-            raise ValueError(f"MatcherConfig.window_px must be odd and >= 1, got {self.window_px}")
+            raise StereoInputError(f"MatcherConfig.window_px must be odd and >= 1, got "
+                                   f"{self.window_px}", field="window_px",
+                                   hint="give an odd window such as 5, 7 or 9")
         if self.subpixel not in ("equiangular", "parabola", "none"):
-            raise ValueError(f"MatcherConfig.subpixel must be 'equiangular', 'parabola' or "
-                             f"'none', got {self.subpixel!r}")
+            raise StereoInputError(f"MatcherConfig.subpixel must be 'equiangular', 'parabola' "
+                                   f"or 'none', got {self.subpixel!r}", field="subpixel")
         if self.coarse_to_fine not in ("auto", "on", "off"):
-            raise ValueError(f"MatcherConfig.coarse_to_fine must be 'auto', 'on' or 'off', "
-                             f"got {self.coarse_to_fine!r}")
+            raise StereoInputError(f"MatcherConfig.coarse_to_fine must be 'auto', 'on' or "
+                                   f"'off', got {self.coarse_to_fine!r}", field="coarse_to_fine")
         if self.coarse_levels < 1 or self.refine_radius_px < 1:
-            raise ValueError(f"MatcherConfig.coarse_levels and refine_radius_px must be >= 1, "
-                             f"got {self.coarse_levels}, {self.refine_radius_px}")
+            raise StereoInputError(f"MatcherConfig.coarse_levels and refine_radius_px must be "
+                                   f">= 1, got {self.coarse_levels}, {self.refine_radius_px}",
+                                   field="coarse_levels" if self.coarse_levels < 1
+                                   else "refine_radius_px")
         if self.coarse_window_px < 1 or self.coarse_window_px % 2 == 0:
-            raise ValueError(f"MatcherConfig.coarse_window_px must be odd and >= 1, got "
-                             f"{self.coarse_window_px}")
+            raise StereoInputError(f"MatcherConfig.coarse_window_px must be odd and >= 1, got "
+                                   f"{self.coarse_window_px}", field="coarse_window_px",
+                                   hint="give an odd window such as 3 or 5")
         if not 0 <= self.fine_level <= 2:
-            raise ValueError(f"MatcherConfig.fine_level must be 0, 1 or 2, got {self.fine_level}")
+            raise StereoInputError(f"MatcherConfig.fine_level must be 0, 1 or 2, got "
+                                   f"{self.fine_level}", field="fine_level")
         if self.edge_window_px < 0 or (self.edge_window_px and (
                 self.edge_window_px % 2 == 0 or self.edge_window_px >= self.window_px)):
-            raise ValueError(f"MatcherConfig.edge_window_px must be 0 (off) or odd and smaller "
-                             f"than window_px {self.window_px}, got {self.edge_window_px}")
+            raise StereoInputError(f"MatcherConfig.edge_window_px must be 0 (off) or odd and "
+                                   f"smaller than window_px {self.window_px}, got "
+                                   f"{self.edge_window_px}", field="edge_window_px")
         if self.threads < 1:
-            raise ValueError(f"MatcherConfig.threads must be >= 1, got {self.threads}")
+            raise StereoInputError(f"MatcherConfig.threads must be >= 1, got {self.threads}",
+                                   field="threads", hint="give 1 or the number of free cores")
         if self.aggregation not in ("window", "sgm"):
-            raise ValueError(f"MatcherConfig.aggregation must be 'window' or 'sgm', got "
-                             f"{self.aggregation!r}")
+            raise StereoInputError(f"MatcherConfig.aggregation must be 'window' or 'sgm', got "
+                                   f"{self.aggregation!r}", field="aggregation")
         if not (0 < self.sgm_p1 <= self.sgm_p2):
-            raise ValueError(f"MatcherConfig needs 0 < sgm_p1 <= sgm_p2, got {self.sgm_p1}, "
-                             f"{self.sgm_p2}")
+            raise StereoInputError(f"MatcherConfig needs 0 < sgm_p1 <= sgm_p2, got "
+                                   f"{self.sgm_p1}, {self.sgm_p2}", field="sgm_p1",
+                                   hint="give a positive sgm_p1 no larger than sgm_p2")
         if self.sgm_p2_edge_grey < 0 or not 0.0 <= self.sgm_uniqueness < 1.0:
-            raise ValueError(f"MatcherConfig.sgm_p2_edge_grey must be >= 0 and "
-                             f"sgm_uniqueness in [0, 1), got {self.sgm_p2_edge_grey}, "
-                             f"{self.sgm_uniqueness}")
+            raise StereoInputError(f"MatcherConfig.sgm_p2_edge_grey must be >= 0 and "
+                                   f"sgm_uniqueness in [0, 1), got {self.sgm_p2_edge_grey}, "
+                                   f"{self.sgm_uniqueness}",
+                                   field="sgm_p2_edge_grey" if self.sgm_p2_edge_grey < 0
+                                   else "sgm_uniqueness")
         if not 0.0 <= self.uniqueness < 1.0:
-            raise ValueError(f"MatcherConfig.uniqueness must be in [0, 1), got {self.uniqueness}")
+            raise StereoInputError(f"MatcherConfig.uniqueness must be in [0, 1), got "
+                                   f"{self.uniqueness}", field="uniqueness")
 
 
 #: presets from fastest to most accurate; DEFAULT_PRESET is what a user gets without options
@@ -181,14 +194,16 @@ def make_config(preset: str = DEFAULT_PRESET, **options: Any) -> MatcherConfig:
     """
     preset = PRESET_ALIASES.get(preset, preset)
     if preset not in PRESETS:
-        raise ValueError(f"unknown stereo preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        raise StereoInputError(f"unknown stereo preset {preset!r}; choose one of "
+                               f"{', '.join(PRESETS)}", field="preset")
     base = PRESETS[preset]
     filt = {k: v for k, v in options.items() if k in _FILTER_KEYS}
     mat = {k: v for k, v in options.items() if k in _MATCHER_KEYS}
     unknown = sorted(set(options) - set(filt) - set(mat))
     if unknown:
-        raise ValueError(f"Invalid stereo option {unknown[0]!r}; valid options: "
-                         f"{', '.join(sorted(_MATCHER_KEYS | _FILTER_KEYS))}")
+        raise StereoInputError(f"Invalid stereo option {unknown[0]!r}; valid options: "
+                               f"{', '.join(sorted(_MATCHER_KEYS | _FILTER_KEYS))}",
+                               field=unknown[0])
     filters = dataclasses.replace(base.filters, **filt) if filt else base.filters
     # a filter option applies to both banks (a preset may keep a smaller one for silhouettes)
     mask_filters = base.mask_filters
@@ -262,8 +277,9 @@ class FilterBankMatcher:
         t0 = time.perf_counter()
         left_a, right_a = np.asarray(left), np.asarray(right)
         if left_a.shape != right_a.shape:
-            raise ValueError(f"left and right images differ in shape: {left_a.shape} vs "
-                             f"{right_a.shape}")
+            raise StereoInputError(f"left and right images differ in shape: {left_a.shape} vs "
+                                   f"{right_a.shape}", field="right",
+                                   hint="rectify both images with the same maps and size")
         dmin, dmax = _check_range(min_disparity, max_disparity)
         check_image(left_a, "left")
         check_image(right_a, "right")
@@ -273,7 +289,9 @@ class FilterBankMatcher:
         if mask is not None:
             m = np.asarray(mask)
             if m.shape != (h, w):
-                raise ValueError(f"mask shape {m.shape} does not match the images ({h}, {w})")
+                raise StereoInputError(f"mask shape {m.shape} does not match the images "
+                                       f"({h}, {w})", field="mask",
+                                       hint="give a silhouette of the left image's size")
             m = m.astype(bool, copy=False)
         else:
             m = None
@@ -456,12 +474,16 @@ def _check_range(min_disparity: int, max_disparity: int) -> tuple[int, int]:
     try:
         lo, hi = float(min_disparity), float(max_disparity)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"disparity range must be numbers, got {min_disparity!r}, "
-                         f"{max_disparity!r}") from exc
+        raise StereoInputError(f"disparity range must be numbers, got {min_disparity!r}, "
+                               f"{max_disparity!r}", field="min_disparity") from exc
     if not (np.isfinite(lo) and np.isfinite(hi)):
-        raise ValueError(f"disparity range must be finite, got [{lo}, {hi}]")
+        raise StereoInputError(f"disparity range must be finite, got [{lo}, {hi}]",
+                               field="min_disparity" if not np.isfinite(lo)
+                               else "max_disparity")
     if lo > hi:
-        raise ValueError(f"min_disparity {min_disparity} > max_disparity {max_disparity}")
+        raise StereoInputError(f"min_disparity {min_disparity} > max_disparity "
+                               f"{max_disparity}", field="min_disparity",
+                               hint="give the smaller disparity first (it may be negative)")
     return int(np.floor(lo)), int(np.ceil(hi))
 
 

@@ -20,6 +20,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import StereoInputError
+
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
 
@@ -56,9 +58,15 @@ class PostprocessConfig:
 
     def __post_init__(self) -> None:
         if self.speck_max_px < 0 or self.fill_max_iters < 0:
-            raise ValueError("PostprocessConfig: speck_max_px and fill_max_iters must be >= 0")
+            raise StereoInputError(f"PostprocessConfig: speck_max_px and fill_max_iters must be "
+                                   f">= 0, got {self.speck_max_px}, {self.fill_max_iters}",
+                                   field="speck_max_px" if self.speck_max_px < 0
+                                   else "fill_max_iters", hint="give 0 to switch the step off")
         if self.smooth_sigma_px <= 0 or self.smooth_range_px <= 0:
-            raise ValueError("PostprocessConfig: smoothing sigmas must be > 0")
+            raise StereoInputError(f"PostprocessConfig: smoothing sigmas must be > 0, got "
+                                   f"{self.smooth_sigma_px}, {self.smooth_range_px}",
+                                   field="smooth_sigma_px" if self.smooth_sigma_px <= 0
+                                   else "smooth_range_px", hint="give smooth=False to skip it")
 
 
 @dataclass
@@ -70,7 +78,8 @@ class PostprocessResult:
 def _as_disp(disparity: NDArray[Any]) -> F32:
     d = np.asarray(disparity)
     if d.ndim != 2:
-        raise ValueError(f"disparity must be (H, W), got shape {d.shape}")
+        raise StereoInputError(f"disparity must be (H, W), got shape {d.shape}",
+                               field="disparity", hint="give one disparity map per call")
     out = d.astype(np.float32, copy=True)
     out[~np.isfinite(out)] = np.nan
     return out
@@ -81,7 +90,9 @@ def _as_mask(mask: NDArray[Any] | None, shape: tuple[int, ...]) -> BoolArray | N
         return None
     m = np.asarray(mask)
     if m.shape != shape:
-        raise ValueError(f"silhouette shape {m.shape} does not match the disparity {shape}")
+        raise StereoInputError(f"silhouette shape {m.shape} does not match the disparity "
+                               f"{shape}", field="silhouette",
+                               hint="give the mask the disparity was matched with")
     return m.astype(bool, copy=False)
 
 
@@ -323,8 +334,8 @@ class DisparityPostprocessor:
             valid = {f.name for f in dataclasses.fields(PostprocessConfig)}
             bad = sorted(set(options) - valid)
             if bad:
-                raise ValueError(f"Invalid post-processing option {bad[0]!r}; valid: "
-                                 f"{', '.join(sorted(valid))}")
+                raise StereoInputError(f"Invalid post-processing option {bad[0]!r}; valid: "
+                                       f"{', '.join(sorted(valid))}", field=bad[0])
             base = dataclasses.replace(base, **options)
         self.config = base
 
@@ -333,7 +344,8 @@ class DisparityPostprocessor:
         cfg = self.config
         d_in = np.asarray(disparity)
         if d_in.ndim != 2:
-            raise ValueError(f"disparity must be (H, W), got shape {d_in.shape}")
+            raise StereoInputError(f"disparity must be (H, W), got shape {d_in.shape}",
+                                   field="disparity", hint="give one disparity map per call")
         sil = _as_mask(silhouette, d_in.shape)
         ms: dict[str, float] = {}
         t0 = time.perf_counter()
