@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.errors import ConfigError
 from common.scene import FACES, SceneConfig, default_scene_path, load_scene
 
 
@@ -36,7 +37,9 @@ def write_run_scene(path: Path, *, pairs: int, fps: float, size: tuple[int, int]
     """A scene TOML for this run: the first ``pairs`` pairs of the base scene (5-pair scene)."""
     base_scene = load_scene(base or default_scene_path().with_name("five_pairs.toml"))
     if not 1 <= pairs <= len(base_scene.pairs):
-        raise ValueError(f"--pairs must be 1..{len(base_scene.pairs)}, got {pairs}")
+        raise ConfigError(f"--pairs must be 1..{len(base_scene.pairs)}, got {pairs}",
+                          key="--pairs", hint=f"the base scene has {len(base_scene.pairs)} "
+                                              f"pairs; give at most that many")
     order = [p for f in FACES for p in base_scene.pairs if p.face == f][:pairs]
     b = base_scene.box
     lines = [f'name = "run-{pairs}-pairs"', f"seed = {base_scene.seed}", "",

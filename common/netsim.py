@@ -58,7 +58,7 @@ from decimal import Decimal
 from pathlib import Path
 from typing import Any, Protocol
 
-from common.errors import ConfigError, SourceEnded
+from common.errors import NetSpecError, SourceEnded, UsageError
 
 MTU_BYTES = 1500
 """Bytes per Mahimahi delivery opportunity, and the default token-bucket burst."""
@@ -189,9 +189,9 @@ _FORMS = {
 }
 
 
-def _spec_error(name: str, value: str, why: str, text: str) -> ConfigError:
-    return ConfigError(f"network spec field '{name}={value}' {why}; expected {_FORMS[name]}",
-                       key=name, hint=f"in --net '{text}'")
+def _spec_error(name: str, value: str, why: str, text: str) -> NetSpecError:
+    return NetSpecError(f"network spec field '{name}={value}' {why}; expected {_FORMS[name]}",
+                        key=name, hint=f"in --net '{text}'")
 
 
 def _parse_unit(name: str, value: str, units: dict[str, float], text: str,
@@ -305,7 +305,7 @@ class NetSpec:
             if not token:
                 continue
             if "=" not in token:
-                raise ConfigError(
+                raise NetSpecError(
                     f"network spec item '{token}' is not 'field=value'; expected fields "
                     f"{', '.join(_FORMS)}, e.g. 'rate=100mbit,delay=5ms,jitter=2ms,loss=0.1%'",
                     key=token, hint=f"in --net '{text}'")
@@ -313,14 +313,14 @@ class NetSpec:
             name = name.lower()
             if name in _GE_KEYS and name not in _FORMS:
                 if ge_open is None:
-                    raise ConfigError(
+                    raise NetSpecError(
                         f"network spec field '{name}' belongs to a Gilbert-Elliott loss; "
                         f"expected {_FORMS['loss']}", key=name, hint=f"in --net '{text}'")
                 ge_open[name] = _parse_percent("loss", value, text)
                 continue
             ge_open = None
             if name not in _FORMS:
-                raise ConfigError(
+                raise NetSpecError(
                     f"unknown network spec field '{name}'; expected one of "
                     f"{', '.join(_FORMS)} (e.g. 'rate=100mbit,delay=5ms,jitter=2ms,loss=0.1%')",
                     key=name or token, hint=f"in --net '{text}'")
@@ -375,14 +375,14 @@ class NetSpec:
         if ge is not None:
             missing = [k for k in ("p", "r") if k not in ge]
             if missing:
-                raise ConfigError(
+                raise NetSpecError(
                     f"network spec Gilbert-Elliott loss lacks {' and '.join(missing)}; expected "
                     f"{_FORMS['loss']}", key="loss", hint=f"in --net '{text}'")
             values["gilbert"] = GilbertElliott(p=ge["p"], r=ge["r"],
                                                loss_bad=ge.get("bad", 1.0),
                                                loss_good=ge.get("good", 0.0))
         if "rate_bps" in values and "trace_ms" in values:
-            raise ConfigError("network spec gives both 'rate' and 'trace'; a trace sets the "
+            raise NetSpecError("network spec gives both 'rate' and 'trace'; a trace sets the "
                               "rate itself, keep one", key="trace", hint=f"in --net '{text}'")
         if partitions:
             values["partitions_s"] = tuple(sorted(partitions))
@@ -482,7 +482,7 @@ def load_mahimahi_trace(path: str | Path) -> tuple[int, ...]:
     try:
         lines = p.read_text().splitlines()
     except OSError as exc:
-        raise ConfigError(f"cannot read the Mahimahi trace: {exc.strerror}", file=str(p),
+        raise NetSpecError(f"cannot read the Mahimahi trace: {exc.strerror}", file=str(p),
                           key="trace", hint="give an existing file, one ms timestamp per line"
                           ) from exc
     out: list[int] = []
@@ -491,15 +491,15 @@ def load_mahimahi_trace(path: str | Path) -> tuple[int, ...]:
         if not s or s.startswith("#"):
             continue
         if not s.isdigit():
-            raise ConfigError(f"line {i} '{s}' is not a whole number of milliseconds",
+            raise NetSpecError(f"line {i} '{s}' is not a whole number of milliseconds",
                               file=str(p), key="trace")
         v = int(s)
         if out and v < out[-1]:
-            raise ConfigError(f"line {i}: timestamps must not decrease ({v} < {out[-1]})",
+            raise NetSpecError(f"line {i}: timestamps must not decrease ({v} < {out[-1]})",
                               file=str(p), key="trace")
         out.append(v)
     if not out or out[-1] <= 0:
-        raise ConfigError("the trace needs at least one timestamp and a last timestamp > 0 "
+        raise NetSpecError("the trace needs at least one timestamp and a last timestamp > 0 "
                           "(it is the loop period)", file=str(p), key="trace")
     return tuple(out)
 
@@ -646,7 +646,7 @@ class Bottleneck:
                  name: str = "bottleneck") -> None:
         spec = NetSpec.parse(spec) if isinstance(spec, str) else spec
         if spec.path_part() != NetSpec():
-            raise ConfigError(f"a Bottleneck models only rate, burst, queue and trace, got "
+            raise NetSpecError(f"a Bottleneck models only rate, burst, queue and trace, got "
                               f"'{spec}'; put delay, jitter, loss, reorder and partitions on "
                               f"the links", key="net")
         self.spec = spec
@@ -771,7 +771,8 @@ class NetworkLink:
 
     def send_nowait(self, parts: Iterable[bytes]) -> None:
         if self._closed:
-            raise RuntimeError(f"send on closed NetworkLink '{self.name}'")
+            raise UsageError(f"send on closed NetworkLink '{self.name}' (hint: send before "
+                             f"close(), or make a new link)")
         sched = self._sched()
         now = sched.now()
         msg_parts = list(parts)
@@ -864,7 +865,8 @@ class NetworkLink:
     async def recv(self) -> Parts:
         """The next delivered message; raises SourceEnded once the link is closed and drained."""
         if self._on_deliver is not None:
-            raise RuntimeError(f"NetworkLink '{self.name}' delivers to a callback, not recv()")
+            raise UsageError(f"NetworkLink '{self.name}' delivers to a callback, not recv() "
+                             f"(hint: make the link without on_deliver to read it with recv())")
         queue = self._receive_queue()
         if self._closed and queue.empty():
             raise SourceEnded(f"network link '{self.name}' is closed")

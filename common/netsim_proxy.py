@@ -195,7 +195,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str]) -> int:
     args = _parser().parse_args(list(argv))
     if args.hwm < 1:
-        raise ConfigError(f"--hwm must be at least 1, got {args.hwm}", key="hwm")
+        raise ConfigError(f"--hwm must be at least 1, got {args.hwm}", key="hwm",
+                          hint=f"give --hwm 1 or more (default {DEFAULT_HWM})")
     config = NetsimProxyConfig(listen=args.listen, forward=args.forward,
                                spec=NetSpec.parse(args.net), seed=args.seed, hwm=args.hwm)
 

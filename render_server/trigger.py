@@ -27,7 +27,7 @@ import zmq.asyncio
 
 from common import wire
 from common.clock import mono_to_wall_ns
-from common.errors import BindError
+from common.errors import BindError, ConfigError
 from common.tasks import cancel_and_wait
 
 log = logging.getLogger(__name__)
@@ -40,7 +40,12 @@ class TriggerClock:
                  context: zmq.asyncio.Context | None = None,
                  key: str = "server.trigger_address", file: str | None = None) -> None:
         if max_catch_up < 1:
-            raise ValueError(f"TriggerClock max_catch_up must be >= 1, got {max_catch_up}")
+            raise ConfigError(f"TriggerClock max_catch_up must be >= 1, got {max_catch_up}",
+                              file=file, key="max_catch_up",
+                              hint="give max_catch_up 1 or more (default 8)")
+        if not fps > 0:
+            raise ConfigError(f"TriggerClock fps must be > 0, got {fps}", file=file,
+                              key="frames.fps", hint="give the scene's frame rate, e.g. 25")
         self.bind = bind
         self.key = key
         self.file = file
