@@ -2,7 +2,7 @@
 
 Two ways to fill a recording:
 
-- ``--depth estimated`` (default): the real client (``capture_client.main.CaptureClient``:
+- ``--depth estimated`` (default): the real client (``capture_client.client.CaptureClient``:
   sources -> sync -> rectify -> matte -> stereo -> relief -> encode, on its workers) runs in
   real time on its own clock and every frame message is appended to the file instead of
   (or, with ``--server``, as well as) being sent. Each frame keeps its real capture instant
@@ -131,7 +131,7 @@ def record_pipeline(scene: SceneConfig, face: str, out: Path, frames: int, *,
     should show the client at work, as a studio's clients are after their first seconds."""
     import tempfile
 
-    from capture_client.main import CaptureClient, ClientOptions
+    from capture_client.client import CaptureClient, ClientOptions
     from capture_client.sources.synthetic import default_cache_dir
     opts = ClientOptions(server=server, frames=frames, size=size,
                          preset=preset or scene.pair(face).stereo_preset,

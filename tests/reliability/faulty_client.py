@@ -12,6 +12,7 @@ from typing import Any
 
 from faultlib import ClockCamera
 
+import capture_client.client as client_core
 import capture_client.main as client_main
 
 
@@ -30,7 +31,7 @@ def main(argv: list[str]) -> int:
                 for side in ("left", "right")]
         return cams[0], cams[1], "hardware"
 
-    client_main._open_pair = open_pair   # type: ignore[assignment]
+    client_core._open_pair = open_pair   # type: ignore[assignment]
     return client_main.main(argv[split + 1:])
 
 

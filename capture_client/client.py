@@ -1,0 +1,246 @@
+"""The capture client of one camera pair, as an object both ``relief client`` and
+``relief record`` run: :class:`ClientOptions` and :class:`CaptureClient`.
+
+capture (two sources) -> trigger sync (pairer + gate) -> PairProcessor on worker threads
+(rectify, matte, stereo, post-process, relief, encode) -> ZeroMQ PUSH to the server and/or
+a recording file. ``capture_client.main`` is the composition root (argparse, signals);
+``capture_client.recording`` runs the same client to fill a recording.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import socket
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from capture_client.pipeline import (
+    PipelineConfig,
+    ProcessedPair,
+    check_camera_frame,
+    make_runner,
+)
+from capture_client.sender import SenderConfig, ZmqFrameSender
+from capture_client.sources import FrameSource, SourceConfig, SourceUri, open_source
+from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig, SyntheticSource
+from capture_client.sync import (
+    StereoCapture,
+    SyncGate,
+    TriggerPairer,
+    TriggerTickListener,
+    WatchdogConfig,
+)
+from common import wire
+from common.clock import mono_to_wall_ns
+from common.errors import ConfigError, SourceEnded
+from common.geometry import StereoRig
+from common.scene import PairConfig, SceneConfig
+from common.security import SecurityConfig
+
+log = logging.getLogger("capture_client.main")   # its log lines read as before the split
+
+
+@dataclass(frozen=True)
+class ClientOptions:
+    """Command-line options of one client run."""
+
+    server: str | None
+    frames: int | None
+    size: tuple[int, int] | None
+    preset: str
+    workers: int
+    record: Path | None
+    stats_out: Path | None
+    cache_dir: Path | None
+    synthetic_frames: int
+    local_clock: bool = False   # ignore the server's trigger ticks (recording alone)
+    stereo_threads: int = 1
+
+
+def _open_pair(scene: SceneConfig, pair: PairConfig, opts: ClientOptions,
+               listener: TriggerTickListener | None) -> tuple[FrameSource, FrameSource, str]:
+    """The pair's two sources and the sync mode their frames need."""
+    schemes = {SourceUri.parse(pair.left).scheme, SourceUri.parse(pair.right).scheme}
+    if schemes == {"synthetic"}:
+        # both synthetic cameras share one rendered cycle; they carry the trigger id
+        w, h = opts.size or (None, None)
+        cycle = SyntheticCycle(scene, pair.face, SyntheticCycleConfig(
+            frames=opts.synthetic_frames, width=w, height=h, cache_dir=opts.cache_dir))
+        sources = [SyntheticSource.from_uri(uri, scene, cycle=cycle, trigger=listener,
+                                            max_frames=opts.frames)
+                   for uri in (pair.left, pair.right)]
+        return sources[0], sources[1], "hardware"
+    if "synthetic" in schemes:
+        raise ConfigError("a pair cannot mix synthetic and real cameras",
+                          key=f"pairs.{pair.face}")
+    left = open_source(pair.left, SourceConfig(name=f"{pair.face}.left", fps=scene.frames.fps))
+    right = open_source(pair.right, SourceConfig(name=f"{pair.face}.right",
+                                                 fps=scene.frames.fps))
+    return left, right, scene.trigger.mode
+
+
+class CaptureClient:
+    """One pair's whole client; ``run()`` until stopped or the sources end."""
+
+    def __init__(self, scene: SceneConfig, face: str, opts: ClientOptions) -> None:
+        self.scene = scene
+        self.pair = scene.pair(face)
+        self.opts = opts
+        self.rig = StereoRig.from_pair(self.pair, scene, size=opts.size)
+        self.listener: TriggerTickListener | None = None
+        if scene.trigger.mode == "software" and not opts.local_clock:
+            self.listener = TriggerTickListener(scene.server.trigger_address)
+        self.sender = ZmqFrameSender(SenderConfig(
+            server=opts.server, security=SecurityConfig.from_scene(scene), key_name=face)) \
+            if opts.server else None
+        cfg = PipelineConfig(preset=opts.preset, workers=opts.workers,
+                             stereo_threads=opts.stereo_threads)
+        self.runner = make_runner(self.rig, cfg, self._send)
+        self.client_id = f"{socket.gethostname()}-{face}-{uuid.uuid4().hex[:6]}"
+        self._stop = asyncio.Event()
+        self._recorder: Any = None
+        self.frames_sent = 0
+        self.capture: StereoCapture | None = None
+
+    async def _send(self, out: ProcessedPair) -> None:
+        if self._recorder is not None:
+            self._recorder.write(out.packet.serialize())
+        if self.sender is not None and await self.sender.send(out.packet):
+            self.frames_sent += 1
+
+    async def _send_parts(self, parts: list[bytes]) -> None:
+        if self.sender is not None:
+            await self.sender.send_parts(parts)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def counters(self) -> dict[str, int | float]:
+        r = self.runner.stats
+        c: dict[str, int | float] = {
+            "pairs_in": r.pairs_in, "processed": r.processed, "dropped_busy": r.dropped_busy,
+            "dropped_stale": r.dropped_stale, "errors": r.errors,
+            "sent": self.sender.stats.sent if self.sender else 0,   # every message
+            "frames_sent": self.frames_sent,
+            "send_dropped": self.sender.stats.dropped_busy if self.sender else 0,
+            "bytes_sent": self.sender.stats.bytes_sent if self.sender else 0}
+        for k, v in r.stage_ms.items():
+            c[f"ms_{k}"] = round(v, 3)
+        if self.capture is not None:
+            s = self.capture.stats.sync
+            c.update(sync_pairs=s.pairs, unpaired_left=s.unpaired_left,
+                     unpaired_right=s.unpaired_right,
+                     dropped_pairs=self.capture.stats.dropped_pairs)
+            c.update(self.capture.stats.camera_counters())
+        return c
+
+    def _ticks_alive(self, watchdog: WatchdogConfig) -> Callable[[], bool]:
+        listener = self.listener
+        assert listener is not None
+        window_ns = int(watchdog.stall_s * 1e9)
+
+        def alive() -> bool:
+            tick = listener.current()
+            return tick is not None and time.monotonic_ns() - tick.local_ns < window_ns
+        return alive
+
+    async def _report(self, hello: wire.ClientHello) -> None:
+        ticks = 0
+        while True:
+            await asyncio.sleep(1.0)
+            ticks += 1
+            if ticks % 10 == 0 and self.sender is not None:   # a restarted server learns us
+                await self.sender.send_parts(hello.serialize())
+            msg = wire.ClientStats(pair=self.pair.face, sent_ns=time.time_ns(),
+                                   counters=self.counters())
+            await self._send_parts(msg.serialize())
+
+    async def run(self) -> dict[str, Any]:
+        if self.listener is not None:
+            self.listener.start()
+        left, right, mode = _open_pair(self.scene, self.pair, self.opts, self.listener)
+        ticks = self.listener if mode == "software" else None
+        pairer = TriggerPairer(mode, int(self.scene.trigger.slop_ms * 1e6), ticks=ticks)
+        gate = SyncGate(pairer, stable_pairs=3)
+        # a camera that stalls or fails is restarted with backoff; while the server's ticks
+        # are missing (software trigger) no frames is expected, not a stall
+        watchdog = WatchdogConfig.for_fps(self.scene.frames.fps)
+        self.capture = StereoCapture(left, right, pairer, gate=gate, watchdog=watchdog,
+                                     trigger_alive=self._ticks_alive(watchdog)
+                                     if ticks is not None else None)
+        if self.sender is not None:
+            self.sender.start()
+        if self.opts.record is not None:
+            from common.recording import RecordingWriter
+            self._recorder = RecordingWriter(self.opts.record, scene=self.scene.name,
+                                             pairs=[self.pair.face], overwrite=True)
+        hello = wire.ClientHello(pair=self.pair.face, client_id=self.client_id,
+                                 calibration_id=self.rig.calibration_id,
+                                 width=self.rig.left.width, height=self.rig.left.height,
+                                 fps=float(self.scene.frames.fps), software="relief")
+        if self.sender is not None:
+            await self.sender.send_when_connected(hello.serialize())
+        # first-call costs (compiled kernels, buffers) before the cameras run, not as drops
+        t_warm = time.perf_counter()
+        await self.runner.warm_up()
+        log.info("pipeline warmed up in %.0f ms", (time.perf_counter() - t_warm) * 1e3)
+        reporter = asyncio.create_task(self._report(hello))
+        log.info("client '%s' streaming to %s (range %d..%d px, preset %s)", self.pair.face,
+                 self.opts.server or "nowhere (recording only)", self.runner.processors[0].dmin,
+                 self.runner.processors[0].dmax, self.opts.preset)
+        try:
+            await self.capture.start()
+            stop_wait = asyncio.create_task(self._stop.wait())
+            checked = False
+            while not self._stop.is_set():
+                recv = asyncio.create_task(self.capture.recv())
+                done, _ = await asyncio.wait({recv, stop_wait},
+                                             return_when=asyncio.FIRST_COMPLETED)
+                if recv not in done:
+                    recv.cancel()
+                    break
+                try:
+                    pair = recv.result()
+                except SourceEnded:
+                    break
+                if not checked:
+                    # a camera the calibration does not fit ends the run with one line,
+                    # not an error per frame from the workers
+                    try:
+                        check_camera_frame(self.rig, "left", pair.left.image)
+                        check_camera_frame(self.rig, "right", pair.right.image)
+                    except ConfigError:
+                        stop_wait.cancel()
+                        raise
+                    checked = True
+                self.runner.submit(pair.left.image, pair.right.image, pair.trigger_index,
+                                   mono_to_wall_ns(pair.left.timestamp_ns))
+            stop_wait.cancel()
+            await self.runner.drain()
+        finally:
+            reporter.cancel()
+            await asyncio.gather(reporter, return_exceptions=True)
+            await self.capture.stop()
+            try:
+                msg = wire.ClientStats(pair=self.pair.face, sent_ns=time.time_ns(),
+                                       counters=self.counters())
+                await self._send_parts(msg.serialize())
+                await asyncio.sleep(0.05)
+            finally:
+                if self.sender is not None:
+                    self.sender.stop()
+                self.runner.close()
+                if self.listener is not None:
+                    self.listener.stop()
+                if self._recorder is not None:
+                    self._recorder.close()
+        health = self.capture.stats.health or {}
+        out = {"pair": self.pair.face, "client_id": self.client_id, **self.counters(),
+               "sync": asdict(self.capture.stats.sync),
+               "cameras": {side: asdict(h) for side, h in health.items()}}
+        return out
