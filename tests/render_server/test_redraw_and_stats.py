@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 
 from common.errors import ConfigError
-from render_server.main import RedrawPolicy, _hud_state
+from render_server.render_loop import RedrawPolicy
+from render_server.render_loop import hud_state as _hud_state
 from render_server.stats import STAGES, ServerStats
 
 DISPLAY_FPS, SET_FPS = 60.0, 25.0   # display period 16.7 ms, set period 40 ms
