@@ -20,16 +20,31 @@ from common.errors import ConfigError, RecordingError
 
 
 def _read(path: str, what: str) -> np.ndarray:
+    """The image of option ``--what``; a ConfigError naming the file and the option when it
+    is missing, cannot be decoded, or is not a grey / colour image."""
     p = Path(path)
+    key = f"--{what}"
     if not p.is_file():
-        raise ConfigError(f"{what} image not found", file=str(p),
+        raise ConfigError(f"{what} image not found", file=str(p), key=key,
                           hint="give the path of a rectified image file")
     if p.suffix == ".npy":
-        return np.load(p, allow_pickle=False)
-    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ConfigError(f"{what} image cannot be decoded", file=str(p),
-                          hint="use PNG / JPEG / TIFF / .npy")
+        try:
+            img = np.load(p, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise ConfigError(f"{what} image is not a readable .npy array ({exc})",
+                              file=str(p), key=key,
+                              hint="save it with numpy.save, without pickled objects") from None
+    else:
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise ConfigError(f"{what} image cannot be decoded", file=str(p), key=key,
+                              hint="use PNG / JPEG / TIFF / .npy")
+    if not isinstance(img, np.ndarray) or img.ndim not in (2, 3) or img.dtype == np.bool_ \
+            or not (np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)):
+        raise ConfigError(f"{what} image is not a grey or colour image (shape "
+                          f"{getattr(img, 'shape', None)}, dtype {getattr(img, 'dtype', None)})",
+                          file=str(p), key=key,
+                          hint="give an (H, W) or (H, W, 3) array of integer or float pixels")
     if img.dtype == np.uint16:
         img = (img / 257.0).astype(np.float32)
     return img
@@ -57,17 +72,20 @@ def main(argv: Sequence[str]) -> int:
     right = _read(args.right, "right")
     if left.shape[:2] != right.shape[:2]:
         raise ConfigError(f"left {left.shape[:2]} and right {right.shape[:2]} images differ "
-                          "in size", file=args.right, hint="rectify both with the same maps")
+                          "in size", file=args.right, key="--right",
+                          hint="rectify both with the same maps")
     if args.min_disparity > args.max_disparity:
         raise ConfigError(f"--min-disparity {args.min_disparity} > --max-disparity "
-                          f"{args.max_disparity}", key="--min-disparity")
+                          f"{args.max_disparity}", key="--min-disparity",
+                          hint="give the smaller disparity first (it may be negative)")
     mask = None
     if args.mask:
         m = _read(args.mask, "mask")
         mask = (m if m.ndim == 2 else m[..., 0]) > 0
         if mask.shape != left.shape[:2]:
             raise ConfigError(f"mask {mask.shape} does not match the images {left.shape[:2]}",
-                              file=args.mask)
+                              file=args.mask, key="--mask",
+                              hint="give the silhouette of the left image, at its size")
     t0 = time.perf_counter()
     with FilterBankMatcher(args.preset) as matcher:
         disp = matcher.match(left, right, args.min_disparity, args.max_disparity, mask)
@@ -86,7 +104,14 @@ def main(argv: Sequence[str]) -> int:
         v = np.where(valid, (disp - args.min_disparity) * (255.0 / span), 0)
         img = cv2.applyColorMap(np.clip(v, 0, 255).astype(np.uint8), cv2.COLORMAP_TURBO)
         img[~valid] = 0
-        cv2.imwrite(args.preview, img)
+        try:
+            written = cv2.imwrite(args.preview, img)
+        except cv2.error as exc:
+            raise ConfigError(f"cannot write the preview: {exc.err}", file=args.preview,
+                              key="--preview", hint="give a path ending in .png") from None
+        if not written:
+            raise RecordingError(f"cannot write the preview {args.preview} (hint: check that "
+                                 f"its folder exists and is writable)")
     print(f"{out}: {disp.shape[1]}x{disp.shape[0]} float32, {100 * valid.mean():.1f}% valid, "
           f"{ms:.1f} ms ({args.preset})")
     return 0
