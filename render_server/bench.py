@@ -11,14 +11,16 @@ the object itself (``region: "object"``: the union of the true silhouette and th
 the renderer drew the object on, so both a missed limb and a phantom one count), with the
 old figure over that region's bounding rectangle beside it (``psnr_bbox_db``, mostly
 plate). With ground-truth relief (depth='gt') and with the relief the product's real path
-estimates (depth='estimated'): each pair's raw camera frames, rendered as the synthetic
-camera source renders them, through the client's own ``PairProcessor`` (rectify, matte,
-stereo core, post-processing, relief, encode), the wire, and the server's decode and face
-building. Each marched in the input cameras' frusta (projection='frustum', the renderer's
-way) and, for ground truth, also as orthographic height fields per face
-(projection='ortho', DESIGN.md step 9's alternative). Writes the bench JSON, a plot, and a
-picture grid (ground truth | ours | error x4, missed object red, phantom green) a person
-can look at.
+estimates (depth='estimated'): one recording per pair made by ``relief record --depth
+estimated`` as a process (the synthetic cameras' raw frames through the real client: rectify,
+matte, stereo core, post-processing, relief, encode; cached per commit), read back with
+``common.recording`` and decoded as the server's ingest does. Every view is scored at the
+instant of the recorded frames (frame 12 of the 25 fps loop, 0.48 s), so the truth, the
+ground-truth relief and the estimated relief show the same pose. Each marched in the input
+cameras' frusta (projection='frustum', the renderer's way) and, for ground truth, also as
+orthographic height fields per face (projection='ortho', DESIGN.md step 9's alternative).
+Writes the bench JSON, a plot, and a picture grid (ground truth | ours | error x4, missed
+object red, phantom green) a person can look at.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -74,37 +77,93 @@ def ground_truth_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
     return faces
 
 
-def estimated_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
-                    ) -> list[FaceTexture] | None:
-    """Faces as the server gets them from the clients, through the product's real path:
-    each pair's raw (unrectified) left and right frames at ``time_s`` from the function the
-    synthetic camera source renders them with (sensor noise included), through the client's
-    ``PairProcessor.process`` (rectify, blue-screen matte, stereo core, post-processing,
-    relief height, wire packet), parsed and decoded as the ingest does and turned into a
-    face by ``face_from_decoded``, as the server's ``FaceCache`` does. None when the
-    capture client is not installed.
-    (The bench may use the client package; the server itself never imports it.)"""
-    try:
-        from capture_client.pipeline import PairProcessor, PipelineConfig
-    except ImportError as exc:
-        log.warning("estimated depth skipped: %s", exc)
-        return None
-    from common.groundtruth import camera_frames
+#: frames each pair's estimated-relief recording holds; the synthetic loop is as long, so
+#: trigger index i is the walker at i / fps. The client always delivers its last frame
+#: (a pending pair is processed, not dropped), so frame 12 (0.48 s at 25 fps) is in every
+#: recording, and the views are scored at that instant
+ESTIMATED_FRAMES = 13
 
+
+def quality_instant(scene: SceneConfig, trigger_index: int = ESTIMATED_FRAMES - 1) -> float:
+    """Synthetic time (s) of ``trigger_index`` in a recording of ``ESTIMATED_FRAMES`` frames:
+    the camera loop is that many frames long at the scene's fps (``relief record
+    --synthetic-frames``), and frame i of it is the walker at i / fps."""
+    return (trigger_index % ESTIMATED_FRAMES) / scene.frames.fps
+
+
+def record_estimated(scene_path: Path, size: tuple[int, int], work: Path) -> list[Path]:
+    """One recording per pair of the scene through the client's real path, made by
+    ``relief record --depth estimated`` as a process (one pair after another), so this bench
+    never imports the client: the raw camera frames (sensor noise included), rectify,
+    blue-screen matte, stereo core, post-processing, relief height and the wire packet, as
+    ``relief client`` makes them. Kept between runs, keyed by scene, size, frames and commit."""
+    import subprocess
+    import sys
+
+    from common.bench import git_commit
+    from common.errors import ReliefError
+    scene = load_scene(scene_path)
+    key = f"{scene.scene_id}-{size[0]}x{size[1]}-{ESTIMATED_FRAMES}-{git_commit()}"
+    folder = work / f"estimated-{size[0]}x{size[1]}"
+    stamp = folder / "key.txt"
+    paths = [folder / f"{pair.face}.relrec" for pair in scene.pairs]
+    if stamp.exists() and stamp.read_text() == key and all(p.exists() for p in paths):
+        return paths
+    folder.mkdir(parents=True, exist_ok=True)
+    stamp.unlink(missing_ok=True)
+    t0 = time.perf_counter()
+    for pair, path in zip(scene.pairs, paths, strict=True):
+        path.unlink(missing_ok=True)
+        args = [sys.executable, "-m", "common.cli", "record", "--scene", str(scene_path),
+                "--pair", pair.face, "--out", str(path), "--frames", str(ESTIMATED_FRAMES),
+                "--depth", "estimated", "--size", f"{size[0]}x{size[1]}",
+                "--synthetic-frames", str(ESTIMATED_FRAMES), "--cache-dir", str(work / "cache")]
+        done = subprocess.run(args, capture_output=True, text=True, check=False, timeout=900)
+        if done.returncode != 0:
+            raise ReliefError(f"relief record failed for pair '{pair.face}' ({done.returncode})"
+                              f": {done.stderr.strip()[-1500:]}")
+    log.info("recorded %d pairs at %dx%d in %.1f s", len(paths), *size,
+             time.perf_counter() - t0)
+    stamp.write_text(key)
+    return paths
+
+
+def recorded_frames(path: Path) -> dict[int, wire.FramePacket]:
+    """Every frame message of a recording by trigger index (``common.recording``)."""
+    from common.recording import RecordingReader
+    out = {}
+    with RecordingReader(path) as reader:
+        for rec in reader:
+            msg = wire.parse(rec.parts)
+            if isinstance(msg, wire.FramePacket):
+                out[msg.trigger_index] = msg
+    return out
+
+
+def estimated_faces(scene: SceneConfig, size: tuple[int, int], recordings: Sequence[Path]
+                    ) -> tuple[list[FaceTexture], float]:
+    """Faces as the server gets them from the clients, read back from one recording per
+    pair (``record_estimated``): the latest trigger index every recording holds (normally
+    the last, ``ESTIMATED_FRAMES - 1``), decoded as the ingest does (``wire``, ``codecs``)
+    and turned into a face by ``face_from_decoded``, as the server's ``FaceCache`` does.
+    Returns the faces and the synthetic instant (s) they were captured at."""
+    from common.errors import ReliefError
+    frames = {path: recorded_frames(path) for path in recordings}
+    common_ix = set.intersection(*(set(f) for f in frames.values())) if frames else set()
+    if not common_ix:
+        raise ReliefError("estimated relief: the recordings share no trigger index ("
+                          + ", ".join(f"{p.name}: {sorted(f)}" for p, f in frames.items())
+                          + "); delete them to record again")
+    index = max(common_ix)
     faces = []
-    for pair in scene.pairs:
-        rig = StereoRig.from_pair(pair, scene, size=size)
-        # the synthetic camera source's own frames (default look, as the truth views have)
-        left, right = camera_frames(scene, pair.face, time_s, size=size)
-        proc = PairProcessor(rig, PipelineConfig())
-        try:
-            out = proc.process(left, right, trigger_index=0, capture_ns=0)
-        finally:
-            proc.close()
-        msg = wire.parse(out.packet.serialize())
-        assert isinstance(msg, wire.FramePacket)
+    for msgs in frames.values():
+        msg = msgs[index]
+        rig = StereoRig.from_pair(scene.pair(msg.pair), scene, size=size)
+        if (msg.width, msg.height) != (rig.rect_left.width, rig.rect_left.height):
+            raise ReliefError(f"estimated relief: pair '{msg.pair}' was recorded at "
+                              f"{msg.width}x{msg.height}, the bench renders {size[0]}x{size[1]}")
         faces.append(face_from_decoded(rig.rect_left, msg.decode(), msg.pair, scene.box))
-    return faces
+    return faces, quality_instant(scene, index)
 
 
 def _ssim_map(a: NDArray[np.floating], b: NDArray[np.floating]) -> NDArray[np.float64]:
@@ -287,9 +346,13 @@ def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int
 
 
 def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int, int],
-                    azimuths: list[float], time_s: float, estimated: bool, repeats: int = 3,
+                    azimuths: list[float], time_s: float,
+                    estimated: list[FaceTexture] | None, repeats: int = 3,
                     scales: Sequence[float] = (0.75, 0.5)
                     ) -> tuple[list[dict[str, Any]], list[NDArray[np.uint8]]]:
+    """Novel-view quality at ``time_s`` against the walker's exact render: ground-truth
+    faces (frustum and ortho), ``estimated`` faces (``estimated_faces``, captured at
+    ``time_s``) when given, and ground truth at each render scale."""
     from common.groundtruth import walker_for
     w, h = size
     walker = walker_for(scene4)
@@ -303,10 +366,8 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
     ortho_ms = (time.perf_counter() - t0) * 1e3 / len(gt_faces)
     sets: list[tuple[str, str, list[FaceTexture]]] = [("gt", "frustum", gt_faces),
                                                        ("gt", "ortho", ortho)]
-    if estimated:
-        est = estimated_faces(scene4, size, time_s)
-        if est is not None:
-            sets.append(("estimated", "frustum", est))
+    if estimated is not None:
+        sets.append(("estimated", "frustum", estimated))
     truths = {}
     for az in azimuths:
         view = orbit_camera(scene4.box, az, 0.0, 3.5, w, h, 50.0)
@@ -381,8 +442,16 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--grid", type=Path, help="picture grid (default: next to --json)")
     ap.add_argument("--quick", action="store_true", help="smaller inputs, fewer repeats/views")
     ap.add_argument("--no-estimated", action="store_true", help="skip stereo-estimated relief")
+    ap.add_argument("--work", type=Path, default=None,
+                    help="where the estimated-relief recordings are kept (default: next to "
+                         "--json, else a temp folder)")
     args = ap.parse_args(list(argv))
 
+    work = args.work or (args.json.parent / "render_work" if args.json else
+                         Path(tempfile.gettempdir()) / "relief-render-bench")
+    # the client's real path, as processes, before any timing starts
+    recordings = None if args.no_estimated else record_estimated(
+        SCENES / "four_pairs.toml", (360, 288) if args.quick else (720, 576), work)
     ctx = moderngl.create_standalone_context(backend="egl")
     scene5 = load_scene(SCENES / "five_pairs.toml")
     scene4 = load_scene(SCENES / "four_pairs.toml")
@@ -390,8 +459,12 @@ def main(argv: Sequence[str]) -> int:
     repeats = 5 if args.quick else 15
     results = speed_records(ctx, scene5, in_size, [(256, 256), (720, 576)], [1, 4, 5], repeats)
     azimuths = [0.0, 45.0] if args.quick else [0.0, 22.5, 45.0, 67.5, 90.0]
-    q, rows = quality_records(ctx, scene4, (360, 288) if args.quick else (720, 576), azimuths,
-                              0.5, not args.no_estimated, repeats=3 if args.quick else 7)
+    q_size = (360, 288) if args.quick else (720, 576)
+    estimated, time_s = None, quality_instant(scene4)
+    if recordings is not None:
+        estimated, time_s = estimated_faces(scene4, q_size, recordings)
+    q, rows = quality_records(ctx, scene4, q_size, azimuths, time_s, estimated,
+                              repeats=3 if args.quick else 7)
     results += q
     print(format_table([x for x in results if x["kind"] == "speed"],
                        ["width", "height", "faces", "active_faces", "proxy", "render_scale",

@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 from functools import lru_cache
+from pathlib import Path
 
 import moderngl
 import numpy as np
 import pytest
 
-from common.errors import ConfigError
+from common.errors import ConfigError, ReliefError
 from common.groundtruth import walker_for
 from common.scene import SceneConfig, load_scene
 from render_server.bench import (
@@ -19,6 +20,8 @@ from render_server.bench import (
     estimated_faces,
     ground_truth_faces,
     object_region,
+    quality_instant,
+    record_estimated,
     view_quality,
 )
 from render_server.render import ReliefRenderer, offscreen_target, orbit_camera
@@ -147,15 +150,23 @@ def test_ground_truth_faces_carry_their_crop() -> None:
         assert not sil[:, :x].any() and not sil[:y].any()
 
 
-def test_estimated_faces_come_through_the_client_path() -> None:
-    """Raw camera frames through the client's PairProcessor, the wire and the server's
-    face building: faces in the rectified left cameras whose silhouettes and relief match
-    the ground truth's (loosely: this is the stereo core's estimate at 192x160)."""
+def test_estimated_faces_come_through_relief_record(tmp_path: Path) -> None:
+    """One ``relief record --depth estimated`` process per pair (the client's real path),
+    read back and decoded as the server's ingest does: faces in the rectified left cameras
+    at the recorded frames' instant, whose silhouettes and relief match the ground truth's
+    there (loosely: this is the stereo core's estimate at 192x160). A second call reuses
+    the recordings (same scene, size, frames and commit)."""
     scene = _scene()
     size = (192, 160)
-    est = estimated_faces(scene, size, 0.5)
-    assert est is not None
-    gt = ground_truth_faces(scene, size, 0.5)
+    recordings = record_estimated(SCENES / "four_pairs.toml", size, tmp_path)
+    assert [p.stem for p in recordings] == [p.face for p in scene.pairs]
+    stamps = [p.stat().st_mtime_ns for p in recordings]
+    assert record_estimated(SCENES / "four_pairs.toml", size, tmp_path) == recordings
+    assert [p.stat().st_mtime_ns for p in recordings] == stamps
+    est, time_s = estimated_faces(scene, size, recordings)
+    # the last frame of the 13-frame loop: 12 / 25 fps
+    assert time_s == pytest.approx(quality_instant(scene)) and time_s == pytest.approx(0.48)
+    gt = ground_truth_faces(scene, size, time_s)
     for e, g in zip(est, gt, strict=True):
         assert e.face == g.face
         assert np.allclose(e.camera.K, g.camera.K) and np.allclose(e.camera.R, g.camera.R)
@@ -165,3 +176,5 @@ def test_estimated_faces_come_through_the_client_path() -> None:
         assert both.sum() > 0.7 * sg.sum()
         assert np.median(np.abs(e.height01[both] - g.height01[both])) < 0.03
         assert e.crop is not None   # as the wire carries it
+    with pytest.raises(ReliefError, match="recorded at 192x160"):
+        estimated_faces(scene, (96, 80), recordings)
