@@ -99,9 +99,9 @@ def _record_all(scene_path: Path, faces: list[str], rec_dir: Path, frames: int, 
                 depth: str, preset: str | None = None) -> list[Path]:
     """One recording per pair, kept between runs (same scene, frames, depth and commit).
 
-    ``estimated``: ``relief record`` through the real client chain, one process per pair,
-    one pair after another. ``gt``: the scene's exact relief (no stereo)."""
-    from capture_client.recording import record_ground_truth
+    ``relief record`` as a process per pair, one pair after another (the bench never
+    imports the client): ``estimated`` through the real client chain, ``gt`` the scene's
+    exact relief (no stereo)."""
     from common.bench import git_commit
     from common.scene import load_scene
     scene = load_scene(scene_path)
@@ -117,14 +117,13 @@ def _record_all(scene_path: Path, faces: list[str], rec_dir: Path, frames: int, 
     logs.mkdir(exist_ok=True)
     for face, path in tqdm(list(zip(faces, paths, strict=True)), desc=f"record ({depth})",
                            unit="pair"):
-        if depth == "gt":
-            record_ground_truth(scene, face, path, frames, progress=False)
-            continue
         path.unlink(missing_ok=True)
         args = [sys.executable, "-m", "common.cli", "record", "--scene", str(scene_path),
                 "--pair", face, "--out", str(path), "--frames", str(frames),
-                "--depth", "estimated", "--cache-dir", str(rec_dir / "cache")]
-        if preset:
+                "--depth", depth]
+        if depth == "estimated":
+            args += ["--cache-dir", str(rec_dir / "cache")]
+        if preset and depth == "estimated":
             args += ["--preset", preset]
         with open(logs / f"{face}.log", "wb") as log:
             rc = subprocess.run(args, stdout=log, stderr=subprocess.STDOUT, check=False,

@@ -8,9 +8,11 @@ from pathlib import Path
 
 import pytest
 
+from common import wire
 from common.e2e_bench import (
     _host_figures,
     _loss_fields,
+    _record_all,
     meets_target,
     name_latency,
 )
@@ -18,6 +20,7 @@ from common.errors import ConfigError
 from common.host_jitter import HostJitter
 from common.launch import write_run_scene
 from common.losses import PLACES, attribute, client_losses, server_losses, total
+from common.recording import RecordingReader
 
 
 def test_latency_of_frames_no_stall_touched(tmp_path: Path) -> None:
@@ -111,3 +114,22 @@ def test_an_exact_loss_count_is_shared_out_where_the_counters_say() -> None:
     assert set(part) <= {"client_busy", "client_stale", "network"}
     assert attribute(3, {}) == {"camera": 3}      # nothing named: a capture that never was
     assert attribute(0, counters) == {}
+
+
+def test_recordings_are_made_by_relief_record_processes_and_kept(tmp_path: Path) -> None:
+    """The replay's ground-truth recordings come from ``relief record --depth gt`` run as a
+    process per pair (its log kept beside them), and a second call with the same scene,
+    frames and depth reuses them."""
+    scene = Path(__file__).resolve().parents[2] / "common" / "scenes" / "four_pairs.toml"
+    paths = _record_all(scene, ["front"], tmp_path, 2, depth="gt")
+    assert [p.name for p in paths] == ["front.relrec"]
+    assert "recorded 2 ground-truth frames" in (tmp_path / "gt" / "logs" / "front.log"
+                                                ).read_text()
+    with RecordingReader(paths[0]) as r:
+        assert list(r.header.pairs) == ["front"]
+        triggers = [m.trigger_index for m in (wire.parse(rec.parts) for rec in r)
+                    if isinstance(m, wire.FramePacket)]
+    assert triggers == [0, 1]
+    stamp = paths[0].stat().st_mtime_ns
+    assert _record_all(scene, ["front"], tmp_path, 2, depth="gt") == paths
+    assert paths[0].stat().st_mtime_ns == stamp
