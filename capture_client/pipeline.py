@@ -32,6 +32,7 @@ from capture_client.matting import BlueScreenMatte, MatteConfig
 from capture_client.stereo import FilterBankMatcher, make_config
 from capture_client.stereo.postprocess import DisparityPostprocessor, PostprocessConfig
 from common import wire
+from common.drop_oldest import DropOldest
 from common.errors import ConfigError
 from common.geometry import StereoRig
 
@@ -378,7 +379,9 @@ class PipelineRunner:
         self.workers = len(processors)
         self.stats = RunnerStats()
         self._inflight = 0
-        self._pending: tuple[NDArray[np.uint8], NDArray[np.uint8], int, int] | None = None
+        # the one pair waiting for a worker: a newer one replaces it (dropped_busy)
+        self._pending: DropOldest[tuple[NDArray[np.uint8], NDArray[np.uint8], int, int]] = \
+            DropOldest(1)
         self._last_sent = -1
         self._order: deque[int] = deque()                      # launched, not yet sent
         self._done: dict[int, ProcessedPair | None] = {}        # processed (None: failed)
@@ -398,9 +401,8 @@ class PipelineRunner:
         """Hand over one synchronised pair (called on the event loop; never blocks)."""
         self.stats.pairs_in += 1
         if self._inflight >= self.workers:
-            if self._pending is not None:
-                self.stats.dropped_busy += 1
-            self._pending = (left, right, trigger_index, capture_ns)
+            self.stats.dropped_busy += len(self._pending.put(
+                (left, right, trigger_index, capture_ns)))
             return
         self._launch(left, right, trigger_index, capture_ns)
 
@@ -408,7 +410,7 @@ class PipelineRunner:
                           trigger_index: int, capture_ns: int) -> None:
         """Hand over one pair as soon as a worker is free, never dropping it as busy: for a
         source that can wait (frames in memory, a file), e.g. ``relief bench client``."""
-        while self._inflight >= self.workers or self._pending is not None:
+        while self._inflight >= self.workers or self._pending:
             self._slot.clear()
             await self._slot.wait()
         self.stats.pairs_in += 1
@@ -441,8 +443,8 @@ class PipelineRunner:
         finally:
             self._free.append(proc)
             self._inflight -= 1
-            if self._pending is not None:
-                pending, self._pending = self._pending, None
+            pending = self._pending.pop()
+            if pending is not None:
                 self._launch(*pending)
             self._slot.set()
         self._done[trigger_index] = out
@@ -476,7 +478,7 @@ class PipelineRunner:
 
     async def drain(self) -> None:
         """Wait until every submitted pair has been processed and sent, or dropped."""
-        while self._inflight or self._pending is not None or self._order:
+        while self._inflight or self._pending or self._order:
             await self._idle.wait()
             await asyncio.sleep(0)
 

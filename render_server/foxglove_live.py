@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from common.drop_oldest import DropOldest
 from common.errors import BindError, ConfigError
 from common.export.foxglove_messages import FoxgloveTopics, PairView
 from common.points import pair_points
@@ -97,15 +98,14 @@ class FoxgloveLivePublisher:
         self.pairs = pairs
         self.box = box
         self.config = config
-        self._slot: Any = None
-        self._cond = threading.Condition()
+        self._mailbox: DropOldest[Any] = DropOldest(1)   # a newer set replaces a waiting one
         self._stopping = False
         self._thread: threading.Thread | None = None
         self._server: Any = None
         self._ctx: Any = None
         self.topics: FoxgloveTopics | None = None
         self.offered = 0
-        self.dropped = 0          # replaced in the slot before the thread took them
+        self.dropped = 0          # replaced in the mailbox before the thread took them
         self.published = 0
         self.unwatched = 0        # taken while no client listened: nothing encoded
         self.errors = 0
@@ -137,19 +137,12 @@ class FoxgloveLivePublisher:
     def offer(self, frame_set: Any) -> None:
         """Hand over a frame set (anything with ``frames``: pair -> an object with
         ``payload`` (a relief FaceTexture) and ``capture_ns``); never blocks."""
-        with self._cond:
-            if self._slot is not None:
-                self.dropped += 1
-            self._slot = frame_set
-            self.offered += 1
-            self._cond.notify()
+        self.dropped += len(self._mailbox.put(frame_set))
+        self.offered += 1
 
     def _take(self) -> Any:
-        with self._cond:
-            while self._slot is None and not self._stopping:
-                self._cond.wait(0.5)
-            fs, self._slot = self._slot, None
-            return fs
+        """The waiting set, or None after a while without one or once stopping."""
+        return self._mailbox.wait(0.5)
 
     def _run(self) -> None:
         period = 1.0 / self.config.max_rate_hz if self.config.max_rate_hz > 0 else 0.0
@@ -188,9 +181,8 @@ class FoxgloveLivePublisher:
 
     def stop(self) -> None:
         """Idempotent: stop the thread, then the server."""
-        with self._cond:
-            self._stopping = True
-            self._cond.notify_all()
+        self._stopping = True
+        self._mailbox.close()
         if self._thread is not None:
             self._thread.join(5)
             self._thread = None

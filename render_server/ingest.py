@@ -33,7 +33,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -44,6 +43,7 @@ import zmq.asyncio
 
 from common import wire
 from common.codecs import DEFAULT_LIMITS, CodecLimits, DecodedFrame
+from common.drop_oldest import DropOldest
 from common.errors import BindError, WireError
 from common.security import CurveServerGuard, SecurityConfig
 from common.tasks import cancel_and_wait
@@ -127,7 +127,7 @@ class ZmqFrameReceiver:
         self._last_log_s = 0.0
         self._inflight: set[asyncio.Future[None]] = set()
         self._decoding: set[str] = set()
-        self._waiting: dict[str, deque[tuple[wire.FramePacket, int]]] = {}
+        self._waiting: dict[str, DropOldest[tuple[wire.FramePacket, int]]] = {}
         self.clients: dict[str, wire.ClientHello] = {}
         self.client_stats: dict[str, dict[str, int | float]] = {}
         self.bound_endpoint: str | None = None
@@ -276,11 +276,12 @@ class ZmqFrameReceiver:
         self._pending(pkt, True)
         # one decode in flight per pair, a bounded queue behind it (see the module docstring)
         if pkt.pair in self._decoding:
-            waiting = self._waiting.setdefault(pkt.pair, deque())
-            if len(waiting) >= self.config.pending_per_pair:
-                self._pending(waiting.popleft()[0], False)
+            waiting = self._waiting.get(pkt.pair)
+            if waiting is None:
+                waiting = self._waiting[pkt.pair] = DropOldest(self.config.pending_per_pair)
+            for old, _ in waiting.put((pkt, receive_ns)):
+                self._pending(old, False)
                 self.stats.dropped(pkt.pair, "superseded")
-            waiting.append((pkt, receive_ns))
             return
         self._launch(pkt, receive_ns, loop)
 
@@ -298,7 +299,7 @@ class ZmqFrameReceiver:
             self._inflight.discard(f)
             self._decoding.discard(pair)
             waiting = self._waiting.get(pair)
-            nxt = waiting.popleft() if waiting else None
+            nxt = waiting.pop() if waiting is not None else None
             if nxt is not None and self._task is not None:
                 self._launch(nxt[0], nxt[1], loop)
         fut.add_done_callback(done)

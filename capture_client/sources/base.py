@@ -25,6 +25,7 @@ from urllib.parse import parse_qsl, urlsplit
 import numpy as np
 from numpy.typing import NDArray
 
+from common.drop_oldest import DropOldest
 from common.errors import ConfigError, SourceEnded
 
 log = logging.getLogger(__name__)
@@ -281,7 +282,8 @@ class ThreadedFrameSource(FrameSource):
     def __init__(self, config: SourceConfig, *, backpressure: bool = False) -> None:
         super().__init__(config)
         self._backpressure = backpressure
-        self._queue: asyncio.Queue[Any] | None = None
+        self._queue: DropOldest[Any] | None = None
+        self._ready: asyncio.Event | None = None   # set on every put (on the loop)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._stop_event = threading.Event()
@@ -316,7 +318,8 @@ class ThreadedFrameSource(FrameSource):
         if self._stopped:
             raise SourceEnded(f"source '{self.name}' was stopped")
         self._loop = asyncio.get_running_loop()
-        self._queue = asyncio.Queue()
+        self._queue = self._new_queue()
+        self._ready = asyncio.Event()
         self._thread = threading.Thread(target=self._run, name=f"source-{self.name}",
                                         args=(self._generation,), daemon=True)
         self._thread.start()
@@ -335,7 +338,7 @@ class ThreadedFrameSource(FrameSource):
         self._stop_event.set()
         self._space.release()  # wake a reader waiting for queue space
         if self._queue is not None:
-            self._queue.put_nowait(_END)  # wake a consumer blocked in recv()
+            self._put(_END)  # wake a consumer blocked in recv()
         thread, self._thread = self._thread, None
         if thread is not None and thread.is_alive():
             loop = asyncio.get_running_loop()
@@ -374,16 +377,21 @@ class ThreadedFrameSource(FrameSource):
             await self.start()
         if self._queue is None or self._stopped:
             raise SourceEnded(f"source '{self.name}' is stopped")
-        if self._ended and self._queue.empty():
+        queue, ready = self._queue, self._ready
+        assert ready is not None
+        if self._ended and not queue:
             raise SourceEnded(f"source '{self.name}' has no more frames")
-        item = await self._queue.get()
+        while not queue:   # this start's queue: a restart() meanwhile ends it with _END
+            ready.clear()
+            await ready.wait()
+        item = queue.pop()
         if item is _END:
             self._ended = True
-            self._queue.put_nowait(_END)  # later recv() calls end too
+            queue.put(_END)  # later recv() calls end too
             raise SourceEnded(f"source '{self.name}' has no more frames")
         if isinstance(item, BaseException):
             self._ended = True
-            self._queue.put_nowait(_END)
+            queue.put(_END)
             raise item
         if self._backpressure:
             self._space.release()
@@ -407,16 +415,19 @@ class ThreadedFrameSource(FrameSource):
         """Runs on the event loop: bounded put that drops the oldest frame."""
         if generation is not None and generation != self._generation:
             return  # from a reader abandoned by restart(): stale
-        assert self._queue is not None
-        if isinstance(item, Frame) and not self._backpressure:
-            while self._queue.qsize() >= self.config.queue_frames:
-                old = self._queue.get_nowait()
-                if isinstance(old, Frame):
-                    self._dropped += 1
-                else:  # never drop an end marker / error: put it back behind us
-                    self._queue.put_nowait(old)
-                    break
-        self._queue.put_nowait(item)
+        self._put(item)
+
+    def _new_queue(self) -> DropOldest[Any]:
+        # live: the oldest frame goes, never an end marker / error; replay: unbounded here,
+        # the reader waits for space (self._space) instead
+        return DropOldest(None if self._backpressure else self.config.queue_frames,
+                          keep=lambda item: not isinstance(item, Frame))
+
+    def _put(self, item: Any) -> None:
+        """Runs on the event loop: into the hand-over queue, waking ``recv``."""
+        assert self._queue is not None and self._ready is not None
+        self._dropped += len(self._queue.put(item))
+        self._ready.set()
 
     def _run(self, generation: int = 0) -> None:
         # this generation's own events: restart() replaces the attributes for the next one
