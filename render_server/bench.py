@@ -14,9 +14,9 @@ plate). With ground-truth relief (depth='gt') and with the relief the product's 
 estimates (depth='estimated'): one recording per pair made by ``relief record --depth
 estimated`` as a process (the synthetic cameras' raw frames through the real client: rectify,
 matte, stereo core, post-processing, relief, encode; cached per commit), read back with
-``common.recording`` and decoded as the server's ingest does. Every view is scored at the
-instant of the recorded frames (frame 12 of the 25 fps loop, 0.48 s), so the truth, the
-ground-truth relief and the estimated relief show the same pose. Each marched in the input
+``common.recording`` and decoded as the server's ingest does. The scene is recorded at 8 fps
+(the walker does not depend on the rate) so its last frame is the walker at 0.5 s, and every
+view (truth, ground-truth and estimated relief) is scored at that instant. Each marched in the input
 cameras' frusta (projection='frustum', the renderer's way) and, for ground truth, also as
 orthographic height fields per face (projection='ortho', DESIGN.md step 9's alternative).
 Writes the bench JSON, a plot, and a picture grid (ground truth | ours | error x4, missed
@@ -77,18 +77,39 @@ def ground_truth_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
     return faces
 
 
-#: frames each pair's estimated-relief recording holds; the synthetic loop is as long, so
-#: trigger index i is the walker at i / fps. The client always delivers its last frame
-#: (a pending pair is processed, not dropped), so frame 12 (0.48 s at 25 fps) is in every
-#: recording, and the views are scored at that instant
-ESTIMATED_FRAMES = 13
+#: the estimated-relief recordings are made of a copy of the scene run at RECORD_FPS, with a
+#: synthetic loop of ESTIMATED_FRAMES frames, so trigger index i is the walker at
+#: i / RECORD_FPS: the last frame (4) is 0.5 s, the instant the truth has always been
+#: scored at. The client always delivers its last frame (a pending pair is processed, not
+#: dropped) and its sync gate lets the third pair through, so frame 4 is in every recording
+#: (the walker itself does not depend on the frame rate)
+RECORD_FPS = 8.0
+ESTIMATED_FRAMES = 5
 
 
-def quality_instant(scene: SceneConfig, trigger_index: int = ESTIMATED_FRAMES - 1) -> float:
-    """Synthetic time (s) of ``trigger_index`` in a recording of ``ESTIMATED_FRAMES`` frames:
-    the camera loop is that many frames long at the scene's fps (``relief record
-    --synthetic-frames``), and frame i of it is the walker at i / fps."""
-    return (trigger_index % ESTIMATED_FRAMES) / scene.frames.fps
+def quality_instant(trigger_index: int = ESTIMATED_FRAMES - 1) -> float:
+    """Synthetic time (s) of ``trigger_index`` in an estimated-relief recording: its camera
+    loop is ``ESTIMATED_FRAMES`` long (``relief record --synthetic-frames``) at
+    ``RECORD_FPS``, and frame i of it is the walker at i / fps."""
+    return (trigger_index % ESTIMATED_FRAMES) / RECORD_FPS
+
+
+def recording_scene(scene_path: Path, out: Path) -> Path:
+    """A copy of the scene TOML whose ``[frames] fps`` is ``RECORD_FPS`` (written to ``out``)."""
+    from common.errors import ConfigError
+    text = scene_path.read_text(encoding="utf-8")
+    head, sep, tail = text.partition("[frames]")
+    lines = tail.splitlines(keepends=True)
+    ix = next((i for i, line in enumerate(lines) if line.split("=")[0].strip() == "fps"), None)
+    if not sep or ix is None:
+        raise ConfigError("the render bench's scene needs a [frames] fps", file=str(scene_path),
+                          key="frames.fps")
+    lines[ix] = f"fps = {RECORD_FPS}\n"
+    out.write_text(head + sep + "".join(lines), encoding="utf-8")
+    if load_scene(out).frames.fps != RECORD_FPS:
+        raise ConfigError(f"could not set the frame rate to {RECORD_FPS}", file=str(out),
+                          key="frames.fps")
+    return out
 
 
 def record_estimated(scene_path: Path, size: tuple[int, int], work: Path) -> list[Path]:
@@ -103,7 +124,7 @@ def record_estimated(scene_path: Path, size: tuple[int, int], work: Path) -> lis
     from common.bench import git_commit
     from common.errors import ReliefError
     scene = load_scene(scene_path)
-    key = f"{scene.scene_id}-{size[0]}x{size[1]}-{ESTIMATED_FRAMES}-{git_commit()}"
+    key = f"{scene.scene_id}-{size[0]}x{size[1]}-{ESTIMATED_FRAMES}-{RECORD_FPS}-{git_commit()}"
     folder = work / f"estimated-{size[0]}x{size[1]}"
     stamp = folder / "key.txt"
     paths = [folder / f"{pair.face}.relrec" for pair in scene.pairs]
@@ -112,9 +133,10 @@ def record_estimated(scene_path: Path, size: tuple[int, int], work: Path) -> lis
     folder.mkdir(parents=True, exist_ok=True)
     stamp.unlink(missing_ok=True)
     t0 = time.perf_counter()
+    run_scene = recording_scene(scene_path, folder / "scene.toml")
     for pair, path in zip(scene.pairs, paths, strict=True):
         path.unlink(missing_ok=True)
-        args = [sys.executable, "-m", "common.cli", "record", "--scene", str(scene_path),
+        args = [sys.executable, "-m", "common.cli", "record", "--scene", str(run_scene),
                 "--pair", pair.face, "--out", str(path), "--frames", str(ESTIMATED_FRAMES),
                 "--depth", "estimated", "--size", f"{size[0]}x{size[1]}",
                 "--synthetic-frames", str(ESTIMATED_FRAMES), "--cache-dir", str(work / "cache")]
@@ -163,7 +185,7 @@ def estimated_faces(scene: SceneConfig, size: tuple[int, int], recordings: Seque
             raise ReliefError(f"estimated relief: pair '{msg.pair}' was recorded at "
                               f"{msg.width}x{msg.height}, the bench renders {size[0]}x{size[1]}")
         faces.append(face_from_decoded(rig.rect_left, msg.decode(), msg.pair, scene.box))
-    return faces, quality_instant(scene, index)
+    return faces, quality_instant(index)
 
 
 def _ssim_map(a: NDArray[np.floating], b: NDArray[np.floating]) -> NDArray[np.float64]:
@@ -460,7 +482,7 @@ def main(argv: Sequence[str]) -> int:
     results = speed_records(ctx, scene5, in_size, [(256, 256), (720, 576)], [1, 4, 5], repeats)
     azimuths = [0.0, 45.0] if args.quick else [0.0, 22.5, 45.0, 67.5, 90.0]
     q_size = (360, 288) if args.quick else (720, 576)
-    estimated, time_s = None, quality_instant(scene4)
+    estimated, time_s = None, quality_instant()
     if recordings is not None:
         estimated, time_s = estimated_faces(scene4, q_size, recordings)
     q, rows = quality_records(ctx, scene4, q_size, azimuths, time_s, estimated,

@@ -164,8 +164,8 @@ def test_estimated_faces_come_through_relief_record(tmp_path: Path) -> None:
     assert record_estimated(SCENES / "four_pairs.toml", size, tmp_path) == recordings
     assert [p.stat().st_mtime_ns for p in recordings] == stamps
     est, time_s = estimated_faces(scene, size, recordings)
-    # the last frame of the 13-frame loop: 12 / 25 fps
-    assert time_s == pytest.approx(quality_instant(scene)) and time_s == pytest.approx(0.48)
+    # the last frame of the 5-frame loop recorded at 8 fps: 4 / 8 fps, the bench's instant
+    assert time_s == quality_instant() == 0.5
     gt = ground_truth_faces(scene, size, time_s)
     for e, g in zip(est, gt, strict=True):
         assert e.face == g.face
