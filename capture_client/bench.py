@@ -18,7 +18,6 @@ before encoding, so the codec's share is visible. Records follow DESIGN.md "Benc
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import time
 from collections.abc import Sequence
@@ -33,8 +32,8 @@ from capture_client.pipeline import PipelineConfig, ProcessedPair, make_runner
 from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig
 from capture_client.stereo import DEFAULT_PRESET
 from common import wire
-from common.bench import format_table, write_report
-from common.cli import parse_size, summary
+from common.bench import bench_parser, format_table, write_report
+from common.cli import parse_size
 from common.errors import ReliefError
 from common.geometry import StereoRig
 from common.groundtruth import stereo_sample
@@ -264,24 +263,20 @@ COLUMNS = ("width", "height", "preset", "workers", "fps", "cpu_ms_per_frame",
 
 
 def main(argv: Sequence[str]) -> int:
-    ap = argparse.ArgumentParser(prog="relief bench client", description=summary(__doc__))
-    ap.add_argument("--json", required=True, help="write the bench JSON here")
-    ap.add_argument("--plot", help="write the fps-against-bad-2 figure here (PNG)")
+    ap = bench_parser("client", __doc__, json_required=True, plot="fps against bad-2",
+                      quick="fewer frames (a smoke run)",
+                      frames="distinct raw frames rendered into memory (default 25, quick 8)",
+                      repeat="passes of those frames in the timed run (default 2, quick 1)")
     ap.add_argument("--scene", default=str(SCENE_DEFAULT), help="scene TOML (synthetic pair)")
     ap.add_argument("--pair", default="front", help="which pair of the scene")
     ap.add_argument("--size", type=parse_size, action="append",
                     help="WxH, repeatable (default: 720x576 and 256x256)")
-    ap.add_argument("--frames", type=int, default=None,
-                    help="distinct raw frames rendered into memory (default 25, quick 8)")
-    ap.add_argument("--repeat", type=int, default=None,
-                    help="passes of those frames in the timed run (default 2, quick 1)")
     ap.add_argument("--preset", default="default", help="stereo preset (default: the core's)")
     ap.add_argument("--workers", type=int, default=PipelineConfig.workers,
                     help="pairs processed in parallel (as relief client --workers)")
     ap.add_argument("--stereo-threads", type=int, default=PipelineConfig.stereo_threads)
     ap.add_argument("--cache-dir", default=None,
                     help="where rendered camera loops are cached (default: none)")
-    ap.add_argument("--quick", action="store_true", help="fewer frames (a smoke run)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(list(argv))
     scene = load_scene(args.scene)

@@ -129,6 +129,44 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def _count(text: str) -> int:
+    """An argparse type: a whole number of at least 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
+def bench_parser(kind: str, doc: str | None, *, quick: str, json_required: bool = False,
+                 plot: str | None = None, repeat: str | None = None,
+                 frames: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser every ``relief bench KIND`` starts from: the flags they share,
+    with one spelling and one help text, to which each bench adds its own.
+
+    ``--json PATH`` (required where ``json_required``), ``--quick`` (``quick`` says what it
+    shortens), and where the bench has them ``--plot PATH`` (``plot``: what the figure
+    shows), ``--repeat N`` (``repeat``: what is repeated; ``--repeats`` is a hidden alias)
+    and ``--frames N`` (``frames``: frames of what). Paths come back as ``Path``, counts as
+    ints of at least 1 and None where not given (each bench has its own defaults)."""
+    parser = argparse.ArgumentParser(prog=f"relief bench {kind}", description=summary(doc))
+    parser.add_argument("--json", type=Path, required=json_required, metavar="PATH",
+                        help="write the bench JSON here" + (" (required)" if json_required
+                                                            else ""))
+    if plot is not None:
+        parser.add_argument("--plot", type=Path, metavar="PNG",
+                            help=f"write the figure here: {plot}")
+    parser.add_argument("--quick", action="store_true", help=f"a short run: {quick}")
+    if repeat is not None:
+        parser.add_argument("--repeat", type=_count, metavar="N", help=repeat)
+        parser.add_argument("--repeats", type=_count, dest="repeat", help=argparse.SUPPRESS)
+    if frames is not None:
+        parser.add_argument("--frames", type=_count, metavar="N", help=frames)
+    return parser
+
+
 def main(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="relief bench", description=summary(__doc__))
     parser.add_argument("kind", choices=sorted(BENCHES), help="which benchmark")

@@ -23,9 +23,9 @@ second-generation figure; their ``depth_max_err_px`` is the codec's error on the
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -33,8 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from common import codecs, wire
-from common.bench import format_table, time_call, write_report
-from common.cli import summary
+from common.bench import bench_parser, format_table, time_call, write_report
 from common.codecs import DepthCodec
 
 BUDGET_BYTES = 100_000
@@ -261,7 +260,7 @@ def summarise(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def plot(rows: list[dict[str, Any]], path: str) -> None:
+def plot(rows: list[dict[str, Any]], path: str | Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -314,14 +313,12 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief bench codec", description=summary(__doc__))
-    parser.add_argument("--json", help="write the bench JSON here")
-    parser.add_argument("--plot", help="write the figure (PNG) here")
-    parser.add_argument("--quick", action="store_true", help="fewer variants, frames and runs")
+    parser = bench_parser("codec", __doc__, plot="bytes and codec times per variant",
+                          quick="fewer variants, frames and runs",
+                          frames="frames per size (default 3, quick 1)",
+                          repeat="timed runs per value (default 7, quick 3)")
     parser.add_argument("--sizes", nargs="+", type=_size, default=[(256, 256), (720, 576)],
                         metavar="WxH")
-    parser.add_argument("--frames", type=int, help="frames per size (default 3, quick 1)")
-    parser.add_argument("--repeats", type=int, help="timed runs per value (default 7, quick 3)")
     parser.add_argument("--px-per-height", type=float, default=30.0,
                         help="disparity px per unit relief height (default 30: 1 m box, "
                              "~30 px/m)")
@@ -330,7 +327,7 @@ def main(argv: Sequence[str]) -> int:
                         help="exact relief only (no client recording: faster)")
     args = parser.parse_args(list(argv))
     frames = args.frames or (1 if args.quick else 3)
-    repeats = args.repeats or (3 if args.quick else 7)
+    repeats = args.repeat or (3 if args.quick else 7)
     results = run(args.sizes, frames, repeats, args.quick, args.px_per_height,
                   progress=not args.no_progress, estimated=not args.gt_only)
     rows = summarise(results)

@@ -39,7 +39,6 @@ To reproduce (recordings are kept in the work folder, keyed by scene, frames and
 
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import sys
@@ -51,8 +50,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from common.bench import format_table, write_report
-from common.cli import parse_size, summary
+from common.bench import bench_parser, format_table, write_report
+from common.cli import parse_size
 from common.host_jitter import HostJitter
 from common.host_jitter import load as load_jitter
 from common.launch import ProcessGroup, free_port, write_run_scene
@@ -406,10 +405,11 @@ def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief bench e2e", description=summary(__doc__))
-    parser.add_argument("--json", required=True, help="where to write the results")
-    parser.add_argument("--plot", default=None, help="latency and bandwidth over time (PNG)")
-    parser.add_argument("--quick", action="store_true", help="short runs (about 30 s)")
+    parser = bench_parser("e2e", __doc__, json_required=True,
+                          plot="latency and bandwidth over time",
+                          quick="6 s runs instead of 20 s, 25 recorded frames instead of 50",
+                          repeat="run each this many times (a noisy host: report them all; "
+                                 "default 1)")
     parser.add_argument("--pairs", type=int, default=5)
     parser.add_argument("--fps", type=float, default=25.0)
     parser.add_argument("--size", type=parse_size, default=(720, 576))
@@ -429,8 +429,6 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--live-stereo-threads", type=int, default=1)
     parser.add_argument("--catch-up-ms", type=float, default=None,
                         help="replay server's server.catch_up_ms (default: the scene's)")
-    parser.add_argument("--repeat", type=int, default=1,
-                        help="run each this many times (a noisy host: report them all)")
     parser.add_argument("--inject-stall-ms", type=float, default=None,
                         help="freeze every process of a run for this long (SIGSTOP/SIGCONT), "
                              "as a host stall does (common.stall_injector)")
@@ -443,12 +441,11 @@ def main(argv: Sequence[str]) -> int:
     duration = args.duration or (6.0 if args.quick else 20.0)
     work = Path(args.work) if args.work else Path(args.json).with_suffix("") .parent / "e2e_work"
     work.mkdir(parents=True, exist_ok=True)
-    if args.repeat < 1:
-        parser.error(f"--repeat must be >= 1, got {args.repeat}")
+    repeat = args.repeat or 1
     live_sizes = [parse_size(t.strip()) for t in args.live_sizes.split(",") if t.strip()]
     runs: dict[str, dict[str, Any]] = {}
-    for k in range(args.repeat):
-        tag = f" #{k + 1}" if args.repeat > 1 else ""
+    for k in range(repeat):
+        tag = f" #{k + 1}" if repeat > 1 else ""
         plan = StallPlan(args.inject_stall_ms, args.inject_every_s, seed=k) \
             if args.inject_stall_ms else None
         if not args.no_replay:

@@ -12,7 +12,6 @@ time.
 
 from __future__ import annotations
 
-import argparse
 import resource
 import statistics
 import threading
@@ -22,8 +21,7 @@ from typing import Any
 
 import zmq
 
-from common.bench import format_table, write_report
-from common.cli import summary
+from common.bench import bench_parser, format_table, write_report
 from common.launch import free_port
 
 
@@ -129,10 +127,8 @@ def _run(pattern: str, *, hwm: int, fps: float, size: int, seconds: float, stall
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief bench transport",
-                                     description=summary(__doc__))
-    parser.add_argument("--json", required=True)
-    parser.add_argument("--quick", action="store_true")
+    parser = bench_parser("transport", __doc__, json_required=True,
+                          quick="7 s per pattern instead of 16 s")
     parser.add_argument("--size", type=int, default=60_000, help="message bytes")
     args = parser.parse_args(list(argv))
     seconds = 7.0 if args.quick else 16.0

@@ -25,7 +25,6 @@ object red, phantom green) a person can look at.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 import tempfile
@@ -40,9 +39,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common import wire
-from common.bench import format_table, time_call, write_report
+from common.bench import bench_parser, format_table, time_call, write_report
 from common.camera import PinholeCamera
-from common.cli import summary
 from common.errors import ConfigError
 from common.geometry import StereoRig, scene_rigs
 from common.scene import SceneConfig, load_scene
@@ -458,11 +456,9 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
 
 
 def main(argv: Sequence[str]) -> int:
-    ap = argparse.ArgumentParser(prog="relief bench render", description=summary(__doc__))
-    ap.add_argument("--json", type=Path, help="write results here")
-    ap.add_argument("--plot", type=Path, help="figure: fps per size / faces, PSNR by azimuth")
+    ap = bench_parser("render", __doc__, plot="fps per size and faces, PSNR by azimuth",
+                      quick="360x288 inputs, fewer repeats and views")
     ap.add_argument("--grid", type=Path, help="picture grid (default: next to --json)")
-    ap.add_argument("--quick", action="store_true", help="smaller inputs, fewer repeats/views")
     ap.add_argument("--no-estimated", action="store_true", help="skip stereo-estimated relief")
     ap.add_argument("--work", type=Path, default=None,
                     help="where the estimated-relief recordings are kept (default: next to "

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from common.bench import format_table, write_report
+from common.bench import bench_parser, format_table, write_report
 from common.errors import ConfigError
 
 SCENE_DEFAULT = "common/scenes/four_pairs.toml"
@@ -591,7 +591,7 @@ def targets(records: Sequence[dict[str, Any]], preset: str) -> list[dict[str, An
     return out
 
 
-def plot(records: Sequence[dict[str, Any]], path: str) -> None:
+def plot(records: Sequence[dict[str, Any]], path: str | Path) -> None:
     """Speed (ms, log) against bad-2 per dataset group, one marker per row."""
     import matplotlib
     matplotlib.use("Agg")
@@ -694,10 +694,9 @@ def main(argv: Sequence[str]) -> int:
 
     from common.scene import load_scene
 
-    ap = argparse.ArgumentParser(prog="relief bench stereo", description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="few frames, about a minute")
-    ap.add_argument("--json", help="write the bench JSON here")
-    ap.add_argument("--plot", help="write the speed-against-error figure here (PNG)")
+    ap = bench_parser("stereo", __doc__, plot="speed against error", quick="few frames, about "
+                      "a minute", repeat="timed runs per frame (default 3, quick 2)",
+                      frames="frames per walker dataset (default 8)")
     ap.add_argument("--scene", help=f"scene TOML (default {SCENE_DEFAULT})")
     ap.add_argument("--split", choices=SPLITS, default="eval",
                     help="seeds, looks and photographs: eval (default; what tuning never "
@@ -705,8 +704,6 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--presets", default="default",
                     help="'default' (the default preset), 'all', or a comma list")
     ap.add_argument("--datasets", help=f"comma list of groups to run ({','.join(GROUPS)})")
-    ap.add_argument("--frames", type=int, help="frames per walker dataset (default 8)")
-    ap.add_argument("--repeats", type=int, help="timed runs per frame (default 3, quick 2)")
     ap.add_argument("--camera", help="camera model of the walker looks (common.synthetic."
                     "dvcamera: ideal, dv, dv_progressive; default: the generator's, dv)")
     ap.add_argument("--no-hard-cases", action="store_true")
@@ -719,7 +716,7 @@ def main(argv: Sequence[str]) -> int:
 
     presets = _presets(args.presets)
     scene = load_scene(_scene_path(args.scene))
-    repeats = args.repeats or (2 if args.quick else 3)
+    repeats = args.repeat or (2 if args.quick else 3)
     datasets = build_datasets(args, scene)
     records: list[dict[str, Any]] = []
     t_start = time.perf_counter()

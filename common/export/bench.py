@@ -11,7 +11,6 @@ beside it.
 
 from __future__ import annotations
 
-import argparse
 import os
 import resource
 import subprocess
@@ -22,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from common.bench import format_table, write_report
+from common.bench import bench_parser, format_table, write_report
 from common.cli import parse_size
 from common.errors import ReliefError
 from common.export import FORMATS, export_take
@@ -96,11 +95,9 @@ def _size(take: Take) -> tuple[int, int]:
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief bench export",
-                                     description="export speed and bytes per frame set")
-    parser.add_argument("--json", default=None, help="write the bench JSON here")
+    parser = bench_parser("export", __doc__, quick="3 frame sets instead of 10",
+                          frames="frame sets in the take (default 10, quick 3)")
     parser.add_argument("--scene", default=str(SCENE), help="scene TOML (default five_pairs)")
-    parser.add_argument("--frames", type=int, default=10, help="frame sets in the take")
     parser.add_argument("--size", default="720x576", help="frame size WxH")
     parser.add_argument("--formats", default=",".join(FORMATS),
                         help=f"comma-separated subset of {','.join(FORMATS)}")
@@ -115,7 +112,8 @@ def main(argv: Sequence[str]) -> int:
     cache = Path(args.cache_dir) if args.cache_dir else \
         Path(tempfile.gettempdir()) / "relief-export-bench"
     t0 = time.perf_counter()
-    recs = record_take(Path(args.scene), args.frames, size, cache)
+    frames = args.frames or (3 if args.quick else 10)
+    recs = record_take(Path(args.scene), frames, size, cache)
     take = Take(recs, load_scene(args.scene))
     print(f"take: {len(recs)} pairs x {len(take.triggers)} frame sets at {size[0]}x{size[1]} "
           f"(recorded / cached in {time.perf_counter() - t0:.1f} s)")
