@@ -10,7 +10,7 @@ contention), the latency from hand-over to encoded packet, the process's CPU tim
 frame (``cpu_ms_per_frame``: what a shared, noisy host distorts least), and the error of
 what is streamed: each packet is parsed and decoded as the server does, its relief height turned
 back into disparity through the rig, and scored against the exact ground truth of the
-same instant (common.groundtruth.stereo_sample; bad-1/2 with a missing estimate counted as
+same instant (common.synthetic.groundtruth.stereo_sample; bad-1/2 with a missing estimate counted as
 bad, MAE over the estimates, missing %). ``bad2_pre_encode`` scores the disparity just
 before encoding, so the codec's share is visible. Records follow DESIGN.md "Bench JSON"
 (client); rows for 720x576 and 256x256 by default.
@@ -31,13 +31,13 @@ from numpy.typing import NDArray
 from capture_client.pipeline import PipelineConfig, ProcessedPair, make_runner
 from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig
 from capture_client.stereo import DEFAULT_PRESET
-from common import wire
 from common.bench import bench_parser, format_table, write_report
-from common.cli import parse_size
+from common.cliargs import parse_size
 from common.errors import ReliefError
 from common.geometry import StereoRig
-from common.groundtruth import stereo_sample
+from common.protocol import wire
 from common.scene import SceneConfig, load_scene
+from common.synthetic.groundtruth import stereo_sample
 
 SCENE_DEFAULT = Path(__file__).resolve().parents[1] / "common" / "scenes" / "one_pair.toml"
 SIZES_DEFAULT = ((720, 576), (256, 256))

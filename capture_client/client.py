@@ -35,12 +35,12 @@ from capture_client.sync import (
     TriggerTickListener,
     WatchdogConfig,
 )
-from common import wire
 from common.clock import mono_to_wall_ns
 from common.errors import ConfigError, SourceEnded
 from common.geometry import StereoRig
+from common.protocol import wire
+from common.protocol.security import SecurityConfig
 from common.scene import PairConfig, SceneConfig
-from common.security import SecurityConfig
 
 log = logging.getLogger("capture_client.main")   # its log lines read as before the split
 
@@ -176,7 +176,7 @@ class CaptureClient:
         if self.sender is not None:
             self.sender.start()
         if self.opts.record is not None:
-            from common.recording import RecordingWriter
+            from common.protocol.recording import RecordingWriter
             self._recorder = RecordingWriter(self.opts.record, scene=self.scene.name,
                                              pairs=[self.pair.face], overwrite=True)
         hello = wire.ClientHello(pair=self.pair.face, client_id=self.client_id,

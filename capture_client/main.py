@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from capture_client.client import CaptureClient, ClientOptions
-from common.cli import parse_size, summary
+from common.cliargs import parse_size, summary
 from common.scene import SceneConfig, load_scene
 
 

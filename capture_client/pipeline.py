@@ -31,10 +31,10 @@ from numpy.typing import NDArray
 from capture_client.matting import BlueScreenMatte, MatteConfig
 from capture_client.stereo import FilterBankMatcher, make_config
 from capture_client.stereo.postprocess import DisparityPostprocessor, PostprocessConfig
-from common import wire
 from common.drop_oldest import DropOldest
 from common.errors import ConfigError
 from common.geometry import StereoRig
+from common.protocol import wire
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,7 @@ Two ways to fill a recording:
   720x576 pairs quickly. Records are stamped at the scene's frame period with send =
   capture: a replay of it measures send -> display, and says so.
 
-The file format is ``common.recording`` (length-prefixed, CRC-checked wire messages); a
+The file format is ``common.protocol.recording`` (length-prefixed, CRC-checked wire messages); a
 recording cut anywhere still replays every complete record.
 """
 
@@ -34,14 +34,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from common import wire
-from common.cli import parse_size, summary
+from common.cliargs import parse_size, summary
 from common.errors import ConfigError
 from common.geometry import StereoRig
-from common.groundtruth import walker_for
 from common.losses import client_losses
-from common.recording import RecordingWriter
+from common.protocol import wire
+from common.protocol.recording import RecordingWriter
 from common.scene import SceneConfig, load_scene
+from common.synthetic.groundtruth import walker_for
 
 log = logging.getLogger(__name__)
 

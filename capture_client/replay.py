@@ -36,11 +36,11 @@ from typing import Any
 import numpy as np
 import zmq
 
-from common import wire
-from common.cli import summary
+from common.cliargs import summary
 from common.errors import ConfigError, WireError
 from common.netsim import NetworkLink, star_network
-from common.recording import RecordingReader
+from common.protocol import wire
+from common.protocol.recording import RecordingReader
 
 log = logging.getLogger(__name__)
 

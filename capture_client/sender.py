@@ -5,7 +5,7 @@ stateless; ZeroMQ reconnects by itself after a server restart). A slow or absent
 must cost dropped *old* frames, never memory growth or seconds of lag, so the send
 high-water mark is tiny, ``ZMQ_IMMEDIATE`` keeps frames from queueing for a peer that is not
 connected, and a send that would block drops the frame (counted) instead of waiting.
-Building a sender checks its security against the server's address (``common.security``:
+Building a sender checks its security against the server's address (``common.protocol.security``:
 no keys off loopback refuses, explicit plain text off loopback warns) and that its CURVE
 key files are there, so a client with a wrong scene stops before it opens a camera.
 """
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import zmq
 import zmq.asyncio
 
-from common import wire
-from common.security import SecurityConfig, configure_client_socket
+from common.protocol import wire
+from common.protocol.security import SecurityConfig, configure_client_socket
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ class ZmqFrameSender:
         self._sock: zmq.asyncio.Socket | None = None
 
     def _socket_options(self, sock: zmq.asyncio.Socket) -> None:
-        """CURVE client keys when the scene asks for them (``common.security``)."""
+        """CURVE client keys when the scene asks for them (``common.protocol.security``)."""
         configure_client_socket(sock, self.config.security, self.config.key_name)
 
     def start(self) -> None:

@@ -2,5 +2,5 @@
 
 Scene/config model, rig geometry, wire schema and codecs, errors, clocks, benchmark
 records and the synthetic ground-truth scene. Nothing here imports ``capture_client`` or
-``render_server``; the ``relief`` console script (``common.cli``) reaches them lazily.
+``render_server``; the ``relief`` console script (``common.app.cli``) reaches them lazily.
 """

@@ -1,6 +1,7 @@
 """Relief height -> world points: the one conversion every consumer of a pair-frame uses.
 
-A pair streams a relief height map in its rectified left camera's pixels (``common.codecs``:
+A pair streams a relief height map in its rectified left camera's pixels
+(``common.protocol.codecs``:
 height01 = 1 on the box face nearest the camera, 0 at the far side, NaN unknown). The point
 a pixel shows is where that pixel's ray meets the plane at its height, parallel to the face
 (n . X = n . c + (2 h - 1) e, with n the face's outward normal, c the box centre and e the

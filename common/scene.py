@@ -99,7 +99,7 @@ class ServerConfig:
     trigger_address: str = "tcp://127.0.0.1:5556"
     #: "curve" (the default; needs keys_dir) or "plain", which must be written out; a scene
     #: that writes neither security nor keys_dir runs unencrypted on loopback only
-    #: (``common.security``)
+    #: (``common.protocol.security``)
     security: str = "curve"
     swap_deadline_ms: float = 60.0
     #: a frame set older than this (since capture) when the renderer reaches it is skipped

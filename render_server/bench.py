@@ -14,7 +14,8 @@ plate). With ground-truth relief (depth='gt') and with the relief the product's 
 estimates (depth='estimated'): one recording per pair made by ``relief record --depth
 estimated`` as a process (the synthetic cameras' raw frames through the real client: rectify,
 matte, stereo core, post-processing, relief, encode; cached per commit), read back with
-``common.recording`` and decoded as the server's ingest does. The scene is recorded at 8 fps
+``common.protocol.recording`` and decoded as the server's ingest does. The scene is recorded at
+8 fps
 (the walker does not depend on the rate) so its last frame is the walker at 0.5 s, and every
 view (truth, ground-truth and estimated relief) is scored at that instant. Each marched in the input
 cameras' frusta (projection='frustum', the renderer's way) and, for ground truth, also as
@@ -38,11 +39,11 @@ import moderngl
 import numpy as np
 from numpy.typing import NDArray
 
-from common import wire
 from common.bench import bench_parser, format_table, time_call, write_report
 from common.camera import PinholeCamera
 from common.errors import ConfigError
 from common.geometry import StereoRig, scene_rigs
+from common.protocol import wire
 from common.scene import SceneConfig, load_scene
 from render_server.render import (
     FaceTexture,
@@ -64,7 +65,7 @@ SCENES = Path(__file__).resolve().parents[1] / "common" / "scenes"
 def ground_truth_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
                        ) -> list[FaceTexture]:
     """One face per pair from exact renders through each pair's rectified left camera."""
-    from common.groundtruth import walker_for
+    from common.synthetic.groundtruth import walker_for
     walker = walker_for(scene)
     faces = []
     for rig in scene_rigs(scene, size=size):
@@ -134,7 +135,7 @@ def record_estimated(scene_path: Path, size: tuple[int, int], work: Path) -> lis
     run_scene = recording_scene(scene_path, folder / "scene.toml")
     for pair, path in zip(scene.pairs, paths, strict=True):
         path.unlink(missing_ok=True)
-        args = [sys.executable, "-m", "common.cli", "record", "--scene", str(run_scene),
+        args = [sys.executable, "-m", "common.app.cli", "record", "--scene", str(run_scene),
                 "--pair", pair.face, "--out", str(path), "--frames", str(ESTIMATED_FRAMES),
                 "--depth", "estimated", "--size", f"{size[0]}x{size[1]}",
                 "--synthetic-frames", str(ESTIMATED_FRAMES), "--cache-dir", str(work / "cache")]
@@ -149,8 +150,8 @@ def record_estimated(scene_path: Path, size: tuple[int, int], work: Path) -> lis
 
 
 def recorded_frames(path: Path) -> dict[int, wire.FramePacket]:
-    """Every frame message of a recording by trigger index (``common.recording``)."""
-    from common.recording import RecordingReader
+    """Every frame message of a recording by trigger index (``common.protocol.recording``)."""
+    from common.protocol.recording import RecordingReader
     out = {}
     with RecordingReader(path) as reader:
         for rec in reader:
@@ -316,7 +317,7 @@ def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int
                   sizes: list[tuple[int, int]], counts: list[int], repeats: int,
                   time_s: float = 0.5, scales: Sequence[float] = (0.75, 0.5)
                   ) -> list[dict[str, Any]]:
-    from common.groundtruth import walker_for
+    from common.synthetic.groundtruth import walker_for
     faces = ground_truth_faces(scene5, in_size, time_s)
     walker = walker_for(scene5)
     plate = np.array(scene5.background.plate_bgr, np.uint8)
@@ -373,7 +374,7 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
     """Novel-view quality at ``time_s`` against the walker's exact render: ground-truth
     faces (frustum and ortho), ``estimated`` faces (``estimated_faces``, captured at
     ``time_s``) when given, and ground truth at each render scale."""
-    from common.groundtruth import walker_for
+    from common.synthetic.groundtruth import walker_for
     w, h = size
     walker = walker_for(scene4)
     plate = np.array(scene4.background.plate_bgr, np.uint8)

@@ -34,7 +34,7 @@ from common.drop_oldest import DropOldest
 from common.errors import BindError, ConfigError
 from common.export.foxglove_messages import FoxgloveTopics, PairView
 from common.points import pair_points
-from common.security import SecurityConfig, is_loopback
+from common.protocol.security import SecurityConfig, is_loopback
 
 log = logging.getLogger(__name__)
 

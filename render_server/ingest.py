@@ -2,7 +2,7 @@
 
 A ZeroMQ PULL socket (bound; clients PUSH-connect, so they stay stateless and reconnect by
 themselves) is read by one asyncio task. Headers are parsed on the loop (cheap, bounded by
-``common.wire`` limits); colour / mask / depth decoding runs in a thread pool (OpenCV and
+``common.protocol.wire`` limits); colour / mask / depth decoding runs in a thread pool (OpenCV and
 zstd release the GIL). A frame that is not newer than the last one accepted from its pair
 is dropped as late and counted — it is never shown after a newer one. Each pair has one
 decode in flight and up to ``pending_per_pair`` frames queued behind it, in order: the
@@ -17,11 +17,11 @@ dropped), so the dual buffer does not give up on a pair whose frame is already h
 With CURVE, each message carries the ZAP User-Id of the key its connection authenticated
 with (the allowlist file's name = the pair's name): a frame, hello or stats message whose
 pair is not that key's pair is rejected (``pair_key_mismatch``), so one client's key cannot
-speak for another pair. Frame sizes are bounded by :class:`common.codecs.CodecLimits` built
+speak for another pair. Frame sizes are bounded by :class:`common.protocol.codecs.CodecLimits` built
 from the scene's frame size (``IngestConfig.for_scene``): a header declaring a bigger frame
 is refused before anything is decoded or allocated.
 
-The receiver checks its security when it is built (``common.security``: no keys off
+The receiver checks its security when it is built (``common.protocol.security``: no keys off
 loopback refuses, explicit plain text warns, CURVE key files must be there), and a bind
 that fails (port in use, address not on this host) is a :class:`common.errors.BindError`
 naming the scene key or option the address came from (``IngestConfig.bind_key``). Control
@@ -41,11 +41,11 @@ from typing import Any
 import zmq
 import zmq.asyncio
 
-from common import wire
-from common.codecs import DEFAULT_LIMITS, CodecLimits, DecodedFrame
 from common.drop_oldest import DropOldest
 from common.errors import BindError, WireError
-from common.security import CurveServerGuard, SecurityConfig
+from common.protocol import wire
+from common.protocol.codecs import DEFAULT_LIMITS, CodecLimits, DecodedFrame
+from common.protocol.security import CurveServerGuard, SecurityConfig
 from common.tasks import cancel_and_wait
 from render_server.stats import ServerStats
 

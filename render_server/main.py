@@ -24,7 +24,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.cli import parse_size, summary
+from common.cliargs import parse_size, summary
 from common.errors import ConfigError, DiskFullError, RecordingError
 from common.scene import SceneConfig, load_scene
 from render_server.dual_buffer import DualBuffer

@@ -1,7 +1,7 @@
 """Software trigger clock: the server numbers every frame instant of the whole studio.
 
 A ZeroMQ PUB socket (bound at the scene's ``trigger_address``) publishes a
-``common.wire.TriggerTick`` (global frame index, server wall-clock ns) at the scene's frame
+``common.protocol.wire.TriggerTick`` (global frame index, server wall-clock ns) at the scene's frame
 rate on absolute deadlines, so ticks do not drift. Clients in ``software`` trigger mode
 stamp each captured pair with the tick it belongs to; every pair then shares the index the
 dual buffer assembles frame sets by.
@@ -25,9 +25,9 @@ import time
 import zmq
 import zmq.asyncio
 
-from common import wire
 from common.clock import mono_to_wall_ns
 from common.errors import BindError, ConfigError
+from common.protocol import wire
 from common.tasks import cancel_and_wait
 
 log = logging.getLogger(__name__)

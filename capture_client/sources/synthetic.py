@@ -5,7 +5,7 @@ the client rectifies, mattes and matches it exactly as it would a real camera's 
 ``?look=NAME`` dresses the figure in a named look (common.synthetic.looks) and
 ``?camera=ideal|dv|dv_progressive`` picks the camera model (default: dv with a look,
 ideal without), through the same function the ground truth uses
-(common.groundtruth.camera_frames); both cameras of a pair must name the same.
+(common.synthetic.groundtruth.camera_frames); both cameras of a pair must name the same.
 Ray-casting a frame costs more than a frame period on a small CPU, so one walking cycle is
 rendered once (shared by both cameras of the pair, cached on disk by scene, pair, size and
 length) and then played in a loop at the scene's fps; every frame carries its trigger id
@@ -31,8 +31,8 @@ from common.errors import ConfigError, SourceEnded
 if TYPE_CHECKING:
     from capture_client.sync import TriggerTickListener
 from common.geometry import StereoRig
-from common.groundtruth import camera_frames, resolve_camera
 from common.scene import SceneConfig
+from common.synthetic.groundtruth import camera_frames, resolve_camera
 from common.synthetic.looks import check_look
 
 log = logging.getLogger(__name__)

@@ -84,7 +84,7 @@ def looks_module() -> Any | None:
         mod = importlib.import_module("common.synthetic.looks")
     except ModuleNotFoundError:
         return None
-    from common.groundtruth import stereo_sample
+    from common.synthetic.groundtruth import stereo_sample
     if "look" not in inspect.signature(stereo_sample).parameters:
         return None
     return mod
@@ -110,7 +110,7 @@ def walking_frames(scene: Any, pair: str, size: tuple[int, int], n: int,
     """``n`` frames of the walker through ``pair`` (times spread over the walk); ``look`` /
     ``camera`` go to stereo_sample when given (its defaults otherwise: a named look is seen
     through the interlaced DV camera)."""
-    from common.groundtruth import stereo_sample
+    from common.synthetic.groundtruth import stereo_sample
     ts = list(times) if times is not None else [0.2 + 1.6 * k / max(1, n) for k in range(n)]
     for t in ts:
         kw: dict[str, Any] = {k: v for k, v in (("look", look), ("camera", camera))

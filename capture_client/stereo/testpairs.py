@@ -6,7 +6,7 @@ the texture resampled through the inverse of that (monotonic) map. Disparity gro
 therefore exact to interpolation precision, for fronto-parallel planes with subpixel shifts,
 slanted planes, and a textured blob ("walker") moving over a flat blue background. These
 are for unit tests (small, fast, one synthetic texture); ``relief bench stereo`` scores the
-walker renders (common.groundtruth.stereo_sample) and layered photographs
+walker renders (common.synthetic.groundtruth.stereo_sample) and layered photographs
 (common.synthetic.realtex) instead.
 """
 

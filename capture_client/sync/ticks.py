@@ -1,7 +1,7 @@
 """Software trigger ticks over ZeroMQ: the client's view of the server's trigger clock.
 
 In ``software`` sync mode the server (``render_server/trigger.py``) publishes one
-``common.wire.TriggerTick`` (global frame index, server time) per frame period on a ZeroMQ
+``common.protocol.wire.TriggerTick`` (global frame index, server time) per frame period on a ZeroMQ
 PUB socket. :class:`TriggerTickListener` subscribes in a thread, maps the server's clock
 onto this machine's (:class:`TickTimeline` keeps the recent ticks), and answers the pairer's
 ``index_for(timestamp_ns, slop_ns)`` lookup; synthetic cameras also fire on its ticks
@@ -22,8 +22,8 @@ from typing import ClassVar
 
 import zmq
 
-from common import wire
 from common.errors import WireError
+from common.protocol import wire
 
 # the package's logger: log lines keep the name they had before sync.py became a package
 log = logging.getLogger(__package__)
@@ -39,7 +39,7 @@ class Tick:
 
 
 def serialize_tick(index: int, server_ns: int) -> list[bytes]:
-    """The PUB message of one tick: a ``common.wire.TriggerTick`` (the one wire format)."""
+    """The PUB message of one tick: a ``common.protocol.wire.TriggerTick`` (the one wire format)."""
     return wire.TriggerTick(frame_index=int(index), server_ns=int(server_ns)).serialize()
 
 

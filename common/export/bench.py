@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from common.bench import bench_parser, format_table, write_report
-from common.cli import parse_size
+from common.cliargs import parse_size
 from common.errors import ReliefError
 from common.export import FORMATS, export_take
 from common.export.take import Take
@@ -44,7 +44,7 @@ def record_take(scene_path: Path, frames: int, size: tuple[int, int], cache: Pat
         rec = folder / f"{pair.face}.relrec"
         if not rec.exists():
             part = rec.with_name(rec.name + ".part")
-            done = subprocess.run([sys.executable, "-m", "common.cli", "record", "--scene",
+            done = subprocess.run([sys.executable, "-m", "common.app.cli", "record", "--scene",
                                    str(scene_path), "--pair", pair.face, "--out", str(part),
                                    "--frames", str(frames), "--depth", "gt", "--size",
                                    f"{size[0]}x{size[1]}"], capture_output=True, text=True,
@@ -84,8 +84,8 @@ def bench_format(take: Take, fmt: str, out: Path) -> dict[str, Any]:
 
 
 def _size(take: Take) -> tuple[int, int]:
-    from common import wire
-    from common.recording import RecordingReader
+    from common.protocol import wire
+    from common.protocol.recording import RecordingReader
     with RecordingReader(take.tracks[0].path) as r:
         for rec in r:
             msg = wire.parse(rec.parts)

@@ -1,8 +1,9 @@
 """A take: one recording per camera pair, read back as frame sets in trigger order.
 
 The exporters see a take the way the render server does: every pair's frame messages
-(``common.recording`` + ``common.wire``), each pair's frames in trigger order (one that is
-not newer than the last one of its pair is dropped as late, as the ingest drops it), and a
+(``common.protocol.recording`` + ``common.protocol.wire``), each pair's frames in trigger order
+(one that is not newer than the last one of its pair is dropped as late, as the ingest
+drops it), and a
 *frame set* per trigger index holding every pair that delivered that index. A pair that
 missed an index is simply absent from that set (an export shows what was captured, not the
 server's stale repeat). The scene supplies the geometry: each pair's rig at the frame's
@@ -26,13 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from common import wire
 from common.camera import PinholeCamera
-from common.codecs import CodecLimits, DecodedFrame
 from common.errors import CodecError, ConfigError, RecordingError, WireError
 from common.geometry import StereoRig
 from common.points import PairPoints, pair_points
-from common.recording import RecordingReader
+from common.protocol import wire
+from common.protocol.codecs import CodecLimits, DecodedFrame
+from common.protocol.recording import RecordingReader
 from common.scene import FACES, SceneConfig, load_scene
 
 log = logging.getLogger(__name__)

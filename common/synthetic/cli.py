@@ -1,7 +1,7 @@
 """``relief synth``: write a synthetic ground-truth dataset of a scene to a folder.
 
 For every frame and camera pair it renders the rectified stereo pair with exact ground
-truth (common.groundtruth) and writes::
+truth (common.synthetic.groundtruth) and writes::
 
     DIR/calibration.json                  every pair's cameras, rectification and range
     DIR/<pair>/NNNN_left.png, _right.png  rectified colour (BGR PNG)
@@ -27,12 +27,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from common.cli import parse_size, summary
+from common.cliargs import parse_size, summary
 from common.errors import ConfigError
-from common.groundtruth import stereo_sample
 from common.scene import default_scene_path, load_scene
 from common.synthetic import HARD_CASES
 from common.synthetic.dvcamera import CAMERAS
+from common.synthetic.groundtruth import stereo_sample
 from common.synthetic.looks import LOOKS
 
 

@@ -22,7 +22,7 @@ API::
     look_options(name, base=None)     -> SceneOptions of that look (ConfigError if unknown)
     check_look(name)                  -> name, or ConfigError naming the known looks
 
-``common.groundtruth.stereo_sample(..., look=NAME)`` renders a look through the DV camera
+``common.synthetic.groundtruth.stereo_sample(..., look=NAME)`` renders a look through the DV camera
 model (``dvcamera``) by default; ``synthetic://FACE/SIDE?look=NAME&camera=dv`` does the
 same for the live synthetic cameras.
 """

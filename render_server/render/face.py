@@ -27,7 +27,7 @@ from common.points import lift_heights
 from common.scene import FACE_NORMALS, BoxConfig
 
 if TYPE_CHECKING:
-    from common.codecs import DecodedFrame
+    from common.protocol.codecs import DecodedFrame
 
 #: outward normal of every box face the renderer accepts (the scene's five plus the floor side)
 RELIEF_FACE_NORMALS: dict[str, tuple[float, float, float]] = {

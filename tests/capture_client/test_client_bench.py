@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from capture_client import bench
-from common import wire
-from common.cli import main as relief_main
-from common.groundtruth import stereo_sample
+from common.app.cli import main as relief_main
+from common.protocol import wire
 from common.scene import load_scene
+from common.synthetic.groundtruth import stereo_sample
 
 SCENE = Path(__file__).resolve().parents[2] / "common" / "scenes" / "one_pair.toml"
 

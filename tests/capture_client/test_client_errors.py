@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from common.cli import main as relief_main
+from common.app.cli import main as relief_main
 
 
 def _free_port() -> int:

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from capture_client.pipeline import PairProcessor, PipelineConfig, rectified_valid_mask
-from common import wire
 from common.geometry import StereoRig
-from common.groundtruth import stereo_sample, walker_for
+from common.protocol import wire
 from common.scene import load_scene
+from common.synthetic.groundtruth import stereo_sample, walker_for
 
 SCENES = Path(__file__).resolve().parents[2] / "common" / "scenes"
 CASES = [("one_pair.toml", "front")] + [("four_pairs.toml", f)

@@ -14,8 +14,8 @@ import numpy as np
 
 from capture_client.pipeline import PairProcessor, PipelineConfig, PipelineRunner, ProcessedPair
 from common.geometry import StereoRig
-from common.groundtruth import walker_for
 from common.scene import load_scene
+from common.synthetic.groundtruth import walker_for
 
 SCENE = Path(__file__).resolve().parents[2] / "common" / "scenes" / "one_pair.toml"
 SIZE = (160, 128)

@@ -12,8 +12,8 @@ import pytest
 from capture_client.pipeline import PairProcessor, PipelineConfig, ReliefMapper
 from common.errors import ConfigError
 from common.geometry import StereoRig
-from common.groundtruth import walker_for
 from common.scene import load_scene
+from common.synthetic.groundtruth import walker_for
 
 SCENE = Path(__file__).resolve().parents[2] / "common" / "scenes" / "four_pairs.toml"
 

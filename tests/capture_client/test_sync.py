@@ -23,8 +23,8 @@ from capture_client.sync import (
     parse_tick,
     serialize_tick,
 )
-from common import wire
 from common.errors import ConfigError, SourceEnded, WireError
+from common.protocol import wire
 
 PERIOD_NS = 40_000_000  # 25 fps
 SLOP_NS = 12_000_000
@@ -216,7 +216,7 @@ def test_tick_timeline_extrapolates_and_refuses_between_ticks() -> None:
 
 
 def test_tick_messages_round_trip_and_reject_malformed() -> None:
-    # ticks are common.wire TriggerTick messages: one format, one set of checks
+    # ticks are common.protocol.wire TriggerTick messages: one format, one set of checks
     assert parse_tick(serialize_tick(42, 123456789)) == (42, 123456789)
     with pytest.raises(WireError, match="msgpack"):
         parse_tick([b"tick"])

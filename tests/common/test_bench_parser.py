@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from common.bench import BENCHES, bench_parser
+from common.app.bench_cli import BENCHES
+from common.bench import bench_parser
 
 #: the shared flags each bench has beside --json and --quick
 SHARED = {"stereo": {"--plot", "--repeat", "--frames"}, "client": {"--plot", "--repeat",

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from common import codec_bench
+from common.app import codec_bench
 
 
 def test_estimated_depth_rows_beside_ground_truth(tmp_path: Path) -> None:

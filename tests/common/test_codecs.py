@@ -12,9 +12,9 @@ import zstandard
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import codecs
-from common.codecs import DepthCodec
 from common.errors import CodecError
+from common.protocol import codecs
+from common.protocol.codecs import DepthCodec
 
 DEPTH_CODECS = [DepthCodec(16, "none", "raw"), DepthCodec(16, "none", "zstd", 3),
                 DepthCodec(16, "left", "zstd", 1), DepthCodec(16, "grad", "zstd", 1),
@@ -312,7 +312,7 @@ def test_fuzz_random_bodies(body: bytes, kind: bytes) -> None:
 def test_codec_bench_writes_contract_records(tmp_path) -> None:
     import json
 
-    from common import codec_bench
+    from common.app import codec_bench
 
     out = tmp_path / "codec.json"
     assert codec_bench.main(["--quick", "--sizes", "96x80", "--repeats", "1", "--frames", "1",

@@ -8,19 +8,19 @@ from pathlib import Path
 
 import pytest
 
-from common import wire
-from common.e2e_bench import (
+from common.app.e2e_bench import (
     _host_figures,
     _loss_fields,
     _record_all,
     meets_target,
     name_latency,
 )
+from common.app.host_jitter import HostJitter
+from common.app.launch import write_run_scene
 from common.errors import ConfigError
-from common.host_jitter import HostJitter
-from common.launch import write_run_scene
 from common.losses import PLACES, attribute, client_losses, server_losses, total
-from common.recording import RecordingReader
+from common.protocol import wire
+from common.protocol.recording import RecordingReader
 
 
 def test_latency_of_frames_no_stall_touched(tmp_path: Path) -> None:

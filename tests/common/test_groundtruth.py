@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from common.groundtruth import stereo_sample
 from common.scene import SceneConfig
+from common.synthetic.groundtruth import stereo_sample
 
 
 @pytest.mark.parametrize("pair", ["front", "right"])

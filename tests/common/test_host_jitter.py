@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.host_jitter import HostJitter, load, probe
+from common.app.host_jitter import HostJitter, load, probe
 
 
 def test_probe_sees_a_stall_the_process_itself_causes() -> None:
@@ -56,7 +56,7 @@ def test_bad_arguments_are_refused() -> None:
 
 def test_cli_writes_a_json_the_bench_can_load(tmp_path: Path) -> None:
     out = tmp_path / "jitter.json"
-    proc = subprocess.run([sys.executable, "-m", "common.host_jitter", "--seconds", "0.2",
+    proc = subprocess.run([sys.executable, "-m", "common.app.host_jitter", "--seconds", "0.2",
                            "--json", str(out)], capture_output=True, text=True, timeout=30)
     assert proc.returncode == 0, proc.stderr
     assert "host_stalls" in json.loads(proc.stdout)

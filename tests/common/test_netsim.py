@@ -36,7 +36,7 @@ from common.netsim import (
     load_mahimahi_trace,
     star_network,
 )
-from common.netsim_proxy import NetsimProxy, NetsimProxyConfig
+from common.netsim.proxy import NetsimProxy, NetsimProxyConfig
 
 # ---------------------------------------------------------------------------------------
 # spec parsing
@@ -555,7 +555,7 @@ def test_relief_netsim_cli_runs_and_prints_stats_on_sigterm(tmp_path: Path) -> N
     server.bind(f"tcp://127.0.0.1:{forward}")
     stats_path = tmp_path / "netsim.json"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "common.cli", "netsim", "--listen", f"tcp://127.0.0.1:{listen}",
+        [sys.executable, "-m", "common.app.cli", "netsim", "--listen", f"tcp://127.0.0.1:{listen}",
          "--forward", f"tcp://127.0.0.1:{forward}", "--net", "rate=100mbit,delay=2ms",
          "--stats", str(stats_path)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -591,7 +591,7 @@ def test_relief_netsim_cli_runs_and_prints_stats_on_sigterm(tmp_path: Path) -> N
 
 def test_relief_netsim_cli_rejects_bad_spec() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "common.cli", "netsim", "--listen", "tcp://127.0.0.1:1",
+        [sys.executable, "-m", "common.app.cli", "netsim", "--listen", "tcp://127.0.0.1:1",
          "--forward", "tcp://127.0.0.1:2", "--net", "rate=fast"],
         capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2

@@ -15,9 +15,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import wire
 from common.errors import RecordingError
-from common.recording import (
+from common.protocol import wire
+from common.protocol.recording import (
     FILE_HEADER,
     RECORD_HEADER,
     RecordingReader,
@@ -165,7 +165,7 @@ def test_file_size_limit_keeps_earlier_records(tmp_path: Path) -> None:
     script = textwrap.dedent(f"""
         import resource, sys
         from common.errors import RecordingError
-        from common.recording import RecordingWriter
+        from common.protocol.recording import RecordingWriter
         resource.setrlimit(resource.RLIMIT_FSIZE, (5000, 5000))
         w = RecordingWriter({str(path)!r})
         n = 0

@@ -13,10 +13,10 @@ import zmq
 
 from capture_client.recording import record_ground_truth
 from capture_client.replay import Replayer, load_track
-from common import wire
+from common.app.launch import free_port, write_run_scene
 from common.errors import ConfigError
-from common.launch import free_port, write_run_scene
-from common.recording import RecordingWriter
+from common.protocol import wire
+from common.protocol.recording import RecordingWriter
 
 PERIOD_NS = 40_000_000
 

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from common.stall_injector import StallInjector, StallPlan
+from common.app.stall_injector import StallInjector, StallPlan
 
 # prints the monotonic time every 5 ms: a frozen process leaves a gap in what it printed
 TICKER = ("import sys, time\n"

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from common.app.launch import write_run_scene
 from common.errors import ConfigError, NetSpecError, ReliefError, UsageError
-from common.launch import write_run_scene
 from common.netsim import Bottleneck, NetSpec, NetworkLink, load_mahimahi_trace
 from render_server.trigger import TriggerClock
 

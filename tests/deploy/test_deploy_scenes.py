@@ -24,11 +24,11 @@ import pytest
 import zmq.asyncio
 
 from capture_client.sender import SenderConfig, ZmqFrameSender
-from common import wire
+from common.app.keys import generate_keys
 from common.errors import ConfigError
-from common.keys import generate_keys
+from common.protocol import wire
+from common.protocol.security import SecurityConfig, is_loopback
 from common.scene import SceneConfig, load_scene, parse_scene
-from common.security import SecurityConfig, is_loopback
 from render_server.ingest import IngestConfig, IngestedFrame, ZmqFrameReceiver
 from render_server.stats import ServerStats
 
@@ -100,7 +100,7 @@ def test_studio_scene_without_security_lines_refuses_and_plain_warns(
         assert path.name in text
     data["server"]["security"] = "plain"
     plain = parse_scene(data, file=str(path), base_dir=path.parent)
-    with caplog.at_level(logging.WARNING, logger="common.security"):
+    with caplog.at_level(logging.WARNING, logger="common.protocol.security"):
         ZmqFrameSender(SenderConfig(server=plain.server.address,
                                     security=SecurityConfig.from_scene(plain)))
         _receiver(plain, "tcp://0.0.0.0:*")   # built, not bound: the warning comes first

@@ -84,7 +84,7 @@ def test_sysusers_fragment_creates_the_account_in_the_device_groups() -> None:
 def test_cli_accepts_the_unit_options_when_built() -> None:
     for cmd, opts in (("client", ("--scene", "--pair", "--server")),
                       ("server", ("--scene", "--bind"))):
-        proc = subprocess.run([sys.executable, "-m", "common.cli", cmd, "--help"],
+        proc = subprocess.run([sys.executable, "-m", "common.app.cli", cmd, "--help"],
                               capture_output=True, text=True, timeout=60)
         if proc.returncode != 0 and "not built yet" in proc.stderr:
             continue  # the lead's subcommand is not there yet; nothing to cross-check

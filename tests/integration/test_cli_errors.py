@@ -21,13 +21,13 @@ from pathlib import Path
 import pytest
 import zmq
 
-from common.keys import generate_keys
-from common.launch import free_port, write_run_scene
+from common.app.keys import generate_keys
+from common.app.launch import free_port, write_run_scene
 
 pytestmark = pytest.mark.slow
 
 _BIN = Path(sys.executable).parent / "relief"
-RELIEF = [str(_BIN)] if _BIN.exists() else [sys.executable, "-m", "common.cli"]
+RELIEF = [str(_BIN)] if _BIN.exists() else [sys.executable, "-m", "common.app.cli"]
 NOT_HERE = "192.0.2.1"
 
 

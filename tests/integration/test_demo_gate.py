@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.demo import shows_object
+from common.app.demo import shows_object
 from common.losses import PLACES
 
 pytestmark = pytest.mark.slow
@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 def test_demo_saves_and_counts_only_from_the_start_gate(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     result = subprocess.run(
-        [sys.executable, "-m", "common.cli", "demo", "--headless", "--pairs", "3",
+        [sys.executable, "-m", "common.app.cli", "demo", "--headless", "--pairs", "3",
          "--frames", "12", "--size", "128x128", "--view-size", "192x160", "--fps", "8",
          "--loop-frames", "4", "--out", str(out), "--timeout", "200"],
         capture_output=True, text=True, timeout=260)

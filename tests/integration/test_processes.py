@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 import zmq
 
-from common import wire
-from common.groundtruth import stereo_sample
-from common.launch import free_port, write_run_scene
+from common.app.launch import free_port, write_run_scene
+from common.protocol import wire
+from common.synthetic.groundtruth import stereo_sample
 
 pytestmark = pytest.mark.slow
 
 
 def _relief(*args: str, **kw: object) -> subprocess.Popen[bytes]:
-    return subprocess.Popen([sys.executable, "-m", "common.cli", *args],
+    return subprocess.Popen([sys.executable, "-m", "common.app.cli", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw)  # type: ignore[call-overload]
 
 
@@ -83,7 +83,7 @@ def test_replay_keeps_the_recorded_timing(tmp_path: Path) -> None:
     write_run_scene(scene_path, pairs=1, fps=25, size=(96, 96), server_port=port,
                     trigger_port=free_port())
     rec = tmp_path / "front.relrec"
-    assert subprocess.run([sys.executable, "-m", "common.cli", "record", "--scene",
+    assert subprocess.run([sys.executable, "-m", "common.app.cli", "record", "--scene",
                            str(scene_path), "--pair", "front", "--out", str(rec), "--frames",
                            "30", "--depth", "gt"], capture_output=True, timeout=120).returncode == 0
     sock = _pull(port)
@@ -115,7 +115,7 @@ def test_replay_keeps_the_recorded_timing(tmp_path: Path) -> None:
 def test_demo_headless_real_processes(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     result = subprocess.run(
-        [sys.executable, "-m", "common.cli", "demo", "--headless", "--pairs", "2",
+        [sys.executable, "-m", "common.app.cli", "demo", "--headless", "--pairs", "2",
          "--frames", "8", "--size", "128x128", "--view-size", "192x160", "--fps", "8",
          "--loop-frames", "4", "--out", str(out), "--timeout", "150"],
         capture_output=True, text=True, timeout=200)
@@ -144,7 +144,7 @@ def test_server_window_mode_under_xvfb_shows_replayed_frames(tmp_path: Path) -> 
         write_run_scene(scene_path, pairs=1, fps=25, size=(128, 96), server_port=port,
                         trigger_port=free_port(), trigger_mode="hardware")
         rec = tmp_path / "front.relrec"
-        subprocess.run([sys.executable, "-m", "common.cli", "record", "--scene",
+        subprocess.run([sys.executable, "-m", "common.app.cli", "record", "--scene",
                         str(scene_path), "--pair", "front", "--out", str(rec), "--frames", "10",
                         "--depth", "gt"], check=True, capture_output=True, timeout=120)
         env = dict(os.environ, DISPLAY=display)

@@ -20,8 +20,8 @@ import zmq
 from numpy.typing import NDArray
 
 from capture_client.sources.base import SourceConfig, ThreadedFrameSource
+from common.app.launch import ProcessGroup, free_port, write_run_scene
 from common.errors import DeviceError
-from common.launch import ProcessGroup, free_port, write_run_scene
 
 
 @dataclass

@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from faultlib import Rig, read_stats, rss_kib  # noqa: E402
 
-from common.cli import parse_size  # noqa: E402, summary
+from common.cliargs import parse_size  # noqa: E402, summary
 from common.scene import FACES  # noqa: E402
 
 
@@ -52,7 +52,7 @@ def run_soak(out: Path, *, duration_s: float, size: tuple[int, int], fps: float 
     recs = []
     for face in FACES[:pairs]:
         rec = out / f"{face}.relrec"
-        subprocess.run([sys.executable, "-m", "common.cli", "record", "--scene", str(rig.scene),
+        subprocess.run([sys.executable, "-m", "common.app.cli", "record", "--scene", str(rig.scene),
                         "--pair", face, "--out", str(rec), "--frames", str(clip_frames),
                         "--depth", "gt"], check=True, capture_output=True, timeout=600)
         recs.append(str(rec))

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import zmq
 
-from common import wire
-from common.launch import free_port, write_run_scene
+from common.app.launch import free_port, write_run_scene
+from common.protocol import wire
 
 pytestmark = pytest.mark.slow
 

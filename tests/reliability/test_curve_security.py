@@ -13,12 +13,12 @@ import zmq.asyncio
 import zmq.auth
 
 from capture_client.sender import SenderConfig, ZmqFrameSender
-from common import wire
-from common.cli import main as relief_main
+from common.app.cli import main as relief_main
+from common.app.keys import generate_keys
 from common.errors import ConfigError
-from common.keys import generate_keys
+from common.protocol import wire
+from common.protocol.security import SecurityConfig, configure_client_socket
 from common.scene import parse_scene
-from common.security import SecurityConfig, configure_client_socket
 from render_server.ingest import IngestConfig, IngestedFrame, ZmqFrameReceiver
 from render_server.stats import ServerStats
 
@@ -199,7 +199,7 @@ def test_curve_key_is_tied_to_its_pair(tmp_path: Path) -> None:
 
 
 def test_frames_larger_than_the_scene_are_refused_before_decoding(tmp_path: Path) -> None:
-    from common.codecs import CodecLimits
+    from common.protocol.codecs import CodecLimits
     from render_server.ingest import limits_for_scene
     scene = parse_scene({**SCENE, "frames": {"width": 64, "height": 48}})
     lim = limits_for_scene(scene)
@@ -247,7 +247,7 @@ def test_frames_larger_than_the_scene_are_refused_before_decoding(tmp_path: Path
     ("tcp://192.168.10.11;127.0.0.1:5555", True), ("epgm://eth0;239.1.1.1:5555", False),
 ])
 def test_loopback_endpoints(endpoint: str, local: bool) -> None:
-    from common.security import is_loopback
+    from common.protocol.security import is_loopback
     assert is_loopback(endpoint) is local
 
 

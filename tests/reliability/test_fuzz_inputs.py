@@ -23,10 +23,10 @@ import zstandard
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common import codecs, wire
 from common.errors import CodecError, ConfigError, RecordingError, WireError
 from common.geometry import load_calibration
-from common.recording import RecordingReader, RecordingWriter
+from common.protocol import codecs, wire
+from common.protocol.recording import RecordingReader, RecordingWriter
 from common.scene import load_scene, parse_scene
 
 FUZZ = settings(max_examples=120, deadline=None,

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 
 from capture_client.pipeline import PairProcessor, PipelineConfig
-from common import wire
 from common.geometry import StereoRig
-from common.groundtruth import walker_for
+from common.protocol import wire
 from common.scene import SceneConfig, default_scene_path, load_scene
 from common.synthetic import HARD_CASES, IMAGE_CASES, apply_image_case
+from common.synthetic.groundtruth import walker_for
 from common.synthetic.hardcases import TINY_SIZE_PX
 from render_server.render import (
     HEIGHT_EMPTY,

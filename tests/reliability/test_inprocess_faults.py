@@ -16,7 +16,7 @@ from capture_client.sources.base import Frame, FrameSource, SourceConfig
 from capture_client.sync import StereoCapture, TriggerPairer
 from common.errors import SourceEnded
 from common.netsim import NetworkLink, VirtualScheduler, star_network
-from common.recording import RecordingReader
+from common.protocol.recording import RecordingReader
 
 FPS = 25.0
 FRAME_BYTES = 80_000   # a 720x576 pair-frame (<= 100 kB per DESIGN.md)
@@ -74,7 +74,7 @@ def test_partition_heal_resumes_within_a_second_without_backlog(how: str) -> Non
 
 _WRITER = """
 import sys
-from common.recording import RecordingWriter
+from common.protocol.recording import RecordingWriter
 from common.errors import RecordingError
 w = RecordingWriter(sys.argv[1], scene="s", pairs=["front"])
 n = 0

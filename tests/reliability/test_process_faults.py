@@ -46,7 +46,7 @@ def test_flood_and_killed_client_server_keeps_rendering(tmp_path: Path) -> None:
     assert codes["server"] == 0, rig.group.tail("server", 40)
     stats, timeline = read_stats(out)
     # the garbage was refused and counted, by reason (raw TCP junk can count more than once:
-    # libzmq may read it as ZMTP 1.0 frames, each then refused by common.wire)
+    # libzmq may read it as ZMTP 1.0 frames, each then refused by common.protocol.wire)
     reasons = stats["reject_reasons"]
     assert reasons.get("malformed", 0) + reasons.get("version", 0) >= 0.95 * sent["messages"], \
         reasons

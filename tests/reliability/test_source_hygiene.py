@@ -11,14 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from common import wire
 from common.errors import WireError
+from common.protocol import wire
 
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("common", "capture_client", "render_server")
 #: modules that deserialise untrusted bytes (the wire, recordings) or handle them on receipt
-UNTRUSTED = ("common/wire.py", "common/codecs.py", "common/recording.py",
-             "render_server/ingest.py", "common/netsim_proxy.py")
+UNTRUSTED = ("common/protocol/wire.py", "common/protocol/codecs.py", "common/protocol/recording.py",
+             "render_server/ingest.py", "common/netsim/proxy.py")
 BANNED_MODULES = {"pickle", "cPickle", "_pickle", "shelve", "dill", "cloudpickle", "marshal",
                   "jsonpickle"}
 
@@ -108,7 +108,7 @@ def test_untrusted_modules_never_touch_the_filesystem_with_message_data() -> Non
         fs_calls = ("open", "Path", "unlink", "remove", "rmtree", "mkdir", "write_text",
                     "write_bytes", "read_text")
         fs = {c for c in calls if not c.startswith("args.") and c.split(".")[-1] in fs_calls}
-        if rel == "common/recording.py":
+        if rel == "common/protocol/recording.py":
             assert fs <= {"os.open", "open", "Path"}, fs
         else:
             assert not fs, f"{rel} calls {fs}"

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError, ReliefError
-from common.groundtruth import walker_for
 from common.scene import SceneConfig, load_scene
+from common.synthetic.groundtruth import walker_for
 from render_server.bench import (
     SCENES,
     estimated_faces,

@@ -19,10 +19,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+from common.app.launch import free_port, write_run_scene
 from common.errors import ConfigError
 from common.geometry import StereoRig
-from common.launch import free_port, write_run_scene
-from common.security import SecurityConfig
+from common.protocol.security import SecurityConfig
 from render_server.foxglove_live import FoxgloveLiveConfig, check_bind, open_live
 from render_server.render import FaceTexture
 
@@ -159,13 +159,13 @@ def _server_run(tmp_path: Path, name: str, scene_path: Path, port: int, recs: li
                 foxglove_port: int | None, seconds: float) -> tuple[dict[str, Any],
                                                                   dict[str, Any] | None]:
     out = tmp_path / name
-    cmd = [sys.executable, "-m", "common.cli", "server", "--scene", str(scene_path),
+    cmd = [sys.executable, "-m", "common.app.cli", "server", "--scene", str(scene_path),
            "--headless", "--out", str(out), "--no-video", "--save-every", "1000",
            "--duration", str(seconds + 8), "--size", "192x160"]
     if foxglove_port is not None:
         cmd += ["--foxglove", f"127.0.0.1:{foxglove_port}"]
     server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    replay = subprocess.Popen([sys.executable, "-m", "common.cli", "replay", *map(str, recs),
+    replay = subprocess.Popen([sys.executable, "-m", "common.app.cli", "replay", *map(str, recs),
                                "--server", f"tcp://127.0.0.1:{port}", "--loop", "--duration",
                                str(seconds + 8)], stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
@@ -192,7 +192,8 @@ def test_server_keeps_rendering_with_a_live_client(tmp_path: Path) -> None:
     recs = []
     for face in ("front", "right", "back"):
         rec = tmp_path / f"{face}.relrec"
-        subprocess.run([sys.executable, "-m", "common.cli", "record", "--scene", str(scene_path),
+        subprocess.run([sys.executable, "-m", "common.app.cli", "record", "--scene",
+                        str(scene_path),
                         "--pair", face, "--out", str(rec), "--frames", "25", "--depth", "gt"],
                        check=True, capture_output=True, timeout=120)
         recs.append(rec)
@@ -214,7 +215,7 @@ def test_server_keeps_rendering_with_a_live_client(tmp_path: Path) -> None:
 
 def test_server_refuses_foxglove_off_loopback_in_one_line(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from common.cli import main as relief
+    from common.app.cli import main as relief
     scene = tmp_path / "scene.toml"
     write_run_scene(scene, pairs=1, fps=25, size=(96, 80), server_port=free_port(),
                     trigger_port=free_port())

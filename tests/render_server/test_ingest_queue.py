@@ -14,7 +14,7 @@ import numpy as np
 import zmq
 import zmq.asyncio
 
-from common import wire
+from common.protocol import wire
 from render_server.ingest import IngestConfig, IngestedFrame, ZmqFrameReceiver
 from render_server.stats import ServerStats
 

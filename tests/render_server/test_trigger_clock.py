@@ -14,7 +14,7 @@ import pytest
 
 from capture_client.sync import TriggerTickListener, serialize_tick
 from common import clock
-from common.launch import free_port
+from common.app.launch import free_port
 from render_server.trigger import TriggerClock
 
 FPS = 50.0

@@ -17,11 +17,11 @@ from capture_client.stereo.filterbank import FilterBankConfig, gaussian_derivati
 from capture_client.stereo.matcher import FilterBankMatcher, MatcherConfig, make_config
 from capture_client.stereo.postprocess import DisparityPostprocessor, PostprocessConfig
 from capture_client.stereo.testpairs import plane_pair
-from common import cli
+from common.app import cli
 from common.errors import ConfigError, ReliefError, StereoInputError
 
 _BIN = Path(sys.executable).parent / "relief"
-RELIEF = [str(_BIN)] if _BIN.exists() else [sys.executable, "-m", "common.cli"]
+RELIEF = [str(_BIN)] if _BIN.exists() else [sys.executable, "-m", "common.app.cli"]
 
 
 def _typed(info: pytest.ExceptionInfo[BaseException], field: str) -> str:
@@ -151,7 +151,7 @@ def test_relief_depth_mask_of_the_wrong_size_is_one_line(tmp_path: Path) -> None
 def test_relief_depth_bad_inputs_end_in_one_line(tmp_path: Path, case: str,
                                                  needles: tuple[str, ...],
                                                  capsys: pytest.CaptureFixture[str]) -> None:
-    """The same one-line handling in process (common.cli.main) for the other bad inputs,
+    """The same one-line handling in process (common.app.cli.main) for the other bad inputs,
     including one the stereo core itself refuses (a two-channel array)."""
     args = _pair(tmp_path)
     lo, hi = ("7", "3") if case == "min_over_max" else ("0", "4")

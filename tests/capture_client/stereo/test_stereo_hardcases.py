@@ -49,7 +49,7 @@ HARD_CASE_BAD2_PCT = {"thin_limbs": 8.0, "vertical_misalignment_2px": 30.0}
 
 @pytest.mark.parametrize("case", HARD_CASES)
 def test_scene_hard_cases(case: str, four_pair_scene) -> None:  # type: ignore[no-untyped-def]
-    from common.groundtruth import stereo_sample
+    from common.synthetic.groundtruth import stereo_sample
     s = stereo_sample(four_pair_scene, "front", 0.7, size=(96, 96), hard_case=case)
     left, right = s.left, s.right
     mask = s.silhouette if s.silhouette.shape == left.shape[:2] else None

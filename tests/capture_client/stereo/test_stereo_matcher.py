@@ -137,7 +137,7 @@ def test_walker_bad2_regression_guard(four_pair_scene) -> None:  # type: ignore[
     import cv2
 
     from capture_client.stereo.postprocess import postprocess
-    from common.groundtruth import stereo_sample
+    from common.synthetic.groundtruth import stereo_sample
 
     bad, bad_sgbm, n = 0, 0, 0
     with FilterBankMatcher() as m:

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import wire
-from common.cli import main as relief
-from common.codecs import DecodedFrame
-from common.launch import write_run_scene
-from common.recording import RecordingReader
+from common.app.cli import main as relief
+from common.app.launch import write_run_scene
+from common.protocol import wire
+from common.protocol.codecs import DecodedFrame
+from common.protocol.recording import RecordingReader
 from common.scene import SceneConfig
 
 FRAMES = 4

@@ -12,13 +12,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common import wire
-from common.cli import main as relief
+from common.app.cli import main as relief
+from common.app.launch import write_run_scene
 from common.errors import ConfigError, RecordingError
 from common.export import export_take
 from common.export.take import Take, parse_frames
-from common.launch import write_run_scene
-from common.recording import RecordingReader, RecordingWriter
+from common.protocol import wire
+from common.protocol.recording import RecordingReader, RecordingWriter
 
 FRAMES = 4
 

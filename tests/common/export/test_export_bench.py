@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from common.cli import main as relief
+from common.app.cli import main as relief
 
 
 def test_bench_export_writes_a_record_per_format(tmp_path: Path) -> None:

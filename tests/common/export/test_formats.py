@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common.cli import main as relief
+from common.app.cli import main as relief
 from common.export import export_take
 from common.export.take import Take
 from common.geometry import StereoRig

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.app.launch import write_run_scene
 from common.camera import PinholeCamera
 from common.errors import ConfigError
 from common.geometry import StereoRig
-from common.groundtruth import walker_for
-from common.launch import write_run_scene
 from common.points import depth_image_mm, lift_heights, pair_points
 from common.scene import FACE_NORMALS
+from common.synthetic.groundtruth import walker_for
 
 
 @pytest.fixture(scope="module")

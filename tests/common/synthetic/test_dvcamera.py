@@ -9,7 +9,6 @@ import pytest
 from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig
 from common.errors import ConfigError
 from common.geometry import StereoRig
-from common.groundtruth import camera_frames, stereo_sample, walker_for
 from common.scene import SceneConfig, parse_scene
 from common.synthetic.dvcamera import (
     DV_PAL,
@@ -22,6 +21,7 @@ from common.synthetic.dvcamera import (
     field_camera,
     pair_responses,
 )
+from common.synthetic.groundtruth import camera_frames, stereo_sample, walker_for
 
 LOOK = "polo_chinos"
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
-from common.groundtruth import stereo_sample, walker_for
 from common.scene import SceneConfig
 from common.synthetic import PART_NAMES, SceneOptions, WalkerScene
+from common.synthetic.groundtruth import stereo_sample, walker_for
 from common.synthetic.looks import (
     EVAL_LOOKS,
     EVAL_SEEDS,

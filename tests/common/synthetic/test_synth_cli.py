@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from common.cli import main as relief
+from common.app.cli import main as relief
 from common.errors import ReliefError
 
 
@@ -37,7 +37,7 @@ def test_synth_writes_every_file_of_every_pair(tmp_path: Path) -> None:
 def test_synth_rejects_bad_options(tmp_path: Path) -> None:
     assert relief(["synth", "--frames", "0", "--out", str(tmp_path)]) == 2
     with pytest.raises(ReliefError, match="720x576"):
-        from common.cli import parse_size
+        from common.cliargs import parse_size
         parse_size("720-576")
     assert relief(["synth", "--pairs", "middle", "--out", str(tmp_path)]) == 2
 

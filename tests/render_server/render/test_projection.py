@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common import wire
 from common.camera import PinholeCamera
 from common.errors import ConfigError
+from common.protocol import wire
 from common.scene import BoxConfig
 from render_server.render import face_from_decoded, height_of_points
 from render_server.render.face import HEIGHT_EMPTY, HEIGHT_UNKNOWN, RELIEF_FACE_NORMALS

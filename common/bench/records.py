@@ -1,4 +1,4 @@
-"""``relief bench <stereo|client|codec|render|e2e|transport>``: benchmarks and their JSON record.
+"""Benchmark records: what every ``relief bench`` writes and how it times.
 
 Every benchmark writes one JSON object ``{commit, machine, versions, results: [flat records]}``
 (DESIGN.md "Bench JSON"), prints a readable table and optionally a plot. The helpers here
@@ -7,32 +7,15 @@ give each benchmark the same header, timing discipline (warm-up, median of runs)
 
 from __future__ import annotations
 
-import argparse
-import importlib
 import json
 import os
 import platform
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
-
-from common.cli import summary
-from common.errors import ReliefError
-
-#: kind -> module with ``main(argv) -> int``
-BENCHES: dict[str, str] = {
-    "stereo": "capture_client.stereo.bench",
-    "client": "capture_client.bench",
-    "codec": "common.codec_bench",
-    "render": "render_server.bench",
-    "e2e": "common.e2e_bench",
-    "transport": "common.transport_bench",
-    "export": "common.export.bench",
-}
 
 _VERSIONED = ("numpy", "opencv-contrib-python-headless", "pyzmq", "msgpack", "moderngl",
               "glfw", "zstandard", "relief")
@@ -127,62 +110,3 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
     lines = ["  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)) for row in table]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
-
-
-def _count(text: str) -> int:
-    """An argparse type: a whole number of at least 1."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
-    return n
-
-
-def bench_parser(kind: str, doc: str | None, *, quick: str, json_required: bool = False,
-                 plot: str | None = None, repeat: str | None = None,
-                 frames: str | None = None) -> argparse.ArgumentParser:
-    """The argument parser every ``relief bench KIND`` starts from: the flags they share,
-    with one spelling and one help text, to which each bench adds its own.
-
-    ``--json PATH`` (required where ``json_required``), ``--quick`` (``quick`` says what it
-    shortens), and where the bench has them ``--plot PATH`` (``plot``: what the figure
-    shows), ``--repeat N`` (``repeat``: what is repeated; ``--repeats`` is a hidden alias)
-    and ``--frames N`` (``frames``: frames of what). Paths come back as ``Path``, counts as
-    ints of at least 1 and None where not given (each bench has its own defaults)."""
-    parser = argparse.ArgumentParser(prog=f"relief bench {kind}", description=summary(doc))
-    parser.add_argument("--json", type=Path, required=json_required, metavar="PATH",
-                        help="write the bench JSON here" + (" (required)" if json_required
-                                                            else ""))
-    if plot is not None:
-        parser.add_argument("--plot", type=Path, metavar="PNG",
-                            help=f"write the figure here: {plot}")
-    parser.add_argument("--quick", action="store_true", help=f"a short run: {quick}")
-    if repeat is not None:
-        parser.add_argument("--repeat", type=_count, metavar="N", help=repeat)
-        parser.add_argument("--repeats", type=_count, dest="repeat", help=argparse.SUPPRESS)
-    if frames is not None:
-        parser.add_argument("--frames", type=_count, metavar="N", help=frames)
-    return parser
-
-
-def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="relief bench", description=summary(__doc__))
-    parser.add_argument("kind", choices=sorted(BENCHES), help="which benchmark")
-    argv = list(argv)
-    # the kind is the first word; everything after it (``--help`` included) is that
-    # bench's own, so `relief bench stereo --help` lists the stereo bench's options
-    if argv and argv[0] in BENCHES:
-        kind, rest = argv[0], argv[1:]
-    else:
-        kind, rest = parser.parse_args(argv[:1] or argv).kind, argv[1:]
-    try:
-        module = importlib.import_module(BENCHES[kind])
-    except ModuleNotFoundError as exc:
-        raise ReliefError(f"'relief bench {kind}' is not built yet") from exc
-    return int(module.main(rest) or 0)
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

@@ -27,7 +27,7 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "server": ("render_server.main", "main", "run the central render server (window or headless)"),
     "replay": ("capture_client.replay", "main",
                "replay recordings through the network simulator into a server"),
-    "demo": ("common.demo", "main",
+    "demo": ("common.app.demo", "main",
              "synthetic scene + clients + network simulator + server on this machine"),
     "record": ("capture_client.recording", "main", "record a pair's stream to a file"),
     "calibrate": ("capture_client.calibrate", "main",
@@ -35,29 +35,13 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "depth": ("capture_client.stereo.cli", "main",
               "disparity map of an already rectified image pair"),
     "synth": ("common.synthetic.cli", "main", "write a synthetic ground-truth dataset"),
-    "bench": ("common.bench", "main",
+    "bench": ("common.app.bench_cli", "main",
               "benchmarks: stereo | client | codec | render | e2e | transport | export"),
-    "netsim": ("common.netsim_proxy", "main", "network-simulator proxy between clients and server"),
-    "keys": ("common.keys", "main", "generate CURVE key pairs for clients and the server"),
+    "netsim": ("common.netsim.proxy", "main", "network-simulator proxy between clients and server"),
+    "keys": ("common.app.keys", "main", "generate CURVE key pairs for clients and the server"),
     "export": ("common.export.cli", "main",
                "export a take for other tools: ply | glb | mcap (Foxglove) | mkv"),
 }
-
-
-def summary(doc: str | None) -> str:
-    """The first line of a module docstring, without reST markup, for ``--help``."""
-    return (doc or "").strip().split("\n")[0].replace("``", "")
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """'720x576' -> (720, 576), for every ``--size`` option; a clear error otherwise."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ReliefError(f"--size must look like 720x576, got '{text}'") from None
-    if not (16 <= w <= 8192 and 16 <= h <= 8192):
-        raise ReliefError(f"--size {w}x{h} is outside 16..8192 px")
-    return w, h
 
 
 def _usage() -> str:

@@ -7,7 +7,7 @@ load, power management). During a stall every process of the pipeline is frozen 
 frames in flight then are late whatever the software does: the benchmark reports the stalls
 beside its latency figures and the latency of the frames no stall touched.
 
-``relief bench e2e`` starts it as ``python -m common.host_jitter --seconds S --json OUT``.
+``relief bench e2e`` starts it as ``python -m common.app.host_jitter --seconds S --json OUT``.
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ def load(path: Path) -> HostJitter:
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m common.host_jitter",
+    parser = argparse.ArgumentParser(prog="python -m common.app.host_jitter",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, required=True)
     parser.add_argument("--json", required=True, help="where to write the stalls")

@@ -1,7 +1,7 @@
 """Recording file format: the exact wire messages of a stream, with receive timestamps.
 
 ``relief record`` / ``relief client --record`` append every multipart message (as
-``common.wire`` serialises it) to a recording, and ``relief replay`` plays it back through
+``common.protocol.wire`` serialises it) to a recording, and ``relief replay`` plays it back through
 the network simulator. A finished recording can be reopened to append to
 (:meth:`RecordingWriter.append`; ``relief record`` adds the client's final counters so a
 replay knows what the client lost while recording). The file is append-only and survives
@@ -39,7 +39,7 @@ from typing import Any, BinaryIO
 import msgpack
 
 from common.errors import RecordingError
-from common.wire import MAX_MESSAGE_BYTES, PROTOCOL_VERSION
+from common.protocol.wire import MAX_MESSAGE_BYTES, PROTOCOL_VERSION
 
 MAGIC = b"\x89RELREC\n"
 FORMAT_VERSION: tuple[int, int] = (1, 0)

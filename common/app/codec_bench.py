@@ -32,9 +32,9 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from common import codecs, wire
 from common.bench import bench_parser, format_table, time_call, write_report
-from common.codecs import DepthCodec
+from common.protocol import codecs, wire
+from common.protocol.codecs import DepthCodec
 
 BUDGET_BYTES = 100_000
 
@@ -52,8 +52,8 @@ def synthetic_frames(width: int, height: int, count: int) -> list[Frame]:
     """The walker seen by the front pair's rectified left camera; falls back to a textured
     blob if the synthetic scene is not available."""
     try:
-        from common.groundtruth import stereo_sample
         from common.scene import default_scene_path, load_scene
+        from common.synthetic.groundtruth import stereo_sample
     except ImportError:  # pragma: no cover - built in parallel by another engineer
         return [_blob(width, height, i) for i in range(count)]
     scene = load_scene(default_scene_path())
@@ -74,7 +74,7 @@ def estimated_frames(width: int, height: int, count: int) -> list[Frame]:
     from pathlib import Path
 
     from capture_client.replay import load_track
-    from common.launch import free_port, write_run_scene
+    from common.app.launch import free_port, write_run_scene
     with tempfile.TemporaryDirectory(prefix="codec-bench-") as tmp:
         folder = Path(tmp)
         scene = folder / "scene.toml"
@@ -82,7 +82,7 @@ def estimated_frames(width: int, height: int, count: int) -> list[Frame]:
                         server_port=free_port(), trigger_port=free_port())
         rec = folder / "front.relrec"
         n = max(12, 6 * count)
-        run = subprocess.run([sys.executable, "-m", "common.cli", "record", "--scene",
+        run = subprocess.run([sys.executable, "-m", "common.app.cli", "record", "--scene",
                               str(scene), "--pair", "front", "--out", str(rec), "--frames",
                               str(n), "--depth", "estimated", "--cache-dir",
                               str(folder / "cache")], capture_output=True, text=True,

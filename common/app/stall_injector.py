@@ -1,7 +1,7 @@
 """Host-stall injector: freezes a group of processes together, the way a VM's host does.
 
 The 2-core virtual machine the benchmarks run on freezes every process of the guest at
-once, tens of times a minute and for up to ~200 ms (``common.host_jitter`` measures it),
+once, tens of times a minute and for up to ~200 ms (``common.app.host_jitter`` measures it),
 but how often depends on the hour. ``StallInjector`` makes that case reproducible: on a
 seeded schedule (exponential gaps of mean ``every_s``) it sends SIGSTOP to every process of
 a run, sleeps ``stall_ms`` and sends SIGCONT, from a thread of the process that launched

@@ -39,7 +39,7 @@ Messages, with their header fields after ``v`` and ``type``, in wire order::
         counters: {str: int | float}
 
 ``frame`` (client -> server): one pair-frame; ``crop`` is the silhouette's bounding box;
-parts 1-3 are the colour, mask and depth payloads of ``common.codecs``, each w x h, and
+parts 1-3 are the colour, mask and depth payloads of ``common.protocol.codecs``, each w x h, and
 ``codecs`` names their codecs (e.g. "jpeg", "bits-zstd", "q16-grad-zstd"), which
 must agree with the payloads' own headers. ``tick`` (server -> clients, PUB): the global
 frame index of a software trigger and the server clock. ``hello`` (client -> server, once
@@ -57,8 +57,8 @@ import msgpack
 import numpy as np
 import numpy.typing as npt
 
-from common import codecs
 from common.errors import WireError
+from common.protocol import codecs
 from common.scene import FACES
 
 PROTOCOL_VERSION: tuple[int, int] = (1, 0)
@@ -178,7 +178,8 @@ def _header_only(kind: str, **fields: Any) -> list[bytes]:
 
 @dataclass(frozen=True)
 class FramePacket:
-    """One pair-frame, client -> server. Payloads are ``common.codecs`` payloads of the crop."""
+    """One pair-frame, client -> server. Payloads are ``common.protocol.codecs`` payloads of
+    the crop."""
 
     TYPE: ClassVar[str] = "frame"
     PAYLOADS: ClassVar[tuple[str, str, str]] = ("colour", "mask", "depth")
@@ -201,7 +202,7 @@ class FramePacket:
                     mask: npt.NDArray[np.bool_], height01: npt.NDArray[np.floating],
                     quality: int = 90,
                     depth_codec: codecs.DepthCodec = codecs.DEFAULT_DEPTH_CODEC) -> FramePacket:
-        """Encode full-frame images (see :func:`common.codecs.encode_frame`)."""
+        """Encode full-frame images (see :func:`common.protocol.codecs.encode_frame`)."""
         enc = codecs.encode_frame(bgr, mask, height01, quality=quality, depth_codec=depth_codec)
         h, w = bgr.shape[:2]
         return cls(pair, trigger_index, capture_ns, send_ns, calibration_id, w, h, enc.crop,

@@ -21,8 +21,8 @@ from typing import Any
 
 import zmq
 
+from common.app.launch import free_port
 from common.bench import bench_parser, format_table, write_report
-from common.launch import free_port
 
 
 def _run(pattern: str, *, hwm: int, fps: float, size: int, seconds: float, stall_s: float,

@@ -23,10 +23,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from common.cli import parse_size
-from common.cli import summary as cli_summary
+from common.app.launch import ProcessGroup, free_port, write_run_scene
+from common.cliargs import parse_size
+from common.cliargs import summary as cli_summary
 from common.errors import ConfigError
-from common.launch import ProcessGroup, free_port, write_run_scene
 from common.losses import (
     attribute,
     client_losses,

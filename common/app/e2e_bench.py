@@ -23,11 +23,11 @@ recording lacks count at the client places its counters name) and ``drops`` is t
 the server counts from its start gate (every pair delivering) to its end, and the live
 ``displayed_fps`` is the capture rate times the share of the run's frames displayed.
 
-A host-jitter probe (``common.host_jitter``) runs beside each run: the stalls it sees are
+A host-jitter probe (``common.app.host_jitter``) runs beside each run: the stalls it sees are
 reported (count, longest, share of the run) with the latency of the frames that no stall
 touched (``latency_ms_p95_clear``), and drawn on the latency plot, so a slow or shared host
 shows as what it is. ``--inject-stall-ms MS --inject-every-s S`` adds stalls of a known size
-(``common.stall_injector``: every process of the run frozen together), so what a stall
+(``common.app.stall_injector``: every process of the run frozen together), so what a stall
 costs can be measured on a quiet host too. Writes the bench JSON
 (``common.bench.write_report``) and a plot of latency and bandwidth over time.
 
@@ -50,11 +50,12 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from common.app.host_jitter import HostJitter
+from common.app.host_jitter import load as load_jitter
+from common.app.launch import ProcessGroup, free_port, write_run_scene
+from common.app.stall_injector import StallInjector, StallPlan
 from common.bench import bench_parser, format_table, write_report
-from common.cli import parse_size
-from common.host_jitter import HostJitter
-from common.host_jitter import load as load_jitter
-from common.launch import ProcessGroup, free_port, write_run_scene
+from common.cliargs import parse_size
 from common.losses import (
     PLACES,
     attribute,
@@ -64,7 +65,6 @@ from common.losses import (
     server_losses,
     total,
 )
-from common.stall_injector import StallInjector, StallPlan
 
 COLUMNS = ("run", "repeat", "pairs", "fps", "width", "height", "net", "latency",
            "frames_sent", "frames_displayed", "drops", "mbit_per_s", "latency_ms_p50",
@@ -117,7 +117,7 @@ def _record_all(scene_path: Path, faces: list[str], rec_dir: Path, frames: int, 
     for face, path in tqdm(list(zip(faces, paths, strict=True)), desc=f"record ({depth})",
                            unit="pair"):
         path.unlink(missing_ok=True)
-        args = [sys.executable, "-m", "common.cli", "record", "--scene", str(scene_path),
+        args = [sys.executable, "-m", "common.app.cli", "record", "--scene", str(scene_path),
                 "--pair", face, "--out", str(path), "--frames", str(frames),
                 "--depth", depth]
         if depth == "estimated":
@@ -189,7 +189,7 @@ def _start_probe(group: ProcessGroup, work: Path, name: str, seconds: float) -> 
     out = work / f"host_jitter_{name}.json"
     out.unlink(missing_ok=True)
     group.start("host_jitter", "--seconds", str(seconds), "--json", str(out),
-                module="common.host_jitter")
+                module="common.app.host_jitter")
     return out
 
 
@@ -431,7 +431,7 @@ def main(argv: Sequence[str]) -> int:
                         help="replay server's server.catch_up_ms (default: the scene's)")
     parser.add_argument("--inject-stall-ms", type=float, default=None,
                         help="freeze every process of a run for this long (SIGSTOP/SIGCONT), "
-                             "as a host stall does (common.stall_injector)")
+                             "as a host stall does (common.app.stall_injector)")
     parser.add_argument("--inject-every-s", type=float, default=2.0,
                         help="mean seconds between injected stalls (exponential, seeded)")
     parser.add_argument("--no-replay", action="store_true", help="skip the replay run")

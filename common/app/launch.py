@@ -1,6 +1,6 @@
 """Process launching shared by ``relief demo`` and the end-to-end benchmark.
 
-Everything runs as real processes (``python -m common.cli ...``), exactly as a studio
+Everything runs as real processes (``python -m common.app.cli ...``), exactly as a studio
 would start them: one render server, optionally the network-simulator proxy in front of
 it, and one client (or replay) per pair. A scene is written into the run folder with the
 pairs, size, rate and free loopback ports of this run, so every process reads the same
@@ -81,7 +81,7 @@ class ProcessGroup:
         full_env.setdefault("PYTHONUNBUFFERED", "1")
         if env:
             full_env.update(env)
-        proc = subprocess.Popen([sys.executable, "-m", module or "common.cli", *args],
+        proc = subprocess.Popen([sys.executable, "-m", module or "common.app.cli", *args],
                                 stdout=log, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, env=full_env)
         self.procs[name] = proc

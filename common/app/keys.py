@@ -1,6 +1,6 @@
 """``relief keys``: generate the CURVE key pairs of a studio (server + one per client).
 
-Writes the layout ``common.security`` reads (see there): ``DIR/server.key`` and
+Writes the layout ``common.protocol.security`` reads (see there): ``DIR/server.key`` and
 ``DIR/server.key_secret``, and ``DIR/clients/NAME.key`` / ``NAME.key_secret`` per client,
 with ``zmq.auth.create_certificates``. Secret files are made readable by their owner only.
 Existing keys are never overwritten unless ``--force`` is given (a new server key means
@@ -19,9 +19,9 @@ from pathlib import Path
 import zmq
 import zmq.auth
 
-from common.cli import summary
+from common.cliargs import summary
 from common.errors import ConfigError
-from common.security import CLIENTS_DIR, SERVER_KEY_NAME, check_key_name
+from common.protocol.security import CLIENTS_DIR, SERVER_KEY_NAME, check_key_name
 
 
 def _create(folder: Path, name: str, force: bool) -> Path:
