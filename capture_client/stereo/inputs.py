@@ -27,17 +27,9 @@ def to_grey(img: NDArray[Any], name: str) -> tuple[F32, BoolArray | None]:
     Accepts (H, W), (H, W, 1), (H, W, 3) BGR, (H, W, 4) BGRA; uint8 / uint16 / float inputs.
     """
     a = np.asarray(img)
+    check_image(a, name)
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[:, :, 0]
-    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (3, 4)):
-        raise StereoInputError(f"{name} image must be (H, W), (H, W, 1), (H, W, 3) or "
-                               f"(H, W, 4); got shape {a.shape}", field=name,
-                               hint="give a grey, BGR or BGRA image")
-    if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.integer)
-                                   or np.issubdtype(a.dtype, np.floating)):
-        raise StereoInputError(f"{name} image must be an integer or float array, got "
-                               f"{a.dtype}", field=name,
-                               hint="give uint8 / uint16 / float pixels on the 0-255 scale")
     bad: BoolArray | None = None
     if np.issubdtype(a.dtype, np.floating):
         finite = np.isfinite(a)

@@ -91,6 +91,18 @@ def _p2_at(p1: int, p2: int, edge: float, g: float, gp: float) -> np.int16:  # p
     return np.int16(max(p1, int(q)))
 
 
+@numba.njit(inline="always", **_JIT)
+def _relax(c: np.int16, lm: np.int16, l0: np.int16, lp: np.int16, p1: np.int16, jump: np.int16,
+           prev_min: np.int16) -> np.int16:  # pragma: no cover - compiled
+    """One disparity of one path step: C + min(L(d), L(d +- 1) + P1, min L + P2) - min L,
+    with ``jump`` = min L + P2; int16 conditional expressions keep the loop in 16 lanes."""
+    a = lm if lm < lp else lp
+    a = np.int16(a + p1)
+    a = a if a < l0 else l0
+    a = a if a < jump else jump
+    return np.int16(c + a - prev_min)
+
+
 @numba.njit(**_JIT)
 def sweep(cost: I16, grey: F32, mask: U8, p1: int, p2: int, p2_edge_grey: float,
           reverse: bool, out: I16) -> None:  # pragma: no cover - compiled
@@ -181,38 +193,13 @@ def sweep(cost: I16, grey: F32, mask: U8, p1: int, p2: int, p2_edge_grey: float,
             n3 = big
             for i in range(nd):
                 ci = cost[y, x, i]
-                u0 = hb[hp, i]
-                u2 = hb[hp, i + 2]
-                a0 = u0 if u0 < u2 else u2
-                a0 = np.int16(a0 + p1s)
-                u1 = hb[hp, i + 1]
-                a0 = a0 if a0 < u1 else u1
-                a0 = a0 if a0 < k0 else k0
-                r0 = np.int16(ci + a0 - m0)
-                u0 = prev[0, j1, i]
-                u2 = prev[0, j1, i + 2]
-                a1 = u0 if u0 < u2 else u2
-                a1 = np.int16(a1 + p1s)
-                u1 = prev[0, j1, i + 1]
-                a1 = a1 if a1 < u1 else u1
-                a1 = a1 if a1 < k1 else k1
-                r1 = np.int16(ci + a1 - m1)
-                u0 = prev[1, j2, i]
-                u2 = prev[1, j2, i + 2]
-                a2 = u0 if u0 < u2 else u2
-                a2 = np.int16(a2 + p1s)
-                u1 = prev[1, j2, i + 1]
-                a2 = a2 if a2 < u1 else u1
-                a2 = a2 if a2 < k2 else k2
-                r2 = np.int16(ci + a2 - m2)
-                u0 = prev[2, j3, i]
-                u2 = prev[2, j3, i + 2]
-                a3 = u0 if u0 < u2 else u2
-                a3 = np.int16(a3 + p1s)
-                u1 = prev[2, j3, i + 1]
-                a3 = a3 if a3 < u1 else u1
-                a3 = a3 if a3 < k3 else k3
-                r3 = np.int16(ci + a3 - m3)
+                r0 = _relax(ci, hb[hp, i], hb[hp, i + 1], hb[hp, i + 2], p1s, k0, m0)
+                r1 = _relax(ci, prev[0, j1, i], prev[0, j1, i + 1], prev[0, j1, i + 2], p1s, k1,
+                            m1)
+                r2 = _relax(ci, prev[1, j2, i], prev[1, j2, i + 1], prev[1, j2, i + 2], p1s, k2,
+                            m2)
+                r3 = _relax(ci, prev[2, j3, i], prev[2, j3, i + 1], prev[2, j3, i + 2], p1s, k3,
+                            m3)
                 hb[hn, i + 1] = r0
                 cur[0, bx, i + 1] = r1
                 cur[1, bx, i + 1] = r2
