@@ -1,7 +1,7 @@
 """Blue-screen matting of the reference (left) camera: silhouette and object-only frame.
 
-Stage 4 of the per-pair pipeline. A pixel is background when its HSV colour lies in a
-band around the key colour (thesis: the median of the first frame +/- a band): hue within
+Stage 4 of the per-pair pipeline. A pixel is background when its HSV color lies in a
+band around the key color (thesis: the median of the first frame +/- a band): hue within
 ``hue_band_deg`` of the key's hue, saturation and value above fractions of the key's.
 Hue is meaningless for grey, black and white pixels (max == min), so a pixel below an
 absolute saturation or value floor is *never* background, whatever its hue says; shadows
@@ -10,7 +10,7 @@ reaches down to ``value_min_frac`` of the key. The raw key is cleaned by connect
 components (specks below ``speck_area_px`` removed, enclosed holes below ``hole_area_px``
 filled; both keep one-pixel-wide limbs, which an opening would erase), optionally by
 morphology. Blue spill: keyed-out pixels touching the object whose chromaticity is off the
-key's (a shadow keeps it) are taken back, and the key colour spilled onto the object's rim
+key's (a shadow keeps it) are taken back, and the key color spilled onto the object's rim
 is removed in a thin band along the silhouette edge. Objects smaller than
 ``speck_area_px`` count as specks. Empty frames give an all-false silhouette and an all-zero
 object frame; all-foreground frames give an all-true silhouette and the frame itself.
@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 
 U8 = NDArray[np.uint8]
 
-#: key used when 'auto' finds no saturated colour in the first frame (a chroma blue)
+#: key used when 'auto' finds no saturated color in the first frame (a chroma blue)
 DEFAULT_KEY_BGR: tuple[int, int, int] = (185, 80, 25)
 
 
@@ -46,7 +46,7 @@ DEFAULT_KEY_BGR: tuple[int, int, int] = (185, 80, 25)
 class MatteConfig:
     """Blue-screen key parameters (HSV: hue in degrees, saturation and value 0-255).
 
-    key_bgr: the background colour, or 'auto' (median of the first frame's border, or the
+    key_bgr: the background color, or 'auto' (median of the first frame's border, or the
     whole frame, over its saturated pixels). A pixel is background when its hue is within
     ``hue_band_deg`` of the key's, S >= max(sat_floor, sat_min_frac * S_key) and
     V >= max(value_floor, value_min_frac * V_key).
@@ -142,7 +142,7 @@ def key_from_frame(frame: U8, config: MatteConfig = MatteConfig()) -> tuple[int,
 
     Unsaturated and dark pixels are left out so the black margins of a rectified frame and
     grey clothes do not pull the median. Falls back from the border to the whole frame, and
-    to ``DEFAULT_KEY_BGR`` (with a warning) when the frame has no saturated colour at all.
+    to ``DEFAULT_KEY_BGR`` (with a warning) when the frame has no saturated color at all.
     """
     frame = _check_frame(frame)
     h, w = frame.shape[:2]
@@ -162,7 +162,7 @@ def key_from_frame(frame: U8, config: MatteConfig = MatteConfig()) -> tuple[int,
         if good.sum() >= max(16, 0.05 * len(pixels)):
             med = np.median(pixels[good], axis=0)
             return int(med[0]), int(med[1]), int(med[2])
-    log.warning("no saturated background colour in the frame for the 'auto' key; using "
+    log.warning("no saturated background color in the frame for the 'auto' key; using "
                 "%s (set the scene's background.key explicitly)", DEFAULT_KEY_BGR)
     return DEFAULT_KEY_BGR
 
@@ -190,7 +190,7 @@ def _grow_spilled_edge(frame: U8, fg: U8, key_bgr: tuple[int, int, int],
                        min_dist: float) -> U8:
     """``fg`` plus the keyed-out pixels next to it whose chromaticity is off the key's.
 
-    An object rim lit by the screen mixes object and key colour and can pass the HSV test;
+    An object rim lit by the screen mixes object and key color and can pass the HSV test;
     a shadow on the screen keeps the key's chromaticity b:g:r (it is only darker), so the
     chromaticity distance tells the two apart where the hue band cannot.
     """
@@ -214,11 +214,11 @@ def _edge_coverage(frame: U8, fg: U8, key_bgr: tuple[int, int, int], window_px: 
                    ) -> U8:
     """Re-decide the pixels on the silhouette's edge by how much of them the object covers.
 
-    An edge pixel mixes object and screen colour. The HSV key calls it foreground as soon
+    An edge pixel mixes object and screen color. The HSV key calls it foreground as soon
     as it leaves the key's band, so the matte came out about 1 px too wide all round (and
     the spill rim grow made it so everywhere): on the synthetic walker 500-800 extra pixels
     per 720x576 frame, against 10-40 missing. Here each pixel within 1 px of the edge is
-    unmixed against the mean colours of the sure object (F) and sure screen (B) pixels in
+    unmixed against the mean colors of the sure object (F) and sure screen (B) pixels in
     its window: coverage alpha = (c - B).(F - B) / |F - B|^2, and it is object when
     alpha >= 0.5, which is where the exact silhouette (the pixel centre) puts it. Where
     the window has no sure object pixel (a limb 1-2 px wide) or object and screen look
@@ -380,7 +380,7 @@ class BlueScreenMatte:
             None if self.config.key_bgr == "auto" else tuple(self.config.key_bgr))  # type: ignore[assignment]
 
     def fit(self, first_frame: U8) -> tuple[int, int, int]:
-        """Fix the key colour (BGR) from ``first_frame`` when the config says 'auto'."""
+        """Fix the key color (BGR) from ``first_frame`` when the config says 'auto'."""
         if self.config.key_bgr == "auto":
             self.key_bgr = key_from_frame(first_frame, self.config)
         else:

@@ -56,7 +56,7 @@ def ground_truth_packet(scene: SceneConfig, rig: StereoRig, index: int, capture_
     height[~sil] = np.nan
     return wire.FramePacket.from_images(
         pair=rig.face, trigger_index=index, capture_ns=capture_ns, send_ns=capture_ns,
-        calibration_id=rig.calibration_id, bgr=view.colour, mask=sil, height01=height,
+        calibration_id=rig.calibration_id, bgr=view.color, mask=sil, height01=height,
         quality=quality)
 
 

@@ -103,7 +103,7 @@ class WireError(ReliefError):
 
 
 class CodecError(WireError):
-    """An encoded colour or depth payload cannot be decoded."""
+    """An encoded color or depth payload cannot be decoded."""
 
 
 class RecordingError(ReliefError):

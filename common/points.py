@@ -7,7 +7,7 @@ a pixel shows is where that pixel's ray meets the plane at its height, parallel 
 (n . X = n . c + (2 h - 1) e, with n the face's outward normal, c the box centre and e the
 box's half extent along n). :func:`relief_depth_m` gives the camera depth z of that point,
 :func:`lift_heights` the world point; :func:`pair_points` turns a whole decoded frame into a
-coloured cloud (silhouette pixels with a known height only). The exporters (``common.export``),
+colored cloud (silhouette pixels with a known height only). The exporters (``common.export``),
 the live Foxglove view and the renderer's orthographic resampling all call these, so the
 geometry of a take is written once.
 """
@@ -28,13 +28,13 @@ F64 = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class PairPoints:
-    """One pair-frame's points: ``points_m`` (N, 3) float32 world metres, ``colours_rgb``
+    """One pair-frame's points: ``points_m`` (N, 3) float32 world metres, ``colors_rgb``
     (N, 3) uint8, ``pixels`` (N, 2) int32 (x, y) in the camera image and ``depth_m`` (N,)
     float32 camera z, for the silhouette pixels with a known height, in row-major order."""
 
     face: str
     points_m: NDArray[np.float32]
-    colours_rgb: NDArray[np.uint8]
+    colors_rgb: NDArray[np.uint8]
     pixels: NDArray[np.int32]
     depth_m: NDArray[np.float32]
 
@@ -80,7 +80,7 @@ def lift_heights(camera: PinholeCamera, xs: NDArray[np.integer] | NDArray[np.flo
 def pair_points(camera: PinholeCamera, bgr: NDArray[np.uint8], mask: NDArray[np.bool_],
                 height01: NDArray[np.floating], box: BoxConfig, face: str, *,
                 step: int = 1) -> PairPoints:
-    """The coloured world points of one decoded pair-frame.
+    """The colored world points of one decoded pair-frame.
 
     camera: the pair's rectified left camera (W x H); bgr (H, W, 3) uint8; mask (H, W) bool
     silhouette; height01 (H, W) float in [0, 1], NaN unknown; face: the pair's box face.
@@ -103,7 +103,7 @@ def pair_points(camera: PinholeCamera, bgr: NDArray[np.uint8], mask: NDArray[np.
     good = np.isfinite(z) & (z > 0)
     xs, ys = xs[good], ys[good]
     return PairPoints(face=face, points_m=pts[good].astype(np.float32),
-                      colours_rgb=np.ascontiguousarray(bgr[ys, xs][:, ::-1]),
+                      colors_rgb=np.ascontiguousarray(bgr[ys, xs][:, ::-1]),
                       pixels=np.stack([xs, ys], axis=-1).astype(np.int32),
                       depth_m=z[good].astype(np.float32))
 

@@ -1,7 +1,7 @@
 """Scene model: the TOML file that describes one production, loaded into frozen dataclasses.
 
 A scene says exactly what a production needs and nothing more: the bounding box the person
-stays in, the blue-screen key colour, frame size and rate, the trigger mode, the server's
+stays in, the blue-screen key color, frame size and rate, the trigger mode, the server's
 address, and the camera pairs present (1-5, one per box face), each with its two source URIs
 and its calibration — either a calibration file (``relief calibrate`` writes it) or the
 thesis' simple rig (distance, azimuth, elevation, verge angle). Unknown or wrong-typed keys
@@ -67,7 +67,7 @@ class BoxConfig:
 
 @dataclass(frozen=True)
 class BackgroundConfig:
-    """Blue-screen key colour (BGR 0-255, or 'auto': median of the first frame) and the plate."""
+    """Blue-screen key color (BGR 0-255, or 'auto': median of the first frame) and the plate."""
 
     key: str | tuple[int, int, int] = "auto"
     hue_band_deg: float = 20.0

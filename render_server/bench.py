@@ -70,7 +70,7 @@ def ground_truth_faces(scene: SceneConfig, size: tuple[int, int], time_s: float
     faces = []
     for rig in scene_rigs(scene, size=size):
         v = walker.render(rig.rect_left, time_s, noise=False)
-        f = face_from_points(rig.rect_left, v.colour, v.silhouette, v.points_m, rig.face,
+        f = face_from_points(rig.rect_left, v.color, v.silhouette, v.points_m, rig.face,
                              scene.box)
         faces.append(dataclasses.replace(f, crop=face_bounds(f.texel_heights()).crop))
     return faces
@@ -329,7 +329,7 @@ def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int
         # 30 deg azimuth, 20 deg up: front, right and (with 5 faces) top are marched
         view = orbit_camera(scene5.box, az, el, 3.5, w, h, 50.0)
         truth = walker.render(view, time_s, noise=False)
-        gt = np.where(truth.silhouette[..., None], truth.colour, plate).astype(np.uint8)
+        gt = np.where(truth.silhouette[..., None], truth.color, plate).astype(np.uint8)
         largest = (w, h) == max(sizes)
         # (proxy, render_scale): the whole-box proxy and the scaled renders as in-run
         # comparisons at the largest size
@@ -394,7 +394,7 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
         view = orbit_camera(scene4.box, az, 0.0, 3.5, w, h, 50.0)
         truth = walker.render(view, time_s, noise=False)
         truths[az] = (view, truth.silhouette,
-                      np.where(truth.silhouette[..., None], truth.colour, plate).astype(np.uint8))
+                      np.where(truth.silhouette[..., None], truth.color, plate).astype(np.uint8))
     records, rows = [], []
     for depth, projection, faces in sets:
         r.set_faces(faces)

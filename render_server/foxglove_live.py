@@ -1,7 +1,7 @@
 """``relief server --foxglove [HOST:PORT]``: a live Foxglove view of what the server shows.
 
 Beside the relief view, a Foxglove WebSocket server (``foxglove-sdk``, on a context of its
-own) publishes every pair's colour, depth and calibration, the rig's transforms and the fused
+own) publishes every pair's color, depth and calibration, the rig's transforms and the fused
 point cloud of the newest frame set, on the topics of ``common.export.foxglove_messages``
 (the ones the mcap export writes, from the same ``common.points`` conversion), so a crew
 member opens ``ws://HOST:PORT`` in Foxglove and checks the cameras from a laptop.
@@ -175,8 +175,8 @@ class FoxgloveLivePublisher:
         for pair, pf in frames.items():
             face = pf.payload
             mask = np.asarray(face.alpha) != 0
-            pts = pair_points(face.camera, face.colour, mask, face.height01, self.box, pair)
-            out.append(PairView(pair, face.camera, face.colour, pts, int(pf.capture_ns)))
+            pts = pair_points(face.camera, face.color, mask, face.height01, self.box, pair)
+            out.append(PairView(pair, face.camera, face.color, pts, int(pf.capture_ns)))
         return out
 
     def stop(self) -> None:

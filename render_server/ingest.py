@@ -2,7 +2,7 @@
 
 A ZeroMQ PULL socket (bound; clients PUSH-connect, so they stay stateless and reconnect by
 themselves) is read by one asyncio task. Headers are parsed on the loop (cheap, bounded by
-``common.protocol.wire`` limits); colour / mask / depth decoding runs in a thread pool (OpenCV and
+``common.protocol.wire`` limits); color / mask / depth decoding runs in a thread pool (OpenCV and
 zstd release the GIL). A frame that is not newer than the last one accepted from its pair
 is dropped as late and counted — it is never shown after a newer one. Each pair has one
 decode in flight and up to ``pending_per_pair`` frames queued behind it, in order: the

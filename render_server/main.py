@@ -174,7 +174,7 @@ def main(argv: Sequence[str]) -> int:
                         help="headless: PNG frames only, no video file")
     parser.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
                         metavar="HOST:PORT",
-                        help="also serve a live Foxglove WebSocket view (colour, depth, fused "
+                        help="also serve a live Foxglove WebSocket view (color, depth, fused "
                              "points) on HOST:PORT (default 127.0.0.1:8765; off loopback only "
                              "with security = \"plain\")")
     args = parser.parse_args(list(argv))

@@ -139,7 +139,7 @@ class RenderLoop:
     that blocks until the GPU finished the frame). control: the virtual camera. frames /
     duration_s: stop after that many displayed sets or seconds (None: no limit). out: the
     ``--out`` folder whose free space is checked every second for ``frame_bytes``.
-    plate_bgr: the colour of the waiting card shown before the first set.
+    plate_bgr: the color of the waiting card shown before the first set.
     """
 
     def __init__(self, buffer: DualBuffer, renderer: ReliefDrawer, viewer: Any,

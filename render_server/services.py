@@ -58,7 +58,7 @@ class ServerOptions:
 
 
 def load_plate(scene: SceneConfig) -> tuple[int, int, int] | np.ndarray:
-    """The background that replaces the blue screen: the scene's plate image, or its colour."""
+    """The background that replaces the blue screen: the scene's plate image, or its color."""
     path = scene.background.plate_image
     if path is None:
         return scene.background.plate_bgr
@@ -164,7 +164,7 @@ class FaceCache:
         faces = []
         for pair in self.scene.pairs:
             rig = self.rig(pair.face, w, h)
-            faces.append(FaceTexture(camera=rig.rect_left, colour=np.zeros((h, w, 3), np.uint8),
+            faces.append(FaceTexture(camera=rig.rect_left, color=np.zeros((h, w, 3), np.uint8),
                                      alpha=np.ones((h, w), np.uint8),
                                      height01=np.full((h, w), 0.5, np.float32),
                                      face=pair.face, box=self.scene.box))

@@ -4,7 +4,7 @@ Query parameters: ``width``, ``height``, ``fps`` (requested mode; the scene's va
 the default), ``fourcc`` (e.g. MJPG, YUYV), ``exposure`` (V4L2 ``exposure_time_absolute``
 units of 100 us; without it the current exposure is kept), ``buffers`` (driver buffer count).
 Auto exposure is always switched off so both cameras of a pair keep the same exposure and
-the matte's background colour does not drift. Timestamps are the V4L2 buffer timestamps
+the matte's background color does not drift. Timestamps are the V4L2 buffer timestamps
 (CLOCK_MONOTONIC, read through CAP_PROP_POS_MSEC) where the driver gives them, else the
 time the frame reached us.
 """

@@ -21,7 +21,7 @@ from common.errors import ConfigError, RecordingError
 
 def _read(path: str, what: str) -> np.ndarray:
     """The image of option ``--what``; a ConfigError naming the file and the option when it
-    is missing, cannot be decoded, or is not a grey / colour image."""
+    is missing, cannot be decoded, or is not a grey / color image."""
     p = Path(path)
     key = f"--{what}"
     if not p.is_file():
@@ -41,7 +41,7 @@ def _read(path: str, what: str) -> np.ndarray:
                               hint="use PNG / JPEG / TIFF / .npy")
     if not isinstance(img, np.ndarray) or img.ndim not in (2, 3) or img.dtype == np.bool_ \
             or not (np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)):
-        raise ConfigError(f"{what} image is not a grey or colour image (shape "
+        raise ConfigError(f"{what} image is not a grey or color image (shape "
                           f"{getattr(img, 'shape', None)}, dtype {getattr(img, 'dtype', None)})",
                           file=str(p), key=key,
                           hint="give an (H, W) or (H, W, 3) array of integer or float pixels")
@@ -65,7 +65,7 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--mask", help="optional silhouette image (non-zero = object)")
     ap.add_argument("--postprocess", action="store_true",
                     help="remove specks/spikes, fill holes, smooth inside the mask")
-    ap.add_argument("--preview", help="optional colour-mapped PNG of the disparity")
+    ap.add_argument("--preview", help="optional color-mapped PNG of the disparity")
     args = ap.parse_args(list(argv))
 
     left = _read(args.left, "left")

@@ -1,6 +1,6 @@
 """Input images of the stereo core: checked, converted to grey float32, non-finite filled.
 
-``match()`` accepts grey or colour uint8 / uint16 / float images on the 0-255 scale; the
+``match()`` accepts grey or color uint8 / uint16 / float images on the 0-255 scale; the
 matchers work on grey float32. A non-finite float pixel has no measurement: it is filled
 from its finite neighbours (so it spoils only itself, not every filter window around it)
 and reported in a mask, so the matcher can mark it invalid. Only the region a match reads

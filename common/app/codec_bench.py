@@ -1,14 +1,14 @@
 """``relief bench codec``: sizes, speed and fidelity of the pair-frame codecs.
 
 Encodes and decodes realistic pair-frames (the synthetic walker's rectified left view of
-the front pair: colour, silhouette and exact relief height) at 256x256 and 720x576 with
+the front pair: color, silhouette and exact relief height) at 256x256 and 720x576 with
 every depth coder (raw, zstd levels, lz4, left/gradient prediction, RVL, 12 and 16 bit)
 and several JPEG qualities / background fills, against OpenCV's lossless 16-bit PNG as
-the in-run baseline. A record is one whole pair-frame as it goes on the wire (colour +
+the in-run baseline. A record is one whole pair-frame as it goes on the wire (color +
 mask + depth payloads and the msgpack header): bytes, encode / decode ms, the depth
 quantisation error (height error x ``--px-per-height``: disparity px per unit of relief
 height; default 30 = a 1 m deep box at ~30 px disparity per metre, which matches the
-default scene's front pair at 720x576, fitted value 28.7) and colour PSNR inside the
+default scene's front pair at 720x576, fitted value 28.7) and color PSNR inside the
 silhouette. The budget is 100 kB per pair-frame (5 pairs x 25 fps in 100 Mbit/s).
 
 Each size is measured twice (``depth`` in every record): on the scene's exact relief
@@ -16,7 +16,7 @@ Each size is measured twice (``depth`` in every record): on the scene's exact re
 ``relief record --depth estimated`` through the real client chain, decoded from its packets
 and coded again with every variant). Estimated depth is noisier and its silhouette rougher,
 so it costs more bytes; that is the figure the 100 kB budget is about. The estimated
-frames' colour was JPEG-coded once already by the client, so their ``color_psnr_db`` is a
+frames' color was JPEG-coded once already by the client, so their ``color_psnr_db`` is a
 second-generation figure; their ``depth_max_err_px`` is the codec's error on the estimate
 (what quantisation adds to the matcher's own error).
 """
@@ -204,7 +204,7 @@ def depth_variants(quick: bool) -> list[DepthCodec]:
     return out
 
 
-def colour_variants(quick: bool) -> list[tuple[int, codecs.Fill]]:
+def color_variants(quick: bool) -> list[tuple[int, codecs.Fill]]:
     out: list[tuple[int, codecs.Fill]] = [(80, "smear"), (90, "smear"), (95, "smear"),
                                           (90, "mean"), (90, "none")]
     if not quick:
@@ -225,7 +225,7 @@ def run(sizes: Sequence[tuple[int, int]], frames_per_size: int, repeats: int, qu
             frames += estimated_frames(width, height, frames_per_size)
         jobs: list[tuple[int, codecs.Fill, DepthCodec]] = \
             [(default_quality, "smear", d) for d in depth_variants(quick)] + \
-            [(q, f, codecs.DEFAULT_DEPTH_CODEC) for q, f in colour_variants(quick)
+            [(q, f, codecs.DEFAULT_DEPTH_CODEC) for q, f in color_variants(quick)
              if (q, f) != (default_quality, "smear")]
         for fi, frame in enumerate(frames):
             base = png16_baseline(frame, repeats)
@@ -243,7 +243,7 @@ def run(sizes: Sequence[tuple[int, int]], frames_per_size: int, repeats: int, qu
 
 
 def summarise(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Median over frames per (size, colour codec, depth codec)."""
+    """Median over frames per (size, color codec, depth codec)."""
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for r in results:
         groups.setdefault((r["width"], r["height"], r["depth"], r["codec_color"],

@@ -177,7 +177,7 @@ def _summary(stats: dict[str, Any], pairs: Sequence[PairConfig], out: Path,
 def shows_object(png: Path, plate_bgr: tuple[int, int, int], *, min_share: float = 0.002,
                  tolerance: int = 30) -> bool:
     """Whether a saved frame shows anything but the plate: at least ``min_share`` of the
-    pixels outside the HUD corner (top-left quarter) differ from the plate colour."""
+    pixels outside the HUD corner (top-left quarter) differ from the plate color."""
     import cv2
     import numpy as np
     img = cv2.imread(str(png), cv2.IMREAD_COLOR)

@@ -2,9 +2,9 @@
 
 ``relief export REC... --format ply|glb|mcap|mkv --out DIR [--frames A:B]`` reads one
 recording per pair (:mod:`common.export.take`: frame sets by trigger index, the scene's
-geometry) and hands every frame set to one exporter: ``ply`` (a fused coloured point cloud
+geometry) and hands every frame set to one exporter: ``ply`` (a fused colored point cloud
 per set), ``glb`` (each face's relief as a textured mesh per set), ``mcap`` (the take with
-the Foxglove schemas) or ``mkv`` (per pair, colour + lossless 16-bit depth). All of them
+the Foxglove schemas) or ``mkv`` (per pair, color + lossless 16-bit depth). All of them
 take their points from ``common.points``. :func:`export_take` is the one loop; a bad record
 ends it with the reader's typed error after the exporter has closed its files.
 """

@@ -15,7 +15,7 @@ def main(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="relief export",
         description="Export a take (one recording per pair) for other tools: ply point clouds, "
-                    "glb meshes, an mcap for Foxglove, or per-pair mkv (colour + 16-bit "
+                    "glb meshes, an mcap for Foxglove, or per-pair mkv (color + 16-bit "
                     "depth).")
     parser.add_argument("recordings", nargs="+", metavar="REC", help="one .relrec per pair")
     parser.add_argument("--format", required=True, choices=sorted(FORMATS))

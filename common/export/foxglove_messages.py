@@ -5,11 +5,11 @@ own ``foxglove.Context`` so an export never leaks into a live server in the same
 Per pair ``P`` (frame ``P_camera``, the pair's rectified left camera: x right, y down, z
 forward, as Foxglove expects)::
 
-    /P/colour       foxglove.CompressedImage   JPEG of the full frame (black off the crop)
+    /P/color       foxglove.CompressedImage   JPEG of the full frame (black off the crop)
     /P/depth        foxglove.RawImage          16UC1 camera depth in mm, 0 = none
     /P/calibration  foxglove.CameraCalibration the rectified camera (K, P; no distortion)
     /tf             foxglove.FrameTransforms   world -> every P_camera (the rig)
-    /points         foxglove.PointCloud        the fused coloured cloud in world metres
+    /points         foxglove.PointCloud        the fused colored cloud in world metres
 
 all stamped with the capture instants (a frame's own, the set's earliest for ``/tf`` and
 ``/points``). Points come from ``common.points`` (the one height -> world conversion), so
@@ -45,7 +45,7 @@ def camera_frame_id(pair: str) -> str:
 
 @dataclass(frozen=True)
 class PairView:
-    """What the topics need of one pair-frame: its camera, colour and points."""
+    """What the topics need of one pair-frame: its camera, color and points."""
 
     pair: str
     camera: PinholeCamera
@@ -59,12 +59,12 @@ def _stamp(ns: int) -> object:
     return Timestamp(sec=int(ns // 1_000_000_000), nsec=int(ns % 1_000_000_000))
 
 
-def packed_cloud(points_m: NDArray[np.float32], colours_rgb: NDArray[np.uint8]) -> bytes:
+def packed_cloud(points_m: NDArray[np.float32], colors_rgb: NDArray[np.uint8]) -> bytes:
     """The /points payload: POINT_DTYPE records, alpha 255."""
     rec = np.empty(len(points_m), POINT_DTYPE)
     rec["x"], rec["y"], rec["z"] = points_m[:, 0], points_m[:, 1], points_m[:, 2]
-    rec["red"], rec["green"], rec["blue"] = colours_rgb[:, 0], colours_rgb[:, 1], \
-        colours_rgb[:, 2]
+    rec["red"], rec["green"], rec["blue"] = colors_rgb[:, 0], colors_rgb[:, 1], \
+        colors_rgb[:, 2]
     rec["alpha"] = 255
     return rec.tobytes()
 
@@ -82,7 +82,7 @@ class FoxgloveTopics:
         )
         self.pairs = list(pairs)
         self.jpeg_quality = jpeg_quality
-        self.colour = {p: CompressedImageChannel(f"/{p}/colour", context=context)
+        self.color = {p: CompressedImageChannel(f"/{p}/color", context=context)
                        for p in self.pairs}
         self.depth = {p: RawImageChannel(f"/{p}/depth", context=context) for p in self.pairs}
         self.calibration = {p: CameraCalibrationChannel(f"/{p}/calibration", context=context)
@@ -92,7 +92,7 @@ class FoxgloveTopics:
         self.messages = 0
 
     def channels(self) -> list[object]:
-        return [*self.colour.values(), *self.depth.values(), *self.calibration.values(),
+        return [*self.color.values(), *self.depth.values(), *self.calibration.values(),
                 self.tf, self.points]
 
     def wanted(self) -> bool:
@@ -132,11 +132,11 @@ class FoxgloveTopics:
                                                           z=float(q[2]), w=float(q[3]))))
         return FrameTransforms(transforms=out)
 
-    def colour_message(self, view: PairView) -> object:
+    def color_message(self, view: PairView) -> object:
         from foxglove.messages import CompressedImage
         ok, jpg = cv2.imencode(".jpg", view.bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         if not ok:
-            raise CodecError(f"pair '{view.pair}': JPEG encoding of the colour failed")
+            raise CodecError(f"pair '{view.pair}': JPEG encoding of the color failed")
         return CompressedImage(timestamp=_stamp(view.capture_ns),
                                frame_id=camera_frame_id(view.pair), data=jpg.tobytes(),
                                format="jpeg")
@@ -150,7 +150,7 @@ class FoxgloveTopics:
                         width=w, height=h, encoding="16UC1", step=2 * w, data=mm.tobytes())
 
     @staticmethod
-    def cloud_message(points_m: NDArray[np.float32], colours_rgb: NDArray[np.uint8],
+    def cloud_message(points_m: NDArray[np.float32], colors_rgb: NDArray[np.uint8],
                       ns: int) -> object:
         from foxglove.messages import (
             PackedElementField,
@@ -168,7 +168,7 @@ class FoxgloveTopics:
                           pose=Pose(position=Vector3(x=0.0, y=0.0, z=0.0),
                                     orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
                           point_stride=POINT_DTYPE.itemsize, fields=fields,
-                          data=packed_cloud(points_m, colours_rgb))
+                          data=packed_cloud(points_m, colors_rgb))
 
     # ---------------------------------------------------------------- one frame set
     def publish(self, views: Sequence[PairView]) -> int:
@@ -181,16 +181,16 @@ class FoxgloveTopics:
                     log_time=ns)
         n += 1
         for v in views:
-            if v.pair not in self.colour:
+            if v.pair not in self.color:
                 continue
             self.calibration[v.pair].log(self.calibration_message(v.pair, v.camera,
                                                                   v.capture_ns),
                                          log_time=v.capture_ns)
-            self.colour[v.pair].log(self.colour_message(v), log_time=v.capture_ns)
+            self.color[v.pair].log(self.color_message(v), log_time=v.capture_ns)
             self.depth[v.pair].log(self.depth_message(v), log_time=v.capture_ns)
             n += 3
         pts = np.concatenate([v.points.points_m for v in views])
-        rgb = np.concatenate([v.points.colours_rgb for v in views])
+        rgb = np.concatenate([v.points.colors_rgb for v in views])
         self.points.log(self.cloud_message(pts, rgb, ns), log_time=ns)
         n += 1
         self.messages += n

@@ -3,7 +3,7 @@
 Per frame set one binary glTF 2.0 file (written through ``trimesh``) with one mesh node per
 pair, named after it: the relief's points (``common.points``) on a grid of every ``step``-th
 pixel become vertices in world metres, neighbouring grid cells become triangles facing the
-camera, textured with the pair's colour crop (JPEG) at the pixels the vertices came from.
+camera, textured with the pair's color crop (JPEG) at the pixels the vertices came from.
 Cells with an invalid height or off the silhouette are left out, and so is a triangle that
 spans more than ``max_jump_m`` of camera depth (an occlusion edge, not a surface).
 """

@@ -2,7 +2,7 @@
 
 Written through ``foxglove-sdk`` (protobuf-encoded ``foxglove.*`` schemas, zstd chunks) on a
 context of its own, with the topics of :mod:`common.export.foxglove_messages` (every pair's
-colour, 16-bit depth and calibration, the rig's transforms and the fused point cloud) on the
+color, 16-bit depth and calibration, the rig's transforms and the fused point cloud) on the
 capture timestamps, so Foxglove plays the take back as it was captured. The file's metadata
 names the scene and pairs; each pair's calibration (physical and rectified cameras) is
 attached as JSON. Closing the writer in every case leaves a valid file ending at the last

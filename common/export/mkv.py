@@ -1,10 +1,10 @@
-"""``relief export --format mkv``: per pair, a Matroska file with a colour and a depth track.
+"""``relief export --format mkv``: per pair, a Matroska file with a color and a depth track.
 
-Track 0 is the pair's rectified left colour (H.264, libx264 CRF 18), track 1 its camera depth
+Track 0 is the pair's rectified left color (H.264, libx264 CRF 18), track 1 its camera depth
 as FFV1 ``gray16le`` (lossless: millimetres of camera z, 0 = no depth, the depth convention of
 Kinect-style tools, ``common.points.depth_image_mm``), both at the scene's frame rate with one
 video frame per exported frame set, so frame k of every pair's file is frame set k. A set the
-pair missed repeats its last colour with an empty depth (``frames.json`` says which). Two
+pair missed repeats its last color with an empty depth (``frames.json`` says which). Two
 attachments (``application/json``): ``calibration.json`` (physical and rectified cameras) and
 ``frames.json`` (trigger index and capture instant of every video frame).
 
@@ -94,10 +94,10 @@ class _PairTrack:
         size = f"{self.width}x{self.height}"
         even = self.width % 2 == 0 and self.height % 2 == 0
         raw = ["-f", "rawvideo", "-s", size, "-framerate", fps]
-        self.colour = _Encoder([*raw, "-pix_fmt", "bgr24", "-i", "pipe:0",
+        self.color = _Encoder([*raw, "-pix_fmt", "bgr24", "-i", "pipe:0",
                                 "-c:v", "libx264", "-preset", "veryfast", "-crf", "18",
                                 "-pix_fmt", "yuv420p" if even else "yuv444p", "-threads", "1"],
-                               tmp / f"{self.pair}_colour.mkv", tmp / f"{self.pair}_colour.log")
+                               tmp / f"{self.pair}_color.mkv", tmp / f"{self.pair}_color.log")
         self.depth = _Encoder([*raw, "-pix_fmt", "gray16le", "-i", "pipe:0",
                                "-c:v", "ffv1", "-level", "3", "-g", "1", "-threads", "1"],
                               tmp / f"{self.pair}_depth.mkv", tmp / f"{self.pair}_depth.log")
@@ -111,13 +111,13 @@ class _PairTrack:
                                  f"{frame.trigger_index} ({frame.camera.width}x"
                                  f"{frame.camera.height}, was {self.width}x{self.height})")
         self.last_bgr = frame.image.bgr
-        self.colour.write(frame.image.bgr)
+        self.color.write(frame.image.bgr)
         self.depth.write(depth_image_mm(frame.points, self.width, self.height))
         self.frames.append({"position": fs.index, "trigger_index": frame.trigger_index,
                             "capture_ns": frame.capture_ns, "present": True})
 
     def missing(self, position: int, trigger_index: int) -> None:
-        self.colour.write(self.last_bgr)
+        self.color.write(self.last_bgr)
         self.depth.write(self.empty_depth)
         self.frames.append({"position": position, "trigger_index": trigger_index,
                             "capture_ns": None, "present": False})
@@ -157,7 +157,7 @@ class MkvExporter(Exporter):
         try:
             for track in self.tracks.values():
                 try:
-                    track.colour.close()
+                    track.color.close()
                     track.depth.close()
                     self._mux(track)
                 except ReliefError as exc:
@@ -176,9 +176,9 @@ class MkvExporter(Exporter):
         out = self.out / f"{track.pair}.mkv"
         part = out.with_name(out.name + ".part")
         cmd = [ffmpeg_path(), "-hide_banner", "-loglevel", "error", "-y",
-               "-i", str(track.colour.out), "-i", str(track.depth.out),
+               "-i", str(track.color.out), "-i", str(track.depth.out),
                "-map", "0:v:0", "-map", "1:v:0", "-c", "copy",
-               "-metadata:s:v:0", "title=colour", "-metadata:s:v:1", "title=depth_mm",
+               "-metadata:s:v:0", "title=color", "-metadata:s:v:1", "title=depth_mm",
                "-attach", str(calib), "-metadata:s:t:0", "mimetype=application/json",
                "-attach", str(frames), "-metadata:s:t:1", "mimetype=application/json",
                "-f", "matroska", str(part)]

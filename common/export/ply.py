@@ -1,4 +1,4 @@
-"""``relief export --format ply``: one coloured point cloud per frame set, in world metres.
+"""``relief export --format ply``: one colored point cloud per frame set, in world metres.
 
 Every pair's points (``common.points``: the silhouette pixels with a known relief height,
 lifted to the world) fused into one binary little-endian PLY per frame set, written with
@@ -21,11 +21,11 @@ VERTEX_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1")
                          ("green", "u1"), ("blue", "u1")])
 
 
-def ply_bytes(points_m: np.ndarray, colours_rgb: np.ndarray, comments: list[str]) -> bytes:
-    """A binary PLY of (N, 3) float32 points with (N, 3) uint8 RGB colours."""
+def ply_bytes(points_m: np.ndarray, colors_rgb: np.ndarray, comments: list[str]) -> bytes:
+    """A binary PLY of (N, 3) float32 points with (N, 3) uint8 RGB colors."""
     v = np.empty(len(points_m), VERTEX_DTYPE)
     v["x"], v["y"], v["z"] = points_m[:, 0], points_m[:, 1], points_m[:, 2]
-    v["red"], v["green"], v["blue"] = colours_rgb[:, 0], colours_rgb[:, 1], colours_rgb[:, 2]
+    v["red"], v["green"], v["blue"] = colors_rgb[:, 0], colors_rgb[:, 1], colors_rgb[:, 2]
     buf = io.BytesIO()
     PlyData([PlyElement.describe(v, "vertex")], text=False, byte_order="<",
             comments=comments).write(buf)

@@ -56,7 +56,7 @@ class PairFrame:
 
     @cached_property
     def points(self) -> PairPoints:
-        """Coloured world points of the frame (``common.points.pair_points``), once."""
+        """Colored world points of the frame (``common.points.pair_points``), once."""
         img = self.image
         return pair_points(self.camera, img.bgr, img.mask, img.height01, self.rig.box,
                            self.pair)
@@ -82,7 +82,7 @@ class FrameSet:
         if not parts:
             return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
         return (np.concatenate([p.points_m for p in parts]),
-                np.concatenate([p.colours_rgb for p in parts]))
+                np.concatenate([p.colors_rgb for p in parts]))
 
 
 @dataclass

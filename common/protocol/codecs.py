@@ -1,4 +1,4 @@
-"""Payload codecs for one pair-frame: colour (JPEG), silhouette (1-bit) and relief depth.
+"""Payload codecs for one pair-frame: color (JPEG), silhouette (1-bit) and relief depth.
 
 The capture client encodes what it streams with these functions and the render server
 decodes with them (off the event loop). Only the silhouette's bounding box (the *crop*)
@@ -7,10 +7,10 @@ on them. Every payload is self-describing: a 10-byte header followed by the body
 
     offset size  field
     0      2     magic b"RP"
-    2      1     kind: b"C" colour, b"M" mask, b"D" depth
+    2      1     kind: b"C" color, b"M" mask, b"D" depth
     3      1     coder: 0 raw, 1 zstd, 2 lz4, 3 jpeg, 4 rvl (nibble varint, numpy)
     4      1     predictor (depth): 0 none, 1 left, 2 gradient (left + up - upleft)
-    5      1     bits per sample: colour 8, mask 1, depth 12 or 16
+    5      1     bits per sample: color 8, mask 1, depth 12 or 16
     6      2     width  (uint16, little endian)
     8      2     height (uint16, little endian)
 
@@ -41,7 +41,7 @@ HEADER = struct.Struct("<2scBBBHH")
 MAGIC = b"RP"
 
 KIND_COLOR, KIND_MASK, KIND_DEPTH = b"C", b"M", b"D"
-_KIND_NAMES = {KIND_COLOR: "colour", KIND_MASK: "mask", KIND_DEPTH: "depth"}
+_KIND_NAMES = {KIND_COLOR: "color", KIND_MASK: "mask", KIND_DEPTH: "depth"}
 
 CODER_RAW, CODER_ZSTD, CODER_LZ4, CODER_JPEG, CODER_RVL = 0, 1, 2, 3, 4
 CODER_NAMES = {CODER_RAW: "raw", CODER_ZSTD: "zstd", CODER_LZ4: "lz4", CODER_JPEG: "jpeg",
@@ -90,7 +90,7 @@ DEFAULT_DEPTH_CODEC = DepthCodec()
 class PayloadInfo:
     """The decoded 10-byte payload header."""
 
-    kind: str          # 'colour' | 'mask' | 'depth'
+    kind: str          # 'color' | 'mask' | 'depth'
     coder: str
     predictor: str
     bits: int
@@ -100,7 +100,7 @@ class PayloadInfo:
     @property
     def codec(self) -> str:
         """Codec id as carried in the wire header, e.g. 'jpeg', 'bits-zstd', 'q16-grad-zstd'."""
-        if self.kind == "colour":
+        if self.kind == "color":
             return self.coder
         if self.kind == "mask":
             return f"bits-{self.coder}"
@@ -200,13 +200,13 @@ def _lz4() -> Any:
     return lz4_block
 
 
-# --------------------------------------------------------------------------------------- colour
+# --------------------------------------------------------------------------------------- color
 
 def fill_background(bgr: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_],
                     fill: Fill = "smear") -> npt.NDArray[np.uint8]:
     """Replace background pixels so JPEG spends ~nothing on them and does not ring into
-    the silhouette edge. 'smear' pushes nearby foreground colour outwards (normalised box
-    blur at 1/4 resolution), 'mean' uses the mean foreground colour, 'none' leaves them."""
+    the silhouette edge. 'smear' pushes nearby foreground color outwards (normalised box
+    blur at 1/4 resolution), 'mean' uses the mean foreground color, 'none' leaves them."""
     if fill == "none":
         return bgr
     m8 = mask.astype(np.uint8)
@@ -241,7 +241,7 @@ def encode_color(bgr: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_] | None 
     """JPEG-code a BGR uint8 (H, W, 3) image; ``mask`` (bool, H x W) marks the object and the
     rest is filled (see :func:`fill_background`). 0x0 images give a header-only payload."""
     if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[2] != 3:
-        raise CodecError(f"colour must be uint8 (H, W, 3), got {bgr.dtype} {bgr.shape}")
+        raise CodecError(f"color must be uint8 (H, W, 3), got {bgr.dtype} {bgr.shape}")
     if not 1 <= quality <= 100:
         raise CodecError(f"JPEG quality {quality} outside 1..100")
     height, width = bgr.shape[:2]
@@ -261,7 +261,7 @@ def jpeg_size(data: bytes | memoryview) -> tuple[int, int, int]:
     """(width, height, components) from a JPEG's SOF marker, without decoding pixels."""
     mv = memoryview(data)
     if len(mv) < 4 or mv[0] != 0xFF or mv[1] != 0xD8:
-        raise CodecError("colour body is not a JPEG (no SOI marker)")
+        raise CodecError("color body is not a JPEG (no SOI marker)")
     pos = 2
     while pos + 4 <= len(mv):
         if mv[pos] != 0xFF:
@@ -290,16 +290,16 @@ def decode_color(payload: bytes | memoryview, *,
     """Inverse of :func:`encode_color`: BGR uint8 (H, W, 3)."""
     info = peek(payload, expect=KIND_COLOR, limits=limits)
     if info.coder != "jpeg":
-        raise CodecError(f"colour payload coder {info.coder!r} not supported (only jpeg)")
+        raise CodecError(f"color payload coder {info.coder!r} not supported (only jpeg)")
     body = memoryview(payload)[HEADER.size:]
     if info.width == 0 or info.height == 0:
         if len(body):
-            raise CodecError(f"empty colour payload carries {len(body)} stray bytes")
+            raise CodecError(f"empty color payload carries {len(body)} stray bytes")
         return np.zeros((info.height, info.width, 3), np.uint8)
     w, h, comps = jpeg_size(body)
     if (w, h) != (info.width, info.height) or comps != 3:
         raise CodecError(f"JPEG is {w}x{h} with {comps} components, header says "
-                         f"{info.width}x{info.height} colour")
+                         f"{info.width}x{info.height} color")
     img = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
     if img is None or img.shape != (h, w, 3):
         raise CodecError(f"JPEG of {w}x{h} px is corrupt (OpenCV could not decode it)")
@@ -590,7 +590,7 @@ def encode_frame(bgr: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_],
                  height01: npt.NDArray[np.floating], *, quality: int = 90,
                  depth_codec: DepthCodec = DEFAULT_DEPTH_CODEC, fill: Fill = "smear"
                  ) -> EncodedFrame:
-    """Code only the silhouette's bounding box of a full frame: colour (H, W, 3) uint8,
+    """Code only the silhouette's bounding box of a full frame: color (H, W, 3) uint8,
     mask (H, W) bool, height01 (H, W) float32 in [0, 1] with NaN. Depth outside the
     silhouette is sent as invalid."""
     shape = bgr.shape[:2]
@@ -613,7 +613,7 @@ def decode_frame(frame: EncodedFrame, width: int, height: int, *,
     x, y, w, h = frame.crop
     if x < 0 or y < 0 or w < 0 or h < 0 or x + w > width or y + h > height:
         raise CodecError(f"crop {frame.crop} does not fit a {width}x{height} frame")
-    parts = {"colour": decode_color(frame.color, limits=limits),
+    parts = {"color": decode_color(frame.color, limits=limits),
              "mask": decode_mask(frame.mask, limits=limits),
              "depth": decode_depth(frame.depth, limits=limits)}
     for name, img in parts.items():
@@ -623,7 +623,7 @@ def decode_frame(frame: EncodedFrame, width: int, height: int, *,
     bgr = np.zeros((height, width, 3), np.uint8)
     mask = np.zeros((height, width), bool)
     depth = np.full((height, width), np.nan, np.float32)
-    bgr[y:y + h, x:x + w] = parts["colour"]
+    bgr[y:y + h, x:x + w] = parts["color"]
     mask[y:y + h, x:x + w] = parts["mask"]
     depth[y:y + h, x:x + w] = parts["depth"]
     return DecodedFrame(bgr, mask, depth, frame.crop)

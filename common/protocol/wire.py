@@ -12,7 +12,7 @@ are ``time.time_ns()`` wall-clock nanoseconds (latency = display_ns - capture_ns
 
 Messages, with their header fields after ``v`` and ``type``, in wire order::
 
-    frame (4 parts: header, colour, mask, depth)
+    frame (4 parts: header, color, mask, depth)
         pair: str                  box face: front, right, back, left or top
         trigger_index: int         trigger pulse / software tick the frame belongs to
         capture_ns: int
@@ -21,7 +21,7 @@ Messages, with their header fields after ``v`` and ``type``, in wire order::
         width: int                 full frame size, px
         height: int
         crop: [int, int, int, int] x, y, w, h of the coded region inside the frame
-        codecs: [str, str, str]    codec ids of the colour, mask and depth payloads
+        codecs: [str, str, str]    codec ids of the color, mask and depth payloads
     tick (1 part)
         frame_index: int           global frame index of a software trigger
         server_ns: int
@@ -39,7 +39,7 @@ Messages, with their header fields after ``v`` and ``type``, in wire order::
         counters: {str: int | float}
 
 ``frame`` (client -> server): one pair-frame; ``crop`` is the silhouette's bounding box;
-parts 1-3 are the colour, mask and depth payloads of ``common.protocol.codecs``, each w x h, and
+parts 1-3 are the color, mask and depth payloads of ``common.protocol.codecs``, each w x h, and
 ``codecs`` names their codecs (e.g. "jpeg", "bits-zstd", "q16-grad-zstd"), which
 must agree with the payloads' own headers. ``tick`` (server -> clients, PUB): the global
 frame index of a software trigger and the server clock. ``hello`` (client -> server, once
@@ -182,7 +182,7 @@ class FramePacket:
     the crop."""
 
     TYPE: ClassVar[str] = "frame"
-    PAYLOADS: ClassVar[tuple[str, str, str]] = ("colour", "mask", "depth")
+    PAYLOADS: ClassVar[tuple[str, str, str]] = ("color", "mask", "depth")
 
     pair: str
     trigger_index: int
@@ -209,7 +209,7 @@ class FramePacket:
                    enc.color, enc.mask, enc.depth)
 
     def decode(self, limits: codecs.CodecLimits = codecs.DEFAULT_LIMITS) -> codecs.DecodedFrame:
-        """Full-frame colour, mask and height (CPU work: run it off the event loop)."""
+        """Full-frame color, mask and height (CPU work: run it off the event loop)."""
         enc = codecs.EncodedFrame(self.crop, self.color, self.mask, self.depth)
         return codecs.decode_frame(enc, self.width, self.height, limits=limits)
 
@@ -233,7 +233,7 @@ class FramePacket:
 
     @classmethod
     def _from(cls, f: _Fields, parts: Sequence[memoryview]) -> FramePacket:
-        _expect_parts(f.kind, parts, 4, "header, colour, mask, depth")
+        _expect_parts(f.kind, parts, 4, "header, color, mask, depth")
         pair = f.str("pair", FACES)
         trigger_index = f.int("trigger_index")
         capture_ns = f.int("capture_ns")

@@ -2,7 +2,7 @@
 
 The thesis tuned its matcher on scenes rendered with exact depth; this package does the
 same in code. ``WalkerScene.render(camera, time_s)`` ray-casts the figure through any
-pinhole camera and returns exact colour, depth, silhouette and surface points
+pinhole camera and returns exact color, depth, silhouette and surface points
 (``SynthView``); ``HARD_CASES`` names the numerically hard situations of DESIGN.md, of
 which ``RENDER_CASES`` come from the renderer and ``IMAGE_CASES`` from
 ``apply_image_case`` applied to a rendered pair.

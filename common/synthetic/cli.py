@@ -4,7 +4,7 @@ For every frame and camera pair it renders the rectified stereo pair with exact 
 truth (common.synthetic.groundtruth) and writes::
 
     DIR/calibration.json                  every pair's cameras, rectification and range
-    DIR/<pair>/NNNN_left.png, _right.png  rectified colour (BGR PNG)
+    DIR/<pair>/NNNN_left.png, _right.png  rectified color (BGR PNG)
     DIR/<pair>/NNNN_disparity.npy         float32 px, x_right = x_left - d, NaN = no object
     DIR/<pair>/NNNN_depth_mm.npy          float32 rectified-left z in mm, NaN = no object
     DIR/<pair>/NNNN_silhouette.png        255 = object

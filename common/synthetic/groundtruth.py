@@ -112,7 +112,7 @@ def _dv_frame(walker: WalkerScene, cam: PinholeCamera, time_s: float, model: DvC
               ) -> NDArray[np.uint8]:
     def radiance(c: PinholeCamera, t: float) -> NDArray[np.float32]:
         return walker.render_radiance(c, t, hard_case=hard_case, anchor_camera=anchor,
-                                      colour=False)[0]
+                                      color=False)[0]
     rng = frame_rng(walker.seed, cam, time_s, salt) if noise else None
     frame, _stats = capture(radiance, cam, time_s, model, response, rng, first=first)
     return frame
@@ -131,7 +131,7 @@ def camera_frames(scene: SceneConfig, pair_name: str, time_s: float, *,
     _name, model = resolve_camera(look, camera)
     if model is None:
         return tuple(walker.render(cam, time_s, hard_case=hard_case, noise=noise,  # type: ignore[return-value]
-                                   anchor_camera=rig.left).colour
+                                   anchor_camera=rig.left).color
                      for cam in (rig.left, rig.right))
     responses = pair_responses(walker.seed, pair_name, model)
     return tuple(_dv_frame(walker, cam, time_s, model, resp, hard_case=hard_case,  # type: ignore[return-value]
@@ -162,7 +162,7 @@ def stereo_sample(scene: SceneConfig, pair_name: str, time_s: float, *,
                            anchor_camera=rig.rect_left)
         rv = walker.render(rig.rect_right, time_s, hard_case=render_case, noise=noise,
                            anchor_camera=rig.rect_left)
-        left, right = lv.colour, rv.colour
+        left, right = lv.color, rv.color
     else:
         responses = pair_responses(walker.seed, pair_name, model)
         images = []
@@ -170,7 +170,7 @@ def stereo_sample(scene: SceneConfig, pair_name: str, time_s: float, *,
         for cam, resp, side in ((rig.rect_left, responses[0], "left"),
                                 (rig.rect_right, responses[1], "right")):
             radiance, view = walker.render_radiance(cam, time_s, hard_case=render_case,
-                                                    anchor_camera=rig.rect_left, colour=False)
+                                                    anchor_camera=rig.rect_left, color=False)
             views.append(view)
             images.append(_dv_frame(walker, cam, time_s, model, resp, hard_case=render_case,
                                     anchor=rig.rect_left, noise=noise, salt=side,

@@ -3,7 +3,7 @@
 A look is what a person brings to the studio and how it is lit: the garment style of each
 material (``texture.GARMENT_STYLES``), sleeves and trouser length, hair, cloth folds, soft
 or hard and specular light, the screen's unevenness, wrinkles and blue spill. Each look is
-a set of ``SceneOptions`` overrides; the walker's seed then picks the colours within each
+a set of ``SceneOptions`` overrides; the walker's seed then picks the colors within each
 style, so one look with several seeds is several people. ``camouflage`` is the original
 procedural texture, kept as one look of several.
 
@@ -105,7 +105,7 @@ LOOKS: dict[str, Look] = {look.name: look for look in (
 TUNING_LOOKS: tuple[str, ...] = ("camouflage", "tee_jeans", "pinstripe_suit", "flannel_check",
                                  "tank_top")
 EVAL_LOOKS: tuple[str, ...] = ("polo_chinos", "breton_stripes", "double_denim", "check_shorts")
-#: walker seeds (colours, noise, camera gains); scene files use seed 0, a tuning seed
+#: walker seeds (colors, noise, camera gains); scene files use seed 0, a tuning seed
 TUNING_SEEDS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7)
 EVAL_SEEDS: tuple[int, ...] = (1001, 1002, 1003, 1004, 1005, 1006, 1007, 1008)
 

@@ -186,7 +186,7 @@ def _sample_rows(tex: F32, col: F64, rows: NDArray[np.intp]) -> F64:
 
 def _render(layers: list[_Layer], w: int, h: int, view: str
             ) -> tuple[F64, NDArray[np.int8], F64]:
-    """Colour (H, W, 3) float64, layer id and disparity of what ``view`` sees at each pixel
+    """Color (H, W, 3) float64, layer id and disparity of what ``view`` sees at each pixel
     centre (z-buffer on disparity: a nearer plane has the larger disparity)."""
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     best = np.full((h, w), -np.inf)
@@ -199,13 +199,13 @@ def _render(layers: list[_Layer], w: int, h: int, view: str
         best[win] = d[win]
         lid[win] = k
         us.append(u)
-    colour = np.zeros((h, w, 3), np.float64)
+    color = np.zeros((h, w, 3), np.float64)
     for k, layer in enumerate(layers):
         sel = lid == k
         if sel.any():
             ys = np.nonzero(sel)[0].astype(np.intp)
-            colour[sel] = _sample_rows(layer.texture, us[k][sel] + layer.margin, ys)
-    return colour, lid, best
+            color[sel] = _sample_rows(layer.texture, us[k][sel] + layer.margin, ys)
+    return color, lid, best
 
 
 def _occluded(layers: list[_Layer], lid: NDArray[np.int8], disp: F64, w: int) -> BoolArray:
@@ -245,7 +245,7 @@ def _photo_texture(photo: F32, h: int, wc: int, rng: np.random.Generator, *,
 
 
 def _cloth_texture(h: int, wc: int, margin: int, rng: np.random.Generator) -> F32:
-    """Plain fabric: one colour, smooth shading with a few soft folds, a faint weave."""
+    """Plain fabric: one color, smooth shading with a few soft folds, a faint weave."""
     base = np.array(rng.choice([(150, 60, 40), (60, 140, 170), (90, 90, 160), (170, 170, 170),
                                 (50, 110, 70), (40, 40, 120)]), np.float32)
     base *= rng.uniform(0.85, 1.15)

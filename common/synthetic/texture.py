@@ -1,11 +1,11 @@
 """Solid (3D) procedural textures for the synthetic figure.
 
-Colour is a function of the 3D surface point in a body part's own coordinates, never of
-the pixel, so every camera sees the same colour at the same point (view-consistent stereo
+Color is a function of the 3D surface point in a body part's own coordinates, never of
+the pixel, so every camera sees the same color at the same point (view-consistent stereo
 ground truth) and the pattern moves with the limb. Value noise on an integer lattice
 hashed into a seeded table gives several octaves of blotchy, isotropic detail - good
 texture for a filter-bank matcher in every direction (the ``natural`` camouflage); flat
-colour, a checker and grey clothes give the hard cases. ``garment_albedo`` adds what real
+color, a checker and grey clothes give the hard cases. ``garment_albedo`` adds what real
 people wear to a studio - plain cloth, stripes, pinstripes, checks, denim, skin and hair -
 laid out in arc-length/along-the-bone coordinates so stripes run round a limb or down a
 leg, and band-limited by the pixel footprint (detail finer than about two pixels fades to
@@ -83,21 +83,21 @@ def _smoothstep(e0: float, e1: float, x: F32) -> F32:
     return s * s * (3.0 - 2.0 * s)
 
 
-def albedo(noise: SolidNoise, local_m: F64, colour_a: F64, colour_b: F64,
+def albedo(noise: SolidNoise, local_m: F64, color_a: F64, color_b: F64,
            style: TextureStyle, cell_m: float, octaves: int = 2,
            contrast: float = 2.6) -> F32:
     """Reflectance (N, 3) BGR in [0, 1] at body-coordinate points ``local_m`` (N, 3), metres.
 
-    natural: two cloth colours mixed by coarse noise, times ``octaves`` octaves of fine
+    natural: two cloth colors mixed by coarse noise, times ``octaves`` octaves of fine
     noise (lattices ``cell_m``, ``cell_m / 2`` ...) scaled by ``contrast``;
-    flat: ``colour_a`` only (textureless);
+    flat: ``color_a`` only (textureless);
     repetitive: a periodic checker of period ``2 * cell_m`` in the body's horizontal plane
-    (constant along the limb, so image rows repeat); grey: the luminance of ``colour_a``
+    (constant along the limb, so image rows repeat); grey: the luminance of ``color_a``
     (R = G = B exactly, hue undefined) with mild fine noise.
     """
     n = len(local_m)
-    a = np.asarray(colour_a, dtype=np.float32)
-    b = np.asarray(colour_b, dtype=np.float32)
+    a = np.asarray(color_a, dtype=np.float32)
+    b = np.asarray(color_b, dtype=np.float32)
     if style == "flat":
         return np.broadcast_to(a, (n, 3)).copy()
     if style == "repetitive":
@@ -167,7 +167,7 @@ def _bands(s_m: F64, period_m: float, duty: float, footprint_m: F32) -> F32:
 
 
 def garment_albedo(noise: SolidNoise, style: str, local_m: F64, arc_m: F64, radius_m: float,
-                   offset_m: F64, colour_a: F64, colour_b: F64, footprint_m: F32,
+                   offset_m: F64, color_a: F64, color_b: F64, footprint_m: F32,
                    footprint_y_m: F32 | None = None,
                    footprint_arc_m: F32 | None = None) -> F32:
     """Reflectance (N, 3) BGR in [0, 1] of a garment ``style`` (one of ``GARMENT_STYLES``).
@@ -179,15 +179,15 @@ def garment_albedo(noise: SolidNoise, style: str, local_m: F64, arc_m: F64, radi
     share a pattern); ``footprint_m`` (N,): the surface size of one pixel (m), and
     ``footprint_y_m`` / ``footprint_arc_m`` the same along y / along the arc, where a
     slanted surface packs more pattern into a pixel (default: ``footprint_m``).
-    plain: ``colour_a`` with faint weave and dye variation; stripes: bands of ``colour_b``
-    (2.4 cm period) round the bone axis; pinstripe: thin ``colour_b`` lines 2 cm apart down
-    the bone; check: crossed bands of ``colour_b`` with dark lines (5 cm); denim:
-    ``colour_a`` with streaky slubs along the bone, lighter wear patches and the side
-    seams; skin: ``colour_a`` with soft mottling; hair: ``colour_a`` in strands and clumps
+    plain: ``color_a`` with faint weave and dye variation; stripes: bands of ``color_b``
+    (2.4 cm period) round the bone axis; pinstripe: thin ``color_b`` lines 2 cm apart down
+    the bone; check: crossed bands of ``color_b`` with dark lines (5 cm); denim:
+    ``color_a`` with streaky slubs along the bone, lighter wear patches and the side
+    seams; skin: ``color_a`` with soft mottling; hair: ``color_a`` in strands and clumps
     running along the bone (down the head).
     """
-    a = np.asarray(colour_a, dtype=np.float32)
-    b = np.asarray(colour_b, dtype=np.float32)
+    a = np.asarray(color_a, dtype=np.float32)
+    b = np.asarray(color_b, dtype=np.float32)
     p = local_m + offset_m
 
     def round_period(period_m: float) -> float:

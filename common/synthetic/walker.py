@@ -3,7 +3,7 @@
 ``WalkerScene`` ray-casts the articulated figure of ``figure.py`` (analytic capsule and
 ellipsoid hits, vectorised over the pixels of each part's projected bounding rectangle)
 through any ``PinholeCamera`` - physical, rectified or virtual, any K - and returns exact
-colour, camera depth, silhouette, part ids and world surface points. Shading is
+color, camera depth, silhouette, part ids and world surface points. Shading is
 Lambertian (optionally wrapped, for soft light) under fixed world lights, so stereo ground
 truth is exact; specular highlights (a hard case, or a look's mild sheen on skin) are the
 only view-dependent light. ``SceneOptions`` also dresses the figure: per-material garment
@@ -47,7 +47,7 @@ from common.synthetic.texture import (
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
-# cloth colours (BGR, 0..1) the seed picks from; none is blue, so the key never eats them
+# cloth colors (BGR, 0..1) the seed picks from; none is blue, so the key never eats them
 _SHIRTS = ((0.16, 0.22, 0.78), (0.10, 0.50, 0.88), (0.22, 0.58, 0.25), (0.16, 0.72, 0.82),
            (0.25, 0.18, 0.52), (0.70, 0.74, 0.78))
 _TROUSERS = ((0.12, 0.26, 0.38), (0.30, 0.42, 0.40), (0.20, 0.20, 0.22), (0.35, 0.55, 0.65))
@@ -55,10 +55,10 @@ _SKINS = ((0.55, 0.66, 0.86), (0.38, 0.50, 0.72), (0.25, 0.34, 0.50))
 _SHOES = ((0.10, 0.12, 0.16), (0.30, 0.30, 0.32))
 # grey_black_white_clothes: exact greys (R = G = B), so hue is undefined everywhere
 _GREYS: dict[Material, float] = {"shirt": 0.93, "trousers": 0.06, "skin": 0.5, "shoes": 0.22}
-# garment colours (BGR, 0..1) by style: (first colour choices, second colour choices).
+# garment colors (BGR, 0..1) by style: (first color choices, second color choices).
 # Nothing here lies in the default key's band (hue 200-240 deg with saturation >= 60/255):
 # the denims are washed, grey or black, as a studio would ask of its talent.
-_GARMENT_COLOURS: dict[str, tuple[tuple[tuple[float, float, float], ...],
+_GARMENT_COLORS: dict[str, tuple[tuple[tuple[float, float, float], ...],
                                   tuple[tuple[float, float, float], ...]]] = {
     "plain": (_SHIRTS + ((0.55, 0.70, 0.78), (0.35, 0.50, 0.55), (0.10, 0.10, 0.11),
                          (0.40, 0.40, 0.42), (0.18, 0.28, 0.40), (0.85, 0.87, 0.88)), ()),
@@ -96,7 +96,7 @@ class SceneOptions:
     shadow_strength: float = 0.35              # fraction of floor light the shadow removes
     specular: float = 0.0                      # Blinn-Phong strength (view-dependent)
     shininess: float = 40.0
-    spill: float = 0.0                         # key-coloured rim light (view-dependent)
+    spill: float = 0.0                         # key-colored rim light (view-dependent)
     texture_cell_m: float = 0.035              # fine-noise lattice (m): ~4-8 px at 720x576
     texture_octaves: int = 1                   # fine-noise octaves (cell, cell/2, ...)
     texture_contrast: float = 2.6              # fine-noise amplitude (albedo factor per unit)
@@ -170,13 +170,13 @@ class SceneOptions:
 class SynthView:
     """One exact render of the scene through one camera.
 
-    colour: (H, W, 3) uint8 BGR; depth_m: (H, W) float32 camera z (m), +inf off the
+    color: (H, W, 3) uint8 BGR; depth_m: (H, W) float32 camera z (m), +inf off the
     object; silhouette: (H, W) bool object pixels; part_id: (H, W) int16 index into
     ``PART_NAMES``, -1 off the object; points_m: (H, W, 3) float32 world surface point,
     NaN off the object.
     """
 
-    colour: NDArray[np.uint8]
+    color: NDArray[np.uint8]
     depth_m: F32
     silhouette: NDArray[np.bool_]
     part_id: NDArray[np.int16]
@@ -299,20 +299,20 @@ class WalkerScene:
         for material, choices in (("shirt", _SHIRTS), ("trousers", _TROUSERS),
                                   ("skin", _SKINS), ("shoes", _SHOES)):
             a = np.asarray(choices[int(rng.integers(len(choices)))], dtype=np.float64)
-            # second cloth colour: darker for light cloth, lighter for dark cloth (contrast)
+            # second cloth color: darker for light cloth, lighter for dark cloth (contrast)
             lum = float(a @ [0.114, 0.587, 0.299])
             b = a * 0.8 if material == "skin" else (
                 a * 0.45 + 0.08 if lum > 0.35 else a + (1.0 - a) * 0.3)
             self._palette[material] = (a, b)
         self._part_offsets = rng.uniform(-40.0, 40.0, size=(len(PART_NAMES), 3))
-        # garments and folds draw from their own generators: the original look's colours
+        # garments and folds draw from their own generators: the original look's colors
         # above stay what they were
         self._garments: dict[tuple[Material | str, str], tuple[F64, F64]] = {}
         for material in ("shirt", "trousers", "skin", "shoes", "hair"):
             for style in GARMENT_STYLES:
                 g = np.random.default_rng([self.seed, 0x6A2, zlib.crc32(
                     f"{material}/{style}".encode())])
-                firsts, seconds = _GARMENT_COLOURS[style]
+                firsts, seconds = _GARMENT_COLORS[style]
                 a = np.asarray(firsts[int(g.integers(len(firsts)))], dtype=np.float64)
                 b = np.asarray(seconds[int(g.integers(len(seconds)))], dtype=np.float64) \
                     if seconds else a * 0.5
@@ -431,21 +431,21 @@ class WalkerScene:
         noise (seeded by scene seed, time and camera) after the exact render.
         """
         radiance, view = self.render_radiance(camera, time_s, hard_case=hard_case,
-                                              anchor_camera=anchor_camera, colour=False)
+                                              anchor_camera=anchor_camera, color=False)
         if noise and self.options.noise_sigma > 0:
             rng = self._noise_rng(camera, time_s, hard_case)
             radiance += np.float32(self.options.noise_sigma) * rng.standard_normal(
                 radiance.shape, dtype=np.float32)
         out = np.clip(np.rint(radiance), 0, 255).astype(np.uint8)
-        return replace(view, colour=out)
+        return replace(view, color=out)
 
     def render_radiance(self, camera: PinholeCamera, time_s: float, *,
                         hard_case: str | None = None,
                         anchor_camera: PinholeCamera | None = None,
-                        colour: bool = True) -> tuple[F32, SynthView]:
+                        color: bool = True) -> tuple[F32, SynthView]:
         """The exact, noise-free render: (radiance (H, W, 3) float32 BGR 0..255 before any
-        rounding, the SynthView with its noise-free uint8 colour). A camera model
-        (``dvcamera``) takes the radiance; ``colour=False`` leaves the view's colour empty
+        rounding, the SynthView with its noise-free uint8 color). A camera model
+        (``dvcamera``) takes the radiance; ``color=False`` leaves the view's color empty
         (0 x 0 x 3) for callers that only want the radiance and the geometry."""
         check_case(hard_case, RENDER_CASES, "WalkerScene.render()")
         anchor = anchor_camera if anchor_camera is not None else camera
@@ -498,9 +498,9 @@ class WalkerScene:
                 part_id[ys[sel], xs[sel]] = part.part_id
                 rgb[sel] = self._shade(part, pts[sel], view[sel], footprint[sel], look)
             radiance[ys, xs] = rgb * 255.0
-        shown = np.clip(np.rint(radiance), 0, 255).astype(np.uint8) if colour else \
+        shown = np.clip(np.rint(radiance), 0, 255).astype(np.uint8) if color else \
             np.zeros((0, 0, 3), np.uint8)
-        return radiance, SynthView(colour=shown, depth_m=depth, silhouette=silhouette,
+        return radiance, SynthView(color=shown, depth_m=depth, silhouette=silhouette,
                                    part_id=part_id, points_m=points, time_s=float(time_s),
                                    hard_case=hard_case)
 
@@ -574,7 +574,7 @@ class WalkerScene:
                  + o.fill_light * diffuse(_unit(o.fill_light_dir)))
         rgb = alb * light.astype(np.float32)[:, None]
         if o.screen_spill > 0:
-            # the screen all round and the floor below bounce key colour onto the figure:
+            # the screen all round and the floor below bounce key color onto the figure:
             # diffuse (view-independent), strongest on down- and side-facing surfaces
             ny = n[:, 1].astype(np.float32)
             w_spill = 0.5 * (1.0 - ny * ny) + 0.5 * np.clip(-ny, 0.0, None)
@@ -642,7 +642,7 @@ class WalkerScene:
 
     def _background(self, camera: PinholeCamera, M: F64, eye: F64,
                     parts: tuple[BodyPart, ...], look: _CaseShading) -> F32:
-        """Studio colour (H, W, 3) float32 0..255: backdrop above the horizon, floor below
+        """Studio color (H, W, 3) float32 0..255: backdrop above the horizon, floor below
         (or, with an uneven screen, the cyclorama wall and the floor inside it)."""
         o = self.options
         h, w = camera.height, camera.width
@@ -660,7 +660,7 @@ class WalkerScene:
         if screen is not None:
             t_wall, arc, height = screen.wall_hit(eye, dx, dy, dz)
             wall_shade = wall_shade * screen.wall_brightness(arc, height)
-        colour = backdrop * wall_shade[..., None]
+        color = backdrop * wall_shade[..., None]
         with np.errstate(divide="ignore", invalid="ignore"):
             t_f = np.float32(self.floor_y_m - eye[1]) / dy
         on_floor = np.isfinite(t_f) & (t_f > 0)
@@ -668,7 +668,7 @@ class WalkerScene:
             on_floor &= t_f < t_wall
         fy, fx = np.nonzero(on_floor)
         if not len(fy):
-            return colour
+            return color
         t_sel = t_f[fy, fx]
         px = eye[0] + t_sel * dx[fy, fx] - self.box_centre_m[0]
         pz = eye[2] + t_sel * dz[fy, fx] - self.box_centre_m[2]
@@ -688,8 +688,8 @@ class WalkerScene:
             else:
                 covered = self._soft_shadow(f_xz, parts, dirs)
                 shade *= 1.0 - np.float32(look.shadow_strength) * covered
-        colour[fy, fx] = np.asarray(o.floor_bgr, dtype=np.float32) * shade[:, None]
-        return colour
+        color[fy, fx] = np.asarray(o.floor_bgr, dtype=np.float32) * shade[:, None]
+        return color
 
     def _soft_shadow(self, f_xz: F64, parts: tuple[BodyPart, ...], dirs: list[F64]) -> F32:
         """Fraction (N,) of the area key light that the figure hides from floor points.

@@ -1,6 +1,6 @@
 """Relief textures: what one camera pair hands the renderer for one face of the bounding box.
 
-A ``FaceTexture`` is the rectified left image of a pair (colour + silhouette) plus its relief
+A ``FaceTexture`` is the rectified left image of a pair (color + silhouette) plus its relief
 height map *in that camera's pixels* (perspective, not resampled): height01 = 1 on the face
 plane nearest the camera, 0 at the opposite face of the box, NaN where depth is unknown. The
 renderer marches every view ray in each camera's frustum (a world point X lies behind the
@@ -44,13 +44,13 @@ class FaceTexture:
     """One face's relief texture.
 
     camera: rectified left camera of the pair (no distortion), ``width`` x ``height`` px.
-    colour: (H, W, 3) uint8 BGR. alpha: (H, W) bool or uint8 (nonzero = object).
+    color: (H, W, 3) uint8 BGR. alpha: (H, W) bool or uint8 (nonzero = object).
     height01: (H, W) float32 in [0, 1], NaN invalid (see module docstring).
     face: one of ``RELIEF_FACE_NORMALS``; box: the scene's bounding box.
     """
 
     camera: PinholeCamera
-    colour: NDArray[np.uint8]
+    color: NDArray[np.uint8]
     alpha: NDArray[np.bool_] | NDArray[np.uint8]
     height01: NDArray[np.float32]
     face: str
@@ -68,7 +68,7 @@ class FaceTexture:
         if self.face not in RELIEF_FACE_NORMALS:
             raise ConfigError(f"unknown face '{self.face}'",
                               hint=f"use one of {', '.join(RELIEF_FACE_NORMALS)}")
-        checks = (("colour", self.colour, (h, w, 3), np.uint8),
+        checks = (("color", self.color, (h, w, 3), np.uint8),
                   ("alpha", self.alpha, (h, w), None),
                   ("height01", self.height01, (h, w), np.float32))
         for name, arr, shape, dtype in checks:
@@ -98,14 +98,14 @@ class FaceTexture:
 
     @property
     def crop_texels(self) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
-        """(BGRA colour, heights) texels of the crop (the whole image without one), computed
+        """(BGRA color, heights) texels of the crop (the whole image without one), computed
         once: the server builds faces on its decode threads, so this CPU work happens there
         and the GL thread only copies the result into the texture. (Not a cached_property:
         before Python 3.12 that takes one lock for all instances and would serialise the
         decode threads.)"""
         cached = self.__dict__.get("_crop_texels")
         if cached is None:
-            cached = (self.texel_colour(self.crop), self.texel_heights(self.crop))
+            cached = (self.texel_color(self.crop), self.texel_heights(self.crop))
             object.__setattr__(self, "_crop_texels", cached)
         return cached  # type: ignore[no-any-return]
 
@@ -121,16 +121,16 @@ class FaceTexture:
         np.copyto(out, np.float32(HEIGHT_UNKNOWN), where=sil & ~np.isfinite(h))
         return out
 
-    def texel_colour(self, region: tuple[int, int, int, int] | None = None
+    def texel_color(self, region: tuple[int, int, int, int] | None = None
                      ) -> NDArray[np.uint8]:
-        """(H, W, 4) BGRA with the colour premultiplied by the silhouette, so bilinear
+        """(H, W, 4) BGRA with the color premultiplied by the silhouette, so bilinear
         filtering never pulls blue screen into the object's edge (of ``region`` only)."""
         ys, xs = _region_slices(region)
         sil8 = (np.asarray(self.alpha)[ys, xs] != 0).view(np.uint8)
-        colour = np.ascontiguousarray(self.colour[ys, xs])
-        if colour.size == 0:
-            return np.zeros(colour.shape[:2] + (4,), np.uint8)
-        bgra = cv2.cvtColor(colour, cv2.COLOR_BGR2BGRA)   # alpha 255 everywhere ...
+        color = np.ascontiguousarray(self.color[ys, xs])
+        if color.size == 0:
+            return np.zeros(color.shape[:2] + (4,), np.uint8)
+        bgra = cv2.cvtColor(color, cv2.COLOR_BGR2BGRA)   # alpha 255 everywhere ...
         out = np.zeros_like(bgra)                          # ... and 0 outside the silhouette
         cv2.copyTo(bgra, sil8, out)
         return out
@@ -165,33 +165,33 @@ def height_of_points(points_m: NDArray[np.floating], box: BoxConfig,
 
 def face_from_decoded(camera: PinholeCamera, frame: DecodedFrame, face: str, box: BoxConfig
                       ) -> FaceTexture:
-    """The face of one pair-frame as the wire decodes it (``FramePacket.decode``): colour,
+    """The face of one pair-frame as the wire decodes it (``FramePacket.decode``): color,
     mask and relief height as they are (height cast to float32, without a copy when it is),
     and the frame's crop, so uploads touch only the silhouette's box. ``camera``: the pair's
     rectified left camera at the frame's size."""
-    return FaceTexture(camera=camera, colour=frame.bgr, alpha=frame.mask,
+    return FaceTexture(camera=camera, color=frame.bgr, alpha=frame.mask,
                        height01=frame.height01.astype(np.float32, copy=False), face=face,
                        box=box, crop=frame.crop)
 
 
-def face_from_points(camera: PinholeCamera, colour: NDArray[np.uint8],
+def face_from_points(camera: PinholeCamera, color: NDArray[np.uint8],
                      silhouette: NDArray[np.bool_], points_m: NDArray[np.floating],
                      face: str, box: BoxConfig) -> FaceTexture:
     """A face from a render with per-pixel world points (H, W, 3; NaN where empty)."""
     sil = np.asarray(silhouette, dtype=bool)
     h = height_of_points(points_m, box, face)
     h[~sil] = np.nan
-    return FaceTexture(camera=camera, colour=colour, alpha=sil, height01=h, face=face, box=box)
+    return FaceTexture(camera=camera, color=color, alpha=sil, height01=h, face=face, box=box)
 
 
-def face_from_depth(camera: PinholeCamera, colour: NDArray[np.uint8],
+def face_from_depth(camera: PinholeCamera, color: NDArray[np.uint8],
                     silhouette: NDArray[np.bool_], depth_m: NDArray[np.floating],
                     face: str, box: BoxConfig) -> FaceTexture:
     """A face from a camera-z depth map (m, NaN invalid) of ``camera``."""
     hh, ww = depth_m.shape
     u, v = np.meshgrid(np.arange(ww, dtype=np.float64), np.arange(hh, dtype=np.float64))
     pts = camera.backproject(np.stack([u, v], axis=-1), np.asarray(depth_m, np.float64))
-    return face_from_points(camera, colour, silhouette, pts, face, box)
+    return face_from_points(camera, color, silhouette, pts, face, box)
 
 
 def orthographic_face(face: FaceTexture) -> FaceTexture:
@@ -239,7 +239,7 @@ def orthographic_face(face: FaceTexture) -> FaceTexture:
     out_h = np.full((h, w), -1.0, np.float32)
     out_c = np.zeros((h, w, 3), np.uint8)
     out_h[vo, uo] = hv
-    out_c[vo, uo] = face.colour[ys, xs]
+    out_c[vo, uo] = face.color[ys, xs]
     hit = out_h >= 0
     kernel = np.ones((3, 3), np.uint8)
     filled = cv2.morphologyEx(hit.astype(np.uint8), cv2.MORPH_CLOSE, kernel).astype(bool)
@@ -254,6 +254,6 @@ def orthographic_face(face: FaceTexture) -> FaceTexture:
     if filled.any():
         x0, y0, cw, ch = cv2.boundingRect(filled.astype(np.uint8))
         crop = (int(x0), int(y0), int(cw), int(ch))
-    return FaceTexture(camera=cam, colour=out_c, alpha=filled, height01=height01,
+    return FaceTexture(camera=cam, color=out_c, alpha=filled, height01=height01,
                        face=face.face, box=face.box, crop=crop if crop else (0, 0, 0, 0),
                        projection=P)

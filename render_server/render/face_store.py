@@ -1,6 +1,6 @@
 """The GPU store of the relief faces the renderer shows: textures, uploads, atomic swaps.
 
-Up to ``MAX_FACES`` faces live in two texture arrays (BGRA colour, float heights) with two
+Up to ``MAX_FACES`` faces live in two texture arrays (BGRA color, float heights) with two
 layers per face slot. A new frame of a face goes to the layer the shader is not reading,
 through a pixel-buffer object orphaned to exactly the bytes of that upload, and only the
 region that can differ from the layer's old content (old and new silhouette boxes) is
@@ -36,7 +36,7 @@ class FaceSlot:
     pending: FaceTexture | None = None
     bounds: FaceBounds | None = None
     pending_bounds: FaceBounds | None = None
-    pbo_colour: moderngl.Buffer | None = None
+    pbo_color: moderngl.Buffer | None = None
     pbo_height: moderngl.Buffer | None = None
     uploads: int = 0
     #: per layer: the region that may hold content (None = the whole layer may)
@@ -53,16 +53,16 @@ def region_texels(face: FaceTexture, region: Rect
     """Texels of ``region`` from the face's precomputed crop texels (empty elsewhere)."""
     cx, cy, cw, ch = face.crop if face.crop is not None else \
         (0, 0, face.camera.width, face.camera.height)
-    colour_c, height_c = face.crop_texels
+    color_c, height_c = face.crop_texels
     if region == (cx, cy, cw, ch):
-        return np.ascontiguousarray(colour_c), np.ascontiguousarray(height_c)
+        return np.ascontiguousarray(color_c), np.ascontiguousarray(height_c)
     rx, ry, rw, rh = region
-    colour = np.zeros((rh, rw, 4), np.uint8)
+    color = np.zeros((rh, rw, 4), np.uint8)
     height = np.full((rh, rw), HEIGHT_EMPTY, np.float32)
     if cw > 0 and ch > 0:
-        colour[cy - ry:cy - ry + ch, cx - rx:cx - rx + cw] = colour_c
+        color[cy - ry:cy - ry + ch, cx - rx:cx - rx + cw] = color_c
         height[cy - ry:cy - ry + ch, cx - rx:cx - rx + cw] = height_c
-    return colour, height
+    return color, height
 
 
 class FaceStore:
@@ -73,7 +73,7 @@ class FaceStore:
         self.slots: list[FaceSlot] = []
         #: (width, height) of every texture layer: the largest face camera so far
         self.tex_size = (0, 0)
-        self._colour_tex: moderngl.TextureArray | None = None
+        self._color_tex: moderngl.TextureArray | None = None
         self._height_tex: moderngl.TextureArray | None = None
 
     @property
@@ -131,16 +131,16 @@ class FaceStore:
                 changed = True
         return changed
 
-    def use(self, height_unit: int, colour_unit: int) -> None:
-        """Bind the height and colour texture arrays to these texture units."""
-        assert self._colour_tex is not None and self._height_tex is not None
+    def use(self, height_unit: int, color_unit: int) -> None:
+        """Bind the height and color texture arrays to these texture units."""
+        assert self._color_tex is not None and self._height_tex is not None
         self._height_tex.use(height_unit)
-        self._colour_tex.use(colour_unit)
+        self._color_tex.use(color_unit)
 
     def clear(self) -> None:
         """Forget every face and release its pixel-buffer objects (the textures stay)."""
         for s in self.slots:
-            for pbo in (s.pbo_colour, s.pbo_height):
+            for pbo in (s.pbo_color, s.pbo_height):
                 if pbo is not None:
                     pbo.release()
         self.slots = []
@@ -150,25 +150,25 @@ class FaceStore:
         self._release_textures()
 
     def _release_textures(self) -> None:
-        for t in (self._colour_tex, self._height_tex):
+        for t in (self._color_tex, self._height_tex):
             if t is not None:
                 t.release()
-        self._colour_tex = self._height_tex = None
+        self._color_tex = self._height_tex = None
 
     def _ensure_textures(self, w: int, h: int) -> None:
-        if self._colour_tex is not None and self.tex_size[0] >= w and self.tex_size[1] >= h:
+        if self._color_tex is not None and self.tex_size[0] >= w and self.tex_size[1] >= h:
             return
         self._release_textures()
         layers = 2 * MAX_FACES
-        self._colour_tex = self.ctx.texture_array((w, h, layers), 4, dtype="f1")
-        self._colour_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
-        self._colour_tex.repeat_x = self._colour_tex.repeat_y = False
+        self._color_tex = self.ctx.texture_array((w, h, layers), 4, dtype="f1")
+        self._color_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self._color_tex.repeat_x = self._color_tex.repeat_y = False
         self._height_tex = self.ctx.texture_array((w, h, layers), 1, dtype="f4")
         self._height_tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
         self.tex_size = (w, h)
 
     def _upload(self, slot: FaceSlot, face: FaceTexture) -> None:
-        assert self._colour_tex is not None and self._height_tex is not None
+        assert self._color_tex is not None and self._height_tex is not None
         back = 1 - slot.front  # the layer the shader does not read until the next swap
         layer = 2 * slot.index + back
         w, h = face.camera.width, face.camera.height
@@ -183,21 +183,21 @@ class FaceStore:
             slot.pending_bounds = FaceBounds(crop=None, height_max=0.0)
             slot.uploads += 1
             return
-        colour, height = region_texels(face, region)
+        color, height = region_texels(face, region)
         rx, ry, rw, rh = region
         # the layer holds exactly `height` inside region and empty texels outside it
         slot.pending_bounds = face_bounds(height, (rx, ry))
-        if slot.pbo_colour is None:
-            slot.pbo_colour = self.ctx.buffer(reserve=colour.nbytes, dynamic=True)
+        if slot.pbo_color is None:
+            slot.pbo_color = self.ctx.buffer(reserve=color.nbytes, dynamic=True)
         if slot.pbo_height is None:
             slot.pbo_height = self.ctx.buffer(reserve=height.nbytes, dynamic=True)
         # orphan to exactly what this upload needs: a whole-frame buffer would be
         # reallocated (and held under the GIL) on every upload for a crop-sized write
-        slot.pbo_colour.orphan(colour.nbytes)
-        slot.pbo_colour.write(colour)
+        slot.pbo_color.orphan(color.nbytes)
+        slot.pbo_color.write(color)
         slot.pbo_height.orphan(height.nbytes)
         slot.pbo_height.write(height)
-        self._colour_tex.write(slot.pbo_colour, viewport=(rx, ry, layer, rw, rh, 1))
+        self._color_tex.write(slot.pbo_color, viewport=(rx, ry, layer, rw, rh, 1))
         self._height_tex.write(slot.pbo_height, viewport=(rx, ry, layer, rw, rh, 1))
         slot.pending = face
         slot.uploads += 1

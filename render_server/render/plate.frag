@@ -1,7 +1,7 @@
 #version 330 core
 in vec2 v_uv;
-out vec4 f_colour;
+out vec4 f_color;
 uniform sampler2D u_plate;  // RGB8 uploaded from BGR rows, top row first
 void main() {
-    f_colour = vec4(texture(u_plate, v_uv).bgr, 1.0);
+    f_color = vec4(texture(u_plate, v_uv).bgr, 1.0);
 }

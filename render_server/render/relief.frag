@@ -9,13 +9,13 @@
 // others (behind it) only carve: they are tested only where the facing ones say "inside"
 // (the volume no facing camera can see through, e.g. between the legs seen between two
 // pairs), with their silhouette taken half a texel wide so their nearest-texel lookup never
-// eats the outline the facing faces draw. The hit's colour blends the faces that see it,
+// eats the outline the facing faces draw. The hit's color blends the faces that see it,
 // weighted by the angle between the view ray and each camera's ray, fading out at grazing.
 #define MAX_FACES 6
 #define MAX_PLANES 36
 
 in vec3 v_world;
-out vec4 f_colour;
+out vec4 f_color;
 
 uniform vec3 u_eye;
 uniform vec3 u_box_min;
@@ -35,7 +35,7 @@ uniform vec2 u_size_px[MAX_FACES];  // camera width, height
 uniform vec3 u_cam_centre[MAX_FACES];
 uniform vec2 u_inv_tex_size;        // 1 / texture array size (px)
 uniform sampler2DArray u_height;    // R32F: height01, -1 outside silhouette, 2 unknown
-uniform sampler2DArray u_colour;    // RGBA8: BGR premultiplied by silhouette, A = silhouette
+uniform sampler2DArray u_color;    // RGBA8: BGR premultiplied by silhouette, A = silhouette
 uniform float u_px_per_step;
 uniform int u_min_steps;
 uniform int u_max_steps;
@@ -137,13 +137,13 @@ void main() {
     }
 
     vec3 X = u_eye + t_hit * d;
-    // Colour. A face *sees* X when the texel X projects to stores X's own height (within
+    // Color. A face *sees* X when the texel X projects to stores X's own height (within
     // u_visible_eps). The faces that see X blend their texels around its projection (only
     // texels of the same surface: across a depth edge they belong to another one), weighted
     // by cos^p of the angle between the view ray and the face camera's ray and by a fade
     // that goes to 0 as that angle nears grazing (u_fade_cos_full -> u_fade_cos_zero). Where
-    // no face within the fade sees X, a face beyond it that does gives the colour of the
-    // point (a surface colour, seen from far off), and where none sees it at all, the face
+    // no face within the fade sees X, a face beyond it that does gives the color of the
+    // point (a surface color, seen from far off), and where none sees it at all, the face
     // whose surface is nearest. The fragment's alpha is the best fade of any face whose
     // silhouette X lies in: an object seen only by faces at grazing angles (a lone face
     // edge-on) fades out over the background instead of smearing texture along its rays.
@@ -169,7 +169,7 @@ void main() {
         float gap = hn - (g_h0[i] + t_hit * g_dh[i]);
         if (gap < best_gap) {
             best_gap = gap;
-            fallback = texelFetch(u_colour, ivec3(pn, u_layer[i]), 0).bgr;
+            fallback = texelFetch(u_color, ivec3(pn, u_layer[i]), 0).bgr;
         }
         if (gap >= u_visible_eps) continue;           // the face sees a surface nearer it
         vec2 base = floor(uv);
@@ -184,7 +184,7 @@ void main() {
             float hq = texelFetch(u_height, ivec3(q, u_layer[i]), 0).r;
             if (hq < -0.5 || hq > 1.5 || abs(hq - hn) > u_edge_eps) continue;
             float bw = (o.x == 1 ? f.x : 1.0 - f.x) * (o.y == 1 ? f.y : 1.0 - f.y);
-            col += bw * texelFetch(u_colour, ivec3(q, u_layer[i]), 0).bgr;
+            col += bw * texelFetch(u_color, ivec3(q, u_layer[i]), 0).bgr;
             cw += bw;
         }
         col /= cw;                                    // cw > 0: the nearest texel counts
@@ -198,8 +198,8 @@ void main() {
         }
     }
     if (cover < 1.0 / 255.0) discard;
-    vec3 colour = wsum > 0.0 ? acc / wsum : (seen_cos > -1.5 ? seen : fallback);
-    f_colour = vec4(colour, cover);
+    vec3 color = wsum > 0.0 ? acc / wsum : (seen_cos > -1.5 ? seen : fallback);
+    f_color = vec4(color, cover);
     vec4 clip = u_view_proj * vec4(X, 1.0);
     gl_FragDepth = clamp(0.5 * clip.z / clip.w + 0.5, 0.0, 1.0);
 }

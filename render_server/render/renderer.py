@@ -4,7 +4,7 @@
 ``FaceStore`` (face_store.py: texture layers, PBO uploads, the atomic swap at the next
 ``render``), the proxy geometry in a ``TightProxy`` (proxy.py), the camera math in
 projection.py. ``render(view_camera)`` draws into the bound framebuffer: the background
-(colour or plate image), an optional floor, then the back faces of the proxy (the box, or
+(color or plate image), an optional floor, then the back faces of the proxy (the box, or
 the box cut to what the faces can see) whose fragment shader (relief.frag) ray-marches the
 faces and writes true depth; with ``render_scale`` < 1 into a smaller frame that is then
 upscaled. Shaders are the .glsl files next to this module, loaded with importlib.resources.
@@ -72,7 +72,7 @@ class ReliefConfig:
     #: nearer paint it
     visible_eps: float = 0.012
     #: texels around a projection whose heights differ more than this from the nearest
-    #: one's lie across a depth edge: left out of the colour's bilinear filter
+    #: one's lie across a depth edge: left out of the color's bilinear filter
     edge_eps: float = 0.015
     blend_power: float = 4.0
     #: faces whose camera is more than ~87 deg from the view direction are not marched
@@ -80,7 +80,7 @@ class ReliefConfig:
     min_facing: float = 0.05
     #: march every face, also those facing away from the viewer: their relief carves the
     #: volume the facing cameras cannot see through (the gap between the legs seen between
-    #: two pairs); they never colour a point they see from behind (the fade below)
+    #: two pairs); they never color a point they see from behind (the fade below)
     march_all_faces: bool = True
     #: a face facing away carves a point only when it lies this far (height01; 0.05 = 6 cm)
     #: in front of its surface, so mostly with its silhouette: its estimated depth, noisy
@@ -88,7 +88,7 @@ class ReliefConfig:
     #: render, estimated relief on a pair: 30.8 dB with 0, 32.3 with 0.05, 33.0 without
     #: carving; true relief between pairs 32.4, 32.3, 31.0)
     carve_margin: float = 0.05
-    #: a face's colour weight fades from full at this angle between the view ray and the
+    #: a face's color weight fades from full at this angle between the view ray and the
     #: face camera's ray ...
     fade_full_deg: float = 65.0
     #: ... to nothing at this one (grazing), and with it the object's alpha where no face
@@ -126,7 +126,7 @@ class ReliefConfig:
 class ReliefRenderer:
     """Relief-texture renderer for one output size.
 
-    ``background``: BGR colour tuple (0-255) or a BGR uint8 plate image (any size, stretched).
+    ``background``: BGR color tuple (0-255) or a BGR uint8 plate image (any size, stretched).
     """
 
     def __init__(self, ctx: moderngl.Context, width: int, height: int, box: BoxConfig,
@@ -181,22 +181,22 @@ class ReliefRenderer:
         self._up_prog: moderngl.Program | None = None
         self._up_vao: moderngl.VertexArray | None = None
         if self.internal_size != (width, height):
-            colour = ctx.texture(self.internal_size, 4)
-            colour.filter = (moderngl.LINEAR, moderngl.LINEAR)
-            colour.repeat_x = colour.repeat_y = False
+            color = ctx.texture(self.internal_size, 4)
+            color.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            color.repeat_x = color.repeat_y = False
             depth = ctx.depth_texture(self.internal_size)
             depth.filter = (moderngl.NEAREST, moderngl.NEAREST)
             depth.repeat_x = depth.repeat_y = False
             depth.compare_func = ""
-            self._inner = (ctx.framebuffer(color_attachments=[colour], depth_attachment=depth),
-                           colour, depth)
+            self._inner = (ctx.framebuffer(color_attachments=[color], depth_attachment=depth),
+                           color, depth)
             self._up_prog = ctx.program(vertex_shader=load_shader("plate.vert"),
                                         fragment_shader=load_shader("upscale.frag"))
             self._up_vao = ctx.vertex_array(self._up_prog, [])
 
     # ------------------------------------------------------------------ inputs
     def set_background(self, background: tuple[int, int, int] | NDArray[np.uint8]) -> None:
-        """A BGR colour (0-255) or a BGR plate image that replaces the blue screen."""
+        """A BGR color (0-255) or a BGR plate image that replaces the blue screen."""
         if isinstance(background, np.ndarray):
             img = np.ascontiguousarray(background, dtype=np.uint8)
             if img.ndim != 3 or img.shape[2] != 3:
@@ -329,7 +329,7 @@ class ReliefRenderer:
         assert self._up_prog is not None and self._up_vao is not None
         ctx = self.ctx
         target = ctx.fbo
-        fbo, colour, depth = self._inner
+        fbo, color, depth = self._inner
         fbo.use()
         self._draw_scene(scaled_camera(view_camera, *self.internal_size))
         # the upscale samples that frame: wait for it here with the GIL released, or the
@@ -339,8 +339,8 @@ class ReliefRenderer:
         ctx.viewport = (0, 0, self.width, self.height)
         ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
         ctx.enable(moderngl.DEPTH_TEST)
-        ctx.depth_func = "1"    # always: the upscaled frame replaces colour and depth
-        colour.use(0)
+        ctx.depth_func = "1"    # always: the upscaled frame replaces color and depth
+        color.use(0)
         depth.use(1)
         self._set(self._up_prog, "u_frame", 0)
         self._set(self._up_prog, "u_depth", 1)
@@ -449,9 +449,9 @@ class ReliefRenderer:
         self._set(prog, "u_blend_power", float(cfg.blend_power))
         self._set(prog, "u_fade_cos_full", math.cos(math.radians(cfg.fade_full_deg)))
         self._set(prog, "u_fade_cos_zero", math.cos(math.radians(cfg.fade_zero_deg)))
-        self._faces.use(height_unit=0, colour_unit=1)
+        self._faces.use(height_unit=0, color_unit=1)
         self._set(prog, "u_height", 0)
-        self._set(prog, "u_colour", 1)
+        self._set(prog, "u_color", 1)
         # keep only the box's back faces: one fragment per pixel, eye may be inside the box.
         # OpenCV cameras flip both y and z against OpenGL's, so winding is preserved and the
         # outward-CCW triangles stay CCW when they face the viewer.

@@ -1,5 +1,5 @@
 #version 330 core
 in vec2 v_uv;
-out vec4 f_colour;
+out vec4 f_color;
 uniform sampler2D u_tex;
-void main() { f_colour = texture(u_tex, v_uv); }
+void main() { f_color = texture(u_tex, v_uv); }

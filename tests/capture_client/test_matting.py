@@ -41,7 +41,7 @@ def walker() -> WalkerScene:
 @pytest.fixture(scope="module")
 def matte(walker) -> BlueScreenMatte:
     m = BlueScreenMatte()
-    m.fit(walker.render(_camera(0.0), 0.0).colour)       # 'auto': the first frame's median
+    m.fit(walker.render(_camera(0.0), 0.0).color)       # 'auto': the first frame's median
     return m
 
 
@@ -50,13 +50,13 @@ def matte(walker) -> BlueScreenMatte:
                           (30, 80, 0.7)])
 def test_iou_on_normal_frames(walker, matte, azimuth, elevation, t):
     v = walker.render(_camera(azimuth, elevation), t)
-    r = matte.apply(v.colour)
+    r = matte.apply(v.color)
     assert _iou(r.silhouette, v.silhouette) >= 0.98
     # the object frame is the frame on the object and zero elsewhere
     assert not r.object_bgr[~r.silhouette].any()
     assert np.array_equal(r.alpha > 0, r.silhouette) and r.alpha.dtype == np.uint8
     inner = cv2.erode(r.silhouette.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-    assert np.array_equal(r.object_bgr[inner], v.colour[inner])
+    assert np.array_equal(r.object_bgr[inner], v.color[inner])
 
 
 @pytest.mark.parametrize("case", ["grey_black_white_clothes", "shadows", "thin_limbs",
@@ -64,14 +64,14 @@ def test_iou_on_normal_frames(walker, matte, azimuth, elevation, t):
 def test_iou_on_hard_render_cases(walker, matte, case):
     cam = _camera(40.0)
     v = walker.render(cam, 0.8, hard_case=case)
-    assert _iou(matte.apply(v.colour).silhouette, v.silhouette) >= 0.98
+    assert _iou(matte.apply(v.color).silhouette, v.silhouette) >= 0.98
 
 
 def test_empty_and_all_foreground_frames(walker, matte):
     cam = _camera(120.0)
-    empty = matte.apply(walker.render(cam, 0.5, hard_case="empty").colour)
+    empty = matte.apply(walker.render(cam, 0.5, hard_case="empty").color)
     assert not empty.silhouette.any() and not empty.object_bgr.any() and not empty.alpha.any()
-    full_frame = walker.render(cam, 0.5, hard_case="all_foreground").colour
+    full_frame = walker.render(cam, 0.5, hard_case="all_foreground").color
     full = matte.apply(full_frame)
     assert full.silhouette.all()
     np.testing.assert_array_equal(full.object_bgr, full_frame)
@@ -86,7 +86,7 @@ def test_empty_and_all_foreground_frames(walker, matte):
 def test_one_pixel_silhouette_survives_cleanup(walker, matte):
     cam = _camera(0.0)
     v = walker.render(cam, 0.2, hard_case="one_pixel_silhouette")
-    r = matte.apply(v.colour)
+    r = matte.apply(v.color)
     assert v.silhouette.sum() > 100
     assert _iou(r.silhouette, v.silhouette) >= 0.9
 
@@ -94,13 +94,13 @@ def test_one_pixel_silhouette_survives_cleanup(walker, matte):
 def test_blue_spill_is_keyed_sanely_and_despilled(walker, matte):
     cam = _camera(60.0)
     v = walker.render(cam, 1.3, hard_case="blue_spill")
-    r = matte.apply(v.colour)
-    # rim pixels up to half key colour: the chromaticity check takes most of them back
+    r = matte.apply(v.color)
+    # rim pixels up to half key color: the chromaticity check takes most of them back
     assert _iou(r.silhouette, v.silhouette) >= 0.97
     assert not (r.silhouette & ~v.silhouette).sum() > 0.01 * v.silhouette.sum()
     rim = r.silhouette & ~(cv2.erode(r.silhouette.astype(np.uint8), np.ones((5, 5), np.uint8))
                            > 0)
-    before = v.colour[rim].astype(int)
+    before = v.color[rim].astype(int)
     after = r.object_bgr[rim].astype(int)
     assert (after[:, 0] <= np.maximum(after[:, 1], after[:, 2])).all()   # no blue excess
     assert (before[:, 0] - before[:, 2]).mean() > (after[:, 0] - after[:, 2]).mean() + 5
@@ -145,7 +145,7 @@ def test_auto_key_ignores_rectification_margins_and_falls_back():
 
 
 def test_class_matches_pure_function_and_autofits_on_first_apply(walker):
-    frame = walker.render(_camera(200.0), 1.0).colour
+    frame = walker.render(_camera(200.0), 1.0).color
     m = BlueScreenMatte()
     r = m.apply(frame)                        # fits on this first frame
     assert m.key_bgr == key_from_frame(frame)
@@ -177,7 +177,7 @@ def test_from_scene_background_config():
 
 
 def test_fast_at_full_size(walker, matte):
-    frame = walker.render(_camera(0.0, width=720, height=576), 0.4).colour
+    frame = walker.render(_camera(0.0, width=720, height=576), 0.4).color
     matte.apply(frame)
     times = []
     for _ in range(7):

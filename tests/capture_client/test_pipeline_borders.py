@@ -38,8 +38,8 @@ def test_streamed_silhouette_box_is_the_persons(scene_file: str, face: str) -> N
     t = 0.4
     walker = walker_for(scene)
     # raw frames as the synthetic cameras deliver them (physical, unrectified cameras)
-    left = walker.render(rig.left, t, anchor_camera=rig.left).colour
-    right = walker.render(rig.right, t, anchor_camera=rig.left).colour
+    left = walker.render(rig.left, t, anchor_camera=rig.left).color
+    right = walker.render(rig.right, t, anchor_camera=rig.left).color
     proc = PairProcessor(rig, PipelineConfig(preset="fast"))
     try:
         out = proc.process(left, right, trigger_index=0, capture_ns=0)

@@ -41,8 +41,8 @@ def _frames() -> tuple[StereoRig, list[tuple[np.ndarray, np.ndarray]]]:
     scene = load_scene(SCENE)
     rig = StereoRig.from_pair(scene.pair("front"), scene, size=SIZE)
     w = walker_for(scene)
-    return rig, [(w.render(rig.left, t, anchor_camera=rig.left).colour,
-                  w.render(rig.right, t, anchor_camera=rig.left).colour) for t in (0.0, 0.2)]
+    return rig, [(w.render(rig.left, t, anchor_camera=rig.left).color,
+                  w.render(rig.right, t, anchor_camera=rig.left).color) for t in (0.0, 0.2)]
 
 
 def test_frames_are_sent_in_order_and_failures_do_not_block() -> None:

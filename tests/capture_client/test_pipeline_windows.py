@@ -22,8 +22,8 @@ def _raw(face: str, size: tuple[int, int], t: float) -> tuple[StereoRig, np.ndar
     scene = load_scene(SCENE)
     rig = StereoRig.from_pair(scene.pair(face), scene, size=size)
     w = walker_for(scene)
-    return (rig, w.render(rig.left, t, anchor_camera=rig.left).colour,
-            w.render(rig.right, t, anchor_camera=rig.left).colour)
+    return (rig, w.render(rig.left, t, anchor_camera=rig.left).color,
+            w.render(rig.right, t, anchor_camera=rig.left).color)
 
 
 @pytest.mark.parametrize(("face", "size"), [("front", (360, 288)), ("right", (256, 256))])

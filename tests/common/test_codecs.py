@@ -1,4 +1,4 @@
-"""Codecs: lossless depth round trips within the quantisation bound, mask and colour
+"""Codecs: lossless depth round trips within the quantisation bound, mask and color
 fidelity, and malformed / oversized / bomb payloads rejected before allocation."""
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def psnr_in(mask: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     return float(10 * np.log10(255.0 ** 2 / max(np.mean(err ** 2), 1e-12)))
 
 
-def test_colour_quality_and_background_cost() -> None:
+def test_color_quality_and_background_cost() -> None:
     bgr, mask, _ = blob(240, 160)
     noisy_bg = bgr.copy()
     noisy_bg[~mask] = np.random.default_rng(2).integers(0, 256, (int((~mask).sum()), 3))
@@ -119,7 +119,7 @@ def test_fill_keeps_foreground(fill: str) -> None:
         np.testing.assert_array_equal(out, bgr)
         return
     # the noise is gone: (almost) no background pixel keeps its value, and what is there
-    # varies far less than the noise (std ~74) and stays inside the foreground's colours
+    # varies far less than the noise (std ~74) and stays inside the foreground's colors
     kept = np.all(out[~mask] == bgr[~mask], axis=1).mean()
     assert kept < 0.01, kept
     assert out[~mask].std(axis=0).max() < bgr[~mask].std(axis=0).min() / 3
@@ -134,9 +134,9 @@ def test_fill_mean_is_the_foreground_mean() -> None:
     assert np.abs(out[~mask].astype(np.float64) - mean).max() <= 0.5 + 1e-9
 
 
-def test_fill_smear_carries_the_nearby_foreground_colour_outwards() -> None:
+def test_fill_smear_carries_the_nearby_foreground_color_outwards() -> None:
     """Left half red, right half green object: the background just outside each half takes
-    that half's colour (so JPEG does not ring a foreign colour into the edge)."""
+    that half's color (so JPEG does not ring a foreign color into the edge)."""
     h, w = 64, 96
     bgr = np.random.default_rng(6).integers(0, 256, (h, w, 3)).astype(np.uint8)
     mask = np.zeros((h, w), bool)
@@ -149,11 +149,11 @@ def test_fill_smear_carries_the_nearby_foreground_colour_outwards() -> None:
     assert (right[..., 1] > 150).all() and (right[..., 2] < 50).all()
 
 
-def test_colour_empty_and_bad_inputs() -> None:
+def test_color_empty_and_bad_inputs() -> None:
     empty = codecs.encode_color(np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), bool))
     assert len(empty) == codecs.HEADER.size
     assert codecs.decode_color(empty).shape == (0, 0, 3)
-    with pytest.raises(CodecError, match=r"colour must be uint8 \(H, W, 3\), got float32"):
+    with pytest.raises(CodecError, match=r"color must be uint8 \(H, W, 3\), got float32"):
         codecs.encode_color(np.zeros((4, 4, 3), np.float32))
     with pytest.raises(CodecError, match=r"mask is \(3, 3\), expected \(4, 4\)"):
         codecs.encode_color(np.zeros((4, 4, 3), np.uint8), np.zeros((3, 3), bool))
@@ -187,7 +187,7 @@ def test_header_errors() -> None:
         codecs.decode_depth(good[:4])
     with pytest.raises(CodecError, match=r"payload magic is b'XX', expected b'RP'"):
         codecs.decode_depth(b"XX" + good[2:])
-    with pytest.raises(CodecError, match="payload is a depth payload, expected colour"):
+    with pytest.raises(CodecError, match="payload is a depth payload, expected color"):
         codecs.decode_color(good)
     with pytest.raises(CodecError, match="depth payload has 13 bits per sample"):
         codecs.decode_depth(good[:5] + b"\x0d" + good[6:])

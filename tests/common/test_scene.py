@@ -57,7 +57,7 @@ def _with(path: tuple[str, ...], value: object) -> dict:
     (_with(("server", "address"), "localhost:5555"), "server.address", "tcp://"),
     (_with(("background", "key"), [0, 0, 300]), "background.key", "0-255"),
     ({"pairs": {}}, "pairs", "1 to 5"),
-    (_with(("colour",), 3), "colour", "unknown key"),
+    (_with(("color",), 3), "color", "unknown key"),
 ])
 def test_malformed_scene_names_the_key(data: dict, key: str, fragment: str) -> None:
     with pytest.raises(ConfigError) as info:

@@ -17,7 +17,7 @@ from render_server.trigger import TriggerClock
 
 
 @pytest.mark.parametrize("text, key", [
-    ("rate=fast", "rate"), ("colour=1", "colour"), ("delay", "delay"),
+    ("rate=fast", "rate"), ("color=1", "color"), ("delay", "delay"),
     ("loss=ge:p=1%", "loss"), ("rate=1mbit,trace=x.trace", "trace"),
 ])
 def test_net_spec_errors_are_typed_and_still_value_errors(text: str, key: str) -> None:

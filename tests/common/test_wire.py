@@ -222,7 +222,7 @@ def test_wrong_part_count_and_payload_mismatch() -> None:
         wire.parse(parts[:3])
     with pytest.raises(WireError, match=r"payload 'mask': payload is a depth payload"):
         wire.parse([parts[0], parts[1], parts[3], parts[3]])
-    with pytest.raises(WireError, match=r"payload 'colour': payload is 3 bytes, shorter"):
+    with pytest.raises(WireError, match=r"payload 'color': payload is 3 bytes, shorter"):
         wire.parse([parts[0], b"abc", parts[2], parts[3]])
     with pytest.raises(WireError, match=r"message has 0 parts"):
         wire.parse([])

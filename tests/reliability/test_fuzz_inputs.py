@@ -188,7 +188,7 @@ def test_decompression_bombs_refused_before_allocation() -> None:
     lz_body = lz4.compress(bytes(1_000_000), store_size=False)
     bombs.append((codecs.HEADER.pack(codecs.MAGIC, b"M", codecs.CODER_LZ4, 0, 1, 64, 64)
                   + lz_body, codecs.decode_mask))
-    # a JPEG whose own SOF says 60000 x 60000 inside a 64 x 64 colour payload
+    # a JPEG whose own SOF says 60000 x 60000 inside a 64 x 64 color payload
     jpg = bytearray(GOLDEN[1][codecs.HEADER.size:])
     sof = jpg.find(b"\xff\xc0")
     assert sof > 0

@@ -49,7 +49,7 @@ def _raw_pair(case: str) -> tuple[StereoRig, np.ndarray, np.ndarray]:
     render_case = None if case in IMAGE_CASES else case
     lv = walker.render(rig.left, 0.4, hard_case=render_case, anchor_camera=rig.left)
     rv = walker.render(rig.right, 0.4, hard_case=render_case, anchor_camera=rig.left)
-    left, right = lv.colour, rv.colour
+    left, right = lv.color, rv.color
     if case in IMAGE_CASES:
         left, right = apply_image_case(left, right, case, np.random.default_rng(7))
     if case == "tiny":
@@ -89,14 +89,14 @@ def test_hard_case_end_to_end_finite(case: str, gl_ctx: moderngl.Context) -> Non
         assert parsed.crop == (0, 0, 0, 0) and not img.mask.any()
     else:
         assert img.mask.any(), f"{case}: the object vanished"
-    face = FaceTexture(camera=rig.rect_left, colour=img.bgr, alpha=img.mask, height01=h,
+    face = FaceTexture(camera=rig.rect_left, color=img.bgr, alpha=img.mask, height01=h,
                        face="front", box=_scene().box, crop=img.crop)
     texels = face.texel_heights()
     assert np.isfinite(texels).all()
     assert np.isin(texels[(texels < 0) | (texels > 1)], [HEIGHT_EMPTY, HEIGHT_UNKNOWN]).all()
     assert (texels[~img.mask] == HEIGHT_EMPTY).all()           # explicit "not object"
     assert (texels[img.mask & ~ok] == HEIGHT_UNKNOWN).all()    # explicit "no estimate"
-    assert face.texel_colour().dtype == np.uint8
+    assert face.texel_color().dtype == np.uint8
     renderer = ReliefRenderer(gl_ctx, 64, 48, _scene().box)
     fbo = offscreen_target(gl_ctx, 64, 48)
     try:

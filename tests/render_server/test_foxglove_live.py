@@ -115,7 +115,7 @@ def test_live_view_publishes_every_channel_and_drops_rather_than_queues(
     frames = {}
     for p in scene.pairs:
         rig = StereoRig.from_pair(p, scene)
-        face = FaceTexture(camera=rig.rect_left, colour=np.full((128, 160, 3), 90, np.uint8),
+        face = FaceTexture(camera=rig.rect_left, color=np.full((128, 160, 3), 90, np.uint8),
                            alpha=np.ones((128, 160), np.uint8),
                            height01=np.full((128, 160), 0.5, np.float32), face=p.face,
                            box=scene.box)
@@ -140,7 +140,7 @@ def test_live_view_publishes_every_channel_and_drops_rather_than_queues(
         feeder.join(5)
         live.stop()
     topics = {"/tf", "/points"} | {f"/{p.face}/{k}" for p in scene.pairs
-                                   for k in ("colour", "depth", "calibration")}
+                                   for k in ("color", "depth", "calibration")}
     assert set(seen["channels"]) == topics
     assert {t: c["schemaName"] for t, c in seen["channels"].items()}["/points"] == \
         "foxglove.PointCloud"

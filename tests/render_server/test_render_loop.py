@@ -100,7 +100,7 @@ def test_the_waiting_card_is_shown_but_never_saved(four_pair_scene: SceneConfig)
     loop, _, renderer, viewer, stats = _loop(four_pair_scene)
     assert loop.step()
     assert viewer.shown == [False]
-    assert viewer.ctx.clears == [(30 / 255, 20 / 255, 10 / 255)]   # the plate colour, RGB
+    assert viewer.ctx.clears == [(30 / 255, 20 / 255, 10 / 255)]   # the plate color, RGB
     assert renderer.views == [] and renderer.uploads == []
     assert loop.sets_displayed == 0
     assert stats.snapshot()["frames_displayed"] == 0

@@ -188,9 +188,9 @@ def plot(records: Sequence[dict[str, Any]], path: str | Path) -> None:
     for ax, g in zip(axes.ravel(), groups, strict=False):
         rs = [r for r in records if group_of(r["dataset"]) == g and r["bad2"] is not None]
         for (m, p), a in _aggregate(rs).items():
-            marker, colour = style.get(m, ("^", "C5"))
+            marker, color = style.get(m, ("^", "C5"))
             label = m if p in ("default",) else f"{m} ({p})"
-            ax.plot([a["ms_median"]], [a["bad2"]], marker, color=colour, markersize=8,
+            ax.plot([a["ms_median"]], [a["bad2"]], marker, color=color, markersize=8,
                     label=label)
             ax.annotate(f"{a['missing_pct']:.0f}% missing", (a["ms_median"], a["bad2"]),
                         fontsize=6, xytext=(4, 3), textcoords="offset points")

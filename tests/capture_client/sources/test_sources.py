@@ -60,7 +60,7 @@ def test_dv_file_decodes_every_frame_with_bars_and_motion(dv_file: Path) -> None
     assert [f.sequence for f in frames] == list(range(25))
     assert all(f.image.shape == (576, 720, 3) and f.image.dtype == np.uint8 for f in frames)
     assert isinstance(src, DvFirewireSource) and src.frame_size == (720, 576)
-    # testsrc colour bars (BGR) along row 50: red, magenta, blue, yellow(RG), green
+    # testsrc color bars (BGR) along row 50: red, magenta, blue, yellow(RG), green
     expected = {135: (0, 0, 255), 225: (255, 0, 255), 315: (255, 0, 0), 405: (0, 255, 255),
                 495: (0, 255, 0)}
     for x, bgr in expected.items():
@@ -226,7 +226,7 @@ def test_iidc_config_errors() -> None:
         open_source("iidc://xyz")
 
 
-def test_iidc_trigger_counter_and_colour_conversion() -> None:
+def test_iidc_trigger_counter_and_color_conversion() -> None:
     assert trigger_counter_step(33_300, 1e6 / 30) == 1
     assert trigger_counter_step(66_700, 1e6 / 30) == 2  # one pulse lost in the DMA ring
     mode = VIDEO_MODES["640x480_MONO8"]

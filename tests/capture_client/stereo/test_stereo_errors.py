@@ -145,7 +145,7 @@ def test_relief_depth_mask_of_the_wrong_size_is_one_line(tmp_path: Path) -> None
     ("min_over_max", ("'--min-disparity'", "7 > --max-disparity 3", "hint:")),
     ("not_an_image", ("l.png", "'--left'", "cannot be decoded")),
     ("bad_npy", ("l.npy", "'--left'", "not a readable .npy")),
-    ("npy_1d", ("l.npy", "'--left'", "not a grey or colour image")),
+    ("npy_1d", ("l.npy", "'--left'", "not a grey or color image")),
     ("two_channels", ("left image must be", "got shape (48, 64, 2)")),
 ])
 def test_relief_depth_bad_inputs_end_in_one_line(tmp_path: Path, case: str,

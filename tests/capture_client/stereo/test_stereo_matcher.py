@@ -113,7 +113,7 @@ def test_dtypes_agree() -> None:
     assert np.mean(np.abs(d64[both] - d32[both]) <= 0.01) > 0.995
 
 
-def test_grey_and_colour_inputs() -> None:
+def test_grey_and_color_inputs() -> None:
     p = walker_pair(96, 96, 0.5, seed=6)
     import cv2
     gl = cv2.cvtColor(p.left, cv2.COLOR_BGR2GRAY)

@@ -62,7 +62,7 @@ def test_ply_round_trip_through_trimesh(small_take: Any, tmp_path: Path) -> None
         n = sum(len(e[2]) for e in exp.values())
         assert len(cloud.vertices) == n > 1000
         _inside(np.asarray(cloud.vertices), small_take)
-        # pairs in scene order, each in row-major pixel order: colours are the frames' own
+        # pairs in scene order, each in row-major pixel order: colors are the frames' own
         rgb = np.concatenate([e[1].bgr[e[2].pixels[:, 1], e[2].pixels[:, 0]][:, ::-1]
                               for e in exp.values()])
         assert np.array_equal(np.asarray(cloud.colors)[:, :3], rgb)
@@ -112,7 +112,7 @@ def test_mcap_lists_channels_schemas_and_counts(small_take: Any, tmp_path: Path)
                     for c in summary.channels.values()}
         want = {"/tf": "foxglove.FrameTransforms", "/points": "foxglove.PointCloud"}
         for p in pairs:
-            want.update({f"/{p}/colour": "foxglove.CompressedImage",
+            want.update({f"/{p}/color": "foxglove.CompressedImage",
                          f"/{p}/depth": "foxglove.RawImage",
                          f"/{p}/calibration": "foxglove.CameraCalibration"})
         assert {t: v[0] for t, v in channels.items()} == want
@@ -167,10 +167,10 @@ def test_mkv_has_two_tracks_and_depth_is_bit_exact(small_take: Any,
             z = rig.height_to_depth(np.where(img.mask, img.height01, np.nan))
             ok = depth[k] > 0
             assert np.abs(depth[k][ok] / 1000.0 - z[ok]).max() <= 0.0005 + 1e-6
-        colour = subprocess.run(["ffmpeg", "-v", "error", "-i", str(path), "-map", "0:v:0",
+        color = subprocess.run(["ffmpeg", "-v", "error", "-i", str(path), "-map", "0:v:0",
                                  "-f", "rawvideo", "-pix_fmt", "bgr24", "-"],
                                 capture_output=True, check=True).stdout
-        frames = np.frombuffer(colour, np.uint8).reshape(FRAMES, 128, 160, 3)
+        frames = np.frombuffer(color, np.uint8).reshape(FRAMES, 128, 160, 3)
         img = expected[2][pair][1]
         err = np.abs(frames[2].astype(int) - img.bgr.astype(int))[img.mask].mean()
         assert err < 6.0

@@ -27,13 +27,13 @@ def test_lifted_heights_are_the_surface_points(scene, face: str) -> None:  # typ
     sil = np.asarray(view.silhouette, bool)
     truth = np.asarray(view.points_m, np.float64)
     height = rig.points_to_height(truth)
-    pp = pair_points(rig.rect_left, np.asarray(view.colour), sil, height, scene.box, face)
+    pp = pair_points(rig.rect_left, np.asarray(view.color), sil, height, scene.box, face)
     assert len(pp) == int((sil & np.isfinite(height)).sum()) > 100
     xs, ys = pp.pixels[:, 0], pp.pixels[:, 1]
     err = np.linalg.norm(pp.points_m - truth[ys, xs], axis=1)
     assert err.max() < 1e-4          # float32 points of the exact surface
-    # colours are RGB of the frame's BGR pixels
-    assert np.array_equal(pp.colours_rgb, np.asarray(view.colour)[ys, xs][:, ::-1])
+    # colors are RGB of the frame's BGR pixels
+    assert np.array_equal(pp.colors_rgb, np.asarray(view.color)[ys, xs][:, ::-1])
     # the depth is the rig's own height -> depth (a second, full-frame formula)
     z = rig.height_to_depth(np.where(sil, height, np.nan))[ys, xs]
     assert np.abs(pp.depth_m - z).max() < 1e-5

@@ -53,7 +53,7 @@ def test_fields_are_twenty_ms_apart(four_pair_scene: SceneConfig, rig) -> None:
     resp = pair_responses(1, "front", DV_PAL)[0]
 
     def radiance(c, t):
-        return walker.render_radiance(c, t, colour=False)[0]
+        return walker.render_radiance(c, t, color=False)[0]
     t = 0.9
     inter, _ = capture(radiance, rig.left, t, DV_PAL, resp, None)
     at_t, _ = capture(radiance, rig.left, t, DV_PAL_PROGRESSIVE, resp, None)

@@ -66,7 +66,7 @@ def test_split_is_disjoint_and_covers_every_look() -> None:
 
 
 @pytest.mark.parametrize("look", list(LOOKS))
-def test_look_renders_deterministically_and_the_seed_picks_colours(
+def test_look_renders_deterministically_and_the_seed_picks_colors(
         four_pair_scene: SceneConfig, look: str) -> None:
     a = stereo_sample(four_pair_scene, "front", 0.5, size=SIZE, look=look, seed=1)
     b = stereo_sample(four_pair_scene, "front", 0.5, size=SIZE, look=look, seed=1)
@@ -85,7 +85,7 @@ def test_look_renders_deterministically_and_the_seed_picks_colours(
 
 @pytest.mark.parametrize("look", list(LOOKS))
 def test_look_keeps_stereo_ground_truth_exact(four_pair_scene: SceneConfig, look: str) -> None:
-    """A textured surface point has the same colour in both noise-free ideal views at the
+    """A textured surface point has the same color in both noise-free ideal views at the
     true disparity (highlights on skin are the only view-dependent light)."""
     s = stereo_sample(four_pair_scene, "front", 0.4, size=(360, 288), look=look, seed=3,
                       camera="ideal", noise=False)
@@ -112,7 +112,7 @@ def test_look_figure_stays_out_of_the_key_band(four_pair_scene: SceneConfig,
 
 def _grad_energy(view, part: str) -> tuple[float, float]:
     """Mean |d/dx| and |d/dy| of the grey image inside one body part (away from its rim)."""
-    g = cv2.cvtColor(view.colour, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    g = cv2.cvtColor(view.color, cv2.COLOR_BGR2GRAY).astype(np.float32)
     mask = (view.part_id == PART_NAMES.index(part)).astype(np.uint8)
     inner = cv2.erode(mask, np.ones((7, 7), np.uint8)) > 0
     assert inner.sum() > 300
@@ -143,8 +143,8 @@ def test_garments_are_what_the_looks_say(four_pair_scene: SceneConfig, studio_ca
         0.6 * sum(_grad_energy(views["camouflage"], "torso"))
 
     def chroma(view, part):
-        """Mean chromaticity (B, G, R) / sum: the colour, whatever the light on it."""
-        c = view.colour[view.part_id == PART_NAMES.index(part)].astype(float).mean(axis=0)
+        """Mean chromaticity (B, G, R) / sum: the color, whatever the light on it."""
+        c = view.color[view.part_id == PART_NAMES.index(part)].astype(float).mean(axis=0)
         return c / c.sum()
     # bare arms and bare shins wear the skin of the forearms
     top, camo, shorts = views["tank_top"], views["camouflage"], views["check_shorts"]
@@ -165,7 +165,7 @@ def test_hair_covers_the_crown_not_the_face(four_pair_scene: SceneConfig) -> Non
         eye = head.centre_m + sign * 1.2 * heading
         cam = PinholeCamera.looking_at(eye, head.centre_m, 160, 160, 30.0)
         v = walker.render(cam, 0.0, noise=False)
-        looks[side] = v.colour[v.part_id == PART_NAMES.index("head")].astype(float)
+        looks[side] = v.color[v.part_id == PART_NAMES.index("head")].astype(float)
     hair = walker._garments[("hair", "hair")][0] * 255
     skin = walker._garments[("skin", "skin")][0] * 255
     def near(px, ref):
@@ -183,7 +183,7 @@ def test_screen_is_uneven_and_wrinkled_but_keeps_its_hue(studio_camera) -> None:
         studio_camera, 0.0, hard_case="empty", noise=False)
     wall = slice(0, 200)                                  # rows of screen above the floor
     def stats(v):
-        hsv = cv2.cvtColor(v.colour[wall], cv2.COLOR_BGR2HSV).astype(float)
+        hsv = cv2.cvtColor(v.color[wall], cv2.COLOR_BGR2HSV).astype(float)
         g = hsv[..., 2]
         wrinkle = np.abs(cv2.Sobel(g, cv2.CV_64F, 1, 0, ksize=3)).mean()
         return hsv[..., 0] * 2, g.std(), wrinkle
@@ -201,8 +201,8 @@ def test_screen_spill_tints_the_figure(four_pair_scene: SceneConfig, studio_came
     v1 = WalkerScene(box_c, box_s, seed=2, options=options_replace(base, screen_spill=0.15)) \
         .render(studio_camera, 0.4, noise=False)
     np.testing.assert_array_equal(v0.silhouette, v1.silhouette)
-    c0 = v0.colour[v0.silhouette].astype(float)
-    c1 = v1.colour[v1.silhouette].astype(float)
+    c0 = v0.color[v0.silhouette].astype(float)
+    c1 = v1.color[v1.silhouette].astype(float)
     assert (c1[:, 0] - c1[:, 2]).mean() > (c0[:, 0] - c0[:, 2]).mean() + 1.5
 
 

@@ -41,7 +41,7 @@ def _warp_error(walker: WalkerScene, left: PinholeCamera, right: PinholeCamera, 
     uv, z = right.project(lv.points_m.astype(np.float64))
     mx = np.where(lv.silhouette, uv[..., 0], -10).astype(np.float32)
     my = np.where(lv.silhouette, uv[..., 1], -10).astype(np.float32)
-    warped = cv2.remap(rv.colour, mx, my, cv2.INTER_LINEAR)
+    warped = cv2.remap(rv.color, mx, my, cv2.INTER_LINEAR)
     # visible: the four right pixels the bilinear sample reads all see this surface point
     x0 = np.floor(mx).astype(np.intp)
     y0 = np.floor(my).astype(np.intp)
@@ -50,7 +50,7 @@ def _warp_error(walker: WalkerScene, left: PinholeCamera, right: PinholeCamera, 
     for dy in (0, 1):
         for dx in (0, 1):
             ok &= np.abs(rv.depth_m[yc + dy, xc + dx] - z) < 0.02
-    grey_l = cv2.cvtColor(lv.colour, cv2.COLOR_BGR2GRAY).astype(np.float64)
+    grey_l = cv2.cvtColor(lv.color, cv2.COLOR_BGR2GRAY).astype(np.float64)
     grey_w = cv2.cvtColor(warped, cv2.COLOR_BGR2GRAY).astype(np.float64)
     return float(np.abs(grey_l - grey_w)[ok].mean()), float(ok.sum() / lv.silhouette.sum())
 
@@ -77,7 +77,7 @@ def test_view_arrays_and_conventions(walker):
     cam = orbit_camera(45.0)
     v = walker.render(cam, 1.0)
     h, w = cam.height, cam.width
-    assert v.colour.shape == (h, w, 3) and v.colour.dtype == np.uint8
+    assert v.color.shape == (h, w, 3) and v.color.dtype == np.uint8
     assert v.depth_m.dtype == np.float32 and v.points_m.shape == (h, w, 3)
     sil = v.silhouette
     assert 0.03 < sil.mean() < 0.5
@@ -87,7 +87,7 @@ def test_view_arrays_and_conventions(walker):
     assert set(np.unique(v.part_id[sil])) <= set(range(len(PART_NAMES)))
     assert np.isposinf(v.depth_m[~sil]).all()
     # background is the blue studio: blue dominates red outside the figure
-    bg = v.colour[~sil].astype(int)
+    bg = v.color[~sil].astype(int)
     assert (bg[:, 0] > bg[:, 2] + 60).mean() > 0.99
 
 
@@ -109,13 +109,13 @@ def test_deterministic_and_noise_switch(walker):
     cam = orbit_camera(200.0)
     a = walker.render(cam, 2.0)
     b = walker.render(cam, 2.0)
-    assert np.array_equal(a.colour, b.colour) and np.array_equal(a.depth_m, b.depth_m)
+    assert np.array_equal(a.color, b.color) and np.array_equal(a.depth_m, b.depth_m)
     clean = walker.render(cam, 2.0, noise=False)
-    diff = a.colour.astype(float) - clean.colour.astype(float)
+    diff = a.color.astype(float) - clean.color.astype(float)
     assert 1.0 < diff.std() < 2.0          # default sigma 1.5 grey levels
     other = WalkerScene(BOX_CENTRE, BOX_SIZE, seed=4).render(cam, 2.0, noise=False)
     assert np.array_equal(other.silhouette, clean.silhouette)   # same motion ...
-    assert np.abs(other.colour.astype(int) - clean.colour.astype(int))[clean.silhouette].mean() > 5
+    assert np.abs(other.color.astype(int) - clean.color.astype(int))[clean.silhouette].mean() > 5
 
 
 def test_figure_walks_turns_and_stays_in_box(walker):
@@ -138,7 +138,7 @@ def test_figure_walks_turns_and_stays_in_box(walker):
 
 
 def test_texture_is_attached_to_the_body(walker):
-    """A body point keeps its colour as the limb moves: texture in part coordinates."""
+    """A body point keeps its color as the limb moves: texture in part coordinates."""
     p0 = next(p for p in walker.parts(0.0) if p.name == "forearm_l")
     p1 = next(p for p in walker.parts(0.6) if p.name == "forearm_l")
     local = np.array([[0.01, 0.05, 0.02], [-0.02, 0.10, 0.0]])
@@ -164,7 +164,7 @@ def test_repetitive_texture_is_periodic():
 
 def _highpass_std(view, part):
     """Fine-texture energy inside one body part (away from its outline)."""
-    g = cv2.cvtColor(view.colour, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    g = cv2.cvtColor(view.color, cv2.COLOR_BGR2GRAY).astype(np.float32)
     hp = g - cv2.GaussianBlur(g, (0, 0), 2.0)
     mask = (view.part_id == PART_NAMES.index(part)).astype(np.uint8)
     inner = cv2.erode(mask, np.ones((7, 7), np.uint8)) > 0
@@ -201,25 +201,25 @@ def test_render_level_hard_cases(walker):
         assert _highpass_std(normal, part) > 5.0                   # good stereo texture
         assert _highpass_std(views["textureless"], part) < 0.2 * _highpass_std(normal, part)
 
-    grey = views["grey_black_white_clothes"].colour[normal.silhouette].astype(int)
+    grey = views["grey_black_white_clothes"].color[normal.silhouette].astype(int)
     assert np.array_equal(grey[:, 0], grey[:, 1]) and np.array_equal(grey[:, 1], grey[:, 2])
     assert grey.min() < 30 and grey.max() > 200                         # black and white
 
-    spec = views["specular"].colour[normal.silhouette].astype(int).sum(axis=1)
+    spec = views["specular"].color[normal.silhouette].astype(int).sum(axis=1)
     assert np.sort(spec)[-20:].mean() > np.sort(
-        normal.colour[normal.silhouette].astype(int).sum(axis=1))[-20:].mean() + 60
+        normal.color[normal.silhouette].astype(int).sum(axis=1))[-20:].mean() + 60
 
-    # blue spill: the object's rim turns towards the key colour
+    # blue spill: the object's rim turns towards the key color
     rim = normal.silhouette & ~(cv2.erode(normal.silhouette.astype(np.uint8),
                                           np.ones((3, 3), np.uint8)) > 0)
     def blueness(v):
-        c = v.colour[rim].astype(int)
+        c = v.color[rim].astype(int)
         return (c[:, 0] - c[:, 2]).mean()
     assert blueness(views["blue_spill"]) > blueness(normal) + 20
 
     # shadows: more of the floor is darkened
     def dark_floor(v):
-        bg = v.colour[~normal.silhouette].astype(int)
+        bg = v.color[~normal.silhouette].astype(int)
         return (bg[:, 0] < 120).sum()
     assert dark_floor(views["shadows"]) > 1.5 * dark_floor(normal) + 200
     assert dark_floor(normal) > 100                    # the normal case has a shadow too

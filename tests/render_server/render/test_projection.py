@@ -103,5 +103,5 @@ def test_face_from_decoded_frame_through_the_wire() -> None:
     assert (texels[~mask] == HEIGHT_EMPTY).all()
     assert texels[12, 25] == HEIGHT_UNKNOWN
     assert np.abs(texels[mask & np.isfinite(height)] - 0.6).max() < 0.01
-    with pytest.raises(ConfigError, match="colour has shape"):
+    with pytest.raises(ConfigError, match="color has shape"):
         face_from_decoded(scaled_camera(cam, 32, 24), img, "front", BOX)

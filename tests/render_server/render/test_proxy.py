@@ -162,7 +162,7 @@ def test_tight_proxy_draws_what_the_box_draws(gl_ctx, azimuth_deg: float,  # typ
 def test_empty_silhouette_draws_only_the_background(gl_ctx) -> None:  # type: ignore[no-untyped-def]
     wide = PinholeCamera.looking_at(np.array([0.0, 0.0, 3.0]), np.zeros(3), N, N, 26.0)
     f = make_face()
-    face = FaceTexture(camera=wide, colour=f.colour, alpha=np.zeros((N, N), bool),
+    face = FaceTexture(camera=wide, color=f.color, alpha=np.zeros((N, N), bool),
                        height01=f.height01, face="front", box=BOX)
     fbo = offscreen_target(gl_ctx, N, N)
     fbo.use()

@@ -3,7 +3,7 @@
 The reference marches each view ray densely (800 samples, then 30 bisections) through the
 same projective relief volume the renderer defines, evaluating the analytic height field
 of the face camera's pixels; the renderer's adaptive linear + binary search must agree in
-coverage, colour and depth within the tolerances below.
+coverage, color and depth within the tolerances below.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def analytic_silhouette(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return (np.abs(u - (N - 1) / 2) < 18) & (np.abs(v - (N - 1) / 2) < 18)
 
 
-def analytic_colour(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def analytic_color(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """BGR as a linear function of the face pixel (bilinear filtering reproduces it)."""
     return np.stack([4.0 * u, 4.0 * v, np.full_like(u, 180.0)], axis=-1)
 
@@ -49,13 +49,13 @@ def face_camera() -> PinholeCamera:
 
 def make_face() -> FaceTexture:
     u, v = np.meshgrid(np.arange(N, dtype=float), np.arange(N, dtype=float))
-    return FaceTexture(camera=face_camera(), colour=analytic_colour(u, v).astype(np.uint8),
+    return FaceTexture(camera=face_camera(), color=analytic_color(u, v).astype(np.uint8),
                        alpha=analytic_silhouette(u, v),
                        height01=analytic_height(u, v).astype(np.float32), face="front", box=BOX)
 
 
 def reference_render(view: PinholeCamera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(covered mask, BGR float colour, camera z) by brute-force numpy ray-casting."""
+    """(covered mask, BGR float color, camera z) by brute-force numpy ray-casting."""
     cam = face_camera()
     o = view.center_m
     d = view.pixel_rays().reshape(-1, 3)
@@ -88,9 +88,9 @@ def reference_render(view: PinholeCamera) -> tuple[np.ndarray, np.ndarray, np.nd
         lo = np.where(m, lo, mid)
     X = o + hi[:, None] * d
     uv, _ = cam.project(X)
-    colour = analytic_colour(uv[:, 0], uv[:, 1])
+    color = analytic_color(uv[:, 0], uv[:, 1])
     z = view.to_camera(X)[:, 2]
-    return (covered.reshape(N, N), colour.reshape(N, N, 3), z.reshape(N, N))
+    return (covered.reshape(N, N), color.reshape(N, N, 3), z.reshape(N, N))
 
 
 @pytest.fixture(scope="module")
@@ -112,13 +112,13 @@ def test_step_and_ramp_match_numpy_raycast(renderer: ReliefRenderer, azimuth_deg
     renderer.render(view)
     got = renderer.read_rgb()[..., ::-1].astype(float)
     z_got = renderer.read_depth_m()
-    covered, colour, z_ref = reference_render(view)
+    covered, color, z_ref = reference_render(view)
     got_cov = np.isfinite(z_got)
     # coverage: the two disagree only along silhouette / step edges
     assert covered.sum() > 400
     assert np.mean(got_cov != covered) < 0.03
     both = got_cov & covered
-    err = np.abs(got[both] - colour[both]).max(axis=1)
+    err = np.abs(got[both] - color[both]).max(axis=1)
     assert np.median(err) <= 2.0
     assert np.mean(err > 24) < 0.04
     dz = np.abs(z_got[both] - z_ref[both])
@@ -135,7 +135,7 @@ def test_head_on_view_reproduces_the_face_image(renderer: ReliefRenderer) -> Non
     face = make_face()
     sil = face.alpha
     assert np.array_equal(np.isfinite(renderer.read_depth_m()), sil)
-    assert np.abs(got[sil].astype(int) - face.colour[sil].astype(int)).max() <= 1
+    assert np.abs(got[sil].astype(int) - face.color[sil].astype(int)).max() <= 1
     z = renderer.read_depth_m()
     # ramp / step heights -> depth 3 - (h - 0.5)
     u, v = np.meshgrid(np.arange(N, dtype=float), np.arange(N, dtype=float))
@@ -159,7 +159,7 @@ def test_update_face_swaps_on_next_render(gl_ctx) -> None:  # type: ignore[no-un
     r.set_faces([a])
     r.render(face_camera())
     first = r.read_rgb().copy()
-    b = FaceTexture(camera=a.camera, colour=np.full_like(a.colour, 77), alpha=a.alpha,
+    b = FaceTexture(camera=a.camera, color=np.full_like(a.color, 77), alpha=a.alpha,
                     height01=a.height01, face="front", box=BOX)
     r.update_face(b)
     # the frame being shown is untouched until the next render swaps the new texture in

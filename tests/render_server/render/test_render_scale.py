@@ -1,7 +1,7 @@
 """``ReliefConfig.render_scale``: drawing at a fraction of the output size, then upscaling.
 
 The scaled render must be the full-resolution one, a little blurred: same coverage up to the
-silhouette edges, colours close inside, depth (upscaled nearest) close, and the output is
+silhouette edges, colors close inside, depth (upscaled nearest) close, and the output is
 always the renderer's full size in the caller's framebuffer.
 """
 
@@ -68,7 +68,7 @@ def test_scaled_render_is_the_full_one_blurred(gl_ctx, scale: float) -> None:  #
     mse = np.mean((full - small) ** 2)
     assert 10 * np.log10(255.0 ** 2 / mse) > 25.0
     assert np.median(np.abs(z_full[both] - z_small[both])) < 0.01
-    # background stays exactly the background colour away from the object
+    # background stays exactly the background color away from the object
     near = cv2.dilate((cov_full | cov_small).astype(np.uint8), np.ones((5, 5), np.uint8))
     far = near == 0
     assert far.sum() > 2000

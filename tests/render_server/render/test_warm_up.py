@@ -25,18 +25,18 @@ def _camera(face: str) -> PinholeCamera:
 def placeholder(face: str) -> FaceTexture:
     """What the server warms up with (FaceCache.placeholder_faces): a full silhouette at
     mid height, black."""
-    return FaceTexture(camera=_camera(face), colour=np.zeros((H, W, 3), np.uint8),
+    return FaceTexture(camera=_camera(face), color=np.zeros((H, W, 3), np.uint8),
                        alpha=np.ones((H, W), np.uint8),
                        height01=np.full((H, W), 0.5, np.float32), face=face, box=BOX)
 
 
 def real_face(face: str, seed: int) -> FaceTexture:
-    """A rectangle silhouette with a colour gradient and a height ramp."""
+    """A rectangle silhouette with a color gradient and a height ramp."""
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    colour = np.stack([2.5 * u, 3.0 * v, np.full_like(u, 60.0 + 40 * seed)], -1)
+    color = np.stack([2.5 * u, 3.0 * v, np.full_like(u, 60.0 + 40 * seed)], -1)
     alpha = (np.abs(u - W / 2) < 26 + 4 * seed) & (np.abs(v - H / 2) < 24)
     height = (0.35 + 0.4 * u / W).astype(np.float32)
-    return FaceTexture(camera=_camera(face), colour=colour.astype(np.uint8), alpha=alpha,
+    return FaceTexture(camera=_camera(face), color=color.astype(np.uint8), alpha=alpha,
                        height01=height, face=face, box=BOX)
 
 

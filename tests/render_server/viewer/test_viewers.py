@@ -67,7 +67,7 @@ def test_headless_writes_png_frames_video_and_screenshot(tmp_path: Path) -> None
     assert last[:20, :20].astype(int).sum() != last[H - 20:, W - 20:].astype(int).sum()
     assert shot.exists() and cv2.imread(str(shot)).shape == (H, W, 3)
     # OpenCV always has a video writer (its own MJPG AVI at worst), so the video is there:
-    # every shown frame in order, each with the colour it was shown with (lossy codec)
+    # every shown frame in order, each with the color it was shown with (lossy codec)
     assert stats["video"] is not None, "no video written"
     video = Path(str(stats["video"]))
     assert video.parent == tmp_path and video.suffix in (".mp4", ".avi")
