@@ -183,14 +183,13 @@ def _full(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmin: 
     t3 = time.perf_counter()
     disp = np.empty((hr, wroi), np.float32)
     rdisp = np.empty((hr, wroi + nd - 1), np.int32)
-    best = np.empty((hr, wroi), np.float32)
     marg = np.empty((hr, wroi), np.float32)
     peak = np.empty((hr, wroi), np.float32)
     ok = np.empty((hr, wroi), np.uint8)
     filled = np.empty((hr, wroi), np.float32)
 
     def select(a: int, b: int) -> None:
-        select_rows(vols[0], vols[1], m8, dmin, n_real, a, b, disp, rdisp, best, marg, peak,
+        select_rows(vols[0], vols[1], m8, dmin, n_real, a, b, disp, rdisp, marg, peak,
                     p.subpixel == "equiangular")
         if p.lr_tolerance_px >= 0:
             lr_consistency(disp, rdisp, dmin, float(p.lr_tolerance_px), a, b, ok)
@@ -254,9 +253,9 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
     y0, y1, x0, x1 = roi
     gl, gr = cv2.pyrDown(left), cv2.pyrDown(right)
     h2, w2 = gl.shape
-    rm = None if mask is None else _reduce_bool(mask, (h2, w2), any_=True)
-    il = None if invalid_l is None else _reduce_bool(invalid_l, (h2, w2), any_=True)
-    ir = None if invalid_r is None else _reduce_bool(invalid_r, (h2, w2), any_=True)
+    rm = None if mask is None else _reduce_any(mask, (h2, w2))
+    il = None if invalid_l is None else _reduce_any(invalid_l, (h2, w2))
+    ir = None if invalid_r is None else _reduce_any(invalid_r, (h2, w2))
     r_roi = (y0 // 2, min(h2, (y1 + 1) // 2), x0 // 2, min(w2, (x1 + 1) // 2))
     lo, hi = int(np.floor(dmin / 2)), int(np.ceil(dmax / 2))
     lo, hi = max(lo, r_roi[2] - w2 + 1), min(hi, r_roi[3] - 1)
@@ -286,12 +285,11 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
     return SgmResult(disp, conf, sure.astype(bool), ms)
 
 
-def _reduce_bool(a: NDArray[np.bool_], shape: tuple[int, int], any_: bool
-                 ) -> NDArray[np.bool_]:
+def _reduce_any(a: NDArray[np.bool_], shape: tuple[int, int]) -> NDArray[np.bool_]:
     """A full-resolution mask on the half-resolution grid: a reduced pixel is set when any
-    (``any_``) or most of the full-resolution pixels it covers are."""
+    of the full-resolution pixels it covers is."""
     f = cv2.resize(a.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
-    return f > (0.0 if any_ else 0.5)
+    return f > 0.0
 
 
 def _bands(rows: int, threads: int) -> list[tuple[int, int]]:

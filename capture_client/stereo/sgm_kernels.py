@@ -221,7 +221,7 @@ def sweep(cost: I16, grey: F32, mask: U8, p1: int, p2: int, p2_edge_grey: float,
 
 @numba.njit(**_JIT)
 def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, n_real: int, ya: int, yb: int,
-                disp: F32, rdisp: NDArray[np.int32], best_cost: F32, margin: F32,
+                disp: F32, rdisp: NDArray[np.int32], margin: F32,
                 peak: F32, equiangular: bool) -> None:  # pragma: no cover - compiled
     """Winner of the summed path costs (s_a + s_b) for rows ``ya:yb`` of the ROI.
 
@@ -229,7 +229,7 @@ def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, n_real: int, ya: int, y
     summed costs around the winner) in disparity units, NaN outside
     the mask; rdisp (H, W + D - 1) int32: the right view's winning candidate index at right
     column xr, stored at (xr - x0) + dmin + D - 1 (the diagonal minimum of the same
-    volume), -1 where none; best_cost: the winning sum; margin: (second - best) / second,
+    volume), -1 where none; margin: (second - best) / second,
     the second best taken more than one candidate from the winner (1 where there is none);
     peak: 1 - best / mean over the real candidates, how far the winner stands out of the
     whole cost curve (near 0 when no candidate fits: a range that misses the truth).
@@ -248,7 +248,6 @@ def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, n_real: int, ya: int, y
         for x in range(w):
             if mask[y, x] == 0:
                 disp[y, x] = np.nan
-                best_cost[y, x] = 0.0
                 margin[y, x] = 0.0
                 peak[y, x] = 0.0
                 continue
@@ -286,7 +285,6 @@ def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, n_real: int, ya: int, y
                     off = (cm - cp) / den
                     off = min(max(off, np.float32(-0.5)), np.float32(0.5))
             disp[y, x] = np.float32(bi + dmin) + off
-            best_cost[y, x] = np.float32(bv)
             margin[y, x] = (np.float32(sec - bv) / np.float32(sec)) if (sec < big and sec > 0) \
                 else np.float32(1.0)
             # right pixel xr = x - d at candidate i is stored at x + nd - 1 - i: candidate
