@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from capture_client.stereo.filterbank import FilterBankConfig, SteerableFilterBank
 from capture_client.stereo.inputs import check_image, grey_region
 from capture_client.stereo.pyramid import PyramidParams, pyramid_match
+from capture_client.stereo.refine import RefineParams, refine_disparity
 from capture_client.stereo.sgm import SgmParams, Workspace, sgm_match
 from capture_client.stereo.window import EdgeCosts, MatchJob, WindowAggregator
 from common.errors import StereoInputError
@@ -73,8 +74,11 @@ class MatcherConfig:
     pixels that fail the left-right check (occlusions from the surface behind, mismatches
     from their neighbours) so the map is dense, ``sgm_max_cells`` (ROI pixels x
     disparities) switches to half resolution, ``sgm_subpixel_window_px`` the window of the
-    subpixel re-fit. The window-only options above (``window_px``, coarse-to-fine, edge
-    band, ``uniqueness``, ``min_texture``) belong to ``aggregation="window"``.
+    subpixel re-fit. ``refine_iters`` (with ``refine_sigma_px``, ``refine_robust_grey``,
+    ``refine_texture_grey``): passes of the per-pixel refinement by warping inside a mask
+    (refine.py; 0 = off, whole frames never). The window-only options above
+    (``window_px``, coarse-to-fine, edge band, ``uniqueness``, ``min_texture``) belong to
+    ``aggregation="window"``.
     """
 
     filters: FilterBankConfig = field(default_factory=FilterBankConfig)
@@ -107,6 +111,10 @@ class MatcherConfig:
     fill: bool = True
     sgm_max_cells: int = 6_000_000
     sgm_subpixel_window_px: int = 5
+    refine_iters: int = 0
+    refine_sigma_px: float = 1.5
+    refine_robust_grey: float = 8.0
+    refine_texture_grey: float = 2.0
 
     def __post_init__(self) -> None:
         if self.window_px < 1 or self.window_px % 2 == 0:
@@ -152,9 +160,14 @@ class MatcherConfig:
                                    f"{self.sgm_uniqueness}",
                                    field="sgm_p2_edge_grey" if self.sgm_p2_edge_grey < 0
                                    else "sgm_uniqueness")
+        self.refine_params()  # checks the refine_* fields
         if not 0.0 <= self.uniqueness < 1.0:
             raise StereoInputError(f"MatcherConfig.uniqueness must be in [0, 1), got "
                                    f"{self.uniqueness}", field="uniqueness")
+
+    def refine_params(self) -> RefineParams:
+        return RefineParams(self.refine_iters, self.refine_sigma_px, self.refine_robust_grey,
+                            self.refine_texture_grey)
 
 
 #: presets from fastest to most accurate; DEFAULT_PRESET is what a user gets without options
@@ -167,9 +180,11 @@ PRESETS: dict[str, MatcherConfig] = {
     # wide range), full resolution inside a silhouette's box. Inside a silhouette the bank
     # drops the third-order filters (5 channels): on the walker's tuning looks at 720x576
     # bad-2 after post-processing 6.6 vs 7.2 % and ~30 % less stereo CPU; on a full frame
-    # (the realtex tuning pairs) nine channels do better, 2.35 vs 2.69 %
+    # (the realtex tuning pairs) nine channels do better, 2.35 vs 2.69 %. Three passes of
+    # the refinement by warping (refine.py; tuning looks: bad-2 after post 6.59 -> 6.31 %,
+    # mean error within 8 px of the silhouette 0.72 -> 0.66 px)
     "balanced": MatcherConfig(
-        filters=FilterBankConfig(sigmas_px=(1.5,)), aggregation="sgm",
+        filters=FilterBankConfig(sigmas_px=(1.5,)), aggregation="sgm", refine_iters=3,
         mask_filters=FilterBankConfig(sigmas_px=(1.5,), orders=(1, 2),
                                       orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0)))),
     # the window matcher of the earlier releases (sparse: NaN where the window cannot decide)
@@ -331,7 +346,7 @@ class FilterBankMatcher:
         job = MatchJob(gl, gr, dmin_e, dmax_e, x0, x1, invalid_l, invalid_r, agg_mask)
         stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
         if self.config.aggregation == "sgm":
-            return self._match_sgm(job, (y0, y1, x0, x1), m, stage_ms)
+            return self._refined(job, m, self._match_sgm(job, (y0, y1, x0, x1), m, stage_ms))
         if pyramid:
             return self._match_pyramid(job, m, stage_ms)
         tasks = [(job, a, b) for a, b in self._split_rows(y0, y1)]
@@ -362,7 +377,18 @@ class FilterBankMatcher:
         if m is not None:
             disp[~m] = np.nan
             conf[~m] = 0.0
-        return MatchResult(disp, conf, stage_ms)
+        return self._refined(job, m, MatchResult(disp, conf, stage_ms))
+
+    def _refined(self, job: MatchJob, m: BoolArray | None, res: MatchResult) -> MatchResult:
+        """``res`` with the refinement by warping (refine.py) inside the mask, if any."""
+        params = self.config.refine_params()
+        if m is None or params.iters == 0:
+            return res
+        t0 = time.perf_counter()
+        disp = refine_disparity(job.left, job.right, res.disparity, m, params, job.dmin,
+                                job.dmax, res.confidence)
+        res.stage_ms["refine"] = (time.perf_counter() - t0) * 1e3
+        return MatchResult(disp, res.confidence, res.stage_ms)
 
     def _match_sgm(self, job: MatchJob, roi: tuple[int, int, int, int], m: BoolArray | None,
                    stage_ms: dict[str, float]) -> MatchResult:
@@ -423,7 +449,7 @@ class FilterBankMatcher:
         if m is not None:
             disp[~m] = np.nan
             conf[~m] = 0.0
-        return MatchResult(disp, conf, stage_ms)
+        return self._refined(job, m, MatchResult(disp, conf, stage_ms))
 
     def _match_reduced(self, job: MatchJob, params: PyramidParams
                        ) -> tuple[F32, F32, dict[str, float]]:

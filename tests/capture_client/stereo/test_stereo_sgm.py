@@ -97,12 +97,13 @@ def test_mask_cuts_the_paths() -> None:
     mask = np.zeros((96, 160), bool)
     mask[10:86, 20:70] = True
     mask[10:86, 94:150] = True
-    base = match(p.left, p.right, p.min_disparity, p.max_disparity, mask)
+    # the aggregation alone: the refinement fits one gain for the whole frame (refine.py)
+    base = match(p.left, p.right, p.min_disparity, p.max_disparity, mask, refine_iters=0)
     left2, right2 = p.left.copy(), p.right.copy()
     rng = np.random.default_rng(0)
     left2[:, 90:] = rng.integers(0, 255, left2[:, 90:].shape, dtype=np.uint8)
     right2[:, 86:] = rng.integers(0, 255, right2[:, 86:].shape, dtype=np.uint8)
-    other = match(left2, right2, p.min_disparity, p.max_disparity, mask)
+    other = match(left2, right2, p.min_disparity, p.max_disparity, mask, refine_iters=0)
     np.testing.assert_array_equal(base[:, :70], other[:, :70])
     assert np.all(np.isnan(base[~mask]))
 
