@@ -17,8 +17,9 @@ pulling their neighbours; a texture floor keeps plain regions where the aggregat
 A global gain and offset between the two cameras (their exposure and white balance differ)
 start as the median grey difference over the pixels the matcher was sure of (filled
 occlusions left out) and are refitted after each pass, weighted by the same robust weight.
-OpenCV primitives only (remap, Gaussian blur): about 5 ms for a silhouette's box at
-720x576.
+Two small numba kernels do the per-pixel work (the warp is a linear interpolation along
+the row, fused with the residual, its weights and the fit's products: numpy and cv2.remap
+took 5-8 ms a frame in temporaries), OpenCV's Gaussian blur the window sums.
 
 On whole frames without a silhouette the step is not run: on the realtex tuning pairs it
 left bad-2 unchanged and made bad-1 worse on two of four (occlusions and the shaded cloth
@@ -30,6 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -37,6 +39,8 @@ from common.errors import StereoInputError
 
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
+
+_JIT = dict(nogil=True, cache=True, fastmath=True, error_model="numpy", boundscheck=False)
 
 
 @dataclass(frozen=True)
@@ -89,65 +93,115 @@ def refine_disparity(left: F32, right: F32, disparity: F32, mask: BoolArray,
     d0 = disparity[y0:y1, x0:x1]
     d = np.where(m, d0, 0.0).astype(np.float32)
     # the right image's rows of the box and every column a match can reach, with its
-    # horizontal gradient (central difference), as one 2-channel image for one remap
+    # horizontal gradient (central difference)
     rx0 = max(0, int(np.floor(x0 - dmax)) - 2)
     rx1 = min(w, int(np.ceil(x1 - dmin)) + 2)
-    r_band = right[y0:y1, rx0:rx1]
-    grad = cv2.Sobel(r_band, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
-    r_pair = cv2.merge([r_band, grad])
-    xs = (np.arange(x0, x1, dtype=np.float32) - rx0)[None, :]
-    ys = np.repeat(np.arange(y1 - y0, dtype=np.float32)[:, None], x1 - x0, axis=1)
-    lm = left[y0:y1, x0:x1]
+    r_band = np.ascontiguousarray(right[y0:y1, rx0:rx1], dtype=np.float32)
+    r_grad = cv2.Sobel(r_band, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
+    lm = np.ascontiguousarray(left[y0:y1, x0:x1], dtype=np.float32)
     weight = m.astype(np.float32)
     k = 2 * int(np.ceil(3 * params.sigma_px)) + 1
     floor = params.texture_grey ** 2 * cv2.GaussianBlur(weight, (k, k), params.sigma_px)
-    inv_rob2 = np.float32(1.0 / params.robust_grey ** 2)
-    lo = np.maximum(d0 - params.iters * params.step_px, dmin)
-    hi = np.minimum(d0 + params.iters * params.step_px, dmax)
+    lo = np.maximum(d0 - params.iters * params.step_px, dmin).astype(np.float32)
+    hi = np.minimum(d0 + params.iters * params.step_px, dmax).astype(np.float32)
     # the cameras' gain and offset are fitted on the pixels the matcher is sure of (filled
     # occlusions would compare the left surface with whatever hides it on the right)
     sure = m if confidence is None else m & (confidence[y0:y1, x0:x1] > 0)
     if not sure.any():
         sure = m
-    l_in = lm[sure]
-    gain, offset = 1.0, None
+    terms = np.zeros(m.shape + (2,), np.float32)
+    stats = np.zeros(5, np.float64)
+    diff = np.zeros(m.shape, np.float32)
+    gain, offset = 1.0, float("nan")
     for it in range(params.iters):
-        warped = cv2.remap(r_pair, xs - d, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        rw, gw = warped[..., 0], warped[..., 1]
-        if offset is None:
+        if np.isnan(offset):
             # to start, an offset alone: the median difference, which the pixels matched
             # onto the background beside the person do not move while they are few
-            offset = float(np.median(l_in - rw[sure]))
+            warp_terms(lm, r_band, r_grad, d, m, sure, x0 - rx0, 1.0, 0.0, 0.0, terms,
+                       stats, diff)
+            offset = float(np.median(diff[sure]))
         # left(x) = right(x - d - delta) ~ warped - delta * gradient  =>  res = -delta * grad
-        res = lm - (gain * rw + offset)
-        g = gain * gw
-        wr = weight / (1.0 + res * res * inv_rob2)
-        sums = cv2.GaussianBlur(cv2.merge([wr * g * res, wr * g * g]), (k, k), params.sigma_px)
-        delta = -sums[..., 0] / (sums[..., 1] + floor + 1e-6)
-        np.clip(delta, -params.step_px, params.step_px, out=delta)
-        d = np.where(m, np.clip(d + delta, lo, hi), 0.0).astype(np.float32)
+        warp_terms(lm, r_band, r_grad, d, m, sure, x0 - rx0, gain, offset,
+                   1.0 / params.robust_grey ** 2, terms, stats, diff)
+        sums = cv2.GaussianBlur(terms, (k, k), params.sigma_px)
+        apply_shift(d, m, sums, floor, lo, hi, params.step_px)
         if it + 1 < params.iters:
-            gain, offset = _gain_offset(l_in, rw[sure], wr[sure], gain, offset)
+            gain, offset = _gain_offset(stats, gain, offset)
     box = out[y0:y1, x0:x1]
     box[m] = d[m]
     return out
 
 
-def _gain_offset(left: F32, warped: F32, weight: F32, gain: float, offset: float
+@numba.njit(**_JIT)
+def warp_terms(left: F32, right: F32, grad: F32, d: F32, m: BoolArray, sure: BoolArray,
+               shift: int, gain: float, offset: float, inv_rob2: float, terms: F32,
+               stats: NDArray[np.float64], diff: F32) -> None:
+    """One pass's per-pixel terms: the right image and its gradient read at x - d (linear
+    interpolation along the row, clamped at the band's ends), the residual
+    ``left - (gain * right + offset)`` and its robust weight w; ``terms`` gets w g res and
+    w g g (g the gradient times the gain), ``diff`` the residual, ``stats`` the weighted
+    sums over ``sure`` (w, w l, w r, w l^2, w r^2) for the gain fit."""
+    rows, cols = left.shape
+    last = right.shape[1] - 1
+    stats[:] = 0.0
+    for y in range(rows):
+        for x in range(cols):
+            if not m[y, x]:
+                terms[y, x, 0] = 0.0
+                terms[y, x, 1] = 0.0
+                continue
+            xr = x + shift - d[y, x]
+            i = int(np.floor(xr))
+            f = xr - i
+            if i < 0:
+                i, f = 0, 0.0
+            elif i >= last:
+                i, f = last - 1, 1.0
+            rw = right[y, i] + f * (right[y, i + 1] - right[y, i])
+            gw = grad[y, i] + f * (grad[y, i + 1] - grad[y, i])
+            res = left[y, x] - (gain * rw + offset)
+            g = gain * gw
+            wr = 1.0 / (1.0 + res * res * inv_rob2)
+            terms[y, x, 0] = wr * g * res
+            terms[y, x, 1] = wr * g * g
+            diff[y, x] = res
+            if sure[y, x]:
+                lv = left[y, x]
+                stats[0] += wr
+                stats[1] += wr * lv
+                stats[2] += wr * rw
+                stats[3] += wr * lv * lv
+                stats[4] += wr * rw * rw
+
+
+@numba.njit(**_JIT)
+def apply_shift(d: F32, m: BoolArray, sums: F32, floor: F32, lo: F32, hi: F32,
+                step: float) -> None:
+    """d += the window's least-squares shift -sum(w g res) / (sum(w g g) + floor), at most
+    ``step`` and kept within [lo, hi], on the mask pixels."""
+    rows, cols = d.shape
+    for y in range(rows):
+        for x in range(cols):
+            if m[y, x]:
+                delta = -sums[y, x, 0] / (sums[y, x, 1] + floor[y, x] + 1e-6)
+                delta = min(max(delta, -step), step)
+                d[y, x] = min(max(d[y, x] + delta, lo[y, x]), hi[y, x])
+
+
+def _gain_offset(stats: NDArray[np.float64], gain: float, offset: float
                  ) -> tuple[float, float]:
-    """The right camera's gain and offset onto the left: the ratio of the two images' spreads
-    and the difference of their means, weighted by the residual's robust weight (occluded
-    pixels, matched to the wrong surface, weigh little). A spread ratio, not a regression:
-    a regression's slope is pulled below 1 by the residual misalignment (0.2 px of a fine
-    texture is a large 'noise'). The previous values where there is no spread."""
-    sw = float(weight.sum())
+    """The right camera's gain and offset onto the left from ``warp_terms``' weighted sums:
+    the ratio of the two images' spreads and the difference of their means, weighted by the
+    residual's robust weight (occluded pixels, matched to the wrong surface, weigh little).
+    A spread ratio, not a regression: a regression's slope is pulled below 1 by the residual
+    misalignment (0.2 px of a fine texture is a large 'noise'). The previous values where
+    there is no spread."""
+    sw, sl, sr, sll, srr = (float(v) for v in stats)
     if sw <= 0:
         return gain, offset
-    ma = float(weight @ left) / sw
-    mb = float(weight @ warped) / sw
-    va = float(weight @ ((left - ma) ** 2))
-    vb = float(weight @ ((warped - mb) ** 2))
-    if va <= 1e-6 * sw or vb <= 1e-6 * sw:
+    ma, mb = sl / sw, sr / sw
+    va, vb = sll / sw - ma * ma, srr / sw - mb * mb
+    if va <= 1e-6 or vb <= 1e-6:
         return gain, offset
     g = float(np.sqrt(va / vb))
     return g, ma - g * mb
