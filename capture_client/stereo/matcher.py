@@ -346,7 +346,8 @@ class FilterBankMatcher:
         job = MatchJob(gl, gr, dmin_e, dmax_e, x0, x1, invalid_l, invalid_r, agg_mask)
         stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
         if self.config.aggregation == "sgm":
-            return self._refined(job, m, self._match_sgm(job, (y0, y1, x0, x1), m, stage_ms))
+            return self._refined(job, m, self._match_sgm(job, (y0, y1, x0, x1), m, stage_ms),
+                                 (y0, y1, x0, x1))
         if pyramid:
             return self._match_pyramid(job, m, stage_ms)
         tasks = [(job, a, b) for a, b in self._split_rows(y0, y1)]
@@ -377,16 +378,17 @@ class FilterBankMatcher:
         if m is not None:
             disp[~m] = np.nan
             conf[~m] = 0.0
-        return self._refined(job, m, MatchResult(disp, conf, stage_ms))
+        return self._refined(job, m, MatchResult(disp, conf, stage_ms), (y0, y1, x0, x1))
 
-    def _refined(self, job: MatchJob, m: BoolArray | None, res: MatchResult) -> MatchResult:
+    def _refined(self, job: MatchJob, m: BoolArray | None, res: MatchResult,
+                 roi: tuple[int, int, int, int] | None = None) -> MatchResult:
         """``res`` with the refinement by warping (refine.py) inside the mask, if any."""
         params = self.config.refine_params()
         if m is None or params.iters == 0:
             return res
         t0 = time.perf_counter()
         disp = refine_disparity(job.left, job.right, res.disparity, m, params, job.dmin,
-                                job.dmax, res.confidence)
+                                job.dmax, res.confidence, roi, in_place=True)
         res.stage_ms["refine"] = (time.perf_counter() - t0) * 1e3
         return MatchResult(disp, res.confidence, res.stage_ms)
 

@@ -72,24 +72,31 @@ class RefineParams:
 
 def refine_disparity(left: F32, right: F32, disparity: F32, mask: BoolArray,
                      params: RefineParams, dmin: float, dmax: float,
-                     confidence: F32 | None = None) -> F32:
-    """``disparity`` (H, W float32, NaN = none) refined in place of a copy inside ``mask``.
+                     confidence: F32 | None = None,
+                     roi: tuple[int, int, int, int] | None = None, in_place: bool = False
+                     ) -> F32:
+    """``disparity`` (H, W float32, NaN = none) refined inside ``mask``: a copy, or the
+    array itself with ``in_place``.
 
     left, right: the rectified pair's grey images (H, W) float32, 0-255, valid wherever a
     pixel of ``mask`` or its match in ``right`` can be read. Only finite disparities inside
     ``mask`` change, each by at most ``iters * step_px`` and never outside [dmin, dmax].
+    confidence: the matcher's (0 = filled, left out of the gain fit). roi: (y0, y1, x0, x1)
+    known to hold the whole mask (the matcher's box), so the frame is not scanned for it.
     """
-    out = disparity.copy()
+    out = disparity if in_place else disparity.copy()
     if params.iters == 0:
         return out
-    m_full = mask & np.isfinite(disparity)
-    rows = np.flatnonzero(m_full.any(axis=1))
+    ry0, ry1, rx0_, rx1_ = roi if roi is not None else (0, mask.shape[0], 0, mask.shape[1])
+    m_roi = mask[ry0:ry1, rx0_:rx1_] & np.isfinite(disparity[ry0:ry1, rx0_:rx1_])
+    rows = np.flatnonzero(m_roi.any(axis=1))
     if rows.size == 0:
         return out
-    cols = np.flatnonzero(m_full.any(axis=0))
-    y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    cols = np.flatnonzero(m_roi.any(axis=0))
+    m = m_roi[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+    y0, y1 = ry0 + int(rows[0]), ry0 + int(rows[-1]) + 1
+    x0, x1 = rx0_ + int(cols[0]), rx0_ + int(cols[-1]) + 1
     w = left.shape[1]
-    m = m_full[y0:y1, x0:x1]
     d0 = disparity[y0:y1, x0:x1]
     d = np.where(m, d0, 0.0).astype(np.float32)
     # the right image's rows of the box and every column a match can reach, with its
@@ -119,7 +126,8 @@ def refine_disparity(left: F32, right: F32, disparity: F32, mask: BoolArray,
             # onto the background beside the person do not move while they are few
             warp_terms(lm, r_band, r_grad, d, m, sure, x0 - rx0, 1.0, 0.0, 0.0, terms,
                        stats, diff)
-            offset = float(np.median(diff[sure]))
+            # (every other row and column: the median of a quarter is as good, 4x cheaper)
+            offset = float(np.median(diff[::2, ::2][sure[::2, ::2]]))
         # left(x) = right(x - d - delta) ~ warped - delta * gradient  =>  res = -delta * grad
         warp_terms(lm, r_band, r_grad, d, m, sure, x0 - rx0, gain, offset,
                    1.0 / params.robust_grey ** 2, terms, stats, diff)
