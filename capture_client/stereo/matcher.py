@@ -170,6 +170,11 @@ class MatcherConfig:
                             self.refine_texture_grey)
 
 
+_BALANCED = MatcherConfig(
+    filters=FilterBankConfig(sigmas_px=(1.5,)), aggregation="sgm", refine_iters=3,
+    mask_filters=FilterBankConfig(sigmas_px=(1.5,), orders=(1, 2),
+                                  orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))))
+
 #: presets from fastest to most accurate; DEFAULT_PRESET is what a user gets without options
 PRESETS: dict[str, MatcherConfig] = {
     "fast": MatcherConfig(filters=FilterBankConfig(
@@ -181,12 +186,13 @@ PRESETS: dict[str, MatcherConfig] = {
     # drops the third-order filters (5 channels): on the walker's tuning looks at 720x576
     # bad-2 after post-processing 6.6 vs 7.2 % and ~30 % less stereo CPU; on a full frame
     # (the realtex tuning pairs) nine channels do better, 2.35 vs 2.69 %. Three passes of
-    # the refinement by warping (refine.py; tuning looks: bad-2 after post 6.59 -> 6.31 %,
+    # the refinement by warping (refine.py; tuning looks: bad-2 after post 6.59 -> 6.37 %,
     # mean error within 8 px of the silhouette 0.72 -> 0.66 px)
-    "balanced": MatcherConfig(
-        filters=FilterBankConfig(sigmas_px=(1.5,)), aggregation="sgm", refine_iters=3,
-        mask_filters=FilterBankConfig(sigmas_px=(1.5,), orders=(1, 2),
-                                      orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0)))),
+    "balanced": _BALANCED,
+    # balanced at full resolution on whole frames too (no half-resolution switch), for
+    # offline work: on the realtex tuning pairs bad-2 2.35 -> 1.49 % at 5x the time (188
+    # against 35 ms at 720x576, range 53)
+    "precise": dataclasses.replace(_BALANCED, sgm_max_cells=1 << 62),
     # the window matcher of the earlier releases (sparse: NaN where the window cannot decide)
     "window": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), window_px=5,
                             coarse_to_fine="auto", fine_level=1),
