@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capture_client.stereo import make_config, match
+from capture_client.stereo import FilterBankMatcher, make_config, match
 from capture_client.stereo.inputs import to_grey
 from capture_client.stereo.refine import RefineParams, refine_disparity
 from capture_client.stereo.testpairs import plane_pair, walker_pair
@@ -87,3 +87,27 @@ def test_whole_frames_are_not_refined() -> None:
 def test_bad_options_name_the_field(field: str, value: float) -> None:
     with pytest.raises(StereoInputError, match=field):
         make_config("balanced", **{field: value})
+
+
+def test_the_matcher_box_gives_what_the_whole_frame_gives() -> None:
+    """The matcher refines its own output in place within its box (roi, in_place): the same
+    values as refining a copy with the frame scanned for the mask (a wrong box offset or a
+    shared buffer shows here)."""
+    p = walker_pair(128, 128, 0.35, seed=1)
+    r = FilterBankMatcher(make_config("balanced", refine_iters=0)).match_full(
+        p.left, p.right, p.min_disparity, p.max_disparity, p.silhouette)
+    raw = r.disparity
+    got = match(p.left, p.right, p.min_disparity, p.max_disparity, mask=p.silhouette)
+    want = refine_disparity(_grey(p.left), _grey(p.right), raw, p.silhouette, RefineParams(),
+                            p.min_disparity, p.max_disparity, r.confidence)
+    np.testing.assert_array_equal(got, want)
+    inside = p.silhouette & np.isfinite(raw)
+    assert not np.array_equal(raw[inside], want[inside])
+    ys, xs = np.nonzero(p.silhouette)
+    box = (int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1)
+    copy = raw.copy()
+    out = refine_disparity(_grey(p.left), _grey(p.right), copy, p.silhouette, RefineParams(),
+                           p.min_disparity, p.max_disparity, r.confidence, roi=box,
+                           in_place=True)
+    assert out is copy
+    np.testing.assert_array_equal(out, want)
