@@ -6,8 +6,9 @@ those descriptors is the matching cost, for the scene's disparity range only and
 the silhouette's bounding box only. The default preset aggregates it semi-globally
 (sgm.py: dense, occlusions filled, confidence apart); the ``window`` and thesis presets
 aggregate it over a square window (window.py, with pyramid.py for wide ranges over large
-areas). This module holds the options and presets, the reusable matcher (thread pool,
-buffers) that checks the inputs, finds the ROI and dispatches, and the one-shot ``match``.
+areas). This module holds the reusable matcher (thread pool, buffers) that checks the
+inputs, finds the ROI and dispatches, and the one-shot ``match``; the options and presets
+are in config.py (re-exported here).
 
 Disparity convention: left-image coordinates, x_right = x_left - d; the range is inclusive
 and may be negative (verged rigs).
@@ -20,17 +21,24 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from capture_client.stereo.filterbank import FilterBankConfig, SteerableFilterBank
+from capture_client.stereo.config import (
+    DEFAULT_PRESET,
+    PRESET_ALIASES,
+    PRESETS,
+    MatcherConfig,
+    make_config,
+)
+from capture_client.stereo.filterbank import SteerableFilterBank
 from capture_client.stereo.inputs import check_image, grey_region
 from capture_client.stereo.pyramid import PyramidParams, pyramid_match
-from capture_client.stereo.refine import RefineParams, refine_disparity
+from capture_client.stereo.refine import refine_disparity
 from capture_client.stereo.sgm import SgmParams, Workspace, sgm_match
 from capture_client.stereo.window import EdgeCosts, MatchJob, WindowAggregator
 from common.errors import StereoInputError
@@ -38,199 +46,8 @@ from common.errors import StereoInputError
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
 
-
-@dataclass(frozen=True)
-class MatcherConfig:
-    """Options of :class:`FilterBankMatcher` (every field is also a ``match(**options)`` key).
-
-    ``window_px``: side of the square cost-aggregation window (odd). ``subpixel``:
-    ``"equiangular"`` (right for L1 costs), ``"parabola"`` or ``"none"``. ``lr_check``: keep a
-    pixel only if the right view's winner points back to within ``lr_tolerance_px``.
-    ``uniqueness``: minimum relative margin (second best - best) / second best, second best
-    taken more than 1 px from the winner; 0 disables. ``min_texture``: local filter energy
-    (grey levels^2) below which a pixel is declared textureless (NaN).
-    ``masked_aggregation``: with a mask, only mask pixels enter a window's cost sum, so
-    the textureless blue screen next to the silhouette cannot drag the object's edges
-    (zeroing costs outside changes every candidate's sum by the same per-pixel factor, so
-    no renormalisation is needed for the winner or the subpixel fit). ``threads``: worker
-    threads splitting the rows (1 = run inline). ``coarse_to_fine``: ``"auto"`` (wide range
-    over a large area, e.g. a general pair without silhouette), ``"on"`` or ``"off"``: match
-    at half resolution first, then full-resolution tiles of ``tile_px`` (rows, cols) search
-    only the disparities seen nearby at the coarse level.
-    ``edge_window_px``: 0 (off) or an odd window smaller than ``window_px`` that re-decides
-    the pixels within ``edge_band_px`` of a depth edge (3x3 disparity max - min above
-    ``edge_jump_px``, a missing neighbour counts) or of the silhouette's inner edge, with
-    its own left-right check (``edge_lr_tolerance_px``); direct (not coarse-to-fine) path
-    only. Hard cases, bad-2 after post-processing at 256x256: textureless 2.31 -> 2.09 %,
-    grey/black/white clothes 3.20 -> 2.59 %, thin limbs 1.24 -> 1.20 %; the walker at
-    720x576: 0.866 -> 0.875 % at +10-25 % time, so the presets leave it off.
-
-    ``aggregation``: ``"sgm"`` (the default preset) aggregates the filter-bank cost along 8
-    paths (sgm.py) instead of over a window: ``sgm_p1`` / ``sgm_p2`` are the penalties per
-    descriptor channel for a 1-px step and a larger jump (``sgm_reduced_p1`` at half
-    resolution), ``sgm_p2_edge_grey`` lowers P2 across intensity steps,
-    ``sgm_uniqueness`` is the margin a winner needs to count as sure, ``sgm_min_texture``
-    the filter energy below which a pixel has no evidence of its own, ``fill`` fills the
-    pixels that fail the left-right check (occlusions from the surface behind, mismatches
-    from their neighbours) so the map is dense, ``sgm_max_cells`` (ROI pixels x
-    disparities) switches to half resolution, ``sgm_subpixel_window_px`` the window of the
-    subpixel re-fit. ``refine_iters`` (with ``refine_sigma_px``, ``refine_robust_grey``,
-    ``refine_texture_grey``): passes of the per-pixel refinement by warping inside a mask
-    (refine.py; 0 = off, whole frames never). The window-only options above
-    (``window_px``, coarse-to-fine, edge band, ``uniqueness``, ``min_texture``) belong to
-    ``aggregation="window"``.
-    """
-
-    filters: FilterBankConfig = field(default_factory=FilterBankConfig)
-    #: the bank for a match inside a silhouette (SGM only; None = ``filters``)
-    mask_filters: FilterBankConfig | None = None
-    window_px: int = 7
-    subpixel: str = "equiangular"
-    lr_check: bool = True
-    lr_tolerance_px: int = 1
-    uniqueness: float = 0.0
-    min_texture: float = 1.0
-    masked_aggregation: bool = True
-    coarse_to_fine: str = "off"
-    coarse_levels: int = 2
-    coarse_window_px: int = 5
-    refine_radius_px: int = 2
-    fine_level: int = 0
-    threads: int = 2
-    edge_window_px: int = 0
-    edge_jump_px: float = 1.5
-    edge_band_px: int = 2
-    edge_lr_tolerance_px: int = 1
-    aggregation: str = "window"
-    sgm_p1: float = 10.0
-    sgm_reduced_p1: float = 25.0
-    sgm_min_texture: float = 0.05
-    sgm_p2: float = 120.0
-    sgm_p2_edge_grey: float = 10.0
-    sgm_uniqueness: float = 0.01
-    fill: bool = True
-    sgm_max_cells: int = 6_000_000
-    sgm_subpixel_window_px: int = 5
-    refine_iters: int = 0
-    refine_sigma_px: float = 1.5
-    refine_robust_grey: float = 8.0
-    refine_texture_grey: float = 2.0
-
-    def __post_init__(self) -> None:
-        if self.window_px < 1 or self.window_px % 2 == 0:
-            raise StereoInputError(f"MatcherConfig.window_px must be odd and >= 1, got "
-                                   f"{self.window_px}", field="window_px",
-                                   hint="give an odd window such as 5, 7 or 9")
-        if self.subpixel not in ("equiangular", "parabola", "none"):
-            raise StereoInputError(f"MatcherConfig.subpixel must be 'equiangular', 'parabola' "
-                                   f"or 'none', got {self.subpixel!r}", field="subpixel")
-        if self.coarse_to_fine not in ("auto", "on", "off"):
-            raise StereoInputError(f"MatcherConfig.coarse_to_fine must be 'auto', 'on' or "
-                                   f"'off', got {self.coarse_to_fine!r}", field="coarse_to_fine")
-        if self.coarse_levels < 1 or self.refine_radius_px < 1:
-            raise StereoInputError(f"MatcherConfig.coarse_levels and refine_radius_px must be "
-                                   f">= 1, got {self.coarse_levels}, {self.refine_radius_px}",
-                                   field="coarse_levels" if self.coarse_levels < 1
-                                   else "refine_radius_px")
-        if self.coarse_window_px < 1 or self.coarse_window_px % 2 == 0:
-            raise StereoInputError(f"MatcherConfig.coarse_window_px must be odd and >= 1, got "
-                                   f"{self.coarse_window_px}", field="coarse_window_px",
-                                   hint="give an odd window such as 3 or 5")
-        if not 0 <= self.fine_level <= 2:
-            raise StereoInputError(f"MatcherConfig.fine_level must be 0, 1 or 2, got "
-                                   f"{self.fine_level}", field="fine_level")
-        if self.edge_window_px < 0 or (self.edge_window_px and (
-                self.edge_window_px % 2 == 0 or self.edge_window_px >= self.window_px)):
-            raise StereoInputError(f"MatcherConfig.edge_window_px must be 0 (off) or odd and "
-                                   f"smaller than window_px {self.window_px}, got "
-                                   f"{self.edge_window_px}", field="edge_window_px")
-        if self.threads < 1:
-            raise StereoInputError(f"MatcherConfig.threads must be >= 1, got {self.threads}",
-                                   field="threads", hint="give 1 or the number of free cores")
-        if self.aggregation not in ("window", "sgm"):
-            raise StereoInputError(f"MatcherConfig.aggregation must be 'window' or 'sgm', got "
-                                   f"{self.aggregation!r}", field="aggregation")
-        if not (0 < self.sgm_p1 <= self.sgm_p2):
-            raise StereoInputError(f"MatcherConfig needs 0 < sgm_p1 <= sgm_p2, got "
-                                   f"{self.sgm_p1}, {self.sgm_p2}", field="sgm_p1",
-                                   hint="give a positive sgm_p1 no larger than sgm_p2")
-        if self.sgm_p2_edge_grey < 0 or not 0.0 <= self.sgm_uniqueness < 1.0:
-            raise StereoInputError(f"MatcherConfig.sgm_p2_edge_grey must be >= 0 and "
-                                   f"sgm_uniqueness in [0, 1), got {self.sgm_p2_edge_grey}, "
-                                   f"{self.sgm_uniqueness}",
-                                   field="sgm_p2_edge_grey" if self.sgm_p2_edge_grey < 0
-                                   else "sgm_uniqueness")
-        self.refine_params()  # checks the refine_* fields
-        if not 0.0 <= self.uniqueness < 1.0:
-            raise StereoInputError(f"MatcherConfig.uniqueness must be in [0, 1), got "
-                                   f"{self.uniqueness}", field="uniqueness")
-
-    def refine_params(self) -> RefineParams:
-        return RefineParams(self.refine_iters, self.refine_sigma_px, self.refine_robust_grey,
-                            self.refine_texture_grey)
-
-
-_BALANCED = MatcherConfig(
-    filters=FilterBankConfig(sigmas_px=(1.5,)), aggregation="sgm", refine_iters=3,
-    mask_filters=FilterBankConfig(sigmas_px=(1.5,), orders=(1, 2),
-                                  orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))))
-
-#: presets from fastest to most accurate; DEFAULT_PRESET is what a user gets without options
-PRESETS: dict[str, MatcherConfig] = {
-    "fast": MatcherConfig(filters=FilterBankConfig(
-        orders=(1, 2), orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))),
-        window_px=5, uniqueness=0.0, coarse_to_fine="auto", fine_level=1),
-    # dense by default: semi-global aggregation of the filter-bank cost (sgm.py), with the
-    # sigma 1.5 (9x9 taps) bank; half resolution above sgm_max_cells (a full frame with a
-    # wide range), full resolution inside a silhouette's box. Inside a silhouette the bank
-    # drops the third-order filters (5 channels): on the walker's tuning looks at 720x576
-    # bad-2 after post-processing 6.6 vs 7.2 % and ~30 % less stereo CPU; on a full frame
-    # (the realtex tuning pairs) nine channels do better, 2.35 vs 2.69 %. Three passes of
-    # the refinement by warping (refine.py; tuning looks: bad-2 after post 6.59 -> 6.37 %,
-    # mean error within 8 px of the silhouette 0.72 -> 0.66 px)
-    "balanced": _BALANCED,
-    # balanced at full resolution on whole frames too (no half-resolution switch), for
-    # offline work: on the realtex tuning pairs bad-2 2.35 -> 1.49 % at 5x the time (188
-    # against 35 ms at 720x576, range 53)
-    "precise": dataclasses.replace(_BALANCED, sgm_max_cells=1 << 62),
-    # the window matcher of the earlier releases (sparse: NaN where the window cannot decide)
-    "window": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), window_px=5,
-                            coarse_to_fine="auto", fine_level=1),
-    "thesis": MatcherConfig(),
-    "accurate": MatcherConfig(filters=FilterBankConfig(sigmas_px=(2.0, 1.0)), window_px=9,
-                              uniqueness=0.02, coarse_to_fine="auto"),
-}
-DEFAULT_PRESET = "balanced"
-#: scene TOMLs say ``stereo_preset = "default"``
-PRESET_ALIASES = {"default": DEFAULT_PRESET}
-
-_FILTER_KEYS = {f.name for f in dataclasses.fields(FilterBankConfig)}
-_MATCHER_KEYS = {f.name for f in dataclasses.fields(MatcherConfig)} - {"filters", "mask_filters"}
-
-
-def make_config(preset: str = DEFAULT_PRESET, **options: Any) -> MatcherConfig:
-    """A :class:`MatcherConfig` from a preset name plus overrides of matcher or filter fields.
-
-    Unknown names are rejected by name (``ValueError``), e.g. ``Invalid option 'windw_px'``.
-    """
-    preset = PRESET_ALIASES.get(preset, preset)
-    if preset not in PRESETS:
-        raise StereoInputError(f"unknown stereo preset {preset!r}; choose one of "
-                               f"{', '.join(PRESETS)}", field="preset")
-    base = PRESETS[preset]
-    filt = {k: v for k, v in options.items() if k in _FILTER_KEYS}
-    mat = {k: v for k, v in options.items() if k in _MATCHER_KEYS}
-    unknown = sorted(set(options) - set(filt) - set(mat))
-    if unknown:
-        raise StereoInputError(f"Invalid stereo option {unknown[0]!r}; valid options: "
-                               f"{', '.join(sorted(_MATCHER_KEYS | _FILTER_KEYS))}",
-                               field=unknown[0])
-    filters = dataclasses.replace(base.filters, **filt) if filt else base.filters
-    # a filter option applies to both banks (a preset may keep a smaller one for silhouettes)
-    mask_filters = base.mask_filters
-    if filt and mask_filters is not None:
-        mask_filters = dataclasses.replace(mask_filters, **filt)
-    return dataclasses.replace(base, filters=filters, mask_filters=mask_filters, **mat)
+__all__ = ["DEFAULT_PRESET", "PRESETS", "PRESET_ALIASES", "FilterBankMatcher", "MatchResult",
+           "MatcherConfig", "make_config", "match"]
 
 
 @dataclass

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from capture_client.stereo.filterbank import SteerableFilterBank
 
 if TYPE_CHECKING:
-    from capture_client.stereo.matcher import MatcherConfig
+    from capture_client.stereo.config import MatcherConfig
 
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
