@@ -14,13 +14,20 @@ delays frames instead of losing them. A longer stall skips ahead on the grid.
 
 A bind that fails is a :class:`common.errors.BindError` naming ``key`` (the scene's
 ``server.trigger_address`` unless told otherwise).
+
+``relief trigger --scene S`` runs the clock on its own, without a renderer: the studio's
+trigger generator while a client PC is tested alone (its frames go to the scene's server
+address; with nobody there the client counts them as send drops, and its ``processed``
+counter says whether it kept up).
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import logging
 import time
+from collections.abc import Sequence
 
 import zmq
 import zmq.asyncio
@@ -58,6 +65,8 @@ class TriggerClock:
         self._sock: zmq.asyncio.Socket | None = None
         self._task: asyncio.Task[None] | None = None
         self.index = -1
+        #: ticks sent so far
+        self.published = 0
         self.start_ns: int | None = None
 
     async def start(self) -> None:
@@ -110,4 +119,38 @@ class TriggerClock:
             except zmq.Again:
                 pass
             self.index = int(first + i)
+            self.published += 1
             i += 1
+
+
+def main(argv: Sequence[str]) -> int:
+    """``relief trigger``: publish the scene's trigger ticks until ``--duration`` or Ctrl-C."""
+    from common.cliargs import summary
+    from common.scene import load_scene
+    parser = argparse.ArgumentParser(prog="relief trigger", description=summary(__doc__))
+    parser.add_argument("--scene", required=True, help="scene TOML")
+    parser.add_argument("--bind", default=None,
+                        help="PUB address (default: the scene's server.trigger_address)")
+    parser.add_argument("--duration", type=float, default=None, help="stop after seconds")
+    args = parser.parse_args(list(argv))
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    scene = load_scene(args.scene)
+
+    async def run() -> int:
+        clock = TriggerClock(args.bind or scene.server.trigger_address, scene.frames.fps,
+                             key="--bind" if args.bind else "server.trigger_address",
+                             file=str(scene.source_path) if scene.source_path else None)
+        await clock.start()
+        log.info("trigger ticks at %g fps on %s", scene.frames.fps, clock.bind)
+        try:
+            await asyncio.sleep(args.duration if args.duration is not None else float("inf"))
+        finally:
+            await clock.stop()
+        log.info("published %d ticks (%d late, %d skipped)", clock.published,
+                 clock.late_ticks, clock.skipped_ticks)
+        return 0
+
+    try:
+        return asyncio.run(run())
+    except KeyboardInterrupt:
+        return 0

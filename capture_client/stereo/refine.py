@@ -93,7 +93,8 @@ def refine_disparity(left: F32, right: F32, disparity: F32, mask: BoolArray,
     if rows.size == 0:
         return out
     cols = np.flatnonzero(m_roi.any(axis=0))
-    m = m_roi[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+    # contiguous, as the kernels were compiled for (a strided view would compile anew)
+    m = np.ascontiguousarray(m_roi[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1])
     y0, y1 = ry0 + int(rows[0]), ry0 + int(rows[-1]) + 1
     x0, x1 = rx0_ + int(cols[0]), rx0_ + int(cols[-1]) + 1
     w = left.shape[1]
@@ -113,7 +114,8 @@ def refine_disparity(left: F32, right: F32, disparity: F32, mask: BoolArray,
     hi = np.minimum(d0 + params.iters * params.step_px, dmax).astype(np.float32)
     # the cameras' gain and offset are fitted on the pixels the matcher is sure of (filled
     # occlusions would compare the left surface with whatever hides it on the right)
-    sure = m if confidence is None else m & (confidence[y0:y1, x0:x1] > 0)
+    sure = m if confidence is None else np.ascontiguousarray(
+        m & (confidence[y0:y1, x0:x1] > 0))
     if not sure.any():
         sure = m
     terms = np.zeros(m.shape + (2,), np.float32)

@@ -25,6 +25,8 @@ from common.errors import DiskFullError, ReliefError
 SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "client": ("capture_client.main", "main", "run the capture client of one camera pair"),
     "server": ("render_server.main", "main", "run the central render server (window or headless)"),
+    "trigger": ("render_server.trigger", "main",
+                "publish the scene's trigger ticks alone (test a client PC without a renderer)"),
     "replay": ("capture_client.replay", "main",
                "replay recordings through the network simulator into a server"),
     "demo": ("common.app.demo", "main",
