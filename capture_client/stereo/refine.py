@@ -23,7 +23,7 @@ took 5-8 ms a frame in temporaries), OpenCV's Gaussian blur the window sums.
 
 On whole frames without a silhouette the step is not run: on the realtex tuning pairs it
 left bad-2 unchanged and made bad-1 worse on two of four (occlusions and the shaded cloth
-give it nothing to fit), at 40-70 ms a frame.
+give it nothing to fit), at 26-54 ms a frame.
 """
 
 from __future__ import annotations
@@ -35,12 +35,11 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from capture_client.stereo.sgm_kernels import JIT_OPTIONS
 from common.errors import StereoInputError
 
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
-
-_JIT = dict(nogil=True, cache=True, fastmath=True, error_model="numpy", boundscheck=False)
 
 
 @dataclass(frozen=True)
@@ -142,7 +141,7 @@ def refine_disparity(left: F32, right: F32, disparity: F32, mask: BoolArray,
     return out
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT_OPTIONS)
 def warp_terms(left: F32, right: F32, grad: F32, d: F32, m: BoolArray, sure: BoolArray,
                shift: int, gain: float, offset: float, inv_rob2: float, terms: F32,
                stats: NDArray[np.float64], diff: F32) -> None:
@@ -184,7 +183,7 @@ def warp_terms(left: F32, right: F32, grad: F32, d: F32, m: BoolArray, sure: Boo
                 stats[4] += wr * rw * rw
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT_OPTIONS)
 def apply_shift(d: F32, m: BoolArray, sums: F32, floor: F32, lo: F32, hi: F32,
                 step: float) -> None:
     """d += the window's least-squares shift -sum(w g res) / (sum(w g g) + floor), at most

@@ -27,10 +27,11 @@ COST_CAP = 4000
 #: largest P2; a path value stays below COST_CAP + P2_CAP, four of them below 32767
 P2_CAP = 4000
 
-_JIT = dict(nogil=True, cache=True, fastmath=True, error_model="numpy", boundscheck=False)
+#: numba options of every stereo kernel (refine.py compiles with them too)
+JIT_OPTIONS = dict(nogil=True, cache=True, fastmath=True, error_model="numpy", boundscheck=False)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT_OPTIONS)
 def cost_rows(fl: U8, fr: U8, dmin: int, n_real: int, ya: int, yb: int,
               out: I16) -> None:  # pragma: no cover - compiled
     """Matching cost of the rows ``ya:yb`` of ``out``: L1 distance of the descriptors.
@@ -83,7 +84,7 @@ def cost_rows(fl: U8, fr: U8, dmin: int, n_real: int, ya: int, yb: int,
                 out[y, x, i] = tmp[i, x]
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT_OPTIONS)
 def _p2_at(p1: int, p2: int, edge: float, g: float, gp: float) -> np.int16:  # pragma: no cover
     if edge <= 0:
         return np.int16(p2)
@@ -91,7 +92,7 @@ def _p2_at(p1: int, p2: int, edge: float, g: float, gp: float) -> np.int16:  # p
     return np.int16(max(p1, int(q)))
 
 
-@numba.njit(inline="always", **_JIT)
+@numba.njit(inline="always", **JIT_OPTIONS)
 def _relax(c: np.int16, lm: np.int16, l0: np.int16, lp: np.int16, p1: np.int16, jump: np.int16,
            prev_min: np.int16) -> np.int16:  # pragma: no cover - compiled
     """One disparity of one path step: C + min(L(d), L(d +- 1) + P1, min L + P2) - min L,
@@ -103,7 +104,7 @@ def _relax(c: np.int16, lm: np.int16, l0: np.int16, lp: np.int16, p1: np.int16, 
     return np.int16(c + a - prev_min)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT_OPTIONS)
 def sweep(cost: I16, grey: F32, mask: U8, p1: int, p2: int, p2_edge_grey: float,
           reverse: bool, out: I16) -> None:  # pragma: no cover - compiled
     """Four of the eight SGM paths in one sweep, summed into ``out`` (H, W, D) int16.
@@ -219,7 +220,7 @@ def sweep(cost: I16, grey: F32, mask: U8, p1: int, p2: int, p2_edge_grey: float,
         prev_min, cur_min = cur_min, prev_min
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT_OPTIONS)
 def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, n_real: int, ya: int, yb: int,
                 disp: F32, rdisp: NDArray[np.int32], margin: F32,
                 peak: F32, equiangular: bool) -> None:  # pragma: no cover - compiled
@@ -302,7 +303,7 @@ def select_rows(s_a: I16, s_b: I16, mask: U8, dmin: int, n_real: int, ya: int, y
             rdisp[y, j] = rbi[j]
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT_OPTIONS)
 def refine_subpixel(cost: I16, disp: F32, mask: U8, dmin: int, n_real: int, radius: int,
                     ya: int, yb: int) -> None:  # pragma: no cover - compiled
     """Subpixel offset of the rows ``ya:yb`` re-fitted on the raw matching cost summed over
@@ -341,7 +342,7 @@ def refine_subpixel(cost: I16, disp: F32, mask: U8, dmin: int, n_real: int, radi
 LR_MISMATCH, LR_OK, LR_OCCLUDED = 0, 1, 2
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT_OPTIONS)
 def lr_consistency(disp: F32, rdisp: NDArray[np.int32], dmin: int, tol: float, ya: int,
                    yb: int, ok: U8) -> None:  # pragma: no cover - compiled
     """Left-right check of the rows ``ya:yb``: ok[y, x] = LR_OK where the right view's winner
@@ -367,7 +368,7 @@ def lr_consistency(disp: F32, rdisp: NDArray[np.int32], dmin: int, tol: float, y
                 ok[y, x] = LR_MISMATCH
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT_OPTIONS)
 def fill_rows(disp: F32, ok: U8, mask: U8, ya: int, yb: int,
               out: F32) -> None:  # pragma: no cover - compiled
     """Occlusion fill along rows: a pixel marked LR_OCCLUDED takes the smaller (farther:
@@ -411,7 +412,7 @@ def fill_rows(disp: F32, ok: U8, mask: U8, ya: int, yb: int,
                 out[y, x] = min(a, nxt)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT_OPTIONS)
 def upsample_rows(d2: F32, c2: F32, s2: U8, keep: U8, dmin: float, dmax: float, ya: int,
                   yb: int, disp: F32, conf: F32, sure: U8) -> None:  # pragma: no cover
     """Half-resolution results onto the full grid for the rows ``ya:yb`` of ``disp``.
