@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from capture_client.stereo.postprocess import fill_holes
 from common.errors import StereoInputError
 
 F32 = NDArray[np.float32]
@@ -78,19 +79,10 @@ def grey_region(a: NDArray[Any], name: str, region: tuple[int, int, int, int]
 
 
 def _fill_nonfinite(f: F32, bad: BoolArray) -> F32:
-    """Give non-finite pixels the mean of their finite neighbours (growing inward), so one
-    bad pixel spoils only itself rather than every filter window around it."""
-    known = (~bad).astype(np.float32)
-    vals = np.where(bad, 0.0, f).astype(np.float32)
-    todo = bad.copy()
-    for _ in range(64):
-        if not todo.any() or not known.any():
-            break
-        num = cv2.boxFilter(vals, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        den = cv2.boxFilter(known, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        grow = todo & (den > 0.5)
-        vals[grow] = num[grow] / den[grow]
-        known[grow] = 1.0
-        todo &= ~grow
-    vals[todo] = 0.0
-    return vals
+    """Give non-finite pixels the mean of their finite neighbours (growing inward, the
+    post-processor's hole filling over the whole image), so one bad pixel spoils only itself
+    rather than every filter window around it; 0 where nothing finite is within 64 px."""
+    out = np.where(bad, np.float32(np.nan), f).astype(np.float32)
+    out = fill_holes(out, np.ones(bad.shape, bool), max_iters=64)
+    out[np.isnan(out)] = 0.0
+    return out
