@@ -77,6 +77,7 @@ class FilterBankMatcher:
         self.mask_bank = (self.bank if config.mask_filters is None
                           else SteerableFilterBank(config.mask_filters))
         self._window = WindowAggregator(config, self.bank)
+        self._refine = config.refine_params()
         self._pool: ThreadPoolExecutor | None = None
         # per thread: two pipeline workers may share one matcher
         self._workspaces = threading.local()
@@ -206,14 +207,14 @@ class FilterBankMatcher:
     def _refined(self, job: MatchJob, m: BoolArray | None, res: MatchResult,
                  roi: tuple[int, int, int, int] | None = None) -> MatchResult:
         """``res`` with the refinement by warping (refine.py) inside the mask, if any."""
-        params = self.config.refine_params()
+        params = self._refine
         if m is None or params.iters == 0:
             return res
         t0 = time.perf_counter()
-        disp = refine_disparity(job.left, job.right, res.disparity, m, params, job.dmin,
-                                job.dmax, res.confidence, roi, in_place=True)
+        refine_disparity(job.left, job.right, res.disparity, m, params, job.dmin, job.dmax,
+                         res.confidence, roi, in_place=True)
         res.stage_ms["refine"] = (time.perf_counter() - t0) * 1e3
-        return MatchResult(disp, res.confidence, res.stage_ms)
+        return res
 
     def _match_sgm(self, job: MatchJob, roi: tuple[int, int, int, int], m: BoolArray | None,
                    stage_ms: dict[str, float]) -> MatchResult:
