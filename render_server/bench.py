@@ -320,16 +320,13 @@ def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int
     from common.synthetic.groundtruth import walker_for
     faces = ground_truth_faces(scene5, in_size, time_s)
     walker = walker_for(scene5)
-    plate = np.array(scene5.background.plate_bgr, np.uint8)
     az, el = 30.0, 20.0
     out = []
     for w, h in sizes:
         fbo = offscreen_target(ctx, w, h)
         fbo.use()
         # 30 deg azimuth, 20 deg up: front, right and (with 5 faces) top are marched
-        view = orbit_camera(scene5.box, az, el, 3.5, w, h, 50.0)
-        truth = walker.render(view, time_s, noise=False)
-        gt = np.where(truth.silhouette[..., None], truth.color, plate).astype(np.uint8)
+        view, sil, gt = truth_view(scene5, walker, az, (w, h), time_s, el)
         largest = (w, h) == max(sizes)
         # (proxy, render_scale): the whole-box proxy and the scaled renders as in-run
         # comparisons at the largest size
@@ -342,7 +339,7 @@ def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int
             for n in counts:
                 r.set_faces(faces[:n])
                 ours = _render(r, view)
-                region = object_region(truth.silhouette, r.read_depth_m())
+                region = object_region(sil, r.read_depth_m())
                 q = view_quality(ours, gt, region)
                 if proxy == "tight" and scale == 1.0:
                     full[n] = ours
@@ -366,6 +363,18 @@ def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int
     return out
 
 
+def truth_view(scene: SceneConfig, walker: Any, azimuth_deg: float, size: tuple[int, int],
+               time_s: float, elevation_deg: float = 0.0
+               ) -> tuple[PinholeCamera, NDArray[np.bool_], NDArray[np.uint8]]:
+    """The bench's orbit view (``azimuth_deg``, ``elevation_deg``, 3.5 m, 50 deg) and the
+    walker's exact render from it at ``time_s``: its silhouette and BGR on the plate."""
+    view = orbit_camera(scene.box, azimuth_deg, elevation_deg, 3.5, size[0], size[1], 50.0)
+    truth = walker.render(view, time_s, noise=False)
+    plate = np.array(scene.background.plate_bgr, np.uint8)
+    return view, truth.silhouette, np.where(truth.silhouette[..., None], truth.color,
+                                            plate).astype(np.uint8)
+
+
 def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int, int],
                     azimuths: list[float], time_s: float,
                     estimated: list[FaceTexture] | None, repeats: int = 3,
@@ -377,7 +386,6 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
     from common.synthetic.groundtruth import walker_for
     w, h = size
     walker = walker_for(scene4)
-    plate = np.array(scene4.background.plate_bgr, np.uint8)
     fbo = offscreen_target(ctx, w, h)
     fbo.use()
     r = ReliefRenderer(ctx, w, h, scene4.box, background=scene4.background.plate_bgr)
@@ -389,12 +397,7 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
                                                        ("gt", "ortho", ortho)]
     if estimated is not None:
         sets.append(("estimated", "frustum", estimated))
-    truths = {}
-    for az in azimuths:
-        view = orbit_camera(scene4.box, az, 0.0, 3.5, w, h, 50.0)
-        truth = walker.render(view, time_s, noise=False)
-        truths[az] = (view, truth.silhouette,
-                      np.where(truth.silhouette[..., None], truth.color, plate).astype(np.uint8))
+    truths = {az: truth_view(scene4, walker, az, size, time_s) for az in azimuths}
     records, rows = [], []
     for depth, projection, faces in sets:
         r.set_faces(faces)

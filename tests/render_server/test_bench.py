@@ -22,9 +22,10 @@ from render_server.bench import (
     object_region,
     quality_instant,
     record_estimated,
+    truth_view,
     view_quality,
 )
-from render_server.render import ReliefRenderer, offscreen_target, orbit_camera
+from render_server.render import ReliefRenderer, offscreen_target
 
 
 @lru_cache(maxsize=1)
@@ -86,10 +87,7 @@ def test_a_phantom_drawn_outside_the_silhouette_is_scored(gl_ctx: moderngl.Conte
         height = np.where(np.isfinite(f.height01), f.height01, grown).astype(np.float32)
         fat.append(dataclasses.replace(f, alpha=alpha, height01=np.where(alpha, height, np.nan)
                                        .astype(np.float32), crop=None))
-    view = orbit_camera(scene.box, 45.0, 0.0, 3.5, w, h, 50.0)
-    truth = walker_for(scene).render(view, 0.5, noise=False)
-    plate = np.array(scene.background.plate_bgr, np.uint8)
-    gt = np.where(truth.silhouette[..., None], truth.color, plate).astype(np.uint8)
+    view, sil, gt = truth_view(scene, walker_for(scene), 45.0, (w, h), 0.5)
     fbo = offscreen_target(gl_ctx, w, h)
     fbo.use()
     r = ReliefRenderer(gl_ctx, w, h, scene.box, background=scene.background.plate_bgr)
@@ -99,15 +97,15 @@ def test_a_phantom_drawn_outside_the_silhouette_is_scored(gl_ctx: moderngl.Conte
         r.render(view)
         ours = r.read_rgb()[..., ::-1].copy()
         depth = r.read_depth_m()
-        region = object_region(truth.silhouette, depth)
-        phantom = np.isfinite(depth) & ~truth.silhouette
+        region = object_region(sil, depth)
+        phantom = np.isfinite(depth) & ~sil
         scores[name] = (view_quality(ours, gt, region), phantom.sum(),
-                        view_quality(ours, gt, truth.silhouette).psnr_db)
+                        view_quality(ours, gt, sil).psnr_db)
     r.release()
     fbo.release()
     (good, good_phantom, _), (bad, bad_phantom, bad_on_sil) = scores["faithful"], scores["fat"]
     assert bad_phantom > 4 * max(good_phantom, 50)
-    assert bad.region_px >= int(truth.silhouette.sum()) + bad_phantom
+    assert bad.region_px >= int(sil.sum()) + bad_phantom
     # the phantom costs: scored over the silhouette only, most of that cost would be hidden
     assert bad.psnr_db < good.psnr_db - 2.0
     assert bad.psnr_db < bad_on_sil - 1.0
@@ -121,17 +119,14 @@ def test_true_relief_between_pairs_keeps_its_quality(gl_ctx: moderngl.Context) -
     it near 29 dB at this size) and SSIM 0.9 (before: 0.876)."""
     scene = _scene()
     w, h = 360, 288
-    view = orbit_camera(scene.box, 45.0, 0.0, 3.5, w, h, 50.0)
-    truth = walker_for(scene).render(view, 0.5, noise=False)
-    plate = np.array(scene.background.plate_bgr, np.uint8)
-    gt = np.where(truth.silhouette[..., None], truth.color, plate).astype(np.uint8)
+    view, sil, gt = truth_view(scene, walker_for(scene), 45.0, (w, h), 0.5)
     fbo = offscreen_target(gl_ctx, w, h)
     fbo.use()
     r = ReliefRenderer(gl_ctx, w, h, scene.box, background=scene.background.plate_bgr)
     r.set_faces(ground_truth_faces(scene, (w, h), 0.5))
     r.render(view)
     q = view_quality(r.read_rgb()[..., ::-1].copy(), gt,
-                     object_region(truth.silhouette, r.read_depth_m()))
+                     object_region(sil, r.read_depth_m()))
     r.release()
     fbo.release()
     assert q.psnr_db > 28.0, q
