@@ -1,8 +1,8 @@
 """Where frames are lost: one vocabulary for the demo, the e2e bench and the replay.
 
-A frame can be lost at the camera (a pair that never formed: the capture queue dropped it,
-or one camera's frame had no partner), in the client (the pipeline was busy, the frame went
-stale, processing failed), at the send (the socket's queue was full), in the network, or at
+A frame can be lost at the camera (a pair that never formed: a camera's or the capture
+queue dropped it, or one camera's frame had no partner), in the client (the pipeline was
+busy, the frame went stale, processing failed), at the send (the socket's queue was full), in the network, or at
 the server (late, superseded, skipped, other: see ``render_server.stats``). Every run
 reports a ``losses`` mapping with one count per place (``PLACES``, in pipeline order) and
 ``drops`` as their sum, so a figure never hides a loss that happened elsewhere.
@@ -28,9 +28,11 @@ _CLIENT_COUNTERS = {"client_busy": ("dropped_busy",), "client_stale": ("dropped_
 
 
 def _camera(counters: Mapping[str, Any]) -> int:
-    # a pair lacks a partner on one side only: the larger side's count is the lost pairs
-    return int(counters.get("dropped_pairs", 0)) + max(int(counters.get("unpaired_left", 0)),
-                                                       int(counters.get("unpaired_right", 0)))
+    # a pair that never formed left, on each side, a frame the camera's queue dropped or a
+    # frame without a partner: the larger side's count is the lost pairs
+    sides = (int(counters.get(f"unpaired_{s}", 0)) + int(counters.get(f"camera_dropped_{s}", 0))
+             for s in ("left", "right"))
+    return int(counters.get("dropped_pairs", 0)) + max(sides)
 
 
 def client_losses(end: Mapping[str, Any], start: Mapping[str, Any] | None = None

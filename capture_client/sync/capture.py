@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from capture_client.sources.base import Frame, FrameSource
+from capture_client.sources.base import Frame, FrameSource, SourceStats
 from capture_client.sync.gate import GateStats, SyncGate
 from capture_client.sync.pairing import Side, StereoPair, SyncStats, TriggerPairer
 from common.errors import ConfigError, SourceEnded
@@ -70,13 +70,19 @@ class StereoCaptureStats:
     gate: GateStats | None
     dropped_pairs: int
     health: dict[str, CameraHealth] | None = None
+    sources: dict[str, SourceStats] | None = None   # each camera's own hand-over queue
 
     def camera_counters(self) -> dict[str, int | float]:
         """The watchdog's totals over both cameras, for the client's ClientStats."""
         hs = list((self.health or {}).values())
         last = [h.last_recovery_s for h in hs if h.last_recovery_s is not None]
         worst = [h.max_recovery_s for h in hs if h.max_recovery_s is not None]
-        return {"camera_stalls": sum(h.stalls for h in hs),
+        src = self.sources or {}
+        return {"camera_captured": sum(c.captured for c in src.values()),
+                # frames a camera's hand-over queue dropped (its reader outran the loop)
+                "camera_dropped_left": src["left"].dropped if "left" in src else 0,
+                "camera_dropped_right": src["right"].dropped if "right" in src else 0,
+                "camera_stalls": sum(h.stalls for h in hs),
                 "camera_errors": sum(h.errors for h in hs),
                 "camera_restarts": sum(h.restarts for h in hs),
                 "camera_restart_failures": sum(h.restart_failures for h in hs),
@@ -158,7 +164,8 @@ class StereoCapture:
     def stats(self) -> StereoCaptureStats:
         return StereoCaptureStats(sync=self.pairer.stats,
                                   gate=None if self.gate is None else self.gate.stats,
-                                  dropped_pairs=self._dropped, health=dict(self._health))
+                                  dropped_pairs=self._dropped, health=dict(self._health),
+                                  sources={"left": self.left.stats, "right": self.right.stats})
 
     def _note(self, side: Side, **changes: object) -> None:
         self._health[side] = dataclasses.replace(self._health[side], **changes)  # type: ignore[arg-type]

@@ -105,6 +105,16 @@ def test_every_place_counts_and_drops_is_their_sum() -> None:
         total({"gremlins": 1})
 
 
+def test_frames_a_camera_queue_dropped_are_camera_losses_once() -> None:
+    # tick 3 dropped by the left camera's queue: the right's frame 3 has no partner
+    assert client_losses({"camera_dropped_left": 1, "unpaired_right": 1})["camera"] == 1
+    # tick 3 dropped on both sides: nothing unpaired, still one pair lost
+    assert client_losses({"camera_dropped_left": 1, "camera_dropped_right": 1})["camera"] == 1
+    # left lost tick 3, right lost tick 5: two pairs, each side's frame of the other unpaired
+    assert client_losses({"camera_dropped_left": 1, "camera_dropped_right": 1,
+                          "unpaired_left": 1, "unpaired_right": 1})["camera"] == 2
+
+
 def test_an_exact_loss_count_is_shared_out_where_the_counters_say() -> None:
     counters = client_losses({"dropped_busy": 6, "dropped_stale": 2})
     assert attribute(8, counters) == {"client_busy": 6, "client_stale": 2}

@@ -18,6 +18,7 @@ import pytest
 import zmq
 
 from common.app.launch import free_port, write_run_scene
+from common.losses import client_losses
 from common.protocol import wire
 
 pytestmark = pytest.mark.slow
@@ -74,8 +75,14 @@ def test_a_client_keeps_up_with_the_ticks_alone(tmp_path: Path) -> None:
                               capture_output=True, text=True, timeout=120)
         assert done.returncode == 0, done.stderr[-2000:]
         s = json.loads(stats.read_text())
-        # the ticks drove every pair (the first few can meet the pipeline still warming)
-        assert s["sync_pairs"] >= 18 and s["processed"] >= 12, s
+        # the ticks drove both cameras 20 times; a tick that formed no pair is counted as a
+        # camera loss (a fresh cache renders the synthetic cycle first, and the ticks kept
+        # meanwhile arrive in a burst that can overflow a camera's hand-over queue)
+        assert s["camera_captured"] == 2 * 20, s
+        for side in ("left", "right"):
+            assert s["sync"][f"{side}_frames"] + s[f"camera_dropped_{side}"] == 20, s
+        assert client_losses(s)["camera"] == 20 - s["sync_pairs"], s
+        assert s["sync_pairs"] >= 12 and s["processed"] >= 8, s
         assert s["processed"] + s["dropped_busy"] + s["dropped_stale"] == s["pairs_in"], s
         assert s["sent"] == 0 and s["send_dropped"] >= s["processed"], s   # nobody to send to
     finally:
