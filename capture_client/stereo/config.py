@@ -54,8 +54,10 @@ class MatcherConfig:
     the filter energy below which a pixel has no evidence of its own, ``fill`` fills the
     pixels that fail the left-right check (occlusions from the surface behind, mismatches
     from their neighbours) so the map is dense, ``sgm_max_cells`` (ROI pixels x
-    disparities) switches to half resolution, ``sgm_subpixel_window_px`` the window of the
-    subpixel re-fit. ``refine_iters`` (with ``refine_sigma_px``, ``refine_robust_grey``,
+    disparities) switches to half resolution, ``sgm_reduced_edge_window_px`` the window with
+    which the full-resolution images then choose the surface at each depth edge
+    (edge_layers.py; 0 = off), ``sgm_subpixel_window_px`` the window of the subpixel
+    re-fit. ``refine_iters`` (with ``refine_sigma_px``, ``refine_robust_grey``,
     ``refine_texture_grey``): passes of the per-pixel refinement by warping inside a mask
     (refine.py; 0 = off, whole frames never). The window-only options above
     (``window_px``, coarse-to-fine, edge band, ``uniqueness``, ``min_texture``) belong to
@@ -92,6 +94,7 @@ class MatcherConfig:
     fill: bool = True
     sgm_max_cells: int = 6_000_000
     sgm_subpixel_window_px: int = 5
+    sgm_reduced_edge_window_px: int = 5
     refine_iters: int = 0
     refine_sigma_px: float = 1.5
     refine_robust_grey: float = 8.0
@@ -141,6 +144,12 @@ class MatcherConfig:
                                    f"{self.sgm_uniqueness}",
                                    field="sgm_p2_edge_grey" if self.sgm_p2_edge_grey < 0
                                    else "sgm_uniqueness")
+        w = self.sgm_reduced_edge_window_px
+        if w != 0 and (w < 3 or w % 2 == 0):
+            raise StereoInputError(f"MatcherConfig.sgm_reduced_edge_window_px must be 0 (off) "
+                                   f"or odd and >= 3, got {w}",
+                                   field="sgm_reduced_edge_window_px",
+                                   hint="give 5 (the default) or 0 to turn the step off")
         self.refine_params()  # checks the refine_* fields
         if not 0.0 <= self.uniqueness < 1.0:
             raise StereoInputError(f"MatcherConfig.uniqueness must be in [0, 1), got "

@@ -35,6 +35,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from capture_client.stereo.edge_layers import decide_edge_layers
+from capture_client.stereo.edge_layers import warm_up as edge_layers_warm_up
 from capture_client.stereo.filterbank import SteerableFilterBank
 from capture_client.stereo.postprocess import fill_holes
 from capture_client.stereo.sgm_kernels import (
@@ -74,7 +76,9 @@ class SgmParams:
     fill of the pixels that fail it; max_cells: ROI pixels x disparities above which the
     match runs at half resolution (then the disparity is scaled back), with P1 reduced_p1;
     min_texture: filter energy below which a pixel has no evidence of its own (filled);
-    subpixel_window_px: window of the subpixel re-fit on the raw cost (0 = off).
+    subpixel_window_px: window of the subpixel re-fit on the raw cost (0 = off);
+    reduced_edge_window_px: window of the full-resolution choice of surface at the depth
+    edges of a half-resolution match (edge_layers.py; 0 = off).
     """
 
     p1: float
@@ -88,6 +92,7 @@ class SgmParams:
     min_texture: float = 1.0
     subpixel_window_px: int = 5
     reduced_p1: float = 25.0
+    reduced_edge_window_px: int = 5
 
 
 @dataclass
@@ -247,7 +252,8 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
              run: BandRunner, threads: int, ws: Workspace) -> SgmResult:
     """The match at half resolution, scaled back: each full-resolution pixel takes its
     reduced pixel's estimate (bilinear where the four nearest agree within 1 reduced px,
-    nearest otherwise, so depth edges stay sharp and never mix)."""
+    nearest otherwise, so depth edges stay sharp and never mix); near the depth edges the
+    full-resolution images then choose each pixel's surface (edge_layers.py)."""
     t0 = time.perf_counter()
     h, w = left.shape
     y0, y1, x0, x1 = roi
@@ -279,9 +285,14 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
     s2 = res.sure.astype(np.uint8)
     run(lambda a, b: upsample_rows(d2, res.confidence, s2, keep, float(dmin), float(dmax), a,
                                    b, disp, conf, sure), _bands(h, threads))
+    t3 = time.perf_counter()
     ms = dict(res.stage_ms)
     ms["filters"] += (t1 - t0) * 1e3
-    ms["upsample"] = (time.perf_counter() - t2) * 1e3
+    ms["upsample"] = (t3 - t2) * 1e3
+    if p.reduced_edge_window_px > 0:
+        decide_edge_layers(left, right, disp, d2, float(dmin), float(dmax), roi, mask,
+                           window_px=p.reduced_edge_window_px, run=run, threads=threads)
+        ms["edges"] = (time.perf_counter() - t3) * 1e3
     return SgmResult(disp, conf, sure.astype(bool), ms)
 
 
@@ -310,3 +321,4 @@ def warm_up() -> None:
     with FilterBankMatcher(sgm_max_cells=10_000) as m:
         m.match(a, b, 0, 16)                      # half resolution
         m.match(a, b, -2, 6, np.ones(a.shape, bool))   # full resolution, masked
+    edge_layers_warm_up()

@@ -1,0 +1,197 @@
+"""The surface at each depth edge of a half-resolution match, decided at full resolution.
+
+Stage 5 of the client pipeline, after the half-resolution path of the semi-global matcher
+(sgm.py: a whole frame with a wide range is matched on images reduced once). Reduced, a
+depth edge is blurred over a reduced pixel or more, and the aggregation and the occlusion
+fill there favour one surface: a band of 4-16 full-resolution pixels along each edge takes
+the wrong one (realtex tuning pairs: most of the 0.9-point gap in bad-2 between the half-
+and the full-resolution match lies 0-16 px from a depth edge, at errors of 10-45 px).
+
+This step goes back to the full-resolution images there. Near a depth edge of the reduced
+map (its largest and smallest disparity over a 5x5 reduced neighbourhood more than
+``jump_px`` apart) each full-resolution pixel compares three candidates: its own upsampled
+estimate and the two surfaces met nearby (that neighbourhood's largest and smallest
+disparity). Each is scored by a window (5x5 full-resolution pixels) of truncated grey
+differences between the left image and the right image sampled at the candidate (linear
+along the row), each window pixel weighted by how close its grey is to the centre pixel's
+(adaptive support weights, Yoon & Kweon 2006; here 1 / (1 + (dI / 10)^2)), so the part of
+the window on the other surface hardly counts. The lowest cost wins. The right image is
+first brought to the left's gain and offset (global moments over the ROI: without this
+the cameras' exposure difference decides instead of the surface, and the tuning pairs
+gain nothing). Pixels whose window leaves the image keep their estimate, as do pixels away
+from edges.
+
+One numba kernel does the work over the edge pixels only (about 7 % of a frame), split
+over the matcher's threads: 5-8 ms a 720x576 frame on this 2-core host. Realtex tuning
+pairs, bad-2 of the default ``match()``: 2.35 -> 1.68 % (a 7x7 window: 1.66 % at 4 ms
+more; full resolution throughout, ``preset="precise"``: 1.49 % at 5x the time).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import cv2
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from capture_client.stereo.sgm_kernels import JIT_OPTIONS
+
+F32 = NDArray[np.float32]
+BoolArray = NDArray[np.bool_]
+#: map a function over bands (a thread pool or inline), as sgm.py's BandRunner
+BandRunner = Callable[[Callable[[int, int], Any], Sequence[tuple[int, int]]], list[Any]]
+
+#: grey difference at which a window pixel's support weight falls to 1/2
+SUPPORT_GREY = 10.0
+#: a grey difference counts at most this much (occluded or specular window pixels)
+TRUNCATE_GREY = 20.0
+#: side of the reduced neighbourhood whose extremes are the two surfaces met nearby
+NEIGHBOURHOOD_PX = 5
+
+
+def decide_edge_layers(left: F32, right: F32, disp: F32, reduced: F32, dmin: float,
+                       dmax: float, roi: tuple[int, int, int, int],
+                       mask: BoolArray | None = None, *, window_px: int = 5,
+                       jump_px: float = 1.5, run: BandRunner | None = None,
+                       threads: int = 1) -> int:
+    """Re-decide, in place, the pixels of ``disp`` near the depth edges of ``reduced``.
+
+    left, right: (H, W) float32 grey of the rectified pair; disp: (H, W) float32 full-
+    resolution disparity (NaN = none), upsampled from ``reduced``: (ceil(H/2), ceil(W/2))
+    float32, the half-resolution disparity already in full-resolution units. Only finite
+    pixels of ``disp`` inside ``roi`` (y0, y1, x0, x1) change, and only to a value in
+    [dmin, dmax]; ``mask`` (H, W) limits the gain/offset statistics. ``run`` splits the
+    edge pixels over ``threads`` workers (inline without it). Returns the number of reduced
+    edge pixels of which at least one full-resolution pixel took another surface.
+    """
+    if window_px < 3 or window_px % 2 == 0:
+        raise ValueError(f"window_px must be odd and >= 3, got {window_px}")
+    y0, y1, x0, x1 = roi
+    if y1 <= y0 or x1 <= x0:
+        return 0
+    fin = np.isfinite(reduced)
+    k = np.ones((NEIGHBOURHOOD_PX, NEIGHBOURHOOD_PX), np.uint8)
+    big = np.float32(1e6)
+    lo = cv2.erode(np.where(fin, reduced, big), k)
+    hi = cv2.dilate(np.where(fin, reduced, -big), k)
+    band = (hi - lo > jump_px) & (lo < big) & (hi > -big)
+    band[:y0 // 2] = False
+    band[(y1 + 1) // 2:] = False
+    band[:, :x0 // 2] = False
+    band[:, (x1 + 1) // 2:] = False
+    ys, xs = np.nonzero(band)
+    if ys.size == 0:
+        return 0
+    gain, offset = _gain_offset(left, right, roi, mask)
+    np.clip(lo, dmin, dmax, out=lo)
+    np.clip(hi, dmin, dmax, out=hi)
+    ys32, xs32 = ys.astype(np.int32), xs.astype(np.int32)
+    changed = np.zeros(ys.size, np.uint8)
+
+    def part(ka: int, kb: int) -> None:
+        _decide(left, right, disp, lo, hi, ys32, xs32, (y0, y1, x0, x1), window_px // 2,
+                np.float32(SUPPORT_GREY),
+                np.float32(gain), np.float32(offset), np.float32(TRUNCATE_GREY), ka, kb,
+                changed)
+
+    n = ys.size
+    parts = max(1, min(threads, n // 256))
+    edges = [(n * i) // parts for i in range(parts + 1)]
+    bands = [(edges[i], edges[i + 1]) for i in range(parts)]
+    if run is None or parts == 1:
+        for ka, kb in bands:
+            part(ka, kb)
+    else:
+        run(part, bands)
+    return int(changed.sum())
+
+
+def _gain_offset(left: F32, right: F32, roi: tuple[int, int, int, int],
+                 mask: BoolArray | None) -> tuple[float, float]:
+    """Gain and offset that bring the right image's grey to the left's: the ratio of their
+    spreads and the difference of their means over the ROI (every 4th pixel; inside the
+    mask where there is one)."""
+    y0, y1, x0, x1 = roi
+    sub = (slice(y0, y1, 4), slice(x0, x1, 4))
+    a, b = left[sub], right[sub]
+    if mask is not None:
+        m = mask[sub]
+        a, b = a[m], b[m]
+    if a.size < 16:
+        return 1.0, 0.0
+    sa, sb = float(np.std(a)), float(np.std(b))
+    if sa < 1e-3 or sb < 1e-3:
+        return 1.0, float(np.mean(a) - np.mean(b))
+    gain = sa / sb
+    return gain, float(np.mean(a)) - gain * float(np.mean(b))
+
+
+@numba.njit(**JIT_OPTIONS)
+def _decide(left: F32, right: F32, disp: F32, lo: F32, hi: F32, ys: NDArray[np.int32],
+            xs: NDArray[np.int32], roi: tuple[int, int, int, int], rad: int, support: np.float32,
+            gain: np.float32, offset: np.float32, cap: np.float32, ka: int, kb: int,
+            changed: NDArray[np.uint8]) -> None:  # pragma: no cover - compiled
+    """For the reduced edge pixels ka:kb (ys[k], xs[k]), their 2x2 full-resolution pixels
+    choose between their own estimate and lo / hi there; changed[k] = 1 where one did."""
+    h, w = left.shape
+    y0, y1, x0, x1 = roi
+    for k in range(ka, kb):
+        a, b = ys[k], xs[k]
+        for sub in range(4):
+            y = 2 * a + (sub >> 1)
+            x = 2 * b + (sub & 1)
+            if y < y0 or y >= y1 or x < x0 or x >= x1:
+                continue
+            d0 = disp[y, x]
+            if not np.isfinite(d0):
+                continue
+            c1, c2 = lo[a, b], hi[a, b]
+            n0, n1, n2 = int(np.floor(d0)), int(np.floor(c1)), int(np.floor(c2))
+            f0, f1, f2 = d0 - n0, c1 - n1, c2 - n2
+            # every tap in the image: x - rad - n - 1 >= 0 and x + rad - n < w for each n
+            n_hi = max(n0, max(n1, n2)) + 1
+            n_lo = min(n0, min(n1, n2))
+            if y - rad < 0 or y + rad >= h or x - rad < 0 or x + rad >= w or \
+                    x - rad - n_hi < 0 or x + rad - n_lo >= w:
+                continue
+            g = left[y, x]
+            inv_support = np.float32(1.0) / support
+            s0 = np.float32(0.0)
+            s1 = np.float32(0.0)
+            s2 = np.float32(0.0)
+            for dy in range(-rad, rad + 1):
+                row_l = left[y + dy]
+                row_r = right[y + dy]
+                for dx in range(-rad, rad + 1):
+                    xx = x + dx
+                    v = row_l[xx]
+                    t = (v - g) * inv_support
+                    q = np.float32(1.0) / (np.float32(1.0) + t * t)
+                    # the right image at xx - c: between columns xx - n (weight 1 - f) and
+                    # xx - n - 1 (weight f)
+                    r0 = row_r[xx - n0] + f0 * (row_r[xx - n0 - 1] - row_r[xx - n0])
+                    r1 = row_r[xx - n1] + f1 * (row_r[xx - n1 - 1] - row_r[xx - n1])
+                    r2 = row_r[xx - n2] + f2 * (row_r[xx - n2 - 1] - row_r[xx - n2])
+                    s0 += q * min(abs(v - (gain * r0 + offset)), cap)
+                    s1 += q * min(abs(v - (gain * r1 + offset)), cap)
+                    s2 += q * min(abs(v - (gain * r2 + offset)), cap)
+            if s1 < s0 and s1 <= s2:
+                disp[y, x] = c1
+                changed[k] = 1
+            elif s2 < s0 and s2 < s1:
+                disp[y, x] = c2
+                changed[k] = 1
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the kernel on a tiny step, for sgm.warm_up."""
+    rng = np.random.default_rng(0)
+    left = rng.uniform(0, 255, (32, 64)).astype(np.float32)
+    right = np.roll(left, -2, axis=1)
+    disp = np.full((32, 64), 2.0, np.float32)
+    disp[:, 32:] = 6.0
+    decide_edge_layers(left, right, disp, np.ascontiguousarray(disp[::2, ::2]), 0.0, 8.0,
+                       (0, 32, 0, 64))
