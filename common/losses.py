@@ -4,9 +4,9 @@ A frame can be lost at the camera (a pair that never formed: a camera's or the c
 queue dropped it, or one camera's frame had no partner), in the client (the pipeline was
 busy, the frame went stale, processing failed), at the send (the socket's queue was
 full), in the network, or at the server (late, superseded, skipped, other: see
-``render_server.stats``). Every run
-reports a ``losses`` mapping with one count per place (``PLACES``, in pipeline order) and
-``drops`` as their sum, so a figure never hides a loss that happened elsewhere.
+``render_server.stats``). Every run reports a ``losses`` mapping with one count per place
+(``PLACES``, in pipeline order) and ``drops`` as their sum, so a figure never hides a loss
+that happened elsewhere.
 
 How many frames were lost before the server is known exactly: the trigger indices of the
 run that no frame arrived for (the server's ``upstream_gaps``). Where they were lost comes
