@@ -59,9 +59,11 @@ class MatcherConfig:
     (edge_layers.py; 0 = off), ``sgm_subpixel_window_px`` the window of the subpixel
     re-fit. ``refine_iters`` (with ``refine_sigma_px``, ``refine_robust_grey``,
     ``refine_texture_grey``): passes of the per-pixel refinement by warping inside a mask
-    (refine.py; 0 = off, whole frames never). The window-only options above
-    (``window_px``, coarse-to-fine, edge band, ``uniqueness``, ``min_texture``) belong to
-    ``aggregation="window"``.
+    (refine.py; 0 = off, whole frames never). ``align_rows``: measure the right image's
+    vertical offset from each match and move it back before matching (alignment.py; a
+    misaligned rig's first frame is matched two or three times). The window-only options
+    above (``window_px``, coarse-to-fine, edge band, ``uniqueness``, ``min_texture``) belong
+    to ``aggregation="window"``.
     """
 
     filters: FilterBankConfig = field(default_factory=FilterBankConfig)
@@ -99,6 +101,7 @@ class MatcherConfig:
     refine_sigma_px: float = 1.5
     refine_robust_grey: float = 8.0
     refine_texture_grey: float = 2.0
+    align_rows: bool = True
 
     def __post_init__(self) -> None:
         if self.window_px < 1 or self.window_px % 2 == 0:

@@ -17,6 +17,7 @@ and may be negative (verged rigs).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -28,6 +29,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from capture_client.stereo.alignment import estimate_row_offset, shift_rows
 from capture_client.stereo.config import (
     DEFAULT_PRESET,
     PRESET_ALIASES,
@@ -45,6 +47,12 @@ from common.errors import StereoInputError
 
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
+log = logging.getLogger("capture_client.stereo")
+
+#: most matches of one frame while its row offset converges (alignment.py)
+ALIGN_PASSES = 3
+#: largest row offset compensated (a rig further off needs recalibrating)
+MAX_ROW_SHIFT = 6.0
 
 __all__ = ["DEFAULT_PRESET", "PRESETS", "PRESET_ALIASES", "FilterBankMatcher", "MatchResult",
            "MatcherConfig", "make_config", "match"]
@@ -53,11 +61,13 @@ __all__ = ["DEFAULT_PRESET", "PRESETS", "PRESET_ALIASES", "FilterBankMatcher", "
 @dataclass
 class MatchResult:
     """Disparity (H, W) float32 (NaN = none), confidence (H, W) float32 in [0, 1] (0 where
-    NaN), and wall time per stage in ms (of the slowest worker)."""
+    NaN), wall time per stage in ms (of the slowest worker), and the rows by which the right
+    image was moved up to meet the left's (alignment.py; 0 when aligned)."""
 
     disparity: F32
     confidence: F32
     stage_ms: dict[str, float]
+    row_shift_px: float = 0.0
 
 
 class FilterBankMatcher:
@@ -81,6 +91,8 @@ class FilterBankMatcher:
         self._pool: ThreadPoolExecutor | None = None
         # per thread: two pipeline workers may share one matcher
         self._workspaces = threading.local()
+        # the stream's vertical misalignment (alignment.py), rows the right image moves up
+        self._row_shift = 0.0
 
     def close(self) -> None:
         """Stop the worker threads (idempotent)."""
@@ -163,17 +175,48 @@ class FilterBankMatcher:
         gl, bad_l = grey_region(left_a, "left", region)
         gr, bad_r = grey_region(right_a, "right", region)
         # a non-finite input pixel has no measurement, but its neighbours' descriptors are
-        # sound (it was filled from them): invalidate it alone (nan_inf hard case: dilating
-        # by 1 px lost ~31 % of the estimates and cost bad-2 2.71 vs 0.76 % after post)
-        invalid_l, invalid_r = bad_l, bad_r
+        # sound (it was filled from them): bad_l / bad_r invalidate it alone (nan_inf hard
+        # case: dilating by 1 px lost ~31 % of the estimates, bad-2 2.71 vs 0.76 % after post)
         agg_mask = m if (m is not None and self.config.masked_aggregation) else None
-        job = MatchJob(gl, gr, dmin_e, dmax_e, x0, x1, invalid_l, invalid_r, agg_mask)
         stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
+        roi = (y0, y1, x0, x1)
+        if not self.config.align_rows:
+            job = MatchJob(gl, gr, dmin_e, dmax_e, x0, x1, bad_l, bad_r, agg_mask)
+            return self._dispatch(job, m, roi, pyramid, stage_ms)
+        # the right image moved by the stream's row offset (alignment.py); a frame whose
+        # own match shows half a row more is matched again with it
+        shift = self._row_shift
+        for k in range(ALIGN_PASSES):
+            gr_s, bad_rs = shift_rows(gr, shift, bad_r)
+            job = MatchJob(gl, gr_s, dmin_e, dmax_e, x0, x1, bad_l, bad_rs, agg_mask)
+            res = self._dispatch(job, m, roi, pyramid, dict(stage_ms))
+            t_a = time.perf_counter()
+            off = estimate_row_offset(gl, gr_s, res.disparity, res.confidence, roi)
+            res.stage_ms["align"] = res.stage_ms.get("align", 0.0) + (
+                time.perf_counter() - t_a) * 1e3
+            if off is None or abs(off) < 0.5 or k == ALIGN_PASSES - 1:
+                break
+            shift = float(np.clip(shift + off, -MAX_ROW_SHIFT, MAX_ROW_SHIFT))
+            stage_ms = {key: v for key, v in res.stage_ms.items()}
+        if abs(shift - self._row_shift) >= 0.5:
+            log.warning("stereo: the right image's rows lie %.1f px %s the left's (the rig's "
+                        "rectification is off: recalibrate); matching with them moved back",
+                        abs(shift), "below" if shift > 0 else "above")
+        self._row_shift = shift
+        res.row_shift_px = shift
+        return res
+
+    def _dispatch(self, job: MatchJob, m: BoolArray | None, roi: tuple[int, int, int, int],
+                  pyramid: bool, stage_ms: dict[str, float]) -> MatchResult:
+        """One match of a prepared job by the configured aggregation."""
+        y0, y1, x0, x1 = roi
         if self.config.aggregation == "sgm":
-            return self._refined(job, m, self._match_sgm(job, (y0, y1, x0, x1), m, stage_ms),
-                                 (y0, y1, x0, x1))
+            return self._refined(job, m, self._match_sgm(job, roi, m, stage_ms), roi)
         if pyramid:
             return self._match_pyramid(job, m, stage_ms)
+        h, w = job.left.shape
+        disp = np.full((h, w), np.nan, dtype=np.float32)
+        conf = np.zeros((h, w), dtype=np.float32)
         tasks = [(job, a, b) for a, b in self._split_rows(y0, y1)]
         outs = self._run(tasks)
         n_workers = max(1, min(self.config.threads, len(tasks)))
@@ -202,7 +245,7 @@ class FilterBankMatcher:
         if m is not None:
             disp[~m] = np.nan
             conf[~m] = 0.0
-        return self._refined(job, m, MatchResult(disp, conf, stage_ms), (y0, y1, x0, x1))
+        return self._refined(job, m, MatchResult(disp, conf, stage_ms), roi)
 
     def _refined(self, job: MatchJob, m: BoolArray | None, res: MatchResult,
                  roi: tuple[int, int, int, int] | None = None) -> MatchResult:

@@ -1,0 +1,92 @@
+"""The rig's vertical misalignment (capture_client/stereo/alignment.py and the matcher's
+use of it): measured to a fraction of a row from a match, cancelled before matching, the
+aligned case left bit-identical, a second call on the same stream the same as the first,
+and one warning naming the fix."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from capture_client.stereo import FilterBankMatcher, make_config
+from capture_client.stereo.alignment import estimate_row_offset, shift_rows
+from capture_client.stereo.inputs import to_grey
+from capture_client.stereo.testpairs import plane_pair, walker_pair
+
+
+def _down(img: np.ndarray, rows: int) -> np.ndarray:
+    """The image's content moved down by ``rows`` (up when negative), edge rows repeated."""
+    src = np.clip(np.arange(img.shape[0]) - rows, 0, img.shape[0] - 1)
+    return np.ascontiguousarray(img[src])
+
+
+@pytest.mark.parametrize("rows", [-2, -1, 0, 1, 2])
+def test_the_offset_is_measured_from_the_true_disparity(rows: int) -> None:
+    p = plane_pair(192, 128, 7.0, slant=4.0, seed=4, noise=1.0)
+    left = to_grey(p.left, "l")[0]
+    right = np.clip(to_grey(_down(p.right, rows), "r")[0] * 1.1 + 5, 0, 255)
+    conf = np.ones(left.shape, np.float32)
+    est = estimate_row_offset(left, right.astype(np.float32), p.disparity_gt, conf,
+                              (0, 128, 0, 192))
+    assert est is not None and abs(est - rows) < 0.35, est
+
+
+def test_too_few_sure_pixels_measure_nothing() -> None:
+    p = plane_pair(96, 64, 5.0, seed=1)
+    left, right = to_grey(p.left, "l")[0], to_grey(p.right, "r")[0]
+    conf = np.zeros(left.shape, np.float32)
+    assert estimate_row_offset(left, right, p.disparity_gt, conf, (0, 64, 0, 96)) is None
+
+
+def test_shift_rows_moves_content_and_marks_the_rows_brought_in() -> None:
+    img = np.arange(6 * 4, dtype=np.float32).reshape(6, 4)
+    same, bad = shift_rows(img, 0.0)
+    assert same is img and bad is None
+    up, bad = shift_rows(img, 2.0)
+    np.testing.assert_array_equal(up[:4], img[2:])
+    assert bad is not None and bad[4:].all() and not bad[:4].any()
+    down, bad = shift_rows(img, -1.0)
+    np.testing.assert_array_equal(down[1:], img[:-1])
+    assert bad[0].all() and not bad[1:].any()
+    half, bad = shift_rows(img, 0.5)
+    np.testing.assert_allclose(half[:5], 0.5 * (img[:5] + img[1:]))
+    assert bad[5].all() and not bad[:5].any()
+    inv = np.zeros((6, 4), bool)
+    inv[3, 1] = True
+    _, bad = shift_rows(img, 1.0, inv)
+    assert bad[2, 1] and bad.sum() == 1 + 4
+
+
+def test_a_misaligned_rig_is_matched_as_if_aligned(caplog: pytest.LogCaptureFixture) -> None:
+    p = walker_pair(160, 160, 0.4, seed=2)
+    right = _down(p.right, 2)
+    bad = {}
+    for align in (False, True):
+        with FilterBankMatcher(make_config("default", align_rows=align)) as m:
+            with caplog.at_level(logging.WARNING, logger="capture_client.stereo"):
+                res = m.match_full(p.left, right, p.min_disparity, p.max_disparity,
+                                   p.silhouette)
+                again = m.match_full(p.left, right, p.min_disparity, p.max_disparity,
+                                     p.silhouette)
+        bad[align] = float(np.mean(~(np.abs(res.disparity - p.disparity_gt) <= 2)[p.valid]))
+        np.testing.assert_array_equal(again.disparity, res.disparity)   # the stream repeats
+        if align:
+            assert 1.2 < res.row_shift_px < 2.6, res.row_shift_px
+            assert "align" in res.stage_ms
+    assert bad[True] < 0.5 * bad[False], bad
+    warnings = [r for r in caplog.records if "recalibrate" in r.getMessage()]
+    assert len(warnings) == 1 and "below" in warnings[0].getMessage()
+
+
+def test_an_aligned_pair_is_matched_exactly_as_without_the_check() -> None:
+    p = walker_pair(128, 128, 0.3, seed=5)
+    out = {}
+    for align in (False, True):
+        with FilterBankMatcher(make_config("default", align_rows=align)) as m:
+            res = m.match_full(p.left, p.right, p.min_disparity, p.max_disparity,
+                               p.silhouette)
+        out[align] = res
+    assert out[True].row_shift_px == 0.0
+    np.testing.assert_array_equal(out[True].disparity, out[False].disparity)
