@@ -11,10 +11,11 @@ gain and offset, and the mean truncated grey difference to the left pixel is low
 true offset (aligned tuning looks and pairs: |s| <= 0.06 px). The minimum is located to a
 fraction of a row with an equiangular fit. The matcher (matcher.py) keeps the offset for
 the stream and shifts the right image by it (whole rows by slicing, the fraction by a
-blend of two rows) before it matches; when a frame's residual offset reaches half a row it
-adds it and matches that frame again, so a misaligned pair converges in two or three
-passes and the frames after it cost one pass. Rows the shift brings in from beyond the
-image are marked invalid.
+blend of two rows) before it matches; it measures again on the first frame and every 8th
+(about 1 ms at 720x576 or 256x256: 4000 sample points), and when a frame's residual offset
+reaches half a row it adds it and matches that frame again, so a misaligned pair converges
+in two or three passes and the frames after it cost one pass. Rows the shift brings in
+from beyond the image are marked invalid.
 """
 
 from __future__ import annotations

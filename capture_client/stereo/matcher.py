@@ -51,6 +51,8 @@ log = logging.getLogger("capture_client.stereo")
 
 #: most matches of one frame while its row offset converges (alignment.py)
 ALIGN_PASSES = 3
+#: frames of a stream between two measurements of its row offset
+ALIGN_EVERY = 8
 #: largest row offset compensated (a rig further off needs recalibrating)
 MAX_ROW_SHIFT = 6.0
 
@@ -93,6 +95,7 @@ class FilterBankMatcher:
         self._workspaces = threading.local()
         # the stream's vertical misalignment (alignment.py), rows the right image moves up
         self._row_shift = 0.0
+        self._align_countdown = 0
 
     def close(self) -> None:
         """Stop the worker threads (idempotent)."""
@@ -183,13 +186,18 @@ class FilterBankMatcher:
         if not self.config.align_rows:
             job = MatchJob(gl, gr, dmin_e, dmax_e, x0, x1, bad_l, bad_r, agg_mask)
             return self._dispatch(job, m, roi, pyramid, stage_ms)
-        # the right image moved by the stream's row offset (alignment.py); a frame whose
-        # own match shows half a row more is matched again with it
+        # the right image moved by the stream's row offset (alignment.py); every
+        # ALIGN_EVERY-th frame measures it again, and one whose own match shows half a row
+        # more is matched again with it
         shift = self._row_shift
+        check = self._align_countdown <= 0
+        self._align_countdown = ALIGN_EVERY - 1 if check else self._align_countdown - 1
         for k in range(ALIGN_PASSES):
             gr_s, bad_rs = shift_rows(gr, shift, bad_r)
             job = MatchJob(gl, gr_s, dmin_e, dmax_e, x0, x1, bad_l, bad_rs, agg_mask)
             res = self._dispatch(job, m, roi, pyramid, dict(stage_ms))
+            if not check:
+                break
             t_a = time.perf_counter()
             off = estimate_row_offset(gl, gr_s, res.disparity, res.confidence, roi)
             res.stage_ms["align"] = res.stage_ms.get("align", 0.0) + (
@@ -199,6 +207,7 @@ class FilterBankMatcher:
             shift = float(np.clip(shift + off, -MAX_ROW_SHIFT, MAX_ROW_SHIFT))
             stage_ms = {key: v for key, v in res.stage_ms.items()}
         if abs(shift - self._row_shift) >= 0.5:
+            self._align_countdown = 0       # confirm on the next frame
             log.warning("stereo: the right image's rows lie %.1f px %s the left's (the rig's "
                         "rectification is off: recalibrate); matching with them moved back",
                         abs(shift), "below" if shift > 0 else "above")

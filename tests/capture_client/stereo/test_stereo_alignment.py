@@ -90,3 +90,15 @@ def test_an_aligned_pair_is_matched_exactly_as_without_the_check() -> None:
         out[align] = res
     assert out[True].row_shift_px == 0.0
     np.testing.assert_array_equal(out[True].disparity, out[False].disparity)
+
+
+def test_a_rig_knocked_mid_stream_is_caught_within_the_check_interval() -> None:
+    from capture_client.stereo.matcher import ALIGN_EVERY
+    p = walker_pair(128, 128, 0.3, seed=6)
+    knocked = _down(p.right, 2)
+    with FilterBankMatcher(make_config("default")) as m:
+        shifts = [m.match_full(p.left, p.right if k < 3 else knocked, p.min_disparity,
+                               p.max_disparity, p.silhouette).row_shift_px
+                  for k in range(3 + ALIGN_EVERY + 1)]
+    assert shifts[:3] == [0.0, 0.0, 0.0]
+    assert 1.2 < shifts[-1] < 2.6, shifts
