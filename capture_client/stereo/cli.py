@@ -1,7 +1,9 @@
 """``relief depth``: disparity map of an already rectified image pair, written as .npy.
 
 The command-line face of the stereo core for one pair of files (no calibration needed: the
-images must already be rectified, epipolar lines = rows). Output: float32 (H, W) in
+images must already be rectified, epipolar lines = rows). One pair has no frame budget, so
+the default preset is ``precise`` (whole frames at full resolution); ``--preset default``
+gives what a client streams. Output: float32 (H, W) in
 left-image coordinates, x_right = x_left - d, NaN where there is no estimate.
 """
 
@@ -17,6 +19,10 @@ import cv2
 import numpy as np
 
 from common.errors import ConfigError, RecordingError
+
+#: the preset of a single pair of files: full resolution on whole frames too (bad-2 on the
+#: realtex tuning pairs 1.49 % against the real-time preset's 1.68 %, at about 5x its time)
+OFFLINE_PRESET = "precise"
 
 
 def _read(path: str, what: str) -> np.ndarray:
@@ -60,8 +66,10 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--min-disparity", type=int, required=True, help="inclusive, may be < 0")
     ap.add_argument("--max-disparity", type=int, required=True, help="inclusive")
     ap.add_argument("--out", required=True, help="output .npy (float32, NaN = no estimate)")
-    ap.add_argument("--preset", default=DEFAULT_PRESET, choices=list(PRESETS),
-                    help=f"speed/accuracy preset (default {DEFAULT_PRESET})")
+    ap.add_argument("--preset", default=OFFLINE_PRESET, choices=list(PRESETS),
+                    help=f"speed/accuracy preset (default {OFFLINE_PRESET}: one pair has no "
+                    f"frame budget; {DEFAULT_PRESET} is the real-time preset the clients "
+                    f"stream with)")
     ap.add_argument("--mask", help="optional silhouette image (non-zero = object)")
     ap.add_argument("--postprocess", action="store_true",
                     help="remove specks/spikes, fill holes, smooth inside the mask")

@@ -169,6 +169,9 @@ _BALANCED = MatcherConfig(
                                   orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))))
 
 #: presets from fastest to most accurate; DEFAULT_PRESET is what a user gets without options
+#: ROI pixels x disparities above which even ``precise`` matches at half resolution
+PRECISE_MAX_CELLS = 100_000_000
+
 PRESETS: dict[str, MatcherConfig] = {
     "fast": MatcherConfig(filters=FilterBankConfig(
         orders=(1, 2), orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))),
@@ -182,10 +185,11 @@ PRESETS: dict[str, MatcherConfig] = {
     # the refinement by warping (refine.py; tuning looks: bad-2 after post 6.59 -> 6.37 %,
     # mean error within 8 px of the silhouette 0.72 -> 0.66 px)
     "balanced": _BALANCED,
-    # balanced at full resolution on whole frames too (no half-resolution switch), for
-    # offline work: on the realtex tuning pairs bad-2 2.35 -> 1.49 % at 5x the time (188
-    # against 35 ms at 720x576, range 53)
-    "precise": dataclasses.replace(_BALANCED, sgm_max_cells=1 << 62),
+    # balanced at full resolution on whole frames too, for offline work (``relief depth``'s
+    # default): realtex tuning pairs bad-2 1.68 -> 1.49 % at 5x the time (188 against 35 ms
+    # at 720x576, range 53). Above PRECISE_MAX_CELLS (~600 MB of cost and path volumes) it
+    # still halves the resolution rather than run out of memory.
+    "precise": dataclasses.replace(_BALANCED, sgm_max_cells=PRECISE_MAX_CELLS),
     # the window matcher of the earlier releases (sparse: NaN where the window cannot decide)
     "window": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), window_px=5,
                             coarse_to_fine="auto", fine_level=1),

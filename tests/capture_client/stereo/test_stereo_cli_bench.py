@@ -32,6 +32,24 @@ def test_relief_depth_writes_float32_npy(tmp_path: Path) -> None:
     assert (tmp_path / "d.png").is_file()
 
 
+def test_relief_depth_matches_whole_frames_at_full_resolution_by_default(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A single pair has no frame budget: without --preset the CLI runs ``precise``, whose
+    whole frames stay at full resolution up to a memory cap (the real-time preset halves a
+    wide-range frame above 6 M cells)."""
+    from capture_client.stereo.config import PRECISE_MAX_CELLS, make_config
+    assert make_config("precise").sgm_max_cells == PRECISE_MAX_CELLS < 1 << 40
+    assert make_config(DEFAULT_PRESET).sgm_max_cells < PRECISE_MAX_CELLS
+    p = plane_pair(160, 96, 5.5, seed=2)
+    cv2.imwrite(str(tmp_path / "l.png"), p.left)
+    cv2.imwrite(str(tmp_path / "r.png"), p.right)
+    out = tmp_path / "d.npy"
+    rc = depth_main(["--left", str(tmp_path / "l.png"), "--right", str(tmp_path / "r.png"),
+                     "--min-disparity", "0", "--max-disparity", "12", "--out", str(out)])
+    assert rc == 0 and "(precise)" in capsys.readouterr().out
+    assert np.nanmedian(np.abs(np.load(out) - 5.5)[p.valid]) < 0.1
+
+
 def test_relief_depth_errors(tmp_path: Path) -> None:
     a = np.zeros((10, 10), np.uint8)
     cv2.imwrite(str(tmp_path / "a.png"), a)
