@@ -187,6 +187,13 @@ class SyntheticSource(ThreadedFrameSource):
 
     def open_device(self) -> None:
         self.cycle.frames()   # render (or load) before the first frame is due
+        if self._trigger is not None:
+            # a triggered camera streams from the first trigger after it is switched on:
+            # the ticks its listener kept from before (the client warming up, the cycle
+            # rendering) are not frames it took
+            tick = self._trigger.current()
+            if tick is not None:
+                self._last_tick = max(self._last_tick, tick.index)
 
     def read_frame(self) -> tuple[NDArray[np.uint8], int | None, int | None]:
         if self.max_frames is not None and self._index >= self.max_frames:

@@ -294,3 +294,29 @@ def test_stereo_capture_from_two_file_sources(tmp_path: Path) -> None:
                for p in pairs)
     stats = capture.stats
     assert stats.gate is not None and stats.gate.held_back == 2 and stats.dropped_pairs == 0
+
+
+def test_a_triggered_synthetic_camera_streams_from_the_first_tick_after_it_opens(
+        four_pair_scene) -> None:  # type: ignore[no-untyped-def]
+    """Ticks the listener kept from before the camera was switched on (the client warming
+    up) are not frames it took: the first frame carries the next tick, not the ring's
+    oldest (which burst into the hand-over queue and overflowed it)."""
+    from capture_client.sources.synthetic import (
+        SyntheticCycle,
+        SyntheticCycleConfig,
+        SyntheticSource,
+    )
+    listener = TriggerTickListener("tcp://127.0.0.1:1")       # fed directly, never started
+    now = time.monotonic_ns()
+    for i in range(100, 106):
+        listener.handle(serialize_tick(i, now + (i - 106) * PERIOD_NS), now)
+    cycle = SyntheticCycle(four_pair_scene, "front", SyntheticCycleConfig(frames=2, width=48,
+                                                                          height=32))
+    cam = SyntheticSource(SourceConfig(name="front.left", fps=25), cycle, "left",
+                          trigger=listener)
+    cam.open_device()
+    listener.handle(serialize_tick(106, now + PERIOD_NS), now + PERIOD_NS)
+    _, _, first = cam.read_frame()
+    listener.handle(serialize_tick(107, now + 2 * PERIOD_NS), now + 2 * PERIOD_NS)
+    _, _, second = cam.read_frame()
+    assert (first, second) == (106, 107)
