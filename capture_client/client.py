@@ -131,6 +131,10 @@ class CaptureClient:
             "bytes_sent": self.sender.stats.bytes_sent if self.sender else 0}
         for k, v in r.stage_ms.items():
             c[f"ms_{k}"] = round(v, 3)
+        # the rig's vertical misalignment the matchers compensate (0 while aligned)
+        c["stereo_row_shift_px"] = round(max((p.matcher.row_shift_px
+                                              for p in self.runner.processors), key=abs,
+                                             default=0.0), 2)
         if self.capture is not None:
             s = self.capture.stats.sync
             c.update(sync_pairs=s.pairs, unpaired_left=s.unpaired_left,

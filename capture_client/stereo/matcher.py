@@ -97,6 +97,12 @@ class FilterBankMatcher:
         self._row_shift = 0.0
         self._align_countdown = 0
 
+    @property
+    def row_shift_px(self) -> float:
+        """Rows the right image is moved up to meet the left's on this stream (alignment.py;
+        0 while the rig is aligned)."""
+        return self._row_shift
+
     def close(self) -> None:
         """Stop the worker threads (idempotent)."""
         if self._pool is not None:
