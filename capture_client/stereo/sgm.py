@@ -260,8 +260,12 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
     gl, gr = cv2.pyrDown(left), cv2.pyrDown(right)
     h2, w2 = gl.shape
     rm = None if mask is None else _reduce_any(mask, (h2, w2))
-    il = None if invalid_l is None else _reduce_any(invalid_l, (h2, w2))
-    ir = None if invalid_r is None else _reduce_any(invalid_r, (h2, w2))
+    # a non-finite input pixel was filled from its neighbours before the reduction, so a
+    # reduced pixel lacks a measurement only when all it covers do (marking it when any
+    # does cut the paths at 4x the bad pixels: nan_inf on a realtex frame kept 72 % of the
+    # estimates); the bad pixels themselves stay without one at full resolution (keep)
+    il = None if invalid_l is None else _reduce_all(invalid_l, (h2, w2))
+    ir = None if invalid_r is None else _reduce_all(invalid_r, (h2, w2))
     r_roi = (y0 // 2, min(h2, (y1 + 1) // 2), x0 // 2, min(w2, (x1 + 1) // 2))
     lo, hi = int(np.floor(dmin / 2)), int(np.ceil(dmax / 2))
     lo, hi = max(lo, r_roi[2] - w2 + 1), min(hi, r_roi[3] - 1)
@@ -301,6 +305,13 @@ def _reduce_any(a: NDArray[np.bool_], shape: tuple[int, int]) -> NDArray[np.bool
     of the full-resolution pixels it covers is."""
     f = cv2.resize(a.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
     return f > 0.0
+
+
+def _reduce_all(a: NDArray[np.bool_], shape: tuple[int, int]) -> NDArray[np.bool_]:
+    """A full-resolution mask on the half-resolution grid: a reduced pixel is set when every
+    full-resolution pixel it covers is."""
+    f = cv2.resize(a.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    return f >= 1.0 - 1e-6
 
 
 def _bands(rows: int, threads: int) -> list[tuple[int, int]]:

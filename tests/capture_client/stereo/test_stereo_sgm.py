@@ -138,6 +138,25 @@ def test_half_resolution_path_for_large_frames() -> None:
         np.testing.assert_array_equal(m1.match(p.left, p.right, 0, 60), d)
 
 
+def test_half_resolution_path_leaves_only_the_bad_input_pixels_without_estimate() -> None:
+    """Non-finite input pixels (2 % of each image) on a frame matched at half resolution:
+    the estimates go missing at those pixels alone, not at every reduced pixel that covers
+    one (that cut the paths around 4x as many and left 28 % of a realtex frame empty)."""
+    p = plane_pair(480, 256, 21.5, slant=4.0, seed=3, noise=1.0)
+    rng = np.random.default_rng(1)
+    left, right = p.left.astype(np.float32), p.right.astype(np.float32)
+    hit_l, hit_r = rng.random(left.shape[:2]) < 0.01, rng.random(left.shape[:2]) < 0.01
+    left[hit_l] = np.nan
+    right[hit_r] = np.inf
+    with FilterBankMatcher(sgm_max_cells=1_000_000) as m:
+        r = m.match_full(left, right, 0, 60)
+    assert "upsample" in r.stage_ms
+    v = p.valid & ~hit_l
+    assert np.isfinite(r.disparity[v]).mean() > 0.97
+    assert np.all(np.isnan(r.disparity[hit_l]))
+    assert _bad2(r.disparity, p.disparity_gt, v) < 0.04
+
+
 @pytest.mark.parametrize("dmin,dmax", [(-20, 20), (-3, 40), (5, 9)])
 def test_signed_ranges_and_limits(dmin: int, dmax: int) -> None:
     p = plane_pair(128, 64, 7.0, seed=8)
