@@ -22,9 +22,11 @@ gain nothing). Pixels whose window leaves the image keep their estimate, as do p
 from edges.
 
 One numba kernel does the work over the edge pixels only (about 7 % of a frame), split
-over the matcher's threads: 5-8 ms a 720x576 frame on this 2-core host. Realtex tuning
-pairs, bad-2 of the default ``match()``: 2.35 -> 1.68 % (a 7x7 window: 1.66 % at 4 ms
-more; full resolution throughout, ``preset="precise"``: 1.49 % at 5x the time).
+over the matcher's threads; a pixel that already carries one of the two surfaces (most do:
+the upsampling keeps the nearest estimate at an edge) scores two candidates, not three.
+4-6 ms a 720x576 frame on this 2-core host. Realtex tuning pairs, bad-2 of the default
+``match()``: 2.35 -> 1.67 % (a 7x7 window: 1.66 % at 4 ms more; full resolution
+throughout, ``preset="precise"``: 1.49 % at 5x the time).
 """
 
 from __future__ import annotations
@@ -159,6 +161,9 @@ def _decide(left: F32, right: F32, disp: F32, lo: F32, hi: F32, ys: NDArray[np.i
                 continue
             g = left[y, x]
             inv_support = np.float32(1.0) / support
+            # most edge pixels already carry one of the two surfaces (the upsampling keeps
+            # the nearest estimate at an edge): then their own cost is that surface's
+            own = d0 != c1 and d0 != c2
             s0 = np.float32(0.0)
             s1 = np.float32(0.0)
             s2 = np.float32(0.0)
@@ -172,12 +177,15 @@ def _decide(left: F32, right: F32, disp: F32, lo: F32, hi: F32, ys: NDArray[np.i
                     q = np.float32(1.0) / (np.float32(1.0) + t * t)
                     # the right image at xx - c: between columns xx - n (weight 1 - f) and
                     # xx - n - 1 (weight f)
-                    r0 = row_r[xx - n0] + f0 * (row_r[xx - n0 - 1] - row_r[xx - n0])
                     r1 = row_r[xx - n1] + f1 * (row_r[xx - n1 - 1] - row_r[xx - n1])
                     r2 = row_r[xx - n2] + f2 * (row_r[xx - n2 - 1] - row_r[xx - n2])
-                    s0 += q * min(abs(v - (gain * r0 + offset)), cap)
                     s1 += q * min(abs(v - (gain * r1 + offset)), cap)
                     s2 += q * min(abs(v - (gain * r2 + offset)), cap)
+                    if own:
+                        r0 = row_r[xx - n0] + f0 * (row_r[xx - n0 - 1] - row_r[xx - n0])
+                        s0 += q * min(abs(v - (gain * r0 + offset)), cap)
+            if not own:
+                s0 = s1 if d0 == c1 else s2
             if s1 < s0 and s1 <= s2:
                 disp[y, x] = c1
                 changed[k] = 1
