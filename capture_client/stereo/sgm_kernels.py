@@ -27,8 +27,12 @@ COST_CAP = 4000
 #: largest P2; a path value stays below COST_CAP + P2_CAP, four of them below 32767
 P2_CAP = 4000
 
-#: numba options of every stereo kernel (refine.py compiles with them too)
-JIT_OPTIONS = dict(nogil=True, cache=True, fastmath=True, error_model="numpy", boundscheck=False)
+#: numba options of every stereo kernel (refine.py and edge_layers.py compile with them too).
+#: Fast math without its no-NaN / no-inf assumptions: with them LLVM folds np.isfinite and
+#: np.isnan to constants, and the kernels' tests for a missing estimate never fire
+FAST_MATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+JIT_OPTIONS = dict(nogil=True, cache=True, fastmath=FAST_MATH, error_model="numpy",
+                   boundscheck=False)
 
 
 @numba.njit(**JIT_OPTIONS)
@@ -421,7 +425,8 @@ def upsample_rows(d2: F32, c2: F32, s2: U8, keep: U8, dmin: float, dmax: float, 
     and sure flags; keep (H, W): full-resolution pixels that may carry an estimate. A pixel
     takes the bilinear blend of its four nearest reduced estimates where all four exist and
     agree within 2 px (a smooth surface), else the nearest one (an edge or a hole: never
-    mix two surfaces); confidence and sure come from the nearest reduced pixel.
+    mix two surfaces), clamped into [dmin, dmax] when it lies at most 1 px beyond (the
+    reduced range's rounding); confidence and sure come from the nearest reduced pixel.
     """
     h2, w2 = d2.shape
     h, w = disp.shape
@@ -453,11 +458,13 @@ def upsample_rows(d2: F32, c2: F32, s2: U8, keep: U8, dmin: float, dmax: float, 
             hi = max(max(a, b), max(c, e))
             if np.isfinite(lo) and np.isfinite(hi) and hi - lo <= 2.0:
                 v = (a * (1 - wx) + b * wx) * (1 - wy) + (c * (1 - wx) + e * wx) * wy
-            if not np.isfinite(v) or v < dmin or v > dmax:
+            # the halved range rounds outwards (floor / ceil of dmin / 2, dmax / 2): an
+            # estimate up to 1 px beyond the range is its end, not a miss
+            if not np.isfinite(v) or v < dmin - 1.0 or v > dmax + 1.0:
                 disp[y, x] = np.nan
                 conf[y, x] = 0.0
                 sure[y, x] = 0
             else:
-                disp[y, x] = v
+                disp[y, x] = min(max(v, dmin), dmax)
                 conf[y, x] = c2[yn, xn]
                 sure[y, x] = s2[yn, xn]

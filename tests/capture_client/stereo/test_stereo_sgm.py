@@ -157,6 +157,40 @@ def test_half_resolution_path_leaves_only_the_bad_input_pixels_without_estimate(
     assert _bad2(r.disparity, p.disparity_gt, v) < 0.04
 
 
+def test_half_resolution_estimates_at_the_range_ends_are_kept() -> None:
+    """A surface at the first disparity of an odd-started range: the halved range starts
+    half a reduced pixel lower, and its estimates there are the range's end (clamped), not
+    misses (a realtex frame had 1.4 % of its pixels empty for this)."""
+    p = plane_pair(480, 256, 7.3, seed=5, noise=1.0)
+    with FilterBankMatcher(sgm_max_cells=1_000_000) as m:
+        r = m.match_full(p.left, p.right, 7, 61)
+    assert "upsample" in r.stage_ms
+    d = r.disparity[p.valid]
+    assert np.isfinite(d).all()
+    assert d.min() >= 7.0 and d.max() <= 61.0
+    assert np.mean(np.abs(d - 7.3) <= 1.0) > 0.97
+
+
+def test_the_kernels_see_nans() -> None:
+    """The kernels' fast-math options keep NaN and inf semantics: with numba's full
+    fast math LLVM folds np.isfinite / np.isnan to constants and a missing estimate is
+    read as a number (garbage indices, out-of-bounds reads)."""
+    import numba
+
+    from capture_client.stereo.sgm_kernels import JIT_OPTIONS
+    opts = {**JIT_OPTIONS, "cache": False}
+
+    @numba.njit(**opts)
+    def missing(a: np.ndarray) -> int:   # pragma: no cover - compiled
+        n = 0
+        for i in range(a.size):
+            if not np.isfinite(a[i]) or np.isnan(a[i]):
+                n += 1
+        return n
+
+    assert missing(np.array([1.0, np.nan, np.inf, 2.0, -np.inf], np.float32)) == 3
+
+
 @pytest.mark.parametrize("dmin,dmax", [(-20, 20), (-3, 40), (5, 9)])
 def test_signed_ranges_and_limits(dmin: int, dmax: int) -> None:
     p = plane_pair(128, 64, 7.0, seed=8)
