@@ -198,20 +198,23 @@ class FilterBankMatcher:
         shift = self._row_shift
         check = self._align_countdown <= 0
         self._align_countdown = ALIGN_EVERY - 1 if check else self._align_countdown - 1
+        align_ms = 0.0     # the measurements, and every pass after the first
         for k in range(ALIGN_PASSES):
+            t_p = time.perf_counter()
             gr_s, bad_rs = shift_rows(gr, shift, bad_r)
             job = MatchJob(gl, gr_s, dmin_e, dmax_e, x0, x1, bad_l, bad_rs, agg_mask)
             res = self._dispatch(job, m, roi, pyramid, dict(stage_ms))
+            if k > 0:
+                align_ms += (time.perf_counter() - t_p) * 1e3
             if not check:
                 break
             t_a = time.perf_counter()
             off = estimate_row_offset(gl, gr_s, res.disparity, res.confidence, roi)
-            res.stage_ms["align"] = res.stage_ms.get("align", 0.0) + (
-                time.perf_counter() - t_a) * 1e3
+            align_ms += (time.perf_counter() - t_a) * 1e3
+            res.stage_ms["align"] = align_ms
             if off is None or abs(off) < 0.5 or k == ALIGN_PASSES - 1:
                 break
             shift = float(np.clip(shift + off, -MAX_ROW_SHIFT, MAX_ROW_SHIFT))
-            stage_ms = {key: v for key, v in res.stage_ms.items()}
         if abs(shift - self._row_shift) >= 0.5:
             self._align_countdown = 0       # confirm on the next frame
             log.warning("stereo: the right image's rows lie %.1f px %s the left's (the rig's "
