@@ -57,7 +57,12 @@ def _read(path: str, what: str) -> np.ndarray:
 
 
 def main(argv: Sequence[str]) -> int:
-    from capture_client.stereo.matcher import DEFAULT_PRESET, PRESETS, FilterBankMatcher
+    from capture_client.stereo.matcher import (
+        DEFAULT_PRESET,
+        PRESET_ALIASES,
+        PRESETS,
+        FilterBankMatcher,
+    )
     from capture_client.stereo.postprocess import DisparityPostprocessor
 
     ap = argparse.ArgumentParser(prog="relief depth", description=__doc__.split("\n")[0])
@@ -66,10 +71,10 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--min-disparity", type=int, required=True, help="inclusive, may be < 0")
     ap.add_argument("--max-disparity", type=int, required=True, help="inclusive")
     ap.add_argument("--out", required=True, help="output .npy (float32, NaN = no estimate)")
-    ap.add_argument("--preset", default=OFFLINE_PRESET, choices=list(PRESETS),
+    ap.add_argument("--preset", default=OFFLINE_PRESET, choices=[*PRESETS, *PRESET_ALIASES],
                     help=f"speed/accuracy preset (default {OFFLINE_PRESET}: one pair has no "
-                    f"frame budget; {DEFAULT_PRESET} is the real-time preset the clients "
-                    f"stream with)")
+                    f"frame budget; 'default' = {DEFAULT_PRESET}, the real-time preset the "
+                    f"clients stream with)")
     ap.add_argument("--mask", help="optional silhouette image (non-zero = object)")
     ap.add_argument("--postprocess", action="store_true",
                     help="remove specks/spikes, fill holes, smooth inside the mask")

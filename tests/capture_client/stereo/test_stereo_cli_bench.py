@@ -48,6 +48,11 @@ def test_relief_depth_matches_whole_frames_at_full_resolution_by_default(
                      "--min-disparity", "0", "--max-disparity", "12", "--out", str(out)])
     assert rc == 0 and "(precise)" in capsys.readouterr().out
     assert np.nanmedian(np.abs(np.load(out) - 5.5)[p.valid]) < 0.1
+    # what a client streams, by its alias
+    rc = depth_main(["--left", str(tmp_path / "l.png"), "--right", str(tmp_path / "r.png"),
+                     "--min-disparity", "0", "--max-disparity", "12", "--out", str(out),
+                     "--preset", "default"])
+    assert rc == 0 and "(default)" in capsys.readouterr().out
 
 
 def test_relief_depth_errors(tmp_path: Path) -> None:
