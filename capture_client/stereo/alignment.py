@@ -25,6 +25,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from capture_client.stereo.inputs import gain_offset
+
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
 
@@ -64,16 +66,13 @@ def estimate_row_offset(left: F32, right: F32, disparity: F32, confidence: F32,
     ys, xs, xa = ys[ok], xs[ok], xa[ok]
     f = (xr[ok] - xa).astype(np.float32)
     lv = left[ys, xs]
-    ls, lm = float(np.std(lv)), float(np.mean(lv))
     flat = right.reshape(-1)
     base = ys * w + xa
     res = np.empty(2 * SEARCH_ROWS + 1)
     for i, s in enumerate(range(-SEARCH_ROWS, SEARCH_ROWS + 1)):
         a = np.take(flat, base + s * w)
         r = a + f * (np.take(flat, base + s * w + 1) - a)
-        rs = float(np.std(r))
-        gain = ls / rs if rs > 1e-3 and ls > 1e-3 else 1.0
-        off = lm - gain * float(np.mean(r))
+        gain, off = gain_offset(lv, r)
         res[i] = float(np.mean(np.minimum(np.abs(lv - (gain * r + off)), TRUNCATE_GREY)))
     k = int(np.argmin(res))
     sub = 0.0

@@ -31,20 +31,17 @@ throughout, ``preset="precise"``: 1.49 % at 5x the time).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any
-
 import cv2
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from capture_client.stereo.bands import BandRunner, split_even
+from capture_client.stereo.inputs import gain_offset
 from capture_client.stereo.sgm_kernels import JIT_OPTIONS
 
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
-#: map a function over bands (a thread pool or inline), as sgm.py's BandRunner
-BandRunner = Callable[[Callable[[int, int], Any], Sequence[tuple[int, int]]], list[Any]]
 
 #: grey difference at which a window pixel's support weight falls to 1/2
 SUPPORT_GREY = 10.0
@@ -87,7 +84,7 @@ def decide_edge_layers(left: F32, right: F32, disp: F32, reduced: F32, dmin: flo
     ys, xs = np.nonzero(band)
     if ys.size == 0:
         return 0
-    gain, offset = _gain_offset(left, right, roi, mask)
+    gain, offset = _roi_gain_offset(left, right, roi, mask)
     np.clip(lo, dmin, dmax, out=lo)
     np.clip(hi, dmin, dmax, out=hi)
     ys32, xs32 = ys.astype(np.int32), xs.astype(np.int32)
@@ -99,11 +96,8 @@ def decide_edge_layers(left: F32, right: F32, disp: F32, reduced: F32, dmin: flo
                 np.float32(gain), np.float32(offset), np.float32(TRUNCATE_GREY), ka, kb,
                 changed)
 
-    n = ys.size
-    parts = max(1, min(threads, n // 256))
-    edges = [(n * i) // parts for i in range(parts + 1)]
-    bands = [(edges[i], edges[i + 1]) for i in range(parts)]
-    if run is None or parts == 1:
+    bands = split_even(0, ys.size, threads, 256)
+    if run is None or len(bands) == 1:
         for ka, kb in bands:
             part(ka, kb)
     else:
@@ -111,8 +105,8 @@ def decide_edge_layers(left: F32, right: F32, disp: F32, reduced: F32, dmin: flo
     return int(changed.sum())
 
 
-def _gain_offset(left: F32, right: F32, roi: tuple[int, int, int, int],
-                 mask: BoolArray | None) -> tuple[float, float]:
+def _roi_gain_offset(left: F32, right: F32, roi: tuple[int, int, int, int],
+                     mask: BoolArray | None) -> tuple[float, float]:
     """Gain and offset that bring the right image's grey to the left's: the ratio of their
     spreads and the difference of their means over the ROI (every 4th pixel; inside the
     mask where there is one)."""
@@ -124,11 +118,7 @@ def _gain_offset(left: F32, right: F32, roi: tuple[int, int, int, int],
         a, b = a[m], b[m]
     if a.size < 16:
         return 1.0, 0.0
-    sa, sb = float(np.std(a)), float(np.std(b))
-    if sa < 1e-3 or sb < 1e-3:
-        return 1.0, float(np.mean(a) - np.mean(b))
-    gain = sa / sb
-    return gain, float(np.mean(a)) - gain * float(np.mean(b))
+    return gain_offset(a, b)
 
 
 @numba.njit(**JIT_OPTIONS)

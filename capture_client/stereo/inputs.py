@@ -4,7 +4,8 @@
 matchers work on grey float32. A non-finite float pixel has no measurement: it is filled
 from its finite neighbours (so it spoils only itself, not every filter window around it)
 and reported in a mask, so the matcher can mark it invalid. Only the region a match reads
-is converted (a silhouette's box is a fifth of a 720x576 frame).
+is converted (a silhouette's box is a fifth of a 720x576 frame). ``gain_offset`` brings one
+camera's grey samples to the other's level (the two cameras' exposures differ).
 """
 
 from __future__ import annotations
@@ -76,6 +77,15 @@ def grey_region(a: NDArray[Any], name: str, region: tuple[int, int, int, int]
         bad = np.zeros((h, w), bool)
         bad[y0:y1, x0:x1] = bad_c
     return grey, bad
+
+
+def gain_offset(left: F32, right: F32) -> tuple[float, float]:
+    """Gain and offset that bring grey samples ``right`` to ``left``'s level: the ratio of
+    their spreads and the difference of their means (a spread ratio, not a regression, whose
+    slope the residual misalignment pulls below 1); gain 1 where either has no spread."""
+    sa, sb = float(np.std(left)), float(np.std(right))
+    gain = sa / sb if sa > 1e-3 and sb > 1e-3 else 1.0
+    return gain, float(np.mean(left)) - gain * float(np.mean(right))
 
 
 def _fill_nonfinite(f: F32, bad: BoolArray) -> F32:

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from capture_client.stereo.alignment import estimate_row_offset, shift_rows
+from capture_client.stereo.bands import split_even
 from capture_client.stereo.config import (
     DEFAULT_PRESET,
     PRESET_ALIASES,
@@ -377,12 +378,8 @@ class FilterBankMatcher:
 
     # ------------------------------------------------------------------ internals
     def _split_rows(self, y0: int, y1: int) -> list[tuple[int, int]]:
-        n = self.config.threads
-        rows = y1 - y0
         # below ~32 rows per worker the overlap costs more than the second core gains
-        n = max(1, min(n, rows // 32))
-        edges = [y0 + (rows * i) // n for i in range(n + 1)]
-        return [(edges[i], edges[i + 1]) for i in range(n)]
+        return split_even(y0, y1, self.config.threads, 32)
 
 def _check_range(min_disparity: int, max_disparity: int) -> tuple[int, int]:
     try:

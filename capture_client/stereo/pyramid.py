@@ -16,21 +16,19 @@ check, is NaN.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from capture_client.stereo.bands import BandRunner
 from capture_client.stereo.filterbank import SteerableFilterBank
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 BoolArray = NDArray[np.bool_]
-#: map a function over row bands (a thread pool or inline)
-BandRunner = Callable[[Callable[[int, int], Any], Sequence[tuple[int, int]]], list[Any]]
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,6 +34,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from capture_client.stereo.bands import BandRunner, split_even
 from capture_client.stereo.edge_layers import decide_edge_layers
 from capture_client.stereo.edge_layers import warm_up as edge_layers_warm_up
 from capture_client.stereo.filterbank import SteerableFilterBank
@@ -61,8 +61,6 @@ __all__ = ["COST_CAP", "P2_CAP", "SgmParams", "SgmResult", "Workspace", "sgm_mat
 
 
 # ---------------------------------------------------------------------------- driver
-#: map a function over bands (a thread pool or inline): run(fn, [(a, b), ...]) -> results
-BandRunner = Callable[[Callable[[int, int], Any], Sequence[tuple[int, int]]], list[Any]]
 
 
 @dataclass(frozen=True)
@@ -259,13 +257,13 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
     y0, y1, x0, x1 = roi
     gl, gr = cv2.pyrDown(left), cv2.pyrDown(right)
     h2, w2 = gl.shape
-    rm = None if mask is None else _reduce_any(mask, (h2, w2))
+    rm = None if mask is None else _coverage(mask, (h2, w2)) > 0.0
     # a non-finite input pixel was filled from its neighbours before the reduction, so a
     # reduced pixel lacks a measurement only when all it covers do (marking it when any
     # does cut the paths at 4x the bad pixels: nan_inf on a realtex frame kept 72 % of the
     # estimates); the bad pixels themselves stay without one at full resolution (keep)
-    il = None if invalid_l is None else _reduce_all(invalid_l, (h2, w2))
-    ir = None if invalid_r is None else _reduce_all(invalid_r, (h2, w2))
+    il = None if invalid_l is None else _coverage(invalid_l, (h2, w2)) >= 1.0 - 1e-6
+    ir = None if invalid_r is None else _coverage(invalid_r, (h2, w2)) >= 1.0 - 1e-6
     r_roi = (y0 // 2, min(h2, (y1 + 1) // 2), x0 // 2, min(w2, (x1 + 1) // 2))
     lo, hi = int(np.floor(dmin / 2)), int(np.ceil(dmax / 2))
     lo, hi = max(lo, r_roi[2] - w2 + 1), min(hi, r_roi[3] - 1)
@@ -300,24 +298,14 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
     return SgmResult(disp, conf, sure.astype(bool), ms)
 
 
-def _reduce_any(a: NDArray[np.bool_], shape: tuple[int, int]) -> NDArray[np.bool_]:
-    """A full-resolution mask on the half-resolution grid: a reduced pixel is set when any
-    of the full-resolution pixels it covers is."""
-    f = cv2.resize(a.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
-    return f > 0.0
-
-
-def _reduce_all(a: NDArray[np.bool_], shape: tuple[int, int]) -> NDArray[np.bool_]:
-    """A full-resolution mask on the half-resolution grid: a reduced pixel is set when every
-    full-resolution pixel it covers is."""
-    f = cv2.resize(a.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
-    return f >= 1.0 - 1e-6
+def _coverage(a: NDArray[np.bool_], shape: tuple[int, int]) -> F32:
+    """A full-resolution mask on the half-resolution grid: for each reduced pixel, the
+    fraction of the full-resolution pixels it covers that are set (0 none, 1 every one)."""
+    return cv2.resize(a.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
 
 
 def _bands(rows: int, threads: int) -> list[tuple[int, int]]:
-    n = max(1, min(threads, rows // 16))
-    edges = [(rows * i) // n for i in range(n + 1)]
-    return [(edges[i], edges[i + 1]) for i in range(n)]
+    return split_even(0, rows, threads, 16)
 
 
 def warm_up() -> None:
