@@ -128,9 +128,28 @@ class StereoCapture:
         if self._tasks:
             return
         self._queue = asyncio.Queue()
-        await asyncio.gather(self.left.start(), self.right.start())
+        await self._start_cameras()
         self._tasks = [asyncio.create_task(self._pump("left", self.left)),
                        asyncio.create_task(self._pump("right", self.right))]
+
+    async def _start_cameras(self) -> None:
+        """Open both cameras at once. If either fails, the one that opened is closed again
+        and the left camera's error is raised before the right's, so the same scene always
+        names the same device first; a second failure is logged, not lost."""
+        sides = (("left", self.left), ("right", self.right))
+        results = await asyncio.gather(*(source.start() for _, source in sides),
+                                       return_exceptions=True)
+        failures = [(side, r) for (side, _), r in zip(sides, results, strict=True)
+                    if isinstance(r, BaseException)]
+        if not failures:
+            return
+        for (_, source), result in zip(sides, results, strict=True):
+            if not isinstance(result, BaseException):
+                with contextlib.suppress(Exception):
+                    await source.stop()
+        for side, exc in failures[1:]:
+            log.error("the %s camera did not start either: %s", side, exc)
+        raise failures[0][1]
 
     async def stop(self) -> None:
         tasks, self._tasks = self._tasks, []

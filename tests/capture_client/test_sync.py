@@ -12,7 +12,7 @@ import pytest
 from tick_publisher import TriggerTickPublisher
 
 from capture_client.sources import SourceConfig, open_source
-from capture_client.sources.base import Frame
+from capture_client.sources.base import Frame, FrameSource
 from capture_client.sync import (
     StereoCapture,
     SyncConfig,
@@ -23,7 +23,7 @@ from capture_client.sync import (
     parse_tick,
     serialize_tick,
 )
-from common.errors import ConfigError, SourceEnded, WireError
+from common.errors import ConfigError, DeviceError, SourceEnded, WireError
 from common.protocol import wire
 
 PERIOD_NS = 40_000_000  # 25 fps
@@ -320,3 +320,33 @@ def test_a_triggered_synthetic_camera_streams_from_the_first_tick_after_it_opens
     listener.handle(serialize_tick(107, now + 2 * PERIOD_NS), now + 2 * PERIOD_NS)
     _, _, second = cam.read_frame()
     assert (first, second) == (106, 107)
+
+
+class _OpenFails(FrameSource):
+    """A camera whose open fails after ``delay_s`` with a DeviceError naming it."""
+
+    def __init__(self, name: str, delay_s: float) -> None:
+        super().__init__(SourceConfig(name=name))
+        self.delay_s, self.stopped = delay_s, False
+
+    async def start(self) -> None:
+        await asyncio.sleep(self.delay_s)
+        raise DeviceError(f"camera {self.name} does not exist")
+
+    async def stop(self) -> None:
+        self.stopped = True
+
+
+def test_a_pair_whose_cameras_both_fail_names_the_left_one_first(tmp_path: Path) -> None:
+    # the right camera fails first in time; the error still names the left one, every run
+    left, right = _OpenFails("L", 0.05), _OpenFails("R", 0.0)
+    capture = StereoCapture(left, right, TriggerPairer("free", SLOP_NS))
+    with pytest.raises(DeviceError, match="camera L"):
+        asyncio.run(capture.recv())
+    # one camera that opened is closed again when its partner cannot open
+    good = open_source(_sequence(tmp_path, "left", 2), SourceConfig(name="front.left"))
+    capture = StereoCapture(good, _OpenFails("R", 0.0), TriggerPairer("free", SLOP_NS))
+    with pytest.raises(DeviceError, match="camera R"):
+        asyncio.run(capture.recv())
+    with pytest.raises(SourceEnded):
+        asyncio.run(good.recv())

@@ -194,7 +194,10 @@ def test_missing_camera(tmp_path: Path) -> None:
                      'right = "v4l2:///dev/video98?width=320&height=240"\n')
     done = _run("client", "--scene", str(scene), "--pair", "front", "--frames", "1",
                 "--server", f"tcp://127.0.0.1:{free_port()}")
+    # the left camera is named in the error every run, whichever open failed first in time;
+    # the right one's failure is logged too, so the user fixes both in one go
     _error_line(done, "client", "/dev/video97", "does not exist", "v4l2-ctl --list-devices")
+    assert "right camera did not start either: V4L2 device /dev/video98" in done.stderr
 
 
 # --------------------------------------------------------------------------- full disk
