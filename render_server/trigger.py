@@ -133,7 +133,6 @@ def main(argv: Sequence[str]) -> int:
                         help="PUB address (default: the scene's server.trigger_address)")
     parser.add_argument("--duration", type=float, default=None, help="stop after seconds")
     args = parser.parse_args(list(argv))
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scene = load_scene(args.scene)
 
     async def run() -> int:

@@ -168,10 +168,10 @@ _BALANCED = MatcherConfig(
     mask_filters=FilterBankConfig(sigmas_px=(1.5,), orders=(1, 2),
                                   orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))))
 
-#: presets from fastest to most accurate; DEFAULT_PRESET is what a user gets without options
 #: ROI pixels x disparities above which even ``precise`` matches at half resolution
 PRECISE_MAX_CELLS = 100_000_000
 
+#: presets from fastest to most accurate; DEFAULT_PRESET is what a user gets without options
 PRESETS: dict[str, MatcherConfig] = {
     "fast": MatcherConfig(filters=FilterBankConfig(
         orders=(1, 2), orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))),

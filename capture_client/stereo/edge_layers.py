@@ -130,6 +130,7 @@ def _decide(left: F32, right: F32, disp: F32, lo: F32, hi: F32, ys: NDArray[np.i
     choose between their own estimate and lo / hi there; changed[k] = 1 where one did."""
     h, w = left.shape
     y0, y1, x0, x1 = roi
+    inv_support = np.float32(1.0) / support
     for k in range(ka, kb):
         a, b = ys[k], xs[k]
         for sub in range(4):
@@ -150,7 +151,6 @@ def _decide(left: F32, right: F32, disp: F32, lo: F32, hi: F32, ys: NDArray[np.i
                     x - rad - n_hi < 0 or x + rad - n_lo >= w:
                 continue
             g = left[y, x]
-            inv_support = np.float32(1.0) / support
             # most edge pixels already carry one of the two surfaces (the upsampling keeps
             # the nearest estimate at an edge): then their own cost is that surface's
             own = d0 != c1 and d0 != c2

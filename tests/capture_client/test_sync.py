@@ -327,14 +327,11 @@ class _OpenFails(FrameSource):
 
     def __init__(self, name: str, delay_s: float) -> None:
         super().__init__(SourceConfig(name=name))
-        self.delay_s, self.stopped = delay_s, False
+        self.delay_s = delay_s
 
     async def start(self) -> None:
         await asyncio.sleep(self.delay_s)
         raise DeviceError(f"camera {self.name} does not exist")
-
-    async def stop(self) -> None:
-        self.stopped = True
 
 
 def test_a_pair_whose_cameras_both_fail_names_the_left_one_first(tmp_path: Path) -> None:
