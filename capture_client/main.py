@@ -4,7 +4,10 @@ capture (two sources) -> trigger sync (pairer + gate) -> PairProcessor on worker
 (rectify, matte, stereo, post-process, relief, encode) -> ZeroMQ PUSH to the server. The
 client only knows the server's address (from the scene, or ``--server`` e.g. a network
 simulator in between); it sends a hello on start and its counters every second, and on
-SIGTERM / SIGINT / end of the sources it drains what is in flight and exits 0. This module
+SIGTERM / SIGINT / end of the sources it drains what is in flight and exits 0. A server that
+refuses the client (its key, the server key, plain against CURVE) ends it with one line
+naming the key files and exit status 2; so does a ``--record`` that failed, after the live
+stream went on to the end. This module
 is the composition root (options, signals, the stats file); the client itself is
 ``capture_client.client``, which ``relief record`` runs too.
 """
@@ -21,10 +24,12 @@ from typing import Any
 
 from capture_client.client import CaptureClient, ClientOptions
 from common.cliargs import parse_size, summary
+from common.errors import RecordingError
 from common.scene import SceneConfig, load_scene
 
 
-async def _main_async(scene: SceneConfig, face: str, opts: ClientOptions) -> dict[str, Any]:
+async def _main_async(scene: SceneConfig, face: str,
+                      opts: ClientOptions) -> tuple[CaptureClient, dict[str, Any]]:
     client = CaptureClient(scene, face, opts)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -32,7 +37,7 @@ async def _main_async(scene: SceneConfig, face: str, opts: ClientOptions) -> dic
             loop.add_signal_handler(sig, client.stop)
         except (NotImplementedError, RuntimeError):  # not the main thread
             pass
-    return await client.run()
+    return client, await client.run()
 
 
 def main(argv: Sequence[str]) -> int:
@@ -66,9 +71,19 @@ def main(argv: Sequence[str]) -> int:
                          stats_out=Path(args.stats) if args.stats else None,
                          cache_dir=Path(args.cache_dir) if args.cache_dir else default_cache_dir(),
                          synthetic_frames=args.synthetic_frames)
-    result = asyncio.run(_main_async(scene, args.pair, opts))
+    client, result = asyncio.run(_main_async(scene, args.pair, opts))
+    rejection = client.sender.rejection if client.sender is not None else None
+    if rejection is not None:
+        result["rejected"] = str(rejection)
     if opts.stats_out is not None:
         opts.stats_out.parent.mkdir(parents=True, exist_ok=True)
         opts.stats_out.write_text(json.dumps(result, indent=2, default=str))
-    print(json.dumps({k: result[k] for k in ("pair", "processed", "sent", "dropped_busy")}))
+    keys = ("pair", "processed", "sent", "dropped_busy", "record_failed", "rejected")
+    print(json.dumps({k: result[k] for k in keys if k in result}))
+    if rejection is not None:
+        raise rejection          # one line naming the key files, exit status 2
+    if result.get("record_failed"):
+        # the stream went on; the exit status says the recording did not
+        raise RecordingError(f"{result['record_error']} (live streaming went on: "
+                             f"{result['frames_sent']} frames sent)")
     return 0

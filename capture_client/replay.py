@@ -16,6 +16,13 @@ why when the recording carries them (``relief record`` appends them). With ``--n
 messages go through the in-process network simulator: a shared bottleneck (the studio
 switch) and one link per pair. Non-frame records (hello, stats) are passed through
 unchanged, right after the frame before them.
+
+``--scene S`` secures every pair's socket as that pair's live client would be
+(``common.protocol.security``: the scene's keys_dir, the pair's own client key), so a
+rehearsal runs against the studio server as it is configured; each socket's handshake is
+watched (``capture_client.sender.HandshakeWatch``) and a server that refuses a pair ends
+the replay with one line naming the key files and exit status 2, instead of sending
+nothing.
 """
 
 from __future__ import annotations
@@ -36,11 +43,13 @@ from typing import Any
 import numpy as np
 import zmq
 
+from capture_client.sender import WATCHED_EVENTS, ClientRejected, HandshakeWatch
 from common.cliargs import summary
 from common.errors import ConfigError, WireError
 from common.netsim import NetworkLink, star_network
 from common.protocol import wire
 from common.protocol.recording import RecordingReader
+from common.protocol.security import SecurityConfig, configure_client_socket
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +167,8 @@ class Replayer:
 
     def __init__(self, tracks: list[Track], server: str, *, net: str = "", speed: float = 1.0,
                  loop: bool = False, duration_s: float | None = None, seed: int = 0,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None,
+                 security: SecurityConfig | None = None) -> None:
         names = [t.name for t in tracks]
         if len(set(names)) != len(names):
             raise ConfigError(f"two recordings are of the same pair: {names}",
@@ -177,13 +187,23 @@ class Replayer:
         self.loop = loop
         self.duration_s = duration_s
         self.seed = seed
+        # without a scene: plain sockets, as before keys existed (a CURVE server's refusal
+        # is still caught by the handshake watch and named)
+        self.security = security or SecurityConfig(mode="plain")
+        if security is not None:
+            security.check_endpoint(server, role="client")
+        for t in tracks:   # every pair's key file, before any socket exists
+            self.security.check_keys(role="client", key_name=t.name)
         self.stats = ReplayStats()
         # plain sockets: a NOBLOCK send never waits, so it is safe on the event loop, and
         # its zmq.Again is raised here (an asyncio socket would hide it in a future)
         self._ctx = context or zmq.Context.instance()
         self._socks: dict[str, zmq.Socket] = {}
         self._links: dict[str, NetworkLink] = {}
+        self._monitors: dict[str, tuple[zmq.Socket, HandshakeWatch]] = {}
         self._stop = asyncio.Event()
+        #: why the server refused a pair's socket (the replay stopped), if it did
+        self.rejection: ClientRejected | None = None
 
     def stop(self) -> None:
         self._stop.set()
@@ -194,6 +214,13 @@ class Replayer:
             s.setsockopt(zmq.SNDHWM, 4)
             s.setsockopt(zmq.LINGER, 0)
             s.setsockopt(zmq.IMMEDIATE, 1)
+            configure_client_socket(s, self.security, t.name)
+            watch = HandshakeWatch(self.server, self.security, t.name,
+                                   who=f"pair '{t.name}' (replay)",
+                                   on_rejected=self._rejected,
+                                   plain_hint="pass the studio's scene: --scene S.toml (its "
+                                              "keys_dir holds the keys)")
+            self._monitors[t.name] = (s.get_monitor_socket(WATCHED_EVENTS), watch)
             s.connect(self.server)
             self._socks[t.name] = s
             self.stats.sent[t.name] = 0
@@ -203,6 +230,21 @@ class Replayer:
         if self.net:
             _, self._links = star_network(self.net, [t.name for t in self.tracks],
                                           seed=self.seed, on_deliver=self._deliverer)
+
+    def _rejected(self, exc: ClientRejected) -> None:
+        if self.rejection is None:
+            self.rejection = exc
+        self._stop.set()
+
+    def _watch(self) -> None:
+        """Take in every socket's monitor events (never blocks)."""
+        for mon, watch in self._monitors.values():
+            watch.drain(mon)
+
+    async def _watcher(self) -> None:
+        while not self._stop.is_set():
+            self._watch()
+            await asyncio.sleep(0.05)
 
     def _deliverer(self, name: str) -> Any:
         def deliver(parts: list[bytes]) -> None:
@@ -254,8 +296,10 @@ class Replayer:
             self.stats.latency_from[t.name] = t.latency_from
             self.stats.client_counters[t.name] = t.client_counters
             self.stats.recorded_gaps[t.name] = 0
+        watcher = asyncio.create_task(self._watcher())
         # settle the TCP connections first: frames sent before that would only count as drops
         await asyncio.sleep(0.3)
+        self._watch()
         plans, span, pass_ns = self.schedule()
         first = min(min(t.triggers) for t in self.tracks)
         start = time.monotonic_ns()
@@ -303,10 +347,14 @@ class Replayer:
             for ti, t in enumerate(self.tracks):
                 self.stats.recorded_gaps[t.name] = top + 1 - sum(1 for k in played[ti]
                                                                  if k <= top)
+            watcher.cancel()
+            self._watch()
             for name, link in self._links.items():
                 self.stats.link[name] = link.stats.as_dict()
                 link.close()
-            for s in self._socks.values():
+            for name, s in self._socks.items():
+                s.disable_monitor()
+                self._monitors[name][0].close(linger=0)
                 s.close(linger=0)
         return self.stats
 
@@ -314,7 +362,11 @@ class Replayer:
 def main(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="relief replay", description=summary(__doc__))
     parser.add_argument("recordings", nargs="+", help="recording files, one per pair")
-    parser.add_argument("--server", required=True, help="the server's address")
+    parser.add_argument("--server", default=None,
+                        help="the server's address (default: the --scene's server.address)")
+    parser.add_argument("--scene", default=None,
+                        help="the studio's scene TOML: each recording's pair connects with "
+                             "the scene's keys (security, keys_dir), as its live client would")
     parser.add_argument("--net", default="", help="simulated network spec, e.g. "
                         "'rate=100mbit,delay=5ms,jitter=2ms,loss=0.1%%'")
     parser.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast)")
@@ -323,17 +375,32 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated network")
     parser.add_argument("--stats", default=None, help="write replay counters (JSON) here")
     args = parser.parse_args(list(argv))
+    scene = None
+    if args.scene is not None:
+        from common.scene import load_scene
+        scene = load_scene(args.scene)
+    if args.server is None and scene is None:
+        raise ConfigError("give the server's address or the scene", key="--server",
+                          hint="--server tcp://HOST:PORT, or --scene S.toml for its "
+                               "server.address and keys")
+    server = args.server or (scene.server.address if scene is not None else "")
+    security = SecurityConfig.from_scene(scene) if scene is not None else None
     tracks = [load_track(Path(p)) for p in args.recordings]
+    if scene is not None:
+        for t in tracks:
+            scene.pair(t.name)   # a recording of a pair the scene lacks: named, exit 2
 
-    async def _run() -> ReplayStats:
-        rep = Replayer(tracks, args.server, net=args.net, speed=args.speed, loop=args.loop,
-                       duration_s=args.duration, seed=args.seed)
+    async def _run() -> tuple[Replayer, ReplayStats]:
+        rep = Replayer(tracks, server, net=args.net, speed=args.speed, loop=args.loop,
+                       duration_s=args.duration, seed=args.seed, security=security)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, rep.stop)
-        return await rep.run()
+        return rep, await rep.run()
 
-    stats = asyncio.run(_run())
+    rep, stats = asyncio.run(_run())
+    if rep.rejection is not None:
+        raise rep.rejection
     out = stats.as_dict()
     if args.stats:
         Path(args.stats).parent.mkdir(parents=True, exist_ok=True)

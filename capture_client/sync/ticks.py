@@ -126,15 +126,19 @@ class TriggerTickListener:
     last ``window`` ticks: the least-delayed message bounds the one-way latency best (NTP's
     minimum filter), so the mapping errs late by only the network's minimum latency.
     ``index_for(local_ns, slop_ns)`` is the pairer's tick lookup. Malformed ticks are counted
-    (``rejected``) and logged, never fatal.
+    (``rejected``) and logged, never fatal. While no tick arrives (the server is down, not
+    reachable, or runs without its trigger) it says so every ``silence_log_s`` seconds, naming
+    the endpoint, and once when ticks come back: frames missing then are not a camera fault.
     """
 
     #: ticks kept for ``wait_after``: a camera driver's ring of frame buffers
     RING: ClassVar[int] = 8
 
     def __init__(self, endpoint: str, *, window: int = 64,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None, silence_log_s: float = 5.0) -> None:
         self.endpoint = endpoint
+        self.silence_log_s = silence_log_s
+        self._silent_logged = False
         self._context = context or zmq.Context.instance()
         self._timeline = TickTimeline()
         self._delays: deque[int] = deque(maxlen=window)
@@ -180,10 +184,26 @@ class TriggerTickListener:
         ready.set()
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)
+        quiet_since = time.monotonic()
+        next_log = quiet_since + self.silence_log_s
         try:
             while not self._stop.is_set():
                 if not poller.poll(50):
+                    now = time.monotonic()
+                    if now >= next_log:
+                        next_log = now + self.silence_log_s
+                        self._silent_logged = True
+                        log.warning("no trigger ticks from %s for %.0f s (server not reachable, "
+                                    "or it runs without its trigger): the cameras wait for them; "
+                                    "not a camera fault", self.endpoint, now - quiet_since)
                     continue
+                now = time.monotonic()
+                if self._silent_logged:
+                    self._silent_logged = False
+                    log.info("trigger ticks from %s again after %.1f s", self.endpoint,
+                             now - quiet_since)
+                quiet_since = now
+                next_log = now + self.silence_log_s
                 while True:
                     try:
                         parts = sock.recv_multipart(zmq.NOBLOCK)

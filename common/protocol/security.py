@@ -180,13 +180,24 @@ class SecurityConfig:
 
 
 def _load(path: Path, *, secret: bool) -> tuple[bytes, bytes | None]:
-    if not path.is_file():
+    try:
+        present = path.is_file()
+    except PermissionError:   # a folder on the way the service user may not enter
+        raise ConfigError("cannot read key file: permission denied (on its folder)",
+                          file=str(path), hint="make the keys folder searchable by the "
+                          "service user, e.g. 'chmod 0750 DIR && chgrp relief DIR' "
+                          "(deploy/README.md section 7)") from None
+    if not present:
         raise ConfigError("CURVE key file not found (the scene's server.keys_dir)",
                           file=str(path),
                           hint="run 'relief keys --out KEYS_DIR --clients ...' and copy the "
                                "files this host needs")
     try:
         public, secret_key = zmq.auth.load_certificate(path)
+    except PermissionError:
+        raise ConfigError("cannot read key file: permission denied", file=str(path),
+                          hint="make it readable by the service user, e.g. 'chown root:relief "
+                               "FILE && chmod 0640 FILE' (deploy/README.md section 7)") from None
     except (OSError, ValueError) as exc:
         raise ConfigError(f"not a ZeroMQ certificate ({exc})", file=str(path)) from None
     if public is None or len(public) != 40 or (secret and (secret_key is None
