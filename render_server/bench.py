@@ -20,6 +20,10 @@ matte, stereo core, post-processing, relief, encode; cached per commit), read ba
 view (truth, ground-truth and estimated relief) is scored at that instant. Each marched in the input
 cameras' frusta (projection='frustum', the renderer's way) and, for ground truth, also as
 orthographic height fields per face (projection='ortho', DESIGN.md step 9's alternative).
+Beside each estimated-relief view: the depth error of the faces that face it over the band
+0-8 px inside their true silhouettes, in disparity px (``band_err_px`` median |error|,
+``band_bias_px``, ``band_err_p90_px``, ``band_missing_pct``), so depth and picture sit in one
+table.
 Writes the bench JSON, a plot, and a picture grid (ground truth | ours | error x4, missed
 object red, phantom green) a person can look at.
 """
@@ -256,6 +260,59 @@ def view_quality(ours_bgr: NDArray[np.uint8], gt_bgr: NDArray[np.uint8],
                        region_px=int(region.sum()))
 
 
+#: the band inside a face's true silhouette whose depth error is reported beside each view
+BAND_PX = 8.0
+
+
+@dataclasses.dataclass(frozen=True)
+class BandError:
+    """Disparity error (px) of a face's estimated relief against the true relief, over the
+    band 0-``BAND_PX`` px inside the true silhouette: signed errors of the pixels with both,
+    and the band's size. ``missing`` counts band pixels without an estimate."""
+
+    errors_px: NDArray[np.float64]
+    band_px: int
+    missing: int
+
+
+def band_error(rig: StereoRig, truth: FaceTexture, estimated: FaceTexture,
+               band_px: float = BAND_PX) -> BandError:
+    """The estimated face's disparity error in the band inside ``truth``'s silhouette: both
+    faces' heights (H, W, in ``rig``'s rectified left camera) back to disparity through the
+    rig (height -> depth -> disparity), the estimate's minus the truth's, over the pixels of
+    the true silhouette at most ``band_px`` from its outside (distance transform)."""
+    sil = np.asarray(truth.alpha) != 0
+    dist = cv2.distanceTransform(sil.astype(np.uint8), cv2.DIST_L2, 5)
+    band = sil & (dist <= band_px)
+
+    def disparity(f: FaceTexture) -> NDArray[np.float64]:
+        h = np.where(np.asarray(f.alpha) != 0, f.height01, np.nan)
+        return rig.depth_to_disparity(rig.height_to_depth(h))
+
+    err = disparity(estimated) - disparity(truth)
+    ok = band & np.isfinite(err)
+    return BandError(err[ok], int(band.sum()), int((band & ~ok).sum()))
+
+
+def band_fields(errors: Sequence[BandError]) -> dict[str, float | None]:
+    """The record fields of the faces that face a view, pooled: median |error|, mean (bias)
+    and 90th percentile of |error| in px, and the band's missing share (%)."""
+    e = np.concatenate([b.errors_px for b in errors]) if errors else np.zeros(0)
+    n = sum(b.band_px for b in errors)
+    if e.size == 0:
+        return {"band_err_px": None, "band_bias_px": None, "band_err_p90_px": None,
+                "band_missing_pct": 100.0 if n else None}
+    return {"band_err_px": float(np.median(np.abs(e))), "band_bias_px": float(np.mean(e)),
+            "band_err_p90_px": float(np.percentile(np.abs(e), 90)),
+            "band_missing_pct": 100.0 * sum(b.missing for b in errors) / max(1, n)}
+
+
+def facing(view: PinholeCamera, camera: PinholeCamera) -> bool:
+    """Whether ``camera`` looks at the object from the viewer's side (optical axes less
+    than 90 deg apart): the faces that color the view."""
+    return float(np.asarray(view.R)[2] @ np.asarray(camera.R)[2]) > 0.0
+
+
 def _quality_record(ctx: moderngl.Context, r: ReliefRenderer, view: PinholeCamera,
                     sil: NDArray[np.bool_], gt: NDArray[np.uint8], repeats: int,
                     **fields: Any) -> tuple[dict[str, Any], NDArray[np.uint8]]:
@@ -398,6 +455,12 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
     if estimated is not None:
         sets.append(("estimated", "frustum", estimated))
     truths = {az: truth_view(scene4, walker, az, size, time_s) for az in azimuths}
+    # the estimated faces' depth error in the band inside the true silhouette, per face
+    bands: dict[str, BandError] = {}
+    if estimated is not None:
+        rigs = {rig.face: rig for rig in scene_rigs(scene4, size=size)}
+        truth_of = {f.face: f for f in gt_faces}
+        bands = {f.face: band_error(rigs[f.face], truth_of[f.face], f) for f in estimated}
     records, rows = [], []
     for depth, projection, faces in sets:
         r.set_faces(faces)
@@ -408,6 +471,9 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
                                         azimuth_deg=az, depth=depth,
                                         convert_ms_per_face=ortho_ms
                                         if projection == "ortho" else 0.0)
+            if depth == "estimated":
+                rec.update(band_fields([bands[f.face] for f in faces
+                                        if facing(view, f.camera)]))
             records.append(rec)
             rows.append(row)
     r.release()
@@ -494,8 +560,9 @@ def main(argv: Sequence[str]) -> int:
                         "upload_ms_per_face"]))
     print()
     print(format_table(q, ["width", "height", "depth", "projection", "render_scale",
-                           "azimuth_deg", "region", "psnr_db", "ssim", "psnr_bbox_db",
-                           "missed_px", "phantom_px", "ms_median", "convert_ms_per_face"]))
+                           "azimuth_deg", "region", "psnr_db", "ssim", "band_err_px",
+                           "band_bias_px", "band_missing_pct", "psnr_bbox_db", "missed_px",
+                           "phantom_px", "ms_median", "convert_ms_per_face"]))
     write_report(args.json, results, bench="render", gl_renderer=ctx.info["GL_RENDERER"],
                  quick=args.quick)
     grid_path = args.grid or (args.json.with_name(args.json.stem + "_grid.png")
