@@ -7,7 +7,8 @@ the network simulator. A finished recording can be reopened to append to
 replay knows what the client lost while recording). The file is append-only and survives
 a crash: each record is written with a single unbuffered ``write`` and carries its own
 CRC32, so a torn or corrupt tail is detected, counted and skipped while every earlier record
-stays readable. All integers are little endian::
+stays readable, and a damaged record inside the file is skipped (the reader resyncs at the
+next record that passes its checks, counting what it skipped). All integers are little endian::
 
     file header
         0   8  magic b"\\x89RELREC\\n"
@@ -207,11 +208,19 @@ class RecordingWriter:
 
 
 class RecordingReader:
-    """Iterate the records of a recording; stop cleanly at a torn or corrupt tail.
+    """Iterate the records of a recording; skip damaged records, stop cleanly at a torn tail.
 
-    After iterating, ``records_read`` says how many complete records came back, and
-    ``tail_bytes`` / ``tail_reason`` describe what was skipped at the end (0 / None for a
-    clean file). A bad *file header* raises RecordingError: that is not a recording."""
+    A record that fails its checks (magic, length, CRC, part table) is skipped: the reader
+    looks for the next offset holding a record that passes every check and goes on from
+    there, so a few flipped bytes cost the records they hit, not the rest of the file. After
+    iterating, ``records_read`` says how many complete records came back, ``skips`` lists
+    each damaged span as (offset, bytes, reason) with ``skipped_bytes`` their total, and
+    ``tail_bytes`` / ``tail_reason`` describe what was cut off at the end, where no valid
+    record follows (0 / None for a clean file). A bad *file header* raises RecordingError:
+    that is not a recording."""
+
+    #: bytes read at a time while looking for the next valid record
+    RESYNC_CHUNK = 1 << 20
 
     def __init__(self, path: str | os.PathLike[str], *,
                  max_record_bytes: int = MAX_RECORD_BYTES) -> None:
@@ -220,6 +229,7 @@ class RecordingReader:
         self.records_read = 0
         self.tail_bytes = 0
         self.tail_reason: str | None = None
+        self.skips: list[tuple[int, int, str]] = []
         try:
             self._file: BinaryIO = open(self.path, "rb")  # noqa: SIM115 - closed by close()
         except OSError as exc:
@@ -231,6 +241,21 @@ class RecordingReader:
         except BaseException:
             self._file.close()
             raise
+
+    @property
+    def skipped_bytes(self) -> int:
+        return sum(n for _, n, _ in self.skips)
+
+    def damage(self) -> str | None:
+        """One phrase for everything skipped or cut off (None for a clean file)."""
+        said = [f"{reason} at byte {offset}: {n} bytes skipped to the next valid record"
+                for offset, n, reason in self.skips[:3]]
+        if len(self.skips) > 3:
+            said.append(f"{len(self.skips) - 3} more damaged spans ({self.skipped_bytes} "
+                        f"bytes skipped in all)")
+        if self.tail_reason is not None:
+            said.append(f"{self.tail_reason} ({self.tail_bytes} bytes cut off)")
+        return "; ".join(said) if said else None
 
     def _read_header(self) -> RecordingHeader:
         raw = self._file.read(FILE_HEADER.size)
@@ -266,49 +291,81 @@ class RecordingReader:
         self.tail_bytes = self.size - offset
         self.tail_reason = f"{reason} at byte {offset}"
 
-    def __iter__(self) -> Iterator[Record]:
+    def _record_at(self, offset: int) -> tuple[Record, int] | str:
+        """The record at ``offset`` and the offset after it, or why there is none."""
         f = self._file
-        f.seek(self._data_start)
+        f.seek(offset)
+        head = f.read(RECORD_HEADER.size)
+        if len(head) < RECORD_HEADER.size:
+            return "truncated record header"
+        magic, size, ts, crc = RECORD_HEADER.unpack(head)
+        if magic != RECORD_MAGIC:
+            return f"bad record magic {magic!r}"
+        if size > self.max_record_bytes or size < 5:
+            return f"record length {size} outside 5..{self.max_record_bytes}"
+        end = offset + RECORD_HEADER.size + size
+        if end > self.size:
+            self.size = os.fstat(f.fileno()).st_size  # a live recording may have grown
+            if end > self.size:
+                return "truncated record"
+        body = f.read(size)
+        if len(body) != size:
+            return "truncated record"
+        if zlib.crc32(body, zlib.crc32(head[4:16])) != crc:
+            return "CRC mismatch"
+        k = body[0]
+        table_end = 1 + 4 * k
+        if not 1 <= k <= MAX_PARTS or table_end > size:
+            return f"record part count {k} invalid"
+        lengths = struct.unpack_from(f"<{k}I", body, 1)
+        if table_end + sum(lengths) != size:
+            return "record part lengths do not add up"
+        parts = []
+        pos = table_end
+        for n in lengths:
+            parts.append(body[pos:pos + n])
+            pos += n
+        return Record(ts, tuple(parts), offset), end
+
+    def _resync(self, start: int) -> int | None:
+        """The first offset at or after ``start`` holding a valid record, or None."""
+        f = self._file
+        pos = start
+        while pos + RECORD_HEADER.size <= self.size:
+            f.seek(pos)
+            chunk = f.read(self.RESYNC_CHUNK + len(RECORD_MAGIC) - 1)
+            if len(chunk) < len(RECORD_MAGIC):
+                return None
+            hit = chunk.find(RECORD_MAGIC)
+            while hit >= 0:
+                if not isinstance(self._record_at(pos + hit), str):
+                    return pos + hit
+                hit = chunk.find(RECORD_MAGIC, hit + 1)
+            pos += self.RESYNC_CHUNK
+        return None
+
+    def __iter__(self) -> Iterator[Record]:
         self.records_read = 0
         self.tail_bytes = 0
         self.tail_reason = None
+        self.skips = []
         offset = self._data_start
         while True:
-            head = f.read(RECORD_HEADER.size)
-            if not head:
-                return
-            if len(head) < RECORD_HEADER.size:
-                return self._stop(offset, "truncated record header")
-            magic, size, ts, crc = RECORD_HEADER.unpack(head)
-            if magic != RECORD_MAGIC:
-                return self._stop(offset, f"bad record magic {magic!r}")
-            if size > self.max_record_bytes or size < 5:
-                return self._stop(offset, f"record length {size} outside "
-                                          f"5..{self.max_record_bytes}")
-            if offset + RECORD_HEADER.size + size > self.size:
-                self.size = os.fstat(f.fileno()).st_size  # a live recording may have grown
-                if offset + RECORD_HEADER.size + size > self.size:
-                    return self._stop(offset, "truncated record")
-            body = f.read(size)
-            if len(body) != size:
-                return self._stop(offset, "truncated record")
-            if zlib.crc32(body, zlib.crc32(head[4:16])) != crc:
-                return self._stop(offset, "CRC mismatch")
-            k = body[0]
-            table_end = 1 + 4 * k
-            if not 1 <= k <= MAX_PARTS or table_end > size:
-                return self._stop(offset, f"record part count {k} invalid")
-            lengths = struct.unpack_from(f"<{k}I", body, 1)
-            if table_end + sum(lengths) != size:
-                return self._stop(offset, "record part lengths do not add up")
-            parts = []
-            pos = table_end
-            for n in lengths:
-                parts.append(body[pos:pos + n])
-                pos += n
+            if offset >= self.size:
+                self.size = os.fstat(self._file.fileno()).st_size
+                if offset >= self.size:
+                    return
+            got = self._record_at(offset)
+            if isinstance(got, str):
+                following = self._resync(offset + 1)
+                if following is None:
+                    return self._stop(offset, got)
+                self.skips.append((offset, following - offset, got))
+                offset = following
+                continue
+            rec, offset = got
             self.records_read += 1
-            yield Record(ts, tuple(parts), offset)
-            offset += RECORD_HEADER.size + size
+            yield rec
 
     def close(self) -> None:
         self._file.close()

@@ -116,16 +116,20 @@ def test_cut_inside_file_header_is_not_a_recording(tmp_path: Path) -> None:
         RecordingReader(tmp_path / "h")
 
 
-def test_bit_flip_stops_at_the_damaged_record(tmp_path: Path) -> None:
+def test_bit_flip_skips_the_damaged_record_only(tmp_path: Path) -> None:
     path = tmp_path / "a.relrec"
     ends = write_sample(path)
     data = bytearray(path.read_bytes())
     data[ends[3] + RECORD_HEADER.size + 2] ^= 0x10  # inside record 4's body
     path.write_bytes(bytes(data))
     reader, records = read_all(path)
-    assert len(records) == 4
-    assert reader.tail_reason == f"CRC mismatch at byte {ends[3]}"
-    assert reader.tail_bytes == len(data) - ends[3]
+    # the reader resyncs at record 5: only the damaged record is lost, and counted
+    assert [list(r.parts) for r in records] == MESSAGES[:4] + MESSAGES[5:]
+    assert reader.skips == [(ends[3], ends[4] - ends[3], "CRC mismatch")]
+    assert reader.skipped_bytes == ends[4] - ends[3]
+    assert reader.tail_reason is None and reader.tail_bytes == 0
+    assert reader.damage() == (f"CRC mismatch at byte {ends[3]}: {ends[4] - ends[3]} bytes "
+                               f"skipped to the next valid record")
 
 
 def test_huge_declared_length_not_allocated(tmp_path: Path) -> None:
@@ -135,7 +139,8 @@ def test_huge_declared_length_not_allocated(tmp_path: Path) -> None:
     data[ends[0] + 4:ends[0] + 8] = (2**32 - 1).to_bytes(4, "little")
     path.write_bytes(bytes(data))
     reader, records = read_all(path)
-    assert len(records) == 1 and "record length 4294967295 outside" in str(reader.tail_reason)
+    assert [list(r.parts) for r in records] == MESSAGES[:1] + MESSAGES[2:]
+    assert len(reader.skips) == 1 and "record length 4294967295 outside" in reader.skips[0][2]
 
 
 def test_writer_refuses_to_clobber_and_closes_idempotently(tmp_path: Path) -> None:

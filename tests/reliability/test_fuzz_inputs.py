@@ -259,18 +259,19 @@ def test_recording_reader_mutated_files(data: st.DataObject) -> None:
             return
         with reader:
             records = list(reader)
-        # what comes back is the written records, byte for byte and in order, up to the
-        # first damaged one (a mutation that keeps a record's CRC is a 2**-32 event)
-        got = [(r.timestamp_ns, r.parts, r.offset) for r in records]
-        assert got == [(ts, parts, off) for ts, parts, off, _ in WRITTEN[:len(got)]]
+        # what comes back is written records, byte for byte and in order; a damaged one is
+        # skipped, the reader resyncs at the next (a mutation that keeps a record's CRC is
+        # a 2**-32 event)
+        written = {ts: parts for ts, parts, _, _ in WRITTEN}
+        stamps = [r.timestamp_ns for r in records]
+        assert stamps == sorted(set(stamps))
+        assert all(written.get(r.timestamp_ns) == r.parts for r in records)
         assert all(isinstance(p, bytes) for r in records for p in r.parts)
         # ... and no intact record is lost: every one the mutation left whole is read
         intact = _common_prefix(blob, RECORDING)
         assert len(records) >= sum(end <= intact for _, _, _, end in WRITTEN)
         if reader.tail_reason is None:   # a clean end: nothing after the last record
             assert reader.tail_bytes == 0
-            if records:
-                assert len(blob) == WRITTEN[len(records) - 1][3]
 
 
 # -------------------------------------------------------------------------- scenes, calibration
