@@ -6,21 +6,25 @@ Per pair ``P`` (frame ``P_camera``, the pair's rectified left camera: x right, y
 forward, as Foxglove expects)::
 
     /P/color       foxglove.CompressedImage   JPEG of the full frame (black off the crop)
-    /P/depth        foxglove.RawImage          16UC1 camera depth in mm, 0 = none
+    /P/depth        foxglove.RawImage          16UC1 camera depth in mm, 0 = none (mcap), or
+                    foxglove.CompressedImage   the same millimetres as a 16-bit grey PNG (live)
     /P/calibration  foxglove.CameraCalibration the rectified camera (K, P; no distortion)
     /tf             foxglove.FrameTransforms   world -> every P_camera (the rig)
     /points         foxglove.PointCloud        the fused colored cloud in world metres
 
 all stamped with the capture instants (a frame's own, the set's earliest for ``/tf`` and
 ``/points``). Points come from ``common.points`` (the one height -> world conversion), so
-the cloud here is the cloud the PLY export writes.
+the cloud here is the cloud the PLY export writes; a sink with a point budget (the live
+view) keeps each pair's points on a coarser pixel grid. A message is encoded only for a
+channel that has a sink (for the live view: a subscribed client).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -59,6 +63,30 @@ def _stamp(ns: int) -> object:
     return Timestamp(sec=int(ns // 1_000_000_000), nsec=int(ns % 1_000_000_000))
 
 
+def thin_points(points: PairPoints, max_points: int | None) -> PairPoints:
+    """``points`` on the coarsest pixel grid (every s-th column and row, s the least step
+    that leaves at most ``max_points``); all of them when ``max_points`` is None."""
+    n = len(points)
+    if max_points is None or n <= max_points:
+        return points
+    step = max(2, int(np.ceil(np.sqrt(n / max(max_points, 1)))))
+    while True:
+        keep = (points.pixels[:, 0] % step == 0) & (points.pixels[:, 1] % step == 0)
+        if int(keep.sum()) <= max_points:
+            break
+        step += 1
+    return PairPoints(points.face, points.points_m[keep], points.colors_rgb[keep],
+                      points.pixels[keep], points.depth_m[keep])
+
+
+def depth_png(mm: NDArray[np.uint16]) -> bytes:
+    """A 16-bit grey PNG of a (H, W) uint16 depth image (lossless; zlib level 1: speed)."""
+    ok, png = cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise CodecError("PNG encoding of a depth image failed")
+    return png.tobytes()
+
+
 def packed_cloud(points_m: NDArray[np.float32], colors_rgb: NDArray[np.uint8]) -> bytes:
     """The /points payload: POINT_DTYPE records, alpha 255."""
     rec = np.empty(len(points_m), POINT_DTYPE)
@@ -72,7 +100,11 @@ def packed_cloud(points_m: NDArray[np.float32], colors_rgb: NDArray[np.uint8]) -
 class FoxgloveTopics:
     """The channels of one sink and the messages of a frame set on them."""
 
-    def __init__(self, context: object, pairs: Sequence[str], *, jpeg_quality: int = 90) -> None:
+    def __init__(self, context: object, pairs: Sequence[str], *, jpeg_quality: int = 90,
+                 compressed_depth: bool = False, max_points_per_pair: int | None = None
+                 ) -> None:
+        """``compressed_depth``: /P/depth as a 16-bit PNG CompressedImage (else RawImage);
+        ``max_points_per_pair``: the cloud's budget per pair (None: every point)."""
         from foxglove.channels import (
             CameraCalibrationChannel,
             CompressedImageChannel,
@@ -82,9 +114,12 @@ class FoxgloveTopics:
         )
         self.pairs = list(pairs)
         self.jpeg_quality = jpeg_quality
+        self.compressed_depth = compressed_depth
+        self.max_points_per_pair = max_points_per_pair
         self.color = {p: CompressedImageChannel(f"/{p}/color", context=context)
                        for p in self.pairs}
-        self.depth = {p: RawImageChannel(f"/{p}/depth", context=context) for p in self.pairs}
+        depth_channel = CompressedImageChannel if compressed_depth else RawImageChannel
+        self.depth = {p: depth_channel(f"/{p}/depth", context=context) for p in self.pairs}
         self.calibration = {p: CameraCalibrationChannel(f"/{p}/calibration", context=context)
                             for p in self.pairs}
         self.tf = FrameTransformsChannel("/tf", context=context)
@@ -141,11 +176,14 @@ class FoxgloveTopics:
                                frame_id=camera_frame_id(view.pair), data=jpg.tobytes(),
                                format="jpeg")
 
-    @staticmethod
-    def depth_message(view: PairView) -> object:
-        from foxglove.messages import RawImage
+    def depth_message(self, view: PairView) -> object:
+        from foxglove.messages import CompressedImage, RawImage
         w, h = view.camera.width, view.camera.height
         mm = depth_image_mm(view.points, w, h)
+        if self.compressed_depth:
+            return CompressedImage(timestamp=_stamp(view.capture_ns),
+                                   frame_id=camera_frame_id(view.pair), data=depth_png(mm),
+                                   format="png")
         return RawImage(timestamp=_stamp(view.capture_ns), frame_id=camera_frame_id(view.pair),
                         width=w, height=h, encoding="16UC1", step=2 * w, data=mm.tobytes())
 
@@ -171,27 +209,37 @@ class FoxgloveTopics:
                           data=packed_cloud(points_m, colors_rgb))
 
     # ---------------------------------------------------------------- one frame set
+    @staticmethod
+    def _log(channel: Any, make: Callable[[], object], ns: int) -> int:
+        """Encode and log one message if the channel has a sink; 1 if it was logged."""
+        if not channel.has_sinks():
+            return 0
+        channel.log(make(), log_time=ns)
+        return 1
+
     def publish(self, views: Sequence[PairView]) -> int:
-        """Log every message of one frame set (log time = capture time); returns how many."""
+        """Log the messages of one frame set (log time = capture time) on every channel
+        that has a sink; returns how many."""
         if not views:
             return 0
         ns = min(v.capture_ns for v in views)
-        n = 0
-        self.tf.log(self.transforms_message([(v.pair, v.camera) for v in views], ns),
-                    log_time=ns)
-        n += 1
+        n = self._log(self.tf, lambda: self.transforms_message(
+            [(v.pair, v.camera) for v in views], ns), ns)
         for v in views:
             if v.pair not in self.color:
                 continue
-            self.calibration[v.pair].log(self.calibration_message(v.pair, v.camera,
-                                                                  v.capture_ns),
-                                         log_time=v.capture_ns)
-            self.color[v.pair].log(self.color_message(v), log_time=v.capture_ns)
-            self.depth[v.pair].log(self.depth_message(v), log_time=v.capture_ns)
-            n += 3
-        pts = np.concatenate([v.points.points_m for v in views])
-        rgb = np.concatenate([v.points.colors_rgb for v in views])
-        self.points.log(self.cloud_message(pts, rgb, ns), log_time=ns)
-        n += 1
+            n += self._log(self.calibration[v.pair], lambda v=v: self.calibration_message(
+                v.pair, v.camera, v.capture_ns), v.capture_ns)
+            n += self._log(self.color[v.pair], lambda v=v: self.color_message(v),
+                           v.capture_ns)
+            n += self._log(self.depth[v.pair], lambda v=v: self.depth_message(v),
+                           v.capture_ns)
+        n += self._log(self.points, lambda: self.fused_cloud_message(views, ns), ns)
         self.messages += n
         return n
+
+    def fused_cloud_message(self, views: Sequence[PairView], ns: int) -> object:
+        """/points of a set: every pair's points (within the budget), in view order."""
+        parts = [thin_points(v.points, self.max_points_per_pair) for v in views]
+        return self.cloud_message(np.concatenate([p.points_m for p in parts]),
+                                  np.concatenate([p.colors_rgb for p in parts]), ns)

@@ -6,11 +6,19 @@ pixel become vertices in world metres, neighbouring grid cells become triangles 
 camera, textured with the pair's color crop (JPEG) at the pixels the vertices came from.
 Cells with an invalid height or off the silhouette are left out, and so is a triangle that
 spans more than ``max_jump_m`` of camera depth (an occlusion edge, not a surface).
+
+The texture already holds the studio's light, so each material is ``KHR_materials_unlit``
+(three.js loads it as a ``MeshBasicMaterial``, Blender's importer as an emission-style
+shader: the captured colors as captured) with the fallback the extension prescribes for
+viewers without it: base color factor 1, metallic 0, roughness 1 (a matte surface that
+shows the texture under the viewer's light, never glTF's default of metallic 1).
 """
 
 from __future__ import annotations
 
 import io
+import json
+import struct
 
 import cv2
 import numpy as np
@@ -78,13 +86,16 @@ class GlbExporter(Exporter):
             counts[pair] = int(len(tris))
             if len(tris) == 0:
                 continue
-            visual = trimesh.visual.TextureVisuals(
-                uv=uv, image=_texture(frame, crop, self.jpeg_quality))
+            material = trimesh.visual.material.PBRMaterial(
+                name=pair, baseColorTexture=_texture(frame, crop, self.jpeg_quality),
+                baseColorFactor=[255, 255, 255, 255], metallicFactor=0.0,
+                roughnessFactor=1.0)
+            visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
             mesh = trimesh.Trimesh(vertices=verts, faces=tris, visual=visual, process=False)
             scene.add_geometry(mesh, geom_name=pair, node_name=pair)
         path = self.out / f"frame_{fs.index:06d}.glb"
-        data = scene.export(file_type="glb", include_normals=False) if counts and any(
-            counts.values()) else _empty_glb()
+        data = unlit_glb(scene.export(file_type="glb", include_normals=False)) \
+            if any(counts.values()) else _empty_glb()
         write_atomic(path, data)
         self._record(fs, path, triangles=counts)
 
@@ -92,12 +103,52 @@ class GlbExporter(Exporter):
         self._write_index()
 
 
+UNLIT = "KHR_materials_unlit"
+ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963   # bufferView.target values
+
+
+def _glb(doc: dict[str, object], binary: bytes | None) -> bytes:
+    """A glTF binary of a JSON document and an optional BIN chunk (both 4-byte padded)."""
+    text = json.dumps(doc, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<I4s", len(text), b"JSON") + text
+    if binary is not None:
+        binary += b"\0" * (-len(binary) % 4)
+        chunks += struct.pack("<I4s", len(binary), b"BIN\0") + binary
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
+
+
+def unlit_glb(data: bytes) -> bytes:
+    """``data`` (a glTF binary) with every material marked ``KHR_materials_unlit``."""
+    magic, _version, _length = struct.unpack_from("<4sII", data)
+    json_len, json_type = struct.unpack_from("<I4s", data, 12)
+    if magic != b"glTF" or json_type != b"JSON":
+        raise CodecError("the GLB writer produced no glTF binary with a JSON chunk")
+    doc = json.loads(data[20:20 + json_len])
+    rest = 20 + json_len
+    binary = None
+    if rest + 8 <= len(data):
+        bin_len, _bin_type = struct.unpack_from("<I4s", data, rest)
+        binary = data[rest + 8:rest + 8 + bin_len]
+    for material in doc.get("materials", []):
+        material.setdefault("extensions", {})[UNLIT] = {}
+    if doc.get("materials"):
+        doc["extensionsUsed"] = sorted({*doc.get("extensionsUsed", []), UNLIT})
+    # vertex and index views say what they hold (the validator hints where they do not)
+    accessors, views = doc.get("accessors", []), doc.get("bufferViews", [])
+    for mesh in doc.get("meshes", []):
+        for prim in mesh.get("primitives", []):
+            roles = [(a, ARRAY_BUFFER) for a in prim.get("attributes", {}).values()]
+            if "indices" in prim:
+                roles.append((prim["indices"], ELEMENT_ARRAY_BUFFER))
+            for acc, target in roles:
+                view = accessors[acc].get("bufferView")
+                if view is not None:
+                    views[view]["target"] = target
+    return _glb(doc, binary)
+
+
 def _empty_glb() -> bytes:
     """A valid glTF binary with one empty scene (a frame set where no pair saw anyone)."""
-    import json
-    import struct
-    doc = json.dumps({"asset": {"version": "2.0", "generator": "relief export"},
-                      "scenes": [{"nodes": []}], "scene": 0}).encode()
-    doc += b" " * (-len(doc) % 4)
-    return struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(doc)) + \
-        struct.pack("<I4s", len(doc), b"JSON") + doc
+    return _glb({"asset": {"version": "2.0", "generator": "relief export"},
+                 "scenes": [{"nodes": []}], "scene": 0}, None)

@@ -1,6 +1,9 @@
 """``relief export --format mkv``: per pair, a Matroska file with a color and a depth track.
 
-Track 0 is the pair's rectified left color (H.264, libx264 CRF 18), track 1 its camera depth
+Track 0 is the pair's rectified left color (H.264, libx264 CRF 18, no B-frames, so both tracks
+start at 0; tagged with the colour matrix it was converted with: BT.601 for standard
+definition, the 625-line primaries of DV-PAL at 576 lines and the 525-line ones at 480,
+BT.709 from 720 lines up, limited range), track 1 its camera depth
 as FFV1 ``gray16le`` (lossless: millimetres of camera z, 0 = no depth, the depth convention of
 Kinect-style tools, ``common.points.depth_image_mm``), both at the scene's frame rate with one
 video frame per exported frame set, so frame k of every pair's file is frame set k. A set the
@@ -39,6 +42,17 @@ def ffmpeg_path() -> str:
         raise ConfigError("ffmpeg is not installed, and the mkv export encodes with it",
                           key="--format", hint="install it (apt-get install ffmpeg)")
     return exe
+
+
+def color_tags(width: int, height: int) -> dict[str, str]:
+    """ffmpeg's names of the matrix, primaries, transfer and range a frame size gets."""
+    if height >= 720:
+        matrix = primaries = transfer = "bt709"
+    else:   # standard definition: BT.601 (PAL / SECAM 625 lines unless NTSC's 480)
+        matrix = primaries = "smpte170m" if height in (480, 486) else "bt470bg"
+        transfer = "smpte170m"
+    return {"colorspace": matrix, "color_primaries": primaries, "color_trc": transfer,
+            "color_range": "tv"}
 
 
 class _Encoder:
@@ -94,9 +108,14 @@ class _PairTrack:
         size = f"{self.width}x{self.height}"
         even = self.width % 2 == 0 and self.height % 2 == 0
         raw = ["-f", "rawvideo", "-s", size, "-framerate", fps]
+        tags = color_tags(self.width, self.height)
+        swscale_matrix = "bt709" if tags["colorspace"] == "bt709" else "bt601"
         self.color = _Encoder([*raw, "-pix_fmt", "bgr24", "-i", "pipe:0",
+                                "-vf", f"scale=out_color_matrix={swscale_matrix}:out_range=tv",
                                 "-c:v", "libx264", "-preset", "veryfast", "-crf", "18",
-                                "-pix_fmt", "yuv420p" if even else "yuv444p", "-threads", "1"],
+                                "-bf", "0", "-pix_fmt", "yuv420p" if even else "yuv444p",
+                                *[a for k, v in tags.items() for a in (f"-{k}", v)],
+                                "-threads", "1"],
                                tmp / f"{self.pair}_color.mkv", tmp / f"{self.pair}_color.log")
         self.depth = _Encoder([*raw, "-pix_fmt", "gray16le", "-i", "pipe:0",
                                "-c:v", "ffv1", "-level", "3", "-g", "1", "-threads", "1"],

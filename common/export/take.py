@@ -14,6 +14,11 @@ not a recording raises the reader's :class:`~common.errors.RecordingError` befor
 written, and the scan finds where a torn tail or a malformed message stops a recording.
 The frame sets before that point are exported; :attr:`Take.problem` then describes it and the
 export ends with it as an error, so the output is valid and complete up to the bad record.
+
+Frames carry wall-clock instants: a take whose capture clock is not the wall clock (a
+ground-truth or offline take counts from 0) is placed at the time it was recorded
+(:attr:`Take.clock_offset_ns`: the earliest recording's ``created_ns`` at its first frame),
+the same offset for every pair, so a set's frames keep their common instant.
 """
 
 from __future__ import annotations
@@ -37,6 +42,9 @@ from common.protocol.recording import RecordingReader
 from common.scene import FACES, SceneConfig, load_scene
 
 log = logging.getLogger(__name__)
+
+#: capture instants before this (2001-09-09) are not wall-clock time but counted from a start
+WALL_CLOCK_MIN_NS = 10**18
 
 
 @dataclass(frozen=True)
@@ -95,6 +103,9 @@ class _Track:
     late: int = 0
     #: (trigger index before which the recording stops being usable, why) or None
     stop: tuple[int, str] | None = None
+    #: the first frame's capture instant and the header's creation time (wall clock)
+    first_capture_ns: int = 0
+    created_ns: int = 0
 
 
 def parse_frames(text: str | None) -> tuple[int, int | None]:
@@ -167,6 +178,12 @@ class Take:
             assert track.stop is not None
             self.problem = RecordingError(f"{track.path}: {track.stop[1]}; the export stops "
                                           f"there (what was exported before it is complete)")
+        #: added to the capture instants of a take not on the wall clock (else 0)
+        self.clock_offset_ns = 0
+        counted = [t for t in self.tracks if t.first_capture_ns < WALL_CLOCK_MIN_NS
+                   <= t.created_ns]
+        if counted:
+            self.clock_offset_ns = min(t.created_ns - t.first_capture_ns for t in counted)
         every = sorted({i for t in self.tracks for i in t.triggers})
         if self.stop_trigger is not None:
             every = [i for i in every if i < self.stop_trigger]
@@ -195,6 +212,8 @@ class Take:
                     continue   # hello / client stats: not part of the picture
                 if track is None:
                     track = self._new_track(path, msg.pair, header_pairs)
+                    track.first_capture_ns = msg.capture_ns
+                    track.created_ns = reader.header.created_ns
                 elif msg.pair != track.pair:
                     raise RecordingError(f"{path}: holds frames of pairs '{track.pair}' and "
                                          f"'{msg.pair}'; a take has one recording per pair")
@@ -259,7 +278,10 @@ class Take:
         except CodecError as exc:
             raise RecordingError(f"pair '{pkt.pair}' frame {pkt.trigger_index}: {exc}") \
                 from None
-        return PairFrame(pkt.pair, pkt.trigger_index, pkt.capture_ns, rig, image)
+        ns = pkt.capture_ns
+        if ns < WALL_CLOCK_MIN_NS:
+            ns += self.clock_offset_ns
+        return PairFrame(pkt.pair, pkt.trigger_index, ns, rig, image)
 
     def frame_sets(self, start: int = 0, stop: int | None = None) -> Iterator[FrameSet]:
         """Decoded frame sets at positions start..stop-1, in trigger order."""
