@@ -11,6 +11,7 @@ from pathlib import Path
 import moderngl
 import numpy as np
 import pytest
+from guard_figures import GUARDS, true_relief_quality
 
 from common.errors import ConfigError, ReliefError
 from common.scene import SceneConfig, load_scene
@@ -112,25 +113,19 @@ def test_a_phantom_drawn_outside_the_silhouette_is_scored(gl_ctx: moderngl.Conte
 
 
 @pytest.mark.gl
-def test_true_relief_between_pairs_keeps_its_quality(gl_ctx: moderngl.Context) -> None:
-    """The walker's ground-truth relief seen at 45 deg between two pairs, 360x288: over
-    the object at least 28 dB (this renderer: 28.9 dB; the blend of before, 2 faces
-    marched, 8 px steps, 3.6 cm visibility: 26.7 dB; resampling the inputs alone bounds
-    it near 29 dB at this size) and SSIM 0.9 (before: 0.876)."""
-    scene = _scene()
-    w, h = 360, 288
-    view, sil, gt = truth_view(scene, walker_for(scene), 45.0, (w, h), 0.5)
-    fbo = offscreen_target(gl_ctx, w, h)
-    fbo.use()
-    r = ReliefRenderer(gl_ctx, w, h, scene.box, background=scene.background.plate_bgr)
-    r.set_faces(ground_truth_faces(scene, (w, h), 0.5))
-    r.render(view)
-    q = view_quality(r.read_rgb()[..., ::-1].copy(), gt,
-                     object_region(sil, r.read_depth_m()))
-    r.release()
-    fbo.release()
-    assert q.psnr_db > 28.0, q
-    assert q.ssim > 0.9, q
+@pytest.mark.parametrize("azimuth_deg", [22.5, 45.0])
+def test_true_relief_between_pairs_keeps_its_quality(gl_ctx: moderngl.Context,
+                                                     azimuth_deg: float) -> None:
+    """The walker's ground-truth relief from every pair seen between two of them, 360x288:
+    PSNR and SSIM over the object at their recorded figures with 15 % more error
+    (tests/guard_figures.py); the faces facing away from the view carve what the facing
+    ones cannot see through."""
+    # resampling the inputs alone bounds the PSNR near 29-30 dB at this size; carving with
+    # the facing faces only costs 1.4 dB at 22.5 deg, 0.6 dB at 45 (guard_figures.py)
+    q = true_relief_quality(gl_ctx, azimuth_deg)
+    for figure, value in (("psnr_db", q.psnr_db), ("ssim", q.ssim)):
+        guard = GUARDS[f"render_true_{azimuth_deg:g}deg_{figure}"]
+        assert guard.holds(value), (figure, q, guard)
 
 
 def test_ground_truth_faces_carry_their_crop() -> None:

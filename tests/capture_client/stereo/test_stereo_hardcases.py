@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from guard_figures import GUARDS, hard_case_bad2, hard_case_sample
 
 from capture_client.stereo import FilterBankMatcher, match
 from capture_client.stereo.postprocess import DisparityPostprocessor, postprocess
@@ -38,19 +39,9 @@ def _check(left, right, dmin, dmax, mask=None, **opts):  # type: ignore[no-untyp
     return d1
 
 
-#: bad-2 (%) after post-processing that each hard case may reach at 96x96 (default 3 %).
-#: Measured 2026-12-15 with the default preset: 0 % on most cases, specular 0.3, sensor
-#: noise 0.8, 1 px vertical misalignment 0.3, all-foreground 0.3, nan_inf 0.0 (2.4 raw),
-#: thin limbs 4.4 (a limb a few pixels wide loses its edge pixels to the filter support),
-#: 2 px vertical misalignment 16.8 (rows no longer correspond: no matcher on rectified
-#: rows can recover it; the bound only catches a collapse).
-HARD_CASE_BAD2_PCT = {"thin_limbs": 8.0, "vertical_misalignment_2px": 30.0}
-
-
 @pytest.mark.parametrize("case", HARD_CASES)
 def test_scene_hard_cases(case: str, four_pair_scene) -> None:  # type: ignore[no-untyped-def]
-    from common.synthetic.groundtruth import stereo_sample
-    s = stereo_sample(four_pair_scene, "front", 0.7, size=(96, 96), hard_case=case)
+    s = hard_case_sample(four_pair_scene, case)
     left, right = s.left, s.right
     mask = s.silhouette if s.silhouette.shape == left.shape[:2] else None
     d = _check(left, right, s.min_disparity, s.max_disparity, mask)
@@ -59,10 +50,12 @@ def test_scene_hard_cases(case: str, four_pair_scene) -> None:  # type: ignore[n
         # no signal, or no object: nothing may be claimed
         assert np.all(np.isnan(d))
         return
-    v = s.valid if s.valid.shape == d.shape else np.zeros(d.shape, bool)
-    assert v.sum() > 0, case
-    bad2 = 100.0 * np.mean(~(np.abs(postprocess(d, mask)[v] - s.disparity_gt[v]) <= 2.0))
-    assert bad2 <= HARD_CASE_BAD2_PCT.get(case, 3.0), (case, bad2)
+    # bad-2 after post-processing at most the case's recorded figure + 15 % + 0.5 points
+    # (tests/guard_figures.py: 0 on most cases, thin limbs 3.1, sensor noise 0.8)
+    bad2 = hard_case_bad2(s, d)
+    assert bad2 is not None, case
+    guard = GUARDS[f"hard_{case}_bad2_pct"]
+    assert guard.holds(bad2), (case, bad2, guard)
 
 
 def test_constant_and_saturated_images_give_nan() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from guard_figures import GUARDS, walker720_bad2
 
 from capture_client.stereo import PRESETS, FilterBankMatcher, make_config, match
 from capture_client.stereo.testpairs import plane_pair, walker_pair
@@ -131,33 +132,9 @@ def test_grey_and_color_inputs() -> None:
 def test_walker_bad2_regression_guard(four_pair_scene) -> None:  # type: ignore[no-untyped-def]
     """Two 720x576 walker frames of tuning looks (interlaced DV camera), default preset +
     the product's post-processing against SGBM_3WAY with the same post-processing, same
-    pixels. Measured 2026-12-15: ours 5.7 % bad-2, SGBM 6.8 % (raw 7.9 %); the guard fails
-    above 7.5 % or above SGBM + 0.5 points (a regression to the window preset's sparse
-    output or a broken fill scores 8-20 %)."""
-    import cv2
-
-    from capture_client.stereo.postprocess import postprocess
-    from common.synthetic.groundtruth import stereo_sample
-
-    bad, bad_sgbm, n = 0, 0, 0
-    with FilterBankMatcher() as m:
-        for look, pair, t in (("tee_jeans", "front", 0.4), ("flannel_check", "right", 1.1)):
-            s = stereo_sample(four_pair_scene, pair, t, size=(720, 576), look=look, seed=3)
-            d = postprocess(m.match(s.left, s.right, s.min_disparity, s.max_disparity,
-                                    s.silhouette), s.silhouette)
-            num = -(-(s.max_disparity - s.min_disparity + 1) // 16) * 16
-            sgbm = cv2.StereoSGBM_create(minDisparity=s.min_disparity, numDisparities=num,
-                                         blockSize=5, P1=600, P2=2400, disp12MaxDiff=1,
-                                         uniquenessRatio=10,
-                                         mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-            ds = sgbm.compute(s.left, s.right).astype(np.float32) / 16.0
-            ds[ds < s.min_disparity - 0.5] = np.nan
-            ds = postprocess(ds, s.silhouette)
-            v = s.valid
-            bad += int(np.sum(~(np.abs(d[v] - s.disparity_gt[v]) <= 2.0)))
-            bad_sgbm += int(np.sum(~(np.abs(ds[v] - s.disparity_gt[v]) <= 2.0)))
-            n += int(v.sum())
-    assert n > 40000
-    ours, peer = 100.0 * bad / n, 100.0 * bad_sgbm / n
-    assert ours < 7.5, (ours, peer)
-    assert ours < peer + 0.5, (ours, peer)
+    pixels: ours at most its recorded figure + 15 % (tests/guard_figures.py) and fewer
+    bad-2 than SGBM (the depth core's target)."""
+    ours, peer = walker720_bad2(four_pair_scene)
+    guard = GUARDS["walker720_bad2_pct"]
+    assert guard.holds(ours), (ours, guard)
+    assert ours < peer, (ours, peer)

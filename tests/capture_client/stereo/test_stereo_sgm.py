@@ -198,3 +198,30 @@ def test_signed_ranges_and_limits(dmin: int, dmax: int) -> None:
     fin = d[np.isfinite(d)]
     assert fin.min() >= dmin - 0.5 and fin.max() <= dmax + 0.5
     assert np.nanmedian(np.abs(d - 7.0)[p.valid]) < 0.15
+
+
+@pytest.mark.parametrize(("size", "time_s", "seed"), [((192, 160), 0.35, 1), ((256, 256), 0.6, 4)])
+def test_the_aggregation_is_the_same_upside_down(size: tuple[int, int], time_s: float,
+                                                 seed: int) -> None:
+    """The eight paths come in opposite pairs, so a pair turned upside down (rows reversed,
+    still rectified) gives the same disparity map upside down, at full resolution; a lost
+    sweep (the four paths from above alone, or twice) breaks that symmetry."""
+    # planted, a lost sweep moved 14-18 % of these pixels by more than half a pixel, and the
+    # walker guard's bad-2 only from 4.93 to 5.49 % (inside its 15 % margin)
+    from capture_client.stereo.testpairs import walker_pair
+
+    p = walker_pair(*size, time_s, seed=seed)
+
+    def flip(a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(a[::-1])
+
+    with FilterBankMatcher() as m:
+        r = m.match_full(p.left, p.right, p.min_disparity, p.max_disparity, p.silhouette)
+        up = m.match_full(flip(p.left), flip(p.right), p.min_disparity, p.max_disparity,
+                          flip(p.silhouette))
+    assert "upsample" not in r.stage_ms
+    d, d_up = r.disparity, up.disparity[::-1]
+    assert np.isfinite(d[p.silhouette]).mean() > 0.9
+    np.testing.assert_array_equal(np.isnan(d), np.isnan(d_up))
+    # measured: at most 1e-6 px apart (float rounding in the subpixel fit)
+    assert np.nanmax(np.abs(d - d_up)) < 1e-3
