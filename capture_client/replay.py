@@ -136,9 +136,9 @@ def load_track(path: Path) -> Track:
         header = reader.header
     finally:
         reader.close()
-    if reader.tail_reason:
-        log.warning("%s: %s (%d bytes at the end skipped)", path, reader.tail_reason,
-                    reader.tail_bytes)
+    if reader.damage() is not None:   # damaged spans skipped and/or a torn tail
+        log.warning("%s: %s", path, reader.damage())
+        skipped += len(reader.skips)
     if not frames:
         raise ConfigError("recording holds no frame message", file=str(path),
                           hint="record one with relief record")

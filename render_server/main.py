@@ -5,7 +5,10 @@ ticks) and the ZeroMQ ingest (decoding on a worker pool) that fills the dual buf
 main thread owns the OpenGL context and draws the newest complete front frame set every
 display frame from the virtual camera (wheel / keyboard / scripted orbit), in a glfw window
 or headless into ``--out`` (PNG frames and ``stats.json``). Per-pair latency is capture ->
-displayed: the moment the first rendered image that shows the frame is finished.
+displayed: the moment the first rendered image that shows the frame is finished. While it
+runs, ``stats.json`` is rewritten every ``--status-every`` seconds (atomically) and the log
+says when a pair goes stale, comes back, or has not appeared ``--absent-after`` seconds
+after the start (``render_server.stats.LiveStatus``).
 
 This module is the composition root: the command line and the wiring of one run. The
 services it builds live in ``render_server.services``, the display loop in
@@ -37,7 +40,7 @@ from render_server.services import (
     ViewControl,
     load_plate,
 )
-from render_server.stats import ServerStats
+from render_server.stats import LiveStatus, LiveStatusConfig, ServerStats, write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +89,25 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
                       RedrawPolicy(opts.display_fps, scene.frames.fps),
                       finish=GilFreeFinish(viewer.ctx), plate_bgr=scene.background.plate_bgr,
                       frames=opts.frames, duration_s=opts.duration_s, out=opts.out,
-                      frame_bytes=3 * opts.width * opts.height, live=live)
+                      frame_bytes=3 * opts.width * opts.height, live=live,
+                      interest=services.interest)
+    def snapshot(final: bool = False) -> dict[str, object]:
+        snap = stats.snapshot()
+        snap["running"] = not final
+        snap["dual_buffer"] = buffer.stats.as_dict()
+        snap["frame_sets"] = loop.sets_displayed
+        snap["client_stats"] = dict(services.receiver.client_stats)
+        snap["client_stats_at_start"] = at_start
+        if services.clock is not None:
+            snap["trigger"] = {"late_ticks": services.clock.late_ticks,
+                               "skipped_ticks": services.clock.skipped_ticks}
+        return snap
+
+    status = LiveStatus(stats, LiveStatusConfig(every_s=opts.status_every_s,
+                                                stale_s=max(2.0, 10 / scene.frames.fps),
+                                                absent_s=opts.absent_after_s),
+                        snapshot=snapshot, out=opts.out,
+                        hello=lambda: set(services.receiver.clients))
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -95,9 +116,11 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
         services.start()   # inside: a bind error still closes the viewer and the renderer
         if live is not None:
             live.start()
+        status.start()
         loop.begin()
         loop.run(stop)
     finally:
+        status.stop()
         services.stop()
         if live is not None:
             live.stop()
@@ -105,17 +128,11 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
         renderer.release()
         viewer_stats = viewer.stats()
         viewer.close()
-    snap = stats.snapshot()
-    snap["dual_buffer"] = buffer.stats.as_dict()
-    snap["frame_sets"] = loop.sets_displayed
+    snap = snapshot(final=True)
     snap["viewer"] = viewer_stats
-    snap["client_stats"] = services.receiver.client_stats
-    snap["client_stats_at_start"] = at_start
+    snap["status_writes"] = status.writes
     if live is not None:
         snap["foxglove"] = live.stats()
-    if services.clock is not None:
-        snap["trigger"] = {"late_ticks": services.clock.late_ticks,
-                           "skipped_ticks": services.clock.skipped_ticks}
     if opts.out is not None:
         write_stats(opts.out, snap, stats)
     return snap
@@ -124,13 +141,27 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
 def write_stats(out: Path, snap: dict[str, object], stats: ServerStats) -> None:
     """``stats.json`` and ``timeline.json`` into ``--out``; a full disk is a DiskFullError."""
     try:
-        (out / "stats.json").write_text(json.dumps(snap, indent=2, default=str))
-        (out / "timeline.json").write_text(json.dumps(stats.timelines()))
+        write_json_atomic(out / "stats.json", snap)
+        write_json_atomic(out / "timeline.json", stats.timelines(), indent=None)
     except OSError as exc:
         if exc.errno in (errno.ENOSPC, errno.EDQUOT):
             raise DiskFullError(str(out), option="--out") from None
         raise RecordingError(f"{out}: cannot write stats.json: {exc.strerror} (hint: "
                              f"give --out a writable folder)") from None
+
+
+def _positive_s(value: float, option: str) -> float:
+    if not value > 0:
+        raise ConfigError(f"must be a positive number of seconds, got {value}", key=option)
+    return value
+
+
+def _decode_reduction(text: str) -> int | None:
+    if text == "auto":
+        return None
+    if text not in ("1", "2", "4", "8"):
+        raise ConfigError(f"must be 'auto', 1, 2, 4 or 8, got '{text}'", key="--decode-reduction")
+    return int(text)
 
 
 def _render_scale(text: str, width: int) -> float:
@@ -172,6 +203,18 @@ def main(argv: Sequence[str]) -> int:
                              "and halves the render time on a CPU; else 1)")
     parser.add_argument("--no-video", action="store_true",
                         help="headless: PNG frames only, no video file")
+    parser.add_argument("--decode-reduction", default="auto",
+                        help="decode frames at 1/N of their size, N in 1, 2, 4, 8 (auto: the "
+                             "resolution the view is drawn at, see --render-scale)")
+    parser.add_argument("--color-hidden", action="store_true",
+                        help="decode the color of faces the view cannot see too (by default "
+                             "only their silhouette and relief, which is all the view uses)")
+    parser.add_argument("--status-every", type=float, default=2.0, metavar="S",
+                        help="with --out: rewrite stats.json every S seconds while running "
+                             "(default 2)")
+    parser.add_argument("--absent-after", type=float, default=10.0, metavar="S",
+                        help="log each pair that has sent no frame S seconds after the start "
+                             "(default 10)")
     parser.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
                         metavar="HOST:PORT",
                         help="also serve a live Foxglove WebSocket view (color, depth, fused "
@@ -191,7 +234,11 @@ def main(argv: Sequence[str]) -> int:
                                                   else "keyboard+wheel"),
                          video=not args.no_video,
                          render_scale=_render_scale(args.render_scale, w),
-                         foxglove=args.foxglove)
+                         decode_reduction=_decode_reduction(args.decode_reduction),
+                         color_hidden=args.color_hidden,
+                         foxglove=args.foxglove,
+                         status_every_s=_positive_s(args.status_every, "--status-every"),
+                         absent_after_s=_positive_s(args.absent_after, "--absent-after"))
     snap = run_server(scene, opts)
     print(json.dumps({k: snap[k] for k in ("frames_received", "frames_displayed", "drops",
                                            "rejects", "render_fps")}))

@@ -27,7 +27,14 @@ from common.errors import ConfigError, DiskFullError, ReliefError
 from common.geometry import StereoRig
 from common.scene import SceneConfig
 from render_server.dual_buffer import DualBuffer
-from render_server.ingest import IngestConfig, IngestedFrame, ZmqFrameReceiver
+from render_server.ingest import (
+    IngestConfig,
+    IngestedFrame,
+    ViewInterest,
+    ZmqFrameReceiver,
+    decode_reduction,
+    decoded_camera,
+)
 from render_server.render import FaceTexture
 from render_server.render.face import face_from_decoded
 from render_server.stats import ServerStats
@@ -53,8 +60,17 @@ class ServerOptions:
     control: str = "scripted"
     video: bool = True
     render_scale: float = 1.0
+    #: --decode-reduction: frames decoded at 1/this of their size (None: what the view
+    #: drawn at ``render_scale`` needs, ``ingest.decode_reduction``)
+    decode_reduction: int | None = None
+    #: --color-hidden: decode the color of faces the view cannot see too (the reference)
+    color_hidden: bool = False
     #: --foxglove HOST:PORT: the live Foxglove view (render_server.foxglove_live), or None
     foxglove: str | None = None
+    #: --status-every: stats.json rewritten this often while running (s)
+    status_every_s: float = 2.0
+    #: --absent-after: a pair with no frame this long after start is reported (s)
+    absent_after_s: float = 10.0
 
 
 def load_plate(scene: SceneConfig) -> tuple[int, int, int] | np.ndarray:
@@ -82,9 +98,16 @@ class ServerServices:
         self.loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self.loop.run_forever, name="server-loop",
                                         daemon=True)
+        reduction = opts.decode_reduction or decode_reduction(
+            opts.render_scale, (opts.width, opts.height),
+            (scene.frames.width, scene.frames.height))
+        # what the view cannot use is not decoded (see render_server.ingest.ViewInterest)
+        self.interest = None if opts.color_hidden else ViewInterest(
+            {p.face: faces.rig(p.face, scene.frames.width, scene.frames.height)
+             .rect_left.center_m for p in scene.pairs}, np.asarray(scene.box.centre_m))
         self.receiver = ZmqFrameReceiver(
-            IngestConfig.for_scene(scene, opts.bind), stats,
-            self._on_frame, on_pending=self._on_pending)
+            IngestConfig.for_scene(scene, opts.bind, reduction=reduction), stats,
+            self._on_frame, on_pending=self._on_pending, interest=self.interest)
         self.clock = TriggerClock(scene.server.trigger_address, scene.frames.fps,
                                   file=str(scene.source_path) if scene.source_path else None) \
             if opts.trigger else None
@@ -106,7 +129,8 @@ class ServerServices:
         face = self.faces.face(frame)
         face.crop_texels  # noqa: B018 - computed (and cached) off the GL thread
         self.stats.stage("decode", time.time_ns() - frame.receive_ns)
-        self.buffer.put(frame.pair, frame.trigger_index, face, frame.capture_ns)  # drops: on_drop
+        self.buffer.put(frame.pair, frame.trigger_index, face, frame.capture_ns,  # drops: on_drop
+                        receive_wall_ns=frame.receive_ns)
 
     async def _start(self) -> None:
         await self.receiver.start()
@@ -172,9 +196,9 @@ class FaceCache:
 
     def face(self, frame: IngestedFrame) -> FaceTexture:
         img = frame.image
-        h, w = img.mask.shape
-        rig = self.rig(frame.pair, w, h)
-        return face_from_decoded(rig.rect_left, img, frame.pair, self.scene.box)
+        w, h = img.frame_size
+        camera = decoded_camera(self.rig(frame.pair, w, h).rect_left, img)
+        return face_from_decoded(camera, img, frame.pair, self.scene.box)
 
 
 class ViewControl:

@@ -11,20 +11,31 @@ the wall clock (both ends stamp ``time.time_ns()``, so on one host or NTP/PTP-sy
 it is honest), from the capture instant the packet states: a ground-truth recording states
 its send instant, and whoever replays one reports the figure as send -> display. The HUD
 and the benchmarks read the same object.
+
+While the server runs, :class:`LiveStatus` (a thread) rewrites ``stats.json`` every few
+seconds (:func:`write_json_atomic`: a kill -9 or an OOM leaves the last complete file, never
+a torn one) and logs one line when a pair goes stale, comes back, or has not appeared some
+seconds after the start (:class:`PairWatch`, pure, driven by a clock), so a headless server
+tells the crew what it sees.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import os
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 def percentiles_ms(samples_ns: list[int] | deque[int]) -> dict[str, float | None]:
@@ -42,6 +53,8 @@ STAGES = {
                 "waiting for the slowest pair)",
     "queue": "frame set complete -> the render loop takes it",
     "render": "render loop takes the set -> its image is finished",
+    "receive_display": "frame received -> the first image showing it is finished (the "
+                       "render PC's own latency)",
 }
 
 
@@ -123,6 +136,8 @@ class ServerStats:
         self.started_ns = time.time_ns()
         self.first_render_ns: int | None = None
         self.last_render_ns: int | None = None
+        #: thread CPU seconds by part of the server (see ``cpu``)
+        self.cpu_s: Counter[str] = Counter()
 
     def _pair(self, pair: str) -> PairStats:
         if pair not in self.pairs:
@@ -205,6 +220,12 @@ class ServerStats:
         with self._lock:
             self.stages_ns[name].append(ns)
 
+    def cpu(self, part: str, seconds: float) -> None:
+        """Thread CPU time spent in ``part`` of the server ('decode', 'deliver': the ingest's
+        workers, see ``render_server.ingest``)."""
+        with self._lock:
+            self.cpu_s[part] += seconds
+
     def rendered(self, ms: float, new_set: bool) -> None:
         now = time.time_ns()
         with self._lock:
@@ -238,6 +259,7 @@ class ServerStats:
             stages = {k: list(v) for k, v in self.stages_ns.items()}
             render_ms = list(self.render_ms)
             rejects, by_peer = dict(self.rejects), dict(self.rejects_by_peer)
+            cpu = dict(self.cpu_s)
             rendered, sets = self.frames_rendered, self.frame_sets_displayed
         pairs = {name: {**c, "latency_ms": percentiles_ms(latency[name]),
                         "transit_ms": percentiles_ms(transit[name])}
@@ -268,6 +290,7 @@ class ServerStats:
             "render_ms": percentiles_ms([int(v * 1e6) for v in render_ms]),
             "latency_ms": percentiles_ms([v for lat in latency.values() for v in lat]),
             "stage_ms": {k: percentiles_ms(v) for k, v in stages.items()},
+            "cpu_s": cpu,
             "pairs": pairs,
         }
 
@@ -288,8 +311,150 @@ class ServerStats:
             return {k: {"received": list(v.timeline), "latency": list(v.latency_timeline)}
                     for k, v in self.pairs.items()}
 
+    def presence(self) -> dict[str, int | None]:
+        """Per pair, when its last frame was received (wall-clock ns; None: never)."""
+        with self._lock:
+            return {name: s.last_receive_ns for name, s in self.pairs.items()}
+
     def write(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.snapshot(), indent=2))
-        tmp.replace(path)
+        write_json_atomic(path, self.snapshot())
+
+
+def write_json_atomic(path: Path, data: Any, *, indent: int | None = 2) -> None:
+    """``path`` replaced in one step (a temporary file beside it, then ``os.replace``): a
+    reader, or a process killed mid-write, sees the old file or the new one, never half."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(json.dumps(data, indent=indent, default=str))
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+@dataclass(frozen=True)
+class LiveStatusConfig:
+    """How often ``stats.json`` is rewritten, when a pair counts as stale (no frame for
+    ``stale_s``) and when one that never sent a frame is reported (``absent_s`` after the
+    start)."""
+
+    every_s: float = 2.0
+    stale_s: float = 2.0
+    absent_s: float = 10.0
+
+
+class PairWatch:
+    """Which pairs deliver: one line per change, from receive times and a clock (seconds).
+
+    ``check(now_s, last_s, hello)`` takes each pair's last receive time (None: never) and
+    the pairs whose client said hello, and returns (level, line) for every change since the
+    last call: a pair stale after ``stale_s`` without a frame, back when frames return, and
+    once, ``absent_s`` after ``start_s``, each pair that has not delivered a frame yet."""
+
+    def __init__(self, pairs: Iterable[str], config: LiveStatusConfig, start_s: float) -> None:
+        self.config = config
+        self.start_s = start_s
+        self.pairs = list(pairs)
+        self.stale: dict[str, float] = {}       # pair -> since when (its last frame)
+        self._absent_told = False
+
+    def check(self, now_s: float, last_s: dict[str, float | None],
+              hello: set[str]) -> list[tuple[int, str]]:
+        lines: list[tuple[int, str]] = []
+        cfg = self.config
+        for pair in self.pairs:
+            last = last_s.get(pair)
+            if last is None:
+                continue
+            since = self.stale.get(pair)
+            if since is None and now_s - last > cfg.stale_s:
+                self.stale[pair] = last
+                lines.append((logging.WARNING,
+                              f"pair '{pair}' stale: no frame for {now_s - last:.1f} s (its last "
+                              f"frame stays on screen; is its client or network down?)"))
+            elif since is not None and last > since:
+                del self.stale[pair]
+                lines.append((logging.INFO, f"pair '{pair}' back after {last - since:.1f} s "
+                                            f"without frames"))
+        if not self._absent_told and now_s - self.start_s >= cfg.absent_s:
+            self._absent_told = True
+            for pair in self.pairs:
+                if last_s.get(pair) is not None:
+                    continue
+                if pair in hello:
+                    why = "its client said hello but no frame came (its cameras or trigger?)"
+                else:
+                    why = f"no hello and no frame from its client (is relief-client@{pair} " \
+                          f"running, and can it reach this server?)"
+                lines.append((logging.WARNING, f"pair '{pair}' has not appeared "
+                                               f"{cfg.absent_s:.0f} s after start: {why}"))
+        return lines
+
+
+class LiveStatus:
+    """A thread that, while the server runs, logs :class:`PairWatch` lines and rewrites
+    ``out/stats.json`` every ``every_s`` (``snapshot()`` builds it); start/stop pair. A
+    failing rewrite (disk full) is logged once and retried; the final write at exit is the
+    caller's and raises as before."""
+
+    def __init__(self, stats: ServerStats, config: LiveStatusConfig, *,
+                 snapshot: Callable[[], dict[str, Any]] | None = None, out: Path | None = None,
+                 hello: Callable[[], set[str]] = set, poll_s: float = 0.25) -> None:
+        self.stats = stats
+        self.config = config
+        self.snapshot = snapshot
+        self.out = out
+        self.hello = hello
+        self.poll_s = poll_s
+        self.writes = 0
+        self.watch = PairWatch(stats.pairs, config, time.time())
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._write_failed = False
+
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self.watch.start_s = time.time()
+        self._thread = threading.Thread(target=self._run, name="live-status", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(10)
+
+    def _run(self) -> None:
+        next_write = time.monotonic() + self.config.every_s
+        while not self._stop.wait(self.poll_s):
+            try:
+                self.step()
+                if self.out is not None and self.snapshot is not None \
+                        and time.monotonic() >= next_write:
+                    next_write = time.monotonic() + self.config.every_s
+                    self.write()
+            except Exception:   # the status must never take the server down
+                log.exception("live status failed")
+
+    def step(self, now_s: float | None = None) -> None:
+        """Log what changed (one PairWatch check)."""
+        now = time.time() if now_s is None else now_s
+        last = {k: (v / 1e9 if v is not None else None)
+                for k, v in self.stats.presence().items()}
+        for level, line in self.watch.check(now, last, self.hello()):
+            log.log(level, "%s", line)
+
+    def write(self) -> None:
+        assert self.out is not None and self.snapshot is not None
+        try:
+            write_json_atomic(self.out / "stats.json", self.snapshot())
+        except OSError as exc:
+            if not self._write_failed:
+                log.warning("cannot rewrite %s: %s (retrying; the server goes on)",
+                            self.out / "stats.json", exc.strerror)
+            self._write_failed = True
+            return
+        self._write_failed = False
+        self.writes += 1
