@@ -113,3 +113,23 @@ def test_software_mode_pairs_frames_up_to_a_slop_either_side_of_their_tick() -> 
                                                     if want_pairs == N or i != 7]
         assert all(p.skew_ns == 2 * SLOP_NS for p in pairs)
         assert pairer.stats.untagged == N - want_pairs
+
+
+def test_free_mode_waits_for_a_nearer_frame_from_the_faster_camera() -> None:
+    """Left at 50 fps, right at 25 fps, each right frame 11 ms after a left frame and 9 ms
+    before the next one: each right frame pairs with the nearer, later left frame, which the
+    pairer must wait for (a pair forms only when each frame is the other's best match)."""
+    pairer = TriggerPairer("free", SLOP_NS)
+    arrivals = [(k * 20_000_000, "left", k) for k in range(2 * N)]
+    arrivals += [(j * PERIOD_NS + 11_000_000, "right", j) for j in range(N)]
+    pairs = []
+    for ts, side, seq in sorted(arrivals):
+        frame = Frame(image=_IMAGE, timestamp_ns=T0_NS + ts, sequence=seq, trigger_id=None,
+                      source=side)
+        pairs += pairer.push(side, frame)   # type: ignore[arg-type]
+    pairs += pairer.flush()
+    assert [(p.left.sequence, p.right.sequence) for p in pairs] == \
+        [(2 * j + 1, j) for j in range(N)]
+    assert all(p.skew_ns == -9_000_000 for p in pairs)
+    s = pairer.stats
+    assert (s.pairs, s.unpaired_left, s.unpaired_right) == (N, N, 0)
