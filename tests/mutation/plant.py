@@ -57,6 +57,7 @@ AREA_TESTS: dict[str, tuple[str, ...]] = {
     "losses": ("tests/render_server/test_server_losses.py", "tests/common/test_e2e_bench.py",
                "tests/integration/test_demo_gate.py"),
     "render": ("tests/render_server/render", "tests/render_server/test_bench.py"),
+    "relief": ("tests/reliability/test_hard_cases_e2e.py", "tests/common/test_geometry.py"),
 }
 
 _FOX = "common/export/foxglove_messages.py"
@@ -173,6 +174,14 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("R4", "render", _REN, "grazing fade starts at the wrong angle",
            "math.cos(math.radians(cfg.fade_full_deg))",
            "math.cos(math.radians(cfg.fade_zero_deg - 1.0))"),
+    # ---- relief height: disparity to the face's height, as the client streams it
+    Mutant("H1", "relief", "capture_client/pipeline.py",
+           "relief heights half a pixel of disparity off (principal points)",
+           "self.offset = np.float32(rig.disparity_offset_px)",
+           "self.offset = np.float32(rig.disparity_offset_px + 0.5)"),
+    Mutant("H2", "relief", "capture_client/pipeline.py", "relief heights over half the box depth",
+           "self.beta = cam.focal_px * rig.baseline_m / (2 * e)",
+           "self.beta = cam.focal_px * rig.baseline_m / e"),
 )
 
 

@@ -3,7 +3,8 @@
 synthetic walker (raw, unrectified camera images with the case) -> PairProcessor (rectify,
 matte, stereo, post-process, relief, encode) -> wire serialize / parse / decode ->
 FaceTexture -> ReliefRenderer in an EGL context. Checked at each hand-over: the height
-map is finite in [0, 1] or NaN (the explicit "no estimate"), the texel arrays the GPU gets
+map is finite in [0, 1] or NaN (the explicit "no estimate") and puts each point where the
+rig's right camera sees it at the true disparity, the texel arrays the GPU gets
 hold no NaN / inf (only heights in [0, 1] and the two markers), the rendered image is
 finite, and a re-run gives the same bytes.
 """
@@ -19,7 +20,7 @@ import pytest
 from capture_client.pipeline import PairProcessor, PipelineConfig
 from common.geometry import StereoRig
 from common.protocol import wire
-from common.scene import SceneConfig, default_scene_path, load_scene
+from common.scene import FACE_NORMALS, SceneConfig, default_scene_path, load_scene
 from common.synthetic import HARD_CASES, IMAGE_CASES, apply_image_case
 from common.synthetic.groundtruth import walker_for
 from common.synthetic.hardcases import TINY_SIZE_PX
@@ -73,6 +74,45 @@ def _through_pipeline(case: str) -> tuple[StereoRig, wire.FramePacket]:
     return rig, out.packet
 
 
+#: median / p90 |disparity error| (px) the relief height may map back to, per case (default
+#: the first); measured with the fast preset at 96x80: median 0.06-0.29 px, p90 0.10-0.80,
+#: touching_border 0.74 / 1.18 (biased -0.74 px; the matcher alone on the same frames,
+#: rectified, is not biased); guards + 15-25 %
+_HEIGHT_DISPARITY_PX = {"default": (0.35, 0.95), "touching_border": (0.85, 1.36)}
+
+
+def _check_height_against_the_rig(case: str, rig: StereoRig, height01: np.ndarray) -> None:
+    """The relief height is a place on each rectified left ray (the box's depth range along
+    the face normal, 0 = back, 1 = front): that point, seen by the rectified right camera,
+    must lie on the same row at the true disparity. Pixels whose true point lies outside the
+    box (a relief height cannot hold it: all_foreground's wall) are left out."""
+    if case in ("empty", "constant", "tiny"):
+        return                                   # no object, no signal, no truth at size
+    from common.synthetic.groundtruth import stereo_sample
+    scene = _scene()
+    truth = stereo_sample(scene, "front", 0.4, size=SIZE, hard_case=case, noise=False)
+    inside = (truth.height01 > 0.001) & (truth.height01 < 0.999)
+    ok = np.isfinite(height01) & np.isfinite(truth.disparity_gt) & inside
+    if case == "all_foreground":
+        assert ok.sum() < 50                     # the wall behind the box
+        return
+    assert ok.sum() > 40, case
+    left, right = rig.rect_left, rig.rect_right
+    n = np.asarray(FACE_NORMALS["front"], np.float64)
+    e = float(np.abs(n) @ np.asarray(scene.box.half_m))
+    rays = left.pixel_rays()[ok]
+    # ((X - c) . n + e) / (2 e) = h along X = C + t ray
+    t = ((2 * e * height01[ok] - e) - (left.center_m - np.asarray(scene.box.centre_m)) @ n) \
+        / (rays @ n)
+    uv, _ = right.project(left.center_m + t[:, None] * rays)
+    v, u = np.nonzero(ok)
+    assert np.abs(uv[:, 1] - v).max() < 0.01, case            # rectified: the same row
+    err = np.abs(u - uv[:, 0] - truth.disparity_gt[ok])
+    med, p90 = _HEIGHT_DISPARITY_PX.get(case, _HEIGHT_DISPARITY_PX["default"])
+    assert np.median(err) <= med and np.percentile(err, 90) <= p90, \
+        (case, float(np.median(err)), float(np.percentile(err, 90)))
+
+
 @pytest.mark.gl
 @pytest.mark.parametrize("case", HARD_CASES)
 def test_hard_case_end_to_end_finite(case: str, gl_ctx: moderngl.Context) -> None:
@@ -85,6 +125,7 @@ def test_hard_case_end_to_end_finite(case: str, gl_ctx: moderngl.Context) -> Non
     assert not np.isinf(h).any()
     assert ok.sum() == 0 or (h[ok].min() >= 0.0 and h[ok].max() <= 1.0)
     assert not (ok & ~img.mask).any(), "depth outside the silhouette"
+    _check_height_against_the_rig(case, rig, h)
     if case == "empty":
         assert parsed.crop == (0, 0, 0, 0) and not img.mask.any()
     else:
