@@ -58,6 +58,9 @@ class PairFrame:
     payload: Any
     capture_ns: int
     received_ns: int
+    #: wall clock (``time.time_ns()``) when the frame's message was received, if the writer
+    #: says (0: unknown); the render loop measures receive -> display from it
+    receive_wall_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -110,11 +113,16 @@ class DualBufferStats:
     pairs: dict[str, PairStats] = field(default_factory=dict)
     gate_opened_ns: int | None = None     # wall clock when the start gate opened
     gate_missing: tuple[str, ...] = ()    # pairs it opened without (start timeout)
+    gate_first_index: int | None = None   # the run's first trigger index (gate opened)
+    handed_out: int = 0            # fronts handed to the renderer
+    handed_out_complete: int = 0   # ... of them with every pair's frame of their index
 
     def as_dict(self) -> dict[str, Any]:
         return {"swaps": self.swaps, "deadline_swaps": self.deadline_swaps,
                 "skipped_sets": self.skipped_sets, "gate_opened_unix_ns": self.gate_opened_ns,
                 "gate_missing": list(self.gate_missing),
+                "gate_first_index": self.gate_first_index, "handed_out": self.handed_out,
+                "handed_out_complete": self.handed_out_complete,
                 "pairs": {k: {n: getattr(v, n) for n in v.__dataclass_fields__}
                           for k, v in self.pairs.items()}}
 
@@ -188,8 +196,10 @@ class DualBuffer:
         self._unread: dict[str, deque[int]] = {p: deque() for p in self.pairs}
 
     # ------------------------------------------------------------------ writers
-    def put(self, pair: str, trigger_index: int, payload: Any, capture_ns: int) -> bool:
-        """Offer a frame; False when it was dropped (late, duplicate or unknown pair)."""
+    def put(self, pair: str, trigger_index: int, payload: Any, capture_ns: int, *,
+            receive_wall_ns: int = 0) -> bool:
+        """Offer a frame; False when it was dropped (late, duplicate or unknown pair).
+        ``receive_wall_ns``: when its message was received (wall clock), if known."""
         now = self._clock()
         with self._lock:
             st = self.stats.pairs.get(pair)
@@ -212,7 +222,8 @@ class DualBuffer:
                 return False
             self._opened_ns.setdefault(trigger_index, now)
             self._unexpect(pair, trigger_index)
-            frames[pair] = PairFrame(pair, trigger_index, payload, capture_ns, now)
+            frames[pair] = PairFrame(pair, trigger_index, payload, capture_ns, now,
+                                     receive_wall_ns)
             if not self._gate_open:
                 self._settling(pair, capture_ns)
                 self._first_ns = now if self._first_ns is None else self._first_ns
@@ -355,6 +366,7 @@ class DualBuffer:
                  else max(self._open, default=0),
                  "every pair delivered" if not missing else f"without {', '.join(missing)}")
         first = newest_index if newest_index is not None else max(self._open, default=0)
+        self.stats.gate_first_index = first
         if self._on_start is not None:
             self._on_start(first)
         if missing:
@@ -400,6 +412,8 @@ class DualBuffer:
 
     def _handed_out(self, fs: FrameSet) -> None:
         """``fs`` goes to the renderer: fresh frames of skipped fronts are lost."""
+        self.stats.handed_out += 1
+        self.stats.handed_out_complete += int(fs.complete)
         for p, pf in fs.frames.items():
             unread = self._unread[p]
             while unread and unread[0] <= pf.trigger_index:

@@ -14,6 +14,12 @@ never stop the server. Decoded frames go to ``on_frame`` (the dual buffer's writ
 frame taken for decoding is announced to ``on_pending`` first (and withdrawn if it is then
 dropped), so the dual buffer does not give up on a pair whose frame is already here.
 
+Frames are decoded at the resolution the view needs (``common.protocol.codecs.decode_frame``
+with a reduction: ``IngestConfig.reduction``, or per pair from :class:`ViewInterest`, which
+the render loop tells where the view is: the pairs the view sees squarely at the base
+reduction, those it sees obliquely or not at all at half that). The thread CPU time spent
+decoding and handing frames on is counted (``ServerStats.cpu``).
+
 With CURVE, each message carries the ZAP User-Id of the key its connection authenticated
 with (the allowlist file's name = the pair's name): a frame, hello or stats message whose
 pair is not that key's pair is rejected (``pair_key_mismatch``), so one client's key cannot
@@ -38,13 +44,23 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import zmq
 import zmq.asyncio
+from numpy.typing import NDArray
 
+from common.camera import PinholeCamera
 from common.drop_oldest import DropOldest
-from common.errors import BindError, WireError
+from common.errors import BindError, ConfigError, WireError
 from common.protocol import wire
-from common.protocol.codecs import DEFAULT_LIMITS, CodecLimits, DecodedFrame
+from common.protocol.codecs import (
+    DEFAULT_LIMITS,
+    REDUCTIONS,
+    CodecLimits,
+    DecodedFrame,
+    EncodedFrame,
+    decode_frame,
+)
 from common.protocol.security import CurveServerGuard, SecurityConfig
 from common.tasks import cancel_and_wait
 from render_server.stats import ServerStats
@@ -68,6 +84,14 @@ class IngestConfig:
     #: an option
     bind_key: str = "server.address"
     scene_file: str | None = None
+    #: decode frames at 1/reduction of their size (1, 2, 4 or 8; see ``decode_reduction``)
+    reduction: int = 1
+
+    def __post_init__(self) -> None:
+        if self.reduction not in REDUCTIONS:
+            raise ConfigError(f"the decode reduction must be one of "
+                              f"{', '.join(map(str, REDUCTIONS))}, got {self.reduction}",
+                              key="--decode-reduction")
 
     @classmethod
     def for_scene(cls, scene: Any, bind: str, **kw: Any) -> IngestConfig:
@@ -89,6 +113,77 @@ def limits_for_scene(scene: Any, slack: float = 1.25) -> CodecLimits:
                        max_height_px=min(DEFAULT_LIMITS.max_height_px, int(h * slack) + 16))
 
 
+def decode_reduction(render_scale: float, view_size: tuple[int, int],
+                     frame_size: tuple[int, int]) -> int:
+    """The largest reduction (1, 2, 4, 8) that still decodes two frame pixels per pixel the
+    view is drawn with (``render_scale`` x ``view_size``) across: the input cameras see the
+    object about as large as the view does, and the renderer's bilinear texel lookups keep
+    the detail of the upscaled view only with that margin (at 0.5 of a 720x576 view, half
+    resolution texels cost ~1 dB over the object)."""
+    drawn = render_scale * max(view_size[0] / frame_size[0], view_size[1] / frame_size[1])
+    best = 1
+    for r in REDUCTIONS:
+        if 1.0 / r >= 2.0 * drawn - 1e-9:
+            best = r
+    return best
+
+
+def decoded_camera(camera: PinholeCamera, image: DecodedFrame) -> PinholeCamera:
+    """The camera of a decoded frame's grid: ``camera`` (the pair's rectified left camera at
+    the frame size) itself, or at ``image.reduction`` the same rays through the grid's block
+    centres, anchored at ``image.origin_px`` (see :class:`DecodedFrame`)."""
+    r = image.reduction
+    if r == 1:
+        return camera
+    ox, oy = image.origin_px
+    S = np.array([[1.0 / r, 0.0, -(ox + (r - 1) / 2) / r],
+                  [0.0, 1.0 / r, -(oy + (r - 1) / 2) / r],
+                  [0.0, 0.0, 1.0]])
+    h, w = image.mask.shape
+    return PinholeCamera(K=S @ camera.K, R=camera.R, t=camera.t, width=int(w), height=int(h),
+                         dist=camera.dist)
+
+
+class ViewInterest:
+    """How finely each pair's frames are decoded, from where the virtual camera is.
+
+    ``centres_m``: each pair's camera centre (m); ``box_centre_m``: the object's. A pair whose
+    camera direction (from the box centre) lies within acos(``sharp_cos``) of the viewer's
+    is decoded at ``reduction``; the others, seen obliquely or not at all (those only carve
+    the volume and lend color where no facing camera sees a point), at ``oblique`` x that
+    (at most 8). Before the first view every pair gets ``reduction``. ``look_from`` is
+    called by the render loop, ``reduction_for`` by the decode threads.
+    """
+
+    def __init__(self, centres_m: dict[str, NDArray[np.floating]],
+                 box_centre_m: NDArray[np.floating], *, reduction: int = 1,
+                 sharp_cos: float = 0.5, oblique: int = 2) -> None:
+        self.box_centre_m = np.asarray(box_centre_m, np.float64)
+        self._dirs = {p: _unit(np.asarray(c, np.float64) - self.box_centre_m)
+                      for p, c in centres_m.items()}
+        if reduction not in REDUCTIONS or oblique < 1:
+            raise ConfigError(f"decode reductions {reduction} (x{oblique} oblique) not "
+                              f"supported", key="--decode-reduction",
+                              hint=f"use one of {', '.join(map(str, REDUCTIONS))}")
+        self.reduction = reduction
+        self.oblique_reduction = min(REDUCTIONS[-1], reduction * oblique)
+        self.sharp_cos = sharp_cos
+        self._eye: NDArray[np.float64] | None = None   # replaced whole: no lock needed
+
+    def look_from(self, eye_m: NDArray[np.floating]) -> None:
+        self._eye = _unit(np.asarray(eye_m, np.float64) - self.box_centre_m)
+
+    def reduction_for(self, pair: str) -> int:
+        eye, d = self._eye, self._dirs.get(pair)
+        if eye is None or d is None or float(d @ eye) >= self.sharp_cos:
+            return self.reduction
+        return self.oblique_reduction
+
+
+def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    return v / max(float(np.linalg.norm(v)), 1e-12)
+
+
 @dataclass(frozen=True)
 class IngestedFrame:
     """A decoded pair-frame ready for the dual buffer."""
@@ -108,7 +203,8 @@ class ZmqFrameReceiver:
                  on_frame: Callable[[IngestedFrame], None], *,
                  on_pending: Callable[[str, int, bool], None] | None = None,
                  context: zmq.asyncio.Context | None = None,
-                 expected_calibration: dict[str, str] | None = None) -> None:
+                 expected_calibration: dict[str, str] | None = None,
+                 interest: ViewInterest | None = None) -> None:
         config.security.check_endpoint(config.bind, role="server")
         config.security.check_keys(role="server")
         self.config = config
@@ -118,6 +214,7 @@ class ZmqFrameReceiver:
         #: that frame will not be delivered after all (the dual buffer's ``expect``/``forget``)
         self.on_pending = on_pending
         self.expected_calibration = expected_calibration or {}
+        self.interest = interest
         self._ctx = context or zmq.asyncio.Context.instance()
         self._sock: zmq.asyncio.Socket | None = None
         self._task: asyncio.Task[None] | None = None
@@ -304,13 +401,26 @@ class ZmqFrameReceiver:
                 self._launch(nxt[0], nxt[1], loop)
         fut.add_done_callback(done)
 
+    def decode(self, pkt: wire.FramePacket) -> DecodedFrame:
+        """A frame's images at the reduction the view needs of its pair
+        (:class:`ViewInterest`; without one, ``IngestConfig.reduction``)."""
+        reduction = self.config.reduction if self.interest is None \
+            else self.interest.reduction_for(pkt.pair)
+        return decode_frame(EncodedFrame(pkt.crop, pkt.color, pkt.mask, pkt.depth),
+                            pkt.width, pkt.height, limits=self.config.limits,
+                            reduction=reduction)
+
     def _decode_and_deliver(self, pkt: wire.FramePacket, receive_ns: int) -> None:
+        t0 = time.thread_time()
         try:
-            image = pkt.decode(self.config.limits)
+            image = self.decode(pkt)
         except WireError as exc:   # CodecError is a WireError
             self._reject("codec", f"pair '{pkt.pair}' frame {pkt.trigger_index}: {exc}")
             self._pending(pkt, False)
             return
+        finally:
+            t1 = time.thread_time()
+            self.stats.cpu("decode", t1 - t0)
         self.stats.decoded(pkt.pair)
         try:
             self.on_frame(IngestedFrame(pair=pkt.pair, trigger_index=pkt.trigger_index,
@@ -319,3 +429,5 @@ class ZmqFrameReceiver:
         except Exception:  # the buffer's problem must not kill the decode pool
             log.exception("delivering frame %d of pair '%s' failed", pkt.trigger_index,
                           pkt.pair)
+        finally:
+            self.stats.cpu("deliver", time.thread_time() - t1)

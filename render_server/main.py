@@ -204,11 +204,11 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--no-video", action="store_true",
                         help="headless: PNG frames only, no video file")
     parser.add_argument("--decode-reduction", default="auto",
-                        help="decode frames at 1/N of their size, N in 1, 2, 4, 8 (auto: the "
-                             "resolution the view is drawn at, see --render-scale)")
-    parser.add_argument("--color-hidden", action="store_true",
-                        help="decode the color of faces the view cannot see too (by default "
-                             "only their silhouette and relief, which is all the view uses)")
+                        help="decode frames at 1/N of their size, N in 1, 2, 4, 8 (auto: what "
+                             "the view drawn at --render-scale needs); pairs the view sees "
+                             "obliquely or not at all at 1/2N unless --uniform-decode")
+    parser.add_argument("--uniform-decode", action="store_true",
+                        help="decode every pair at --decode-reduction, whatever the view sees")
     parser.add_argument("--status-every", type=float, default=2.0, metavar="S",
                         help="with --out: rewrite stats.json every S seconds while running "
                              "(default 2)")
@@ -235,7 +235,7 @@ def main(argv: Sequence[str]) -> int:
                          video=not args.no_video,
                          render_scale=_render_scale(args.render_scale, w),
                          decode_reduction=_decode_reduction(args.decode_reduction),
-                         color_hidden=args.color_hidden,
+                         uniform_decode=args.uniform_decode,
                          foxglove=args.foxglove,
                          status_every_s=_positive_s(args.status_every, "--status-every"),
                          absent_after_s=_positive_s(args.absent_after, "--absent-after"))

@@ -5,9 +5,11 @@ One :class:`RenderLoop` per server run, on the thread that owns the OpenGL conte
 camera-only redraw, see :class:`RedrawPolicy`), uploads the faces that are new on screen,
 draws from the virtual camera into the viewer (which saves it headless), waits for the image
 to be finished (latency ends there), and records per-pair latency and stage times in the
-server stats. Everything that touches OpenGL sits behind the renderer, the viewer and the
-``finish`` callable it is given, so a test drives the loop with fakes of those and real
-buffers and stats. :class:`HudFeed` turns the stats into the HUD's lines.
+server stats (receive -> display among them: the render PC's own share of the latency). The
+ingest hears where the view is (``ViewInterest``) so it can skip what the view cannot use.
+Everything that touches OpenGL sits behind the renderer, the viewer and the ``finish``
+callable it is given, so a test drives the loop with fakes of those and real buffers and
+stats. :class:`HudFeed` turns the stats into the HUD's lines.
 """
 
 from __future__ import annotations
@@ -39,6 +41,12 @@ class ViewCamera(Protocol):
     """Where the virtual camera is at ``t_s`` after ``dt_s`` (``services.ViewControl``)."""
 
     def camera(self, t_s: float, dt_s: float) -> PinholeCamera: ...
+
+
+class ViewListener(Protocol):
+    """Told where the virtual camera is every drawn frame (``ingest.ViewInterest``)."""
+
+    def look_from(self, eye_m: Any) -> None: ...
 
 
 class LiveView(Protocol):
@@ -127,8 +135,9 @@ class Taken:
     now_s: float
     #: wall clock when it was taken (ns): the queue stage ends, the render stage begins
     taken_ns: int
-    #: (pair, capture_ns, trigger_index) of every face first on screen with this set
-    newly: list[tuple[str, int, int]] = field(default_factory=list)
+    #: (pair, capture_ns, trigger_index, receive wall ns or 0) of every face first on
+    #: screen with this set
+    newly: list[tuple[str, int, int, int]] = field(default_factory=list)
 
 
 class RenderLoop:
@@ -139,7 +148,8 @@ class RenderLoop:
     that blocks until the GPU finished the frame). control: the virtual camera. frames /
     duration_s: stop after that many displayed sets or seconds (None: no limit). out: the
     ``--out`` folder whose free space is checked every second for ``frame_bytes``.
-    plate_bgr: the color of the waiting card shown before the first set.
+    plate_bgr: the color of the waiting card shown before the first set. interest: told
+    where the view is every frame (the ingest's ``ViewInterest``), or None.
     """
 
     def __init__(self, buffer: DualBuffer, renderer: ReliefDrawer, viewer: Any,
@@ -147,7 +157,8 @@ class RenderLoop:
                  finish: Callable[[], None], plate_bgr: tuple[int, int, int],
                  frames: int | None = None, duration_s: float | None = None,
                  out: Path | None = None, frame_bytes: int = 0,
-                 live: LiveView | None = None, hud: HudFeed | None = None) -> None:
+                 live: LiveView | None = None, hud: HudFeed | None = None,
+                 interest: ViewListener | None = None) -> None:
         self.buffer = buffer
         self.renderer = renderer
         self.viewer = viewer
@@ -161,6 +172,7 @@ class RenderLoop:
         self.out = out
         self.frame_bytes = frame_bytes
         self.live = live
+        self.interest = interest
         self.hud = hud if hud is not None else HudFeed(stats, buffer)
         #: sets displayed so far (each new set counts once, camera-only redraws do not)
         self.sets_displayed = 0
@@ -225,7 +237,7 @@ class RenderLoop:
             self._fs = self.buffer.front()
         return taken
 
-    def _upload(self, fs: FrameSet) -> list[tuple[str, int, int]]:
+    def _upload(self, fs: FrameSet) -> list[tuple[str, int, int, int]]:
         newly = []
         for name, pf in fs.frames.items():
             if self._shown.get(name) != pf.trigger_index:
@@ -233,7 +245,7 @@ class RenderLoop:
                 # it counts as displayed
                 self.renderer.update_face(pf.payload)
                 self._shown[name] = pf.trigger_index
-                newly.append((name, pf.capture_ns, pf.trigger_index))
+                newly.append((name, pf.capture_ns, pf.trigger_index, pf.receive_wall_ns))
         return newly
 
     def draw(self, now: float) -> tuple[int, float]:
@@ -244,6 +256,8 @@ class RenderLoop:
         if dt > 0:
             self.fps_ema = 1 / dt if self.fps_ema == 0 else 0.95 * self.fps_ema + 0.05 / dt
         view = self.control.camera(now - self._t_start, dt)
+        if self.interest is not None:
+            self.interest.look_from(view.center_m)
         t0 = time.perf_counter()
         hud = self.hud.state(self._fs, self.fps_ema)   # inside the render time, as it was
         if self._have_faces:
@@ -263,12 +277,15 @@ class RenderLoop:
         """Render time, per-pair latency of the faces first shown, stage times."""
         newer = taken.frame_set
         self.stats.rendered(render_s * 1e3, newer is not None)
-        for name, cap_ns, index in taken.newly:
+        for name, cap_ns, index, rx_ns in taken.newly:
             self.stats.displayed(name, cap_ns, display_ns, stale=False, trigger_index=index)
+            if rx_ns:
+                self.stats.stage("receive_display", display_ns - rx_ns)
         if newer is None:
             return
         if taken.newly:
-            self.stats.stage("assemble", newer.swapped_wall_ns - min(c for _, c, _ in taken.newly))
+            self.stats.stage("assemble",
+                             newer.swapped_wall_ns - min(n[1] for n in taken.newly))
         self.stats.stage("queue", taken.taken_ns - newer.swapped_wall_ns)
         self.stats.stage("render", display_ns - taken.taken_ns)
         for name in newer.stale:

@@ -63,8 +63,8 @@ class ServerOptions:
     #: --decode-reduction: frames decoded at 1/this of their size (None: what the view
     #: drawn at ``render_scale`` needs, ``ingest.decode_reduction``)
     decode_reduction: int | None = None
-    #: --color-hidden: decode the color of faces the view cannot see too (the reference)
-    color_hidden: bool = False
+    #: --uniform-decode: every pair at ``decode_reduction``, whatever the view sees of it
+    uniform_decode: bool = False
     #: --foxglove HOST:PORT: the live Foxglove view (render_server.foxglove_live), or None
     foxglove: str | None = None
     #: --status-every: stats.json rewritten this often while running (s)
@@ -101,10 +101,11 @@ class ServerServices:
         reduction = opts.decode_reduction or decode_reduction(
             opts.render_scale, (opts.width, opts.height),
             (scene.frames.width, scene.frames.height))
-        # what the view cannot use is not decoded (see render_server.ingest.ViewInterest)
-        self.interest = None if opts.color_hidden else ViewInterest(
+        # pairs the view sees obliquely or not at all decoded coarser (ingest.ViewInterest)
+        self.interest = None if opts.uniform_decode else ViewInterest(
             {p.face: faces.rig(p.face, scene.frames.width, scene.frames.height)
-             .rect_left.center_m for p in scene.pairs}, np.asarray(scene.box.centre_m))
+             .rect_left.center_m for p in scene.pairs}, np.asarray(scene.box.centre_m),
+            reduction=reduction)
         self.receiver = ZmqFrameReceiver(
             IngestConfig.for_scene(scene, opts.bind, reduction=reduction), stats,
             self._on_frame, on_pending=self._on_pending, interest=self.interest)

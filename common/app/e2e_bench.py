@@ -17,6 +17,17 @@ Real processes on this machine, latency from the capture instant, every loss cou
    this machine's cores. The client is stopped first and the server after a drain, so
    every frame it captured is either displayed or lost somewhere.
 
+3. **render_pc** (``--render-pc``): the render server alone, as the studio's render PC runs it
+   (``run_render_pc``): the replay's recordings fed at their recorded rate by
+   ``common.app.render_pc_feed`` (the network modelled ahead of time, nothing but sends on
+   the cores), reporting frame sets displayed, receive -> display, display fps, the server's
+   CPU per set split into decode / assemble / render, the PSNR of the 45 deg view at the
+   render scale used against the full-scale render, and the host's other load beside them.
+   Each such run adds a ``studio`` record: the client PC's capture -> send p95 + the modelled
+   network's p95 + the render PC's receive -> display p95 against 150 ms (the whole-host
+   replay above stays as a stress figure). ``--render-scale``, ``--decode-reduction`` and
+   ``--uniform-decode`` set what the server does, so each of its savings can be measured.
+
 Every record carries ``lost_<place>`` for each place of ``common.losses.PLACES`` (camera,
 client busy/stale/error, send, network, server late/superseded/skipped/other; frames a
 recording lacks count at the client places its counters name) and ``drops`` is their sum;
@@ -35,11 +46,13 @@ To reproduce (recordings are kept in the work folder, keyed by scene, frames and
 
     relief bench e2e --json out/e2e.json --plot out/e2e.png             # 20 s runs
     relief bench e2e --json out/e2e.json --quick --repeat 3             # 6 s runs, 3 times
+    relief bench e2e --json out/rpc.json --render-pc --no-replay --no-live --repeat 3
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -366,6 +379,259 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
     return _run_result(rec, stats, json.loads((out / "timeline.json").read_text()), probe)
 
 
+# ------------------------------------------------------------------------ the render PC alone
+
+#: the render PC's and the studio's targets (issue 20; DESIGN.md "Per machine")
+RENDER_PC_TARGET = (">= 99 % of frame sets displayed, receive -> display p95 <= 60 ms, "
+                    ">= 25 fps displayed, the 45 deg view within 1 dB of the full-scale render")
+STUDIO_TARGET_MS = 150.0
+RENDER_PC_COLUMNS = ("repeat", "render_scale", "decode_reduction", "uniform_decode",
+                     "sets_total", "sets_displayed", "sets_displayed_pct",
+                     "ms_receive_to_display_p50", "ms_receive_to_display_p95", "display_fps",
+                     "cpu_ms_per_set_decode", "cpu_ms_per_set_assemble",
+                     "cpu_ms_per_set_render", "server_cpu_cores", "feed_cpu_pct",
+                     "psnr_db", "psnr_loss_db", "load_1m", "others_cpu_cores", "meets_target")
+STUDIO_COLUMNS = ("repeat", "ms_client_p95", "ms_network_p95", "ms_render_p95",
+                  "ms_total_p95", "target_ms", "meets_target", "client_source")
+
+
+def render_pc_meets_target(rec: dict[str, Any]) -> bool:
+    """The render PC's target (``RENDER_PC_TARGET``) on one ``render_pc`` record."""
+    p95 = rec.get("ms_receive_to_display_p95")
+    loss = rec.get("psnr_loss_db")
+    return (rec["sets_displayed_pct"] >= 99.0 and p95 is not None and p95 <= 60.0
+            and round(rec["display_fps"], 1) >= 25.0 and (loss is None or loss <= 1.0))
+
+
+def studio_record(render_pc: dict[str, Any], client_p95_ms: float, client_source: str,
+                  network_p95_ms: float) -> dict[str, Any]:
+    """The studio's budget: the client PC's capture -> send p95, the network's p95 and the
+    render PC's receive -> display p95, and their sum against ``STUDIO_TARGET_MS``. (A sum of
+    p95s bounds the p95 of the sum from above: the parts are measured apart.)"""
+    render = render_pc["ms_receive_to_display_p95"]
+    total = client_p95_ms + network_p95_ms + (render if render is not None else float("nan"))
+    return {"run": "studio", "kind": "studio", "repeat": render_pc.get("repeat"),
+            "ms_client_p95": client_p95_ms, "ms_network_p95": network_p95_ms,
+            "ms_render_p95": render, "ms_total_p95": total, "target_ms": STUDIO_TARGET_MS,
+            "meets_target": bool(total <= STUDIO_TARGET_MS), "client_source": client_source,
+            "net": render_pc.get("net")}
+
+
+def client_p95(recordings: Sequence[Path], client_stats: Path | None = None
+               ) -> tuple[float, str]:
+    """The client PC's capture -> send p95 (ms) and where it came from: a ``relief client
+    --stats`` JSON (``ms_capture_to_send_p95``), else the counters at the end of each
+    recording (the worst pair), else the p95 of the recorded frames' capture -> send
+    intervals (the worst pair): all measured by the real client chain, one pair at a time."""
+    if client_stats is not None:
+        counters = json.loads(client_stats.read_text())
+        value = counters.get("ms_capture_to_send_p95")
+        if value is None:
+            raise RuntimeError(f"{client_stats}: no ms_capture_to_send_p95 in the client's "
+                               f"--stats counters")
+        return float(value), f"client stats {client_stats.name}"
+    from common.app.render_pc_feed import load_recording
+    recs = [load_recording(p) for p in recordings]
+    counted = [r.counters.get("ms_capture_to_send_p95") for r in recs if r.counters]
+    if counted and len(counted) == len(recs) and all(v is not None for v in counted):
+        return float(max(counted)), "recordings' client counters (worst pair)"
+    worst = max(float(np.percentile([iv for _, iv in r.frames.values()], 95)) / 1e6
+                for r in recs)
+    return worst, "recorded capture -> send intervals (worst pair)"
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (its threads included)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _host_busy_s() -> float:
+    """CPU seconds every core of the host has been busy (all processes, /proc/stat)."""
+    vals = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    idle = vals[3] + vals[4]
+    return (sum(vals[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def view_psnr(scene_path: Path, recordings: Sequence[Path], *, view: tuple[int, int],
+              render_scale: float, reduction: int, uniform_decode: bool,
+              synthetic_frames: int = 50) -> dict[str, float]:
+    """PSNR over the object of the 45 deg view (between the front and right pairs) of the
+    latest trigger index every recording holds, against the synthetic walker's exact render,
+    as the server draws it (decoded at ``reduction``, the pairs the view sees obliquely or
+    not at all coarser unless ``uniform_decode`` (``ingest.ViewInterest``), drawn at
+    ``render_scale``) and at full scale (full decode, render scale 1): ``psnr_db``,
+    ``psnr_full_db`` and ``psnr_loss_db`` (their difference).
+    The recordings' synthetic loop is ``synthetic_frames`` long (relief record's default)."""
+    from common.app.render_pc_feed import load_recording
+    from common.geometry import StereoRig
+    from common.protocol import wire
+    from common.protocol.codecs import EncodedFrame, decode_frame
+    from common.scene import load_scene
+    from common.synthetic.groundtruth import walker_for
+    from render_server.bench import object_region, truth_view, view_quality
+    from render_server.gl import headless_context, offscreen_target, release_target
+    from render_server.ingest import ViewInterest, decoded_camera
+    from render_server.render import ReliefConfig, ReliefRenderer, face_from_decoded
+    from render_server.render.face import FaceTexture
+    scene = load_scene(scene_path)
+    frames = {}
+    for path in recordings:
+        rec = load_recording(path)
+        frames[rec.pair] = rec.frames
+    index = max(set.intersection(*(set(f) for f in frames.values())))
+    time_s = (index % synthetic_frames) / scene.frames.fps
+    cameras = {p.face: StereoRig.from_pair(p, scene, size=(scene.frames.width,
+                                                           scene.frames.height)).rect_left
+               for p in scene.pairs}
+    ctx = headless_context()
+    target = offscreen_target(ctx, *view)
+    target.use()
+    cam, sil, truth = truth_view(scene, walker_for(scene), 45.0, view, time_s)
+    def faces(r: int, per_pair: bool) -> list[FaceTexture]:
+        interest = ViewInterest({k: c.center_m for k, c in cameras.items()},
+                                np.asarray(scene.box.centre_m), reduction=r)
+        interest.look_from(cam.center_m)
+        out = []
+        for pair, recorded in frames.items():
+            msg = wire.parse(recorded[index][0])
+            assert isinstance(msg, wire.FramePacket)
+            img = decode_frame(EncodedFrame(msg.crop, msg.color, msg.mask, msg.depth),
+                               msg.width, msg.height,
+                               reduction=interest.reduction_for(pair) if per_pair else r)
+            out.append(face_from_decoded(decoded_camera(cameras[pair], img), img, pair,
+                                         scene.box))
+        return out
+
+    def psnr(scale: float, r: int, per_pair: bool) -> float:
+        renderer = ReliefRenderer(ctx, *view, scene.box, background=scene.background.plate_bgr,
+                                  config=ReliefConfig(render_scale=scale))
+        try:
+            renderer.set_faces(faces(r, per_pair))
+            renderer.render(cam)
+            ours = renderer.read_rgb()[..., ::-1].copy()
+            return view_quality(ours, truth, object_region(sil, renderer.read_depth_m())).psnr_db
+        finally:
+            renderer.release()
+    try:
+        used = psnr(render_scale, reduction, not uniform_decode)
+        full = psnr(1.0, 1, False)
+    finally:
+        release_target(target)
+        ctx.release()
+    return {"psnr_db": used, "psnr_full_db": full, "psnr_loss_db": full - used,
+            "psnr_time_s": time_s}
+
+
+def run_render_pc(work: Path, *, pairs: int, fps: float, size: tuple[int, int],
+                  view: tuple[int, int], net: str, duration_s: float, render_scale: float,
+                  decode_reduction: int | None = None, uniform_decode: bool = False,
+                  preset: str | None = None, quality: bool = True) -> dict[str, Any]:
+    """The render server alone at studio load: ``pairs`` recordings of the real client chain
+    (``relief record --depth estimated``, one pair after another) fed at their recorded rate
+    by ``common.app.render_pc_feed`` (the studio network modelled ahead of time, no proxy in
+    the path) into a headless server drawing ``view`` at ``render_scale``, decoding at
+    ``decode_reduction`` (None: what the view needs), the pairs the view sees obliquely or
+    not at all coarser unless ``uniform_decode``. Returns the ``render_pc`` record, the
+    feed's figures and the recordings. The server's CPU is read from /proc over the feed, the decode
+    workers' share from its own counters; the host's other load (every process but these
+    two) is measured beside it."""
+    from render_server.ingest import decode_reduction as needed_reduction
+    port, tport = free_port(), free_port()
+    scene_path = work / "render_pc_scene.toml"
+    scene = write_run_scene(scene_path, pairs=pairs, fps=fps, size=size, server_port=port,
+                            trigger_port=tport, trigger_mode="hardware")
+    faces = [p.face for p in scene.pairs]
+    recs = _record_all(scene_path, faces, work / "recordings",
+                       int(round((duration_s + 1) * fps)), depth="estimated", preset=preset)
+    reduction = decode_reduction or needed_reduction(render_scale, view, size)
+    group = ProcessGroup(work / "logs-render-pc")
+    out = work / "render_pc_server"
+    feed_json = work / "render_pc_feed.json"
+    feed_json.unlink(missing_ok=True)
+    server = group.start("server", "server", "--scene", str(scene_path), "--headless", "--out",
+                         str(out), "--duration", str(duration_s + 60), "--no-video",
+                         "--save-every", "100000", "--size", f"{view[0]}x{view[1]}",
+                         "--no-trigger", "--display-fps", str(fps), "--render-scale",
+                         str(render_scale), "--decode-reduction", str(reduction),
+                         *(["--uniform-decode"] if uniform_decode else []))
+    _wait_log(group, "server listening on")
+    load0 = os.getloadavg()[0]
+    cpu0, host0, t0 = _cpu_s(server.pid), _host_busy_s(), time.monotonic()
+    group.start("feed", *map(str, recs), "--server", scene.server.address, "--net", net,
+                "--duration", str(duration_s), "--stats", str(feed_json),
+                module="common.app.render_pc_feed")
+    for _ in tqdm(range(int(duration_s + 30)), desc="render PC", unit="s"):
+        if group.wait("feed", 1.0) is not None:
+            break
+    time.sleep(1.0)   # drain: what arrived is displayed before the server stops
+    cpu1, host1, t1 = _cpu_s(server.pid), _host_busy_s(), time.monotonic()
+    load1 = os.getloadavg()[0]
+    codes = group.stop()
+    if codes.get("server") != 0 or codes.get("feed") != 0:
+        raise RuntimeError(f"render PC run failed {codes}:\n{group.tail('server')}\n"
+                           f"{group.tail('feed')}")
+    stats = json.loads((out / "stats.json").read_text())
+    fed = json.loads(feed_json.read_text())
+    rec = render_pc_record(stats, fed, pairs=pairs, fps=fps, size=size, view=view, net=net,
+                           render_scale=render_scale, reduction=reduction,
+                           uniform_decode=uniform_decode, server_cpu_s=cpu1 - cpu0,
+                           wall_s=t1 - t0, host_busy_s=host1 - host0,
+                           load_1m=max(load0, load1))
+    if quality:
+        rec.update(view_psnr(scene_path, recs, view=view, render_scale=render_scale,
+                             reduction=reduction, uniform_decode=uniform_decode))
+    rec["meets_target"] = render_pc_meets_target(rec)
+    return {"record": rec, "feed": fed, "recordings": recs}
+
+
+def render_pc_record(stats: dict[str, Any], fed: dict[str, Any], *, pairs: int, fps: float,
+                     size: tuple[int, int], view: tuple[int, int], net: str,
+                     render_scale: float, reduction: int, uniform_decode: bool,
+                     server_cpu_s: float, wall_s: float, host_busy_s: float,
+                     load_1m: float) -> dict[str, Any]:
+    """The ``render_pc`` record from the server's ``stats.json`` and the feed's figures.
+
+    sets_total: the sets fed from the run's first trigger index (the server's start gate)
+    on; sets_displayed: the fronts handed to the renderer with every pair's frame of their
+    own index (a set shown with a stale pair does not count). CPU per set: the decode
+    workers' thread time (decode; assemble = building the relief face and the dual buffer),
+    the rest of the server process (render: the GL thread, llvmpipe's threads, the ingest
+    loop) per set fed."""
+    dual = stats.get("dual_buffer", {})
+    first = dual.get("gate_first_index") or 0
+    sets_total = max(0, int(fed["last_index"]) - int(first) + 1)
+    shown = int(dual.get("handed_out_complete", 0))
+    cpu = stats.get("cpu_s", {})
+    decode_s, deliver_s = float(cpu.get("decode", 0.0)), float(cpu.get("deliver", 0.0))
+    sets = max(1, int(fed["sets"]))
+    rx = stats["stage_ms"].get("receive_display", {})
+    lost = server_losses(stats)
+    lost["network"] = int(fed["network_dropped"])
+    lost["send"] = int(sum(fed["dropped_busy"].values()))
+    return {
+        "run": "render_pc", "kind": "render_pc", "pairs": pairs, "fps": fps,
+        "width": size[0], "height": size[1], "view_width": view[0], "view_height": view[1],
+        "net": net, "render_scale": render_scale, "decode_reduction": reduction,
+        "uniform_decode": uniform_decode, "sets_total": sets_total, "sets_displayed": shown,
+        "sets_displayed_pct": 100.0 * shown / max(1, sets_total),
+        "fronts_displayed": dual.get("handed_out"), "deadline_swaps": dual.get("deadline_swaps"),
+        "sets_skipped": dual.get("skipped_sets"), "sets_left_out": fed["sets_left_out"],
+        "ms_receive_to_display_p50": rx.get("p50"), "ms_receive_to_display_p95": rx.get("p95"),
+        "ms_receive_to_display_max": rx.get("max"),
+        "latency_ms_p95": stats["latency_ms"]["p95"], "display_fps": stats["render_fps"],
+        "cpu_ms_per_set_decode": decode_s * 1e3 / sets,
+        "cpu_ms_per_set_assemble": deliver_s * 1e3 / sets,
+        "cpu_ms_per_set_render": max(0.0, server_cpu_s - decode_s - deliver_s) * 1e3 / sets,
+        "cpu_ms_per_set_total": server_cpu_s * 1e3 / sets,
+        "server_cpu_cores": server_cpu_s / max(wall_s, 1e-9),
+        "feed_cpu_pct": fed["cpu_pct_of_core"], "feed_late_sends": fed["late_sends"],
+        "network_ms_p95": fed["network_ms_p95"], "load_1m": load_1m,
+        "others_cpu_cores": max(0.0, host_busy_s - server_cpu_s - float(fed["cpu_s"]))
+        / max(wall_s, 1e-9),
+        **_loss_fields(lost)}
+
+
 def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -434,6 +700,20 @@ def main(argv: Sequence[str]) -> int:
                              "as a host stall does (common.app.stall_injector)")
     parser.add_argument("--inject-every-s", type=float, default=2.0,
                         help="mean seconds between injected stalls (exponential, seeded)")
+    parser.add_argument("--render-pc", action="store_true",
+                        help="also measure the render server alone at studio load (a "
+                             "render_pc and a studio record per repeat)")
+    parser.add_argument("--render-scale", type=float, default=0.5,
+                        help="render PC run: the server's --render-scale (default 0.5)")
+    parser.add_argument("--decode-reduction", type=int, default=None, choices=(1, 2, 4, 8),
+                        help="render PC run: the server's --decode-reduction (default: what "
+                             "the view needs at the render scale)")
+    parser.add_argument("--uniform-decode", action="store_true",
+                        help="render PC run: decode every pair at --decode-reduction, whatever "
+                             "the view sees of it")
+    parser.add_argument("--client-stats", default=None,
+                        help="a relief client --stats JSON whose ms_capture_to_send_p95 is "
+                             "the studio sum's client figure (default: the recordings')")
     parser.add_argument("--no-replay", action="store_true", help="skip the replay run")
     parser.add_argument("--no-live", action="store_true", help="skip the live run")
     parser.add_argument("--work", default=None, help="work folder (default: next to --json)")
@@ -444,6 +724,8 @@ def main(argv: Sequence[str]) -> int:
     repeat = args.repeat or 1
     live_sizes = [parse_size(t.strip()) for t in args.live_sizes.split(",") if t.strip()]
     runs: dict[str, dict[str, Any]] = {}
+    render_pc: dict[str, dict[str, Any]] = {}
+    studio: dict[str, dict[str, Any]] = {}
     for k in range(repeat):
         tag = f" #{k + 1}" if repeat > 1 else ""
         plan = StallPlan(args.inject_stall_ms, args.inject_every_s, seed=k) \
@@ -461,15 +743,38 @@ def main(argv: Sequence[str]) -> int:
                     work, size=live_size, fps=args.fps, duration_s=duration,
                     view=args.view_size, preset=args.live_preset, workers=args.live_workers,
                     stereo_threads=args.live_stereo_threads, stalls=plan)
+        if args.render_pc:
+            rpc = run_render_pc(work, pairs=args.pairs, fps=args.fps, size=args.size,
+                                view=args.view_size, net=args.net, duration_s=duration,
+                                render_scale=args.render_scale,
+                                decode_reduction=args.decode_reduction,
+                                uniform_decode=args.uniform_decode, preset=args.record_preset)
+            rpc["record"]["repeat"] = k + 1
+            client_ms, source = client_p95(
+                rpc["recordings"], Path(args.client_stats) if args.client_stats else None)
+            studio[f"studio{tag}"] = studio_record(rpc["record"], client_ms, source,
+                                                   rpc["feed"]["network_ms_p95"])
+            render_pc[f"render_pc{tag}"] = rpc["record"]
         for run in runs.values():
             run["record"].setdefault("repeat", k + 1)
-    results = [r["record"] for r in runs.values()]
-    write_report(args.json, results, bench="e2e", targets=TARGETS)
-    if args.plot:
+    results = [r["record"] for r in runs.values()] + list(render_pc.values()) \
+        + list(studio.values())
+    write_report(args.json, results, bench="e2e",
+                 targets={**TARGETS, "render_pc": RENDER_PC_TARGET,
+                          "studio": f"client p95 + network p95 + render PC p95 <= "
+                                    f"{STUDIO_TARGET_MS:g} ms"})
+    if args.plot and runs:
         plot(Path(args.plot), runs)
-    print(format_table(results, COLUMNS))
-    print("\nwhere frames were lost (drops = their sum):")
-    print(format_table(results, LOSS_COLUMNS))
+    whole = [r["record"] for r in runs.values()]
+    if whole:
+        print(format_table(whole, COLUMNS))
+        print("\nwhere frames were lost (drops = their sum):")
+        print(format_table(whole, LOSS_COLUMNS))
+    if render_pc:
+        print(f"\nrender PC alone ({RENDER_PC_TARGET}):")
+        print(format_table(list(render_pc.values()), RENDER_PC_COLUMNS))
+        print(f"\nstudio budget (target {STUDIO_TARGET_MS:g} ms):")
+        print(format_table(list(studio.values()), STUDIO_COLUMNS))
     return 0
 
 

@@ -21,7 +21,13 @@ predicted, zig-zag mapped, split into low/high byte planes and coded losslessly.
 default (16 bit, gradient predictor, zstd level 1) was chosen by ``relief bench codec``.
 Decoders check the declared dimensions against :class:`CodecLimits` and the
 decompressed size *before* allocating, and raise :class:`~common.errors.CodecError`
-with a message saying what is malformed.
+with a message saying what is malformed. A receiver that needs less than the full
+resolution (a render server drawing its view smaller) decodes a frame at 1/2, 1/4 or 1/8
+of it (``decode_frame(..., reduction=r)``): JPEG's scaled IDCT decodes the color at that
+size directly, the silhouette is the majority of each r x r block and the height its
+highest valid code (the surface nearest the camera), all on one grid anchored at the
+crop (see :class:`DecodedFrame`), so nothing is resampled twice and no crop offset is
+rounded. The wire format is the same at every reduction.
 """
 
 from __future__ import annotations
@@ -286,9 +292,29 @@ def jpeg_size(data: bytes | memoryview) -> tuple[int, int, int]:
     raise CodecError("JPEG truncated before its frame (SOF) marker")
 
 
-def decode_color(payload: bytes | memoryview, *,
-                 limits: CodecLimits = DEFAULT_LIMITS) -> npt.NDArray[np.uint8]:
-    """Inverse of :func:`encode_color`: BGR uint8 (H, W, 3)."""
+#: OpenCV's flags for JPEG's scaled decode, by reduction factor
+_REDUCED_COLOR = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
+                  4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+REDUCTIONS = tuple(_REDUCED_COLOR)
+
+
+def _check_reduction(reduction: int) -> None:
+    if reduction not in _REDUCED_COLOR:
+        raise CodecError(f"decode reduction {reduction} not supported (use 1, 2, 4 or 8)")
+
+
+def reduced_size(width: int, height: int, reduction: int) -> tuple[int, int]:
+    """(width, height) of a ``width`` x ``height`` image decoded at 1/``reduction``: every
+    started block counts (JPEG's scaled decode rounds up the same way)."""
+    return -(-width // reduction), -(-height // reduction)
+
+
+def decode_color(payload: bytes | memoryview, *, limits: CodecLimits = DEFAULT_LIMITS,
+                 reduction: int = 1) -> npt.NDArray[np.uint8]:
+    """Inverse of :func:`encode_color`: BGR uint8 (H, W, 3); with ``reduction`` 2, 4 or 8
+    decoded at that fraction of the size by JPEG's scaled IDCT, (ceil(H / r), ceil(W / r), 3),
+    each pixel the mean color of its r x r block (cheaper than decoding whole and resizing)."""
+    _check_reduction(reduction)
     info = peek(payload, expect=KIND_COLOR, limits=limits)
     if info.coder != "jpeg":
         raise CodecError(f"color payload coder {info.coder!r} not supported (only jpeg)")
@@ -301,8 +327,9 @@ def decode_color(payload: bytes | memoryview, *,
     if (w, h) != (info.width, info.height) or comps != 3:
         raise CodecError(f"JPEG is {w}x{h} with {comps} components, header says "
                          f"{info.width}x{info.height} color")
-    img = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
-    if img is None or img.shape != (h, w, 3):
+    img = cv2.imdecode(np.frombuffer(body, np.uint8), _REDUCED_COLOR[reduction])
+    rw, rh = reduced_size(w, h, reduction)
+    if img is None or img.shape != (rh, rw, 3):
         raise CodecError(f"JPEG of {w}x{h} px is corrupt (OpenCV could not decode it)")
     return img
 
@@ -440,6 +467,38 @@ def decode_depth_codes(payload: bytes | memoryview, *,
     return _check_bits(_unpredict(r, pred), info.bits)
 
 
+def _blocks(a: npt.NDArray[Any], reduction: int) -> npt.NDArray[Any]:
+    """(h, w) -> (ceil(h / r), r, ceil(w / r), r) view of ``a``, padded with zeros (outside a
+    crop is background and invalid depth, so the padding is what the frame holds there)."""
+    h, w = a.shape
+    rw, rh = reduced_size(w, h, reduction)
+    if (rh * reduction, rw * reduction) != (h, w):
+        padded = np.zeros((rh * reduction, rw * reduction), a.dtype)
+        padded[:h, :w] = a
+        a = padded
+    return a.reshape(rh, reduction, rw, reduction)
+
+
+def reduce_mask(mask: npt.NDArray[np.bool_], reduction: int) -> npt.NDArray[np.bool_]:
+    """Silhouette (bool, H x W) at 1/``reduction``: a pixel is object where at least half of
+    its r x r block is (ceil(H / r), ceil(W / r))."""
+    _check_reduction(reduction)
+    if reduction == 1:
+        return mask
+    count = _blocks(mask.view(np.uint8), reduction).sum(axis=(1, 3), dtype=np.uint8)
+    return count >= (reduction * reduction + 1) // 2
+
+
+def reduce_depth_codes(codes: npt.NDArray[np.uint16], reduction: int) -> npt.NDArray[np.uint16]:
+    """Depth codes (uint16, H x W, 0 = invalid) at 1/``reduction``: each r x r block's highest
+    code, i.e. its valid sample nearest the camera (0 only where none is valid). A block
+    across a depth edge takes the nearer surface rather than a height between the two."""
+    _check_reduction(reduction)
+    if reduction == 1:
+        return codes
+    return _blocks(codes, reduction).max(axis=(1, 3))
+
+
 def _check_bits(q: npt.NDArray[np.uint16], bits: int) -> npt.NDArray[np.uint16]:
     top = (1 << bits) - 1
     if bits < 16 and q.size and int(q.max()) > top:
@@ -463,12 +522,28 @@ class EncodedFrame:
 @dataclass(frozen=True)
 class DecodedFrame:
     """Full-frame images rebuilt from an :class:`EncodedFrame` (outside the crop: black,
-    background, NaN)."""
+    background, NaN).
+
+    At ``reduction`` r > 1 the images are on a grid of r x r blocks of the frame, anchored
+    at the crop: pixel (i, j) covers frame pixels ``origin_px`` + r * (j, i) up to r - 1 more
+    on each axis, where ``origin_px`` = (crop x mod r, crop y mod r), and ``crop`` is in
+    grid pixels. ``frame_size`` is the full frame's (width, height) either way.
+    """
 
     bgr: npt.NDArray[np.uint8]
     mask: npt.NDArray[np.bool_]
     height01: npt.NDArray[np.float32]
     crop: tuple[int, int, int, int]
+    reduction: int = 1
+    origin_px: tuple[int, int] = (0, 0)
+    full_size: tuple[int, int] | None = None
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """(width, height) of the full frame the images come from."""
+        if self.full_size is not None:
+            return self.full_size
+        return int(self.mask.shape[1]), int(self.mask.shape[0])
 
 
 def silhouette_crop(mask: npt.NDArray[np.bool_]) -> tuple[int, int, int, int]:
@@ -498,25 +573,36 @@ def encode_frame(bgr: npt.NDArray[np.uint8], mask: npt.NDArray[np.bool_],
 
 
 def decode_frame(frame: EncodedFrame, width: int, height: int, *,
-                 limits: CodecLimits = DEFAULT_LIMITS) -> DecodedFrame:
-    """Inverse of :func:`encode_frame` into a ``width`` x ``height`` frame."""
+                 limits: CodecLimits = DEFAULT_LIMITS, reduction: int = 1) -> DecodedFrame:
+    """Inverse of :func:`encode_frame` into a ``width`` x ``height`` frame; with
+    ``reduction`` r (2, 4, 8) at 1/r of it on the grid :class:`DecodedFrame` describes."""
+    _check_reduction(reduction)
     if width > limits.max_width_px or height > limits.max_height_px:
         raise CodecError(f"frame of {width}x{height} px exceeds the limit "
                          f"{limits.max_width_px}x{limits.max_height_px}")
     x, y, w, h = frame.crop
     if x < 0 or y < 0 or w < 0 or h < 0 or x + w > width or y + h > height:
         raise CodecError(f"crop {frame.crop} does not fit a {width}x{height} frame")
-    parts = {"color": decode_color(frame.color, limits=limits),
-             "mask": decode_mask(frame.mask, limits=limits),
-             "depth": decode_depth(frame.depth, limits=limits)}
-    for name, img in parts.items():
+    mask = decode_mask(frame.mask, limits=limits)
+    codes = decode_depth_codes(frame.depth, limits=limits)
+    bits = peek(frame.depth, expect=KIND_DEPTH, limits=limits).bits
+    for name, img in (("mask", mask), ("depth", codes)):
         if img.shape[:2] != (h, w):
             raise CodecError(f"{name} payload is {img.shape[1]}x{img.shape[0]} px, crop is "
                              f"{w}x{h}")
-    bgr = np.zeros((height, width, 3), np.uint8)
-    mask = np.zeros((height, width), bool)
-    depth = np.full((height, width), np.nan, np.float32)
-    bgr[y:y + h, x:x + w] = parts["color"]
-    mask[y:y + h, x:x + w] = parts["mask"]
-    depth[y:y + h, x:x + w] = parts["depth"]
-    return DecodedFrame(bgr, mask, depth, frame.crop)
+    r = reduction
+    ox, oy = x % r, y % r
+    fw, fh = reduced_size(width - ox, height - oy, r)
+    cx, cy = x // r, y // r
+    cw, ch = reduced_size(w, h, r)
+    info = peek(frame.color, expect=KIND_COLOR, limits=limits)
+    if (info.width, info.height) != (w, h):
+        raise CodecError(f"color payload is {info.width}x{info.height} px, crop is {w}x{h}")
+    bgr = np.zeros((fh, fw, 3), np.uint8)
+    full_mask = np.zeros((fh, fw), bool)
+    depth = np.full((fh, fw), np.nan, np.float32)
+    bgr[cy:cy + ch, cx:cx + cw] = decode_color(frame.color, limits=limits, reduction=r)
+    full_mask[cy:cy + ch, cx:cx + cw] = reduce_mask(mask, r)
+    depth[cy:cy + ch, cx:cx + cw] = dequantise_height(reduce_depth_codes(codes, r), bits)
+    return DecodedFrame(bgr, full_mask, depth, (cx, cy, cw, ch), reduction=r,
+                        origin_px=(ox, oy), full_size=(width, height))
