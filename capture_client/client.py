@@ -25,6 +25,7 @@ from capture_client.pipeline import (
     check_camera_frame,
     make_runner,
 )
+from capture_client.recording_branch import RecordingBranch
 from capture_client.sender import SenderConfig, ZmqFrameSender
 from capture_client.sources import FrameSource, SourceConfig, SourceUri, open_source
 from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig, SyntheticSource
@@ -40,7 +41,7 @@ from common.errors import ConfigError, SourceEnded
 from common.geometry import StereoRig
 from common.protocol import wire
 from common.protocol.security import SecurityConfig
-from common.scene import PairConfig, SceneConfig
+from common.scene import PairConfig, SceneConfig, check_live_trigger
 
 log = logging.getLogger("capture_client.main")   # its log lines read as before the split
 
@@ -96,19 +97,21 @@ class CaptureClient:
         if scene.trigger.mode == "software" and not opts.local_clock:
             self.listener = TriggerTickListener(scene.server.trigger_address)
         self.sender = ZmqFrameSender(SenderConfig(
-            server=opts.server, security=SecurityConfig.from_scene(scene), key_name=face)) \
-            if opts.server else None
+            server=opts.server, security=SecurityConfig.from_scene(scene), key_name=face),
+            on_rejected=lambda _exc: self.stop()) if opts.server else None
+        if self.sender is not None and self.listener is None:
+            check_live_trigger(scene, face)   # a studio of synthetic pairs needs the ticks
         cfg = PipelineConfig(preset=opts.preset, workers=opts.workers,
                              stereo_threads=opts.stereo_threads)
         self.runner = make_runner(self.rig, cfg, self._send)
         self.client_id = f"{socket.gethostname()}-{face}-{uuid.uuid4().hex[:6]}"
         self._stop = asyncio.Event()
-        self._recorder: Any = None
+        self._recorder: RecordingBranch | None = None
         self.frames_sent = 0
         self.capture: StereoCapture | None = None
 
     async def _send(self, out: ProcessedPair) -> None:
-        if self._recorder is not None:
+        if self._recorder is not None:   # a side branch: a failing recording never raises
             self._recorder.write(out.packet.serialize())
         if self.sender is not None and await self.sender.send(out.packet):
             self.frames_sent += 1
@@ -129,6 +132,8 @@ class CaptureClient:
             "frames_sent": self.frames_sent,
             "send_dropped": self.sender.stats.dropped_busy if self.sender else 0,
             "bytes_sent": self.sender.stats.bytes_sent if self.sender else 0}
+        if self._recorder is not None:
+            c.update(self._recorder.counters())
         for k, v in r.stage_ms.items():
             c[f"ms_{k}"] = round(v, 3)
         # the rig's vertical misalignment the matchers compensate (0 while aligned)
@@ -176,13 +181,14 @@ class CaptureClient:
         watchdog = WatchdogConfig.for_fps(self.scene.frames.fps)
         self.capture = StereoCapture(left, right, pairer, gate=gate, watchdog=watchdog,
                                      trigger_alive=self._ticks_alive(watchdog)
-                                     if ticks is not None else None)
+                                     if self.listener is not None else None)
         if self.sender is not None:
             self.sender.start()
         if self.opts.record is not None:
-            from common.protocol.recording import RecordingWriter
-            self._recorder = RecordingWriter(self.opts.record, scene=self.scene.name,
-                                             pairs=[self.pair.face], overwrite=True)
+            # with no stream beside it, a failed recording leaves nothing to do: stop
+            self._recorder = RecordingBranch(
+                self.opts.record, scene=self.scene.name, pair=self.pair.face,
+                on_failed=(lambda _exc: self.stop()) if self.sender is None else None)
         hello = wire.ClientHello(pair=self.pair.face, client_id=self.client_id,
                                  calibration_id=self.rig.calibration_id,
                                  width=self.rig.left.width, height=self.rig.left.height,
@@ -190,9 +196,10 @@ class CaptureClient:
         if self.sender is not None:
             await self.sender.send_when_connected(hello.serialize())
         # first-call costs (compiled kernels, buffers) before the cameras run, not as drops
-        t_warm = time.perf_counter()
-        await self.runner.warm_up()
-        log.info("pipeline warmed up in %.0f ms", (time.perf_counter() - t_warm) * 1e3)
+        if not self._stop.is_set():   # (already refused by the server: nothing to warm up)
+            t_warm = time.perf_counter()
+            await self.runner.warm_up()
+            log.info("pipeline warmed up in %.0f ms", (time.perf_counter() - t_warm) * 1e3)
         reporter = asyncio.create_task(self._report(hello))
         log.info("client '%s' streaming to %s (range %d..%d px, preset %s)", self.pair.face,
                  self.opts.server or "nowhere (recording only)", self.runner.processors[0].dmin,
@@ -247,4 +254,8 @@ class CaptureClient:
         out = {"pair": self.pair.face, "client_id": self.client_id, **self.counters(),
                "sync": asdict(self.capture.stats.sync),
                "cameras": {side: asdict(h) for side, h in health.items()}}
+        if self._recorder is not None:
+            out.update(self._recorder.summary())
+            if self._recorder.error is not None and self.sender is None:
+                raise self._recorder.error   # recording only: the run failed
         return out

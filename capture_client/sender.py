@@ -55,9 +55,10 @@ class HandshakeWatch:
 
     Fed the monitor's events (:meth:`event`) and a clock (:meth:`tick`), it logs one line
     per change of state (``connected to EP as 'front' (accepted)``, ``lost the connection
-    to EP``, ``connected to EP again``) and, while no server answers, one line every
-    ``wait_log_s`` seconds. A definite refusal calls ``on_rejected`` once with a
-    :class:`ClientRejected` (``rejection``): the server's ZAP handler refused the key
+    to EP``, ``connected to EP again``) and, while no server answers, one line
+    ``first_log_s`` seconds after the start (or the loss), then every ``wait_log_s``. A
+    definite refusal calls ``on_rejected`` once with a :class:`ClientRejected`
+    (``rejection``): the server's ZAP handler refused the key
     (EVENT_HANDSHAKE_FAILED_AUTH), the security mechanisms differ (plain against CURVE),
     or ``failures_to_reject`` CURVE handshakes in a row failed without detail (what a
     server key that is not the server's gives: the server cannot open the client's hello).
@@ -65,13 +66,15 @@ class HandshakeWatch:
 
     def __init__(self, endpoint: str, security: SecurityConfig, key_name: str, *,
                  on_rejected: Callable[[ClientRejected], None] | None = None,
-                 wait_log_s: float = 5.0, failures_to_reject: int = 3,
+                 wait_log_s: float = 5.0, first_log_s: float = 2.0,
+                 failures_to_reject: int = 3,
                  who: str | None = None, plain_hint: str | None = None) -> None:
         self.endpoint = endpoint
         self.security = security
         self.key_name = key_name
         self.on_rejected = on_rejected
         self.wait_log_s = wait_log_s
+        self.first_log_s = first_log_s
         self.failures_to_reject = failures_to_reject
         self.who = who or f"'{key_name}'"
         self.plain_hint = plain_hint or ("set keys_dir in the scene's [server] to the folder "
@@ -82,7 +85,7 @@ class HandshakeWatch:
         self.rejection: ClientRejected | None = None
         self._failures = 0               # consecutive handshakes failed without detail
         self._waiting_since: float | None = time.monotonic()
-        self._next_wait_log = self._waiting_since + wait_log_s
+        self._next_wait_log = self._waiting_since + first_log_s
         self._lost = False
 
     # ---- the key files each message names ---------------------------------------------
@@ -128,7 +131,7 @@ class HandshakeWatch:
                 self.accepted = False
                 self._lost = True
                 self._waiting_since = now
-                self._next_wait_log = now + self.wait_log_s
+                self._next_wait_log = now + self.first_log_s
                 log.warning("lost the connection to %s (server stopped or unreachable); "
                             "waiting for it to come back, frames are dropped meanwhile",
                             self.endpoint)
@@ -302,8 +305,13 @@ class ZmqFrameSender:
         if self._sock is None:
             self.start()
         assert self._sock is not None
-        if await self._sock.poll(int(timeout_s * 1000), zmq.POLLOUT):
-            return await self.send_parts(parts)
+        deadline = time.monotonic() + timeout_s
+        while self.rejection is None:   # a refused client need not wait the whole timeout
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            if await self._sock.poll(int(min(left, 0.1) * 1000) + 1, zmq.POLLOUT):
+                return await self.send_parts(parts)
         return False
 
     async def send(self, packet: wire.FramePacket) -> bool:

@@ -347,3 +347,24 @@ def load_scene(path: str | Path) -> SceneConfig:
 def default_scene_path() -> Path:
     """The scene `relief synth` / `relief demo` use when none is given (4 synthetic pairs)."""
     return Path(__file__).resolve().parent / "scenes" / "four_pairs.toml"
+
+
+def check_live_trigger(scene: SceneConfig, face: str) -> None:
+    """Before pair ``face`` streams live: refuse a trigger mode its cameras cannot share.
+
+    Synthetic cameras have no trigger line: without the server's ticks (``mode =
+    "software"``) each synthetic client numbers its frames from its own start, so in a
+    scene of several pairs no two pairs' numbers meet and the server can hardly ever
+    assemble a frame set. Recording alone (``relief record``) and one-pair scenes are fine."""
+    pair = scene.pair(face)
+    synthetic = all(uri.startswith("synthetic:") for uri in (pair.left, pair.right))
+    if scene.trigger.mode == "software" or not synthetic or len(scene.pairs) < 2:
+        return
+    raise ConfigError(f"mode = \"{scene.trigger.mode}\" with synthetic cameras in a scene of "
+                      f"{len(scene.pairs)} pairs cannot work live: each synthetic client "
+                      f"numbers its frames from its own start, so the pairs' frames never "
+                      f"form a set on the server",
+                      file=str(scene.source_path) if scene.source_path else None,
+                      key="trigger.mode",
+                      hint="set mode = \"software\" (the server's trigger ticks number every "
+                           "pair's frames) to rehearse with synthetic sources")

@@ -127,17 +127,20 @@ class TriggerTickListener:
     minimum filter), so the mapping errs late by only the network's minimum latency.
     ``index_for(local_ns, slop_ns)`` is the pairer's tick lookup. Malformed ticks are counted
     (``rejected``) and logged, never fatal. While no tick arrives (the server is down, not
-    reachable, or runs without its trigger) it says so every ``silence_log_s`` seconds, naming
-    the endpoint, and once when ticks come back: frames missing then are not a camera fault.
+    reachable, or runs without its trigger) it says so after ``first_log_s`` and then every
+    ``silence_log_s`` seconds, naming the endpoint, and once when ticks come back: frames
+    missing then are not a camera fault.
     """
 
     #: ticks kept for ``wait_after``: a camera driver's ring of frame buffers
     RING: ClassVar[int] = 8
 
     def __init__(self, endpoint: str, *, window: int = 64,
-                 context: zmq.Context | None = None, silence_log_s: float = 5.0) -> None:
+                 context: zmq.Context | None = None, silence_log_s: float = 5.0,
+                 first_log_s: float = 2.0) -> None:
         self.endpoint = endpoint
         self.silence_log_s = silence_log_s
+        self.first_log_s = first_log_s
         self._silent_logged = False
         self._context = context or zmq.Context.instance()
         self._timeline = TickTimeline()
@@ -185,7 +188,7 @@ class TriggerTickListener:
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)
         quiet_since = time.monotonic()
-        next_log = quiet_since + self.silence_log_s
+        next_log = quiet_since + self.first_log_s
         try:
             while not self._stop.is_set():
                 if not poller.poll(50):
@@ -203,7 +206,7 @@ class TriggerTickListener:
                     log.info("trigger ticks from %s again after %.1f s", self.endpoint,
                              now - quiet_since)
                 quiet_since = now
-                next_log = now + self.silence_log_s
+                next_log = now + self.first_log_s
                 while True:
                     try:
                         parts = sock.recv_multipart(zmq.NOBLOCK)
