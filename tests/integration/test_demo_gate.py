@@ -48,8 +48,23 @@ def test_demo_saves_and_counts_only_from_the_start_gate(tmp_path: Path) -> None:
     # the losses are by place and drops is their sum; frames outside the run are apart
     assert list(summary["losses"]) == list(PLACES)
     assert summary["drops"] == sum(summary["losses"].values())
-    for p in server["pairs"].values():
-        assert p["received"] == p["before_start"] + p["after_end"] + p["displayed"] + p["drops"]
+    # each pair's frames, counted where they happened (the server's own split of what it
+    # received adds up by construction, so its parts are checked against other counters):
+    # every frame the server did not show has a named place (none is 'other' on a clean
+    # loopback run); the dual buffer saw the same frames before the start and showed the
+    # same ones; each frame set displayed shows each pair's new frame or keeps its last
+    # (stale); the server received no more than the client process says it sent
+    sets = server["frame_sets_displayed"]
+    assert sets >= 12
+    for face, p in server["pairs"].items():
+        buffered = server["dual_buffer"]["pairs"][face]
+        assert p["dropped_other"] == 0, (face, p)
+        assert p["displayed"] == buffered["shown"], (face, p, buffered)
+        assert p["before_start"] == buffered["dropped_before_start"], (face, p, buffered)
+        assert p["displayed"] + p["stale_swaps"] == sets, (face, p, sets)
+        assert p["received"] >= buffered["received"] >= p["before_start"] + p["displayed"]
+        sent = json.loads((out / "clients" / f"{face}.json").read_text())["frames_sent"]
+        assert p["received"] <= sent, (face, p["received"], sent)
 
 
 def test_the_object_check_tells_a_plate_from_a_person(tmp_path: Path) -> None:

@@ -163,6 +163,8 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("L6", "losses", _STATS, "upstream gaps one short",
            "s.run_last_trigger - s.run_first_trigger + 1 - s.run_received",
            "s.run_last_trigger - s.run_first_trigger - s.run_received"),
+    Mutant("L7", "losses", _STATS, "frames before the start gate not counted as such",
+           "                s.before_start += 1\n", "                pass\n"),
     # ---- relief renderer
     Mutant("R1", "render", _REN, "the renderer no longer carves with every face",
            "        if not self.config.march_all_faces:\n", "        if True:\n"),
