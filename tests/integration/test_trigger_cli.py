@@ -82,7 +82,9 @@ def test_a_client_keeps_up_with_the_ticks_alone(tmp_path: Path) -> None:
         for side in ("left", "right"):
             assert s["sync"][f"{side}_frames"] + s[f"camera_dropped_{side}"] == 20, s
         assert client_losses(s)["camera"] == 20 - s["sync_pairs"], s
-        assert s["sync_pairs"] >= 12 and s["processed"] >= 8, s
+        # measured: 20 pairs formed, 18 processed (the sync gate holds the first ones until
+        # sync holds), at a load of 8 on 2 cores with a fresh cache; 2 pairs of margin each
+        assert s["sync_pairs"] >= 18 and s["processed"] >= 16, s
         assert s["stereo_row_shift_px"] == 0.0, s                  # an aligned rig
         assert s["processed"] + s["dropped_busy"] + s["dropped_stale"] == s["pairs_in"], s
         assert s["sent"] == 0 and s["send_dropped"] >= s["processed"], s   # nobody to send to
