@@ -1,15 +1,18 @@
 """``relief demo``: the whole system on one machine, no hardware, one command.
 
 Starts the render server, the network simulator (``--net``) and one real capture-client
-process per synthetic camera pair; each client renders the ground-truth walker through its
-two cameras, rectifies, mattes, matches and streams; the server assembles frame sets and
-renders the novel view on a scripted orbit — in a window when a display exists, otherwise
-headless into ``--out`` (PNG frames, a video and ``stats.json``). Nothing is saved or
-counted before every pair has delivered its first frame (the server's start gate). It stops
-after ``--frames`` displayed frame sets (or ``--duration`` seconds) and says how it went:
-frame sets, every lost frame by the place it was lost (``common.losses``; ``drops`` is their
-sum), latency, how many saved frames show no object, the exit status of every process, and
-where the video and the stats are. It fails (status 1) when a process did not exit 0.
+process per synthetic camera pair; each client renders the walker in one of the studio's
+looks (``--look``, default plain tee, jeans, skin and short hair under soft light, through
+the DV camera model) through its two cameras, rectifies, mattes, matches and streams; the
+server assembles frame sets and renders the novel view on a scripted orbit — in a window
+when a display exists, otherwise headless into ``--out`` (PNG frames, a video and
+``stats.json``). Nothing is saved or counted before every pair has delivered its first
+frame (the server's start gate). It stops after ``--frames`` displayed frame sets (or
+``--duration`` seconds) and says how it went: frame sets, every lost frame by the place it
+was lost (``common.losses``; ``drops`` is their sum), latency, how many saved frames show
+no object, the exit status of every process, where the video and the stats are, and last
+what the view showed and how to steer it (the window's title names the look, its HUD the
+controls). It fails (status 1) when a process did not exit 0.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 from collections.abc import Sequence
@@ -35,7 +39,23 @@ from common.losses import (
     server_losses,
     total,
 )
-from common.scene import PairConfig
+from common.scene import PairConfig, SceneConfig, load_scene
+from common.synthetic.looks import LOOKS
+
+#: the look a first run shows: plain fabric, skin and hair, as people come to a studio
+DEMO_LOOK = "tee_jeans"
+STEERING = ("in the window: left/right arrows (or a USB wheel) orbit, up/down raise, "
+            "PgUp/PgDn zoom, R resets, H hides the HUD")
+
+
+def dress(scene_path: Path, look: str) -> SceneConfig:
+    """The run scene with every synthetic camera in ``look``, named for the window title."""
+    text = re.sub(r'"(synthetic://[a-z]+/(?:left|right))"', rf'"\1?look={look}"',
+                  scene_path.read_text())
+    text = re.sub(r'^name = ".*"$', f'name = "demo: the walker in {look}"', text, count=1,
+                  flags=re.M)
+    scene_path.write_text(text)
+    return load_scene(scene_path)
 
 
 def main(argv: Sequence[str]) -> int:
@@ -55,6 +75,9 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--loop-frames", type=int, default=30,
                         help="frames in each client's rendered walking loop (default 30)")
     parser.add_argument("--preset", default="fast", help="stereo preset of the clients")
+    parser.add_argument("--look", choices=list(LOOKS), default=DEMO_LOOK,
+                        help=f"what the walker wears (common.synthetic.looks; default "
+                             f"{DEMO_LOOK}: {LOOKS[DEMO_LOOK].description})")
     parser.add_argument("--timeout", type=float, default=600.0,
                         help="give up after this many seconds (default 600)")
     args = parser.parse_args(list(argv))
@@ -73,6 +96,7 @@ def main(argv: Sequence[str]) -> int:
     scene = write_run_scene(scene_path, pairs=args.pairs, fps=args.fps, size=size,
                             server_port=server_port, trigger_port=trigger_port,
                             catch_up_ms=max(100.0, 3000.0 / args.fps))
+    scene = dress(scene_path, args.look)
     group = ProcessGroup(out / "logs")
     server_args = ["server", "--scene", str(scene_path), "--out", str(out / "server"),
                    "--frames", str(args.frames), "--size", f"{view[0]}x{view[1]}",
@@ -139,6 +163,12 @@ def main(argv: Sequence[str]) -> int:
         print(f"relief demo: no frame of pair(s) {', '.join(missing)} was displayed",
               file=sys.stderr)
         return 1
+    print(f"relief demo: you saw a person walking in the box ({LOOKS[args.look].description})"
+          f", captured by {len(scene.pairs)} stereo pairs and rendered from a virtual camera "
+          f"orbiting it; "
+          + ("headless, the orbit was scripted: run without --headless on a display to "
+             "steer (" + STEERING.removeprefix("in the window: ") + ")" if headless
+             else STEERING), flush=True)
     return 0
 
 

@@ -15,6 +15,9 @@ import moderngl
 import numpy as np
 from numpy.typing import NDArray
 
+#: the last HUD line: how to steer the view (render_server.input: keyboard, mouse, wheel)
+STEER_HINT = "arrows/wheel orbit  PgUp/PgDn zoom  R reset  H hide"
+
 
 @dataclass(frozen=True)
 class HudState:
@@ -29,10 +32,13 @@ class HudState:
     extra: tuple[str, ...] = ()
     #: pairs that have not delivered a first frame yet (the server's start gate)
     waiting_for: tuple[str, ...] = ()
+    #: the last line (empty: none)
+    hint: str = STEER_HINT
 
     def lines(self) -> list[str]:
+        tail = [self.hint] if self.hint else []
         if self.waiting_for:
-            return [f"waiting for {', '.join(self.waiting_for)} ...", *self.extra]
+            return [f"waiting for {', '.join(self.waiting_for)} ...", *self.extra, *tail]
         head = f"{self.fps:5.1f} fps  sync {self.sync}"
         if self.trigger_index is not None:
             head += f"  #{self.trigger_index}"
@@ -43,7 +49,7 @@ class HudState:
             flag = "  STALE" if pair in self.stale else ""
             out.append(f"{pair:<6} {lat_s}  drops {self.drops.get(pair, 0)}{flag}")
         out.extend(self.extra)
-        return out
+        return out + tail
 
 
 def draw_hud_rgba(lines: list[str], scale: float = 0.45) -> NDArray[np.uint8]:
