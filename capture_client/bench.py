@@ -12,7 +12,11 @@ what is streamed: each packet is parsed and decoded as the server does, its reli
 back into disparity through the rig, and scored against the exact ground truth of the
 same instant (common.synthetic.groundtruth.stereo_sample; bad-1/2 with a missing estimate counted as
 bad, MAE over the estimates, missing %). ``bad2_pre_encode`` scores the disparity just
-before encoding, so the codec's share is visible. Records follow DESIGN.md "Bench JSON"
+before encoding, so the codec's share is visible. Then the client PC as the studio runs it:
+``paced_s`` seconds of frames handed over at the camera rate (``fps``) the way ``relief
+client`` gets them (a frame that finds every worker busy is dropped), with the share of
+pairs processed and the client's own ``ms_capture_to_send_p50`` / ``_p95`` / ``_max``
+counters of that pass beside the stage times. Records follow DESIGN.md "Bench JSON"
 (client); rows for 720x576 and 256x256 by default.
 """
 
@@ -44,6 +48,10 @@ SIZES_DEFAULT = ((720, 576), (256, 256))
 STAGES = ("rectify", "matte", "stereo", "postprocess", "relief", "encode")
 #: the DESIGN.md client target (frames per second at one pair)
 TARGET_FPS = 25.0
+#: the client PC's target at the camera rate (issue 20): share of pairs processed (%) and
+#: capture -> send p95 (ms)
+TARGET_PROCESSED_PCT = 98.0
+TARGET_CAPTURE_TO_SEND_P95_MS = 70.0
 
 F32 = NDArray[np.float32]
 
@@ -60,6 +68,9 @@ class ClientBenchConfig:
     workers: int = 2
     stereo_threads: int = 1
     cache_dir: Path | None = None
+    #: seconds of frames handed over at the camera rate ``fps`` after the throughput run
+    paced_s: float = 4.0
+    fps: float = TARGET_FPS
 
 
 @dataclass(frozen=True)
@@ -129,8 +140,10 @@ def score(disparity: F32, truth: Truth) -> dict[str, float]:
 
 async def _stream(cfg: PipelineConfig, rig: StereoRig,
                   frames: list[tuple[NDArray[np.uint8], NDArray[np.uint8]]], repeat: int,
-                  progress: bool) -> dict[str, Any]:
-    """Warm the workers up, then stream ``repeat`` passes of ``frames`` through them."""
+                  progress: bool, paced_s: float = 0.0, fps: float = TARGET_FPS
+                  ) -> dict[str, Any]:
+    """Warm the workers up, then stream ``repeat`` passes of ``frames`` through them as
+    fast as a worker comes free, then ``paced_s`` seconds of them at ``fps``."""
     from tqdm import tqdm
     sent: dict[int, tuple[float, ProcessedPair, bytes]] = {}
     submitted: dict[int, float] = {}
@@ -164,13 +177,38 @@ async def _stream(cfg: PipelineConfig, rig: StereoRig,
         await runner.drain()
         wall_s = time.perf_counter() - t0
         cpu_s = time.process_time() - cpu0
+        timed = False
+        paced = await _paced(runner, frames, base + repeat * len(frames), paced_s, fps) \
+            if paced_s > 0 else {}
     finally:
         bar.close()
         runner.close()
     stats = runner.stats
     lost = stats.dropped_busy + stats.dropped_stale + stats.errors
     return {"sent": sent, "submitted": submitted, "wall_s": wall_s, "cpu_s": cpu_s,
-            "base": base, "lost": lost, "errors": stats.errors}
+            "base": base, "lost": lost, "errors": stats.errors, "paced": paced}
+
+
+async def _paced(runner: Any, frames: list[tuple[NDArray[np.uint8], NDArray[np.uint8]]],
+                 first: int, seconds: float, fps: float) -> dict[str, Any]:
+    """Frames handed over at ``fps`` as a camera delivers them (``submit``: dropped when every
+    worker is busy), capture instant = hand-over; the share processed and the runner's
+    capture -> send counters over this pass only."""
+    stats = runner.stats
+    stats.capture_to_send_ms.clear()
+    pairs0, done0 = stats.pairs_in, stats.processed
+    n = max(1, int(round(seconds * fps)))
+    t0 = time.perf_counter()
+    for k in range(n):
+        delay = t0 + k / fps - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        left, right = frames[k % len(frames)]
+        runner.submit(left, right, first + k, time.time_ns())
+    await runner.drain()
+    pairs, done = stats.pairs_in - pairs0, stats.processed - done0
+    return {"paced_fps": fps, "paced_pairs_in": pairs, "paced_processed": done,
+            "pairs_processed_pct": 100.0 * done / max(1, pairs), **stats.latency_counters()}
 
 
 def run_row(scene: SceneConfig, cfg: ClientBenchConfig, *, progress: bool = True
@@ -183,7 +221,7 @@ def run_row(scene: SceneConfig, cfg: ClientBenchConfig, *, progress: bool = True
                           stereo_threads=cfg.stereo_threads)
     frames = raw_frames(scene, cfg)
     gt = truths(scene, cfg)
-    run = asyncio.run(_stream(pipe, rig, frames, cfg.repeat, progress))
+    run = asyncio.run(_stream(pipe, rig, frames, cfg.repeat, progress, cfg.paced_s, cfg.fps))
     sent: dict[int, tuple[float, ProcessedPair, bytes]] = run["sent"]
     if not sent:
         raise ReliefError("relief bench client: no frame came out of the client chain "
@@ -224,7 +262,12 @@ def run_row(scene: SceneConfig, cfg: ClientBenchConfig, *, progress: bool = True
         "bad2_pre_encode": float(np.mean([s["bad2"] for s in pre])) if pre else None,
         "scored_on": "decoded packet",
         "meets_target": bool(n / run["wall_s"] >= TARGET_FPS),
+        **run["paced"],
     }
+    if run["paced"]:
+        rec["meets_client_pc_target"] = bool(
+            rec["pairs_processed_pct"] >= TARGET_PROCESSED_PCT
+            and 0 <= rec["ms_capture_to_send_p95"] <= TARGET_CAPTURE_TO_SEND_P95_MS)
     return rec
 
 
@@ -259,7 +302,9 @@ def plot(records: list[dict[str, Any]], path: str) -> None:
 COLUMNS = ("width", "height", "preset", "workers", "fps", "cpu_ms_per_frame",
            "fps_cpu_bound_2cores", "ms_rectify",
            "ms_matte", "ms_stereo", "ms_postprocess", "ms_relief", "ms_encode", "ms_total",
-           "latency_ms_p95", "bad2", "bad2_pre_encode", "mae_px", "missing_pct")
+           "latency_ms_p95", "pairs_processed_pct", "ms_capture_to_send_p50",
+           "ms_capture_to_send_p95", "ms_capture_to_send_max", "bad2", "bad2_pre_encode",
+           "mae_px", "missing_pct")
 
 
 def main(argv: Sequence[str]) -> int:
@@ -277,6 +322,11 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--stereo-threads", type=int, default=PipelineConfig.stereo_threads)
     ap.add_argument("--cache-dir", default=None,
                     help="where rendered camera loops are cached (default: none)")
+    ap.add_argument("--paced-seconds", type=float, default=4.0,
+                    help="then this long at the camera rate, as relief client gets frames "
+                         "(share processed, capture -> send p50/p95/max; 0: skip)")
+    ap.add_argument("--fps", type=float, default=TARGET_FPS,
+                    help="camera rate of the paced run (default 25)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(list(argv))
     scene = load_scene(args.scene)
@@ -286,6 +336,7 @@ def main(argv: Sequence[str]) -> int:
         frames=args.frames if args.frames is not None else (8 if args.quick else 25),
         repeat=args.repeat if args.repeat is not None else (1 if args.quick else 2),
         workers=max(1, args.workers), stereo_threads=max(1, args.stereo_threads),
+        paced_s=max(0.0, args.paced_seconds), fps=args.fps,
         cache_dir=Path(args.cache_dir) if args.cache_dir else None)
     records = [run_row(scene, replace(base, size=size), progress=not args.no_progress)
                for size in (args.size or SIZES_DEFAULT)]

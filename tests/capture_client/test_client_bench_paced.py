@@ -1,0 +1,26 @@
+"""``relief bench client``'s client-PC pass: frames handed over at the camera rate, the share
+processed and the client's own capture -> send counters of that pass."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from capture_client import bench
+from common.app.cli import main as relief_main
+
+
+def test_paced_pass_reports_share_processed_and_capture_to_send(tmp_path: Path) -> None:
+    out = tmp_path / "client.json"
+    assert relief_main(["bench", "client", "--json", str(out), "--size", "192x160",
+                        "--frames", "3", "--repeat", "1", "--no-progress",
+                        "--paced-seconds", "1", "--fps", "20"]) == 0
+    (rec,) = json.loads(out.read_text())["results"]
+    # 20 frames at 20 fps, each ~10 ms of work on two workers: none is dropped
+    assert rec["paced_fps"] == 20.0 and rec["paced_pairs_in"] == 20
+    assert rec["paced_processed"] == 20 and rec["pairs_processed_pct"] == 100.0
+    p50, p95, top = (rec[f"ms_capture_to_send_{q}"] for q in ("p50", "p95", "max"))
+    # from the hand-over to the send: at least the chain's own stage time, never a frame
+    # period and more behind at this load
+    assert 0.5 * rec["ms_total"] <= p50 <= p95 <= top < rec["ms_total"] + 1e3 / 20 + 100
+    assert rec["meets_client_pc_target"] == (p95 <= bench.TARGET_CAPTURE_TO_SEND_P95_MS)
