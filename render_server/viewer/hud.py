@@ -15,8 +15,10 @@ import moderngl
 import numpy as np
 from numpy.typing import NDArray
 
-#: the last HUD line: how to steer the view (render_server.input: keyboard, mouse, wheel)
+#: the last HUD line: how to steer the view (render_server.input: keyboard, mouse, wheel),
+#: shown on views at least HINT_MIN_WIDTH_PX wide (it is ~320 px: the HUD keeps to a corner)
 STEER_HINT = "arrows/wheel orbit  PgUp/PgDn zoom  R reset  H hide"
+HINT_MIN_WIDTH_PX = 640
 
 
 @dataclass(frozen=True)
@@ -35,8 +37,8 @@ class HudState:
     #: the last line (empty: none)
     hint: str = STEER_HINT
 
-    def lines(self) -> list[str]:
-        tail = [self.hint] if self.hint else []
+    def lines(self, *, with_hint: bool = True) -> list[str]:
+        tail = [self.hint] if self.hint and with_hint else []
         if self.waiting_for:
             return [f"waiting for {', '.join(self.waiting_for)} ...", *self.extra, *tail]
         head = f"{self.fps:5.1f} fps  sync {self.sync}"
@@ -81,7 +83,7 @@ class HudOverlay:
         self.uploads = 0
 
     def draw(self, state: HudState, width: int, height: int) -> None:
-        lines = state.lines()
+        lines = state.lines(with_hint=width >= HINT_MIN_WIDTH_PX)
         if lines != self._text:
             img = draw_hud_rgba(lines)
             if self._tex is not None:

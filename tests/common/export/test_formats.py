@@ -5,6 +5,7 @@ library (with its protobuf decoder) the MCAP, ffprobe / ffmpeg the mkv."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -280,3 +281,45 @@ def test_mkv_color_tags_follow_the_frame_size() -> None:
     assert color_tags(720, 480)["color_primaries"] == "smpte170m"
     assert color_tags(1920, 1080) == {"colorspace": "bt709", "color_primaries": "bt709",
                                       "color_trc": "bt709", "color_range": "tv"}
+
+
+#: the Khronos glTF validator's npm package (pinned)
+GLTF_VALIDATOR = "gltf-validator@2.0.0-dev.3.10"
+_VALIDATE_JS = """
+const v = require("gltf-validator"); const fs = require("fs");
+(async () => { const out = [];
+  for (const f of process.argv.slice(1)) {
+    const r = await v.validateBytes(new Uint8Array(fs.readFileSync(f)));
+    out.push({file: f, errors: r.issues.numErrors, warnings: r.issues.numWarnings,
+              messages: r.issues.messages.filter((m) => m.severity <= 1)});
+  }
+  console.log(JSON.stringify(out)); })();
+"""
+
+
+@pytest.mark.slow
+def test_glb_passes_the_khronos_validator(small_take: Any, tmp_path: Path,
+                                          request: pytest.FixtureRequest) -> None:
+    """Every GLB of the take: 0 errors and 0 warnings from the Khronos glTF validator (npm;
+    installed once into pytest's cache, skipped with a reason without node / npm)."""
+    cache = Path(request.config.cache.mkdir("npm-gltf-validator"))
+    if shutil.which("node") is None or shutil.which("npm") is None:
+        pytest.skip(f"node and npm are not installed: cannot run {GLTF_VALIDATOR}")
+    if not (cache / "node_modules" / "gltf-validator" / "package.json").is_file():
+        try:   # offline: fail fast rather than retry for minutes
+            done = subprocess.run(["npm", "install", "--no-audit", "--no-fund", "--no-save",
+                                   "--fetch-retries=1", "--fetch-timeout=20000", "--prefix",
+                                   str(cache), GLTF_VALIDATOR], capture_output=True,
+                                  text=True, timeout=90, check=False)
+        except subprocess.TimeoutExpired:
+            done = None
+        if done is None or done.returncode != 0:
+            pytest.skip(f"the npm registry is not reachable: cannot install {GLTF_VALIDATOR}")
+    _export(small_take, "glb", tmp_path)
+    files = sorted(tmp_path.glob("frame_*.glb"))
+    result = subprocess.run(["node", "-e", _VALIDATE_JS, *map(str, files)],
+                            capture_output=True, text=True, timeout=60, check=True,
+                            env={**os.environ, "NODE_PATH": str(cache / "node_modules")})
+    reports = json.loads(result.stdout)
+    assert len(reports) == FRAMES
+    assert all(r["errors"] == 0 and r["warnings"] == 0 for r in reports), reports
