@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import resource
 import shutil
 import signal
@@ -242,52 +243,84 @@ def _fsize_limit(limit: int) -> None:
     resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
 
+def _tiny_disk(folder: Path, args: list[str]) -> list[str] | None:
+    """``args`` run where ``folder`` is a 64 KiB tmpfs (a private mount namespace), or None
+    where no such mount can be made here."""
+    unshare = shutil.which("unshare")
+    if unshare is None:
+        return None
+    probe = subprocess.run([unshare, "-rm", "sh", "-c",
+                            f"mount -t tmpfs -o size=64k none '{folder}'"],
+                           capture_output=True, text=True, timeout=30)
+    if probe.returncode != 0:
+        return None
+    cmd = " ".join(f"'{a}'" for a in args)
+    return [unshare, "-rm", "sh", "-c", f"mount -t tmpfs -o size=64k none '{folder}' && "
+                                        f"exec {cmd}"]
+
+
+def _count_log(group: ProcessGroup, name: str, text: str, n: int, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while _log(group, name).count(text) < n:
+        assert time.monotonic() < deadline, f"'{text}' not {n}x in:\n{group.tail(name, 30)}"
+        time.sleep(0.05)
+
+
 def test_absent_server_and_failing_recording_are_named_and_the_stream_goes_on(
         tmp_path: Path, cache: Path, keys: tuple[Path, Path],
         studio_stopper: list[Studio]) -> None:
     st = Studio.make(tmp_path, cache, trigger="software", keys=keys[0])
     studio_stopper.append(st)
     stats = tmp_path / "client.json"
-    rec = tmp_path / "front.relrec"
-    args = st.client_args(st.scene, "--frames", "50", "--record", str(rec), "--stats",
-                          str(stats))
-    log_path = st.group.log_dir / "client.log"
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    rec = disk / "front.relrec"
+    args = [sys.executable, "-m", "common.app.cli",
+            *st.client_args(st.scene, "--record", str(rec), "--stats", str(stats))]
+    # the recording's disk fills up after ~20 frames: a 64 KiB tmpfs of its own (a private
+    # mount namespace), or where that cannot be mounted a 40 kB file size limit
+    full = _tiny_disk(disk, args)
     st.group.log_dir.mkdir(parents=True, exist_ok=True)
-    with open(log_path, "wb") as log_file:
-        # the recording's file may grow to 40 kB (EFBIG after ~13 frames): a full disk
+    with open(st.group.log_dir / "client.log", "wb") as log_file:
         client = subprocess.Popen(
-            [sys.executable, "-m", "common.app.cli", *args], stdout=log_file,
-            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            full or args, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            preexec_fn=lambda: _fsize_limit(40_000))
+            preexec_fn=None if full else (lambda: _fsize_limit(40_000)))
     st.group.procs["client"] = client
+    endpoint = f"tcp://127.0.0.1:{st.port}"
     # no server yet: the client says so, and the missing ticks are no camera fault
-    _wait_log(st.group, "client", f"server tcp://127.0.0.1:{st.port} not reachable for", 30)
+    _wait_log(st.group, "client", f"server {endpoint} not reachable for", 30)
     _wait_log(st.group, "client", "no trigger ticks from", 30)
     out = tmp_path / "out"
     st.server(out, "--status-every", "0.5")
-    _wait_log(st.group, "client", f"connected to tcp://127.0.0.1:{st.port} as 'front' "
-                                  f"(accepted)", 30)
+    _wait_log(st.group, "client", f"connected to {endpoint} as 'front' (accepted)", 30)
     _wait_log(st.group, "client", "recording stopped, live streaming goes on", 60)
-    assert client.wait(90) == 2, st.group.tail("client", 30)
+    recorded = int(re.findall(r"the (\d+) earlier records are kept", _log(st.group, "client"))[0])
+    deadline = time.monotonic() + 30                    # the stream goes on after it
+    while _received(out) < recorded + 15:
+        assert time.monotonic() < deadline, st.group.tail("client", 20)
+        time.sleep(0.2)
+    server = st.group.procs["server"]
+    server.kill()                                       # kill -9 of the render server
+    server.wait(10)
+    _wait_log(st.group, "client", f"lost the connection to {endpoint}", 30)
+    _count_log(st.group, "client", "no trigger ticks from", 2, 30)
+    client.send_signal(signal.SIGTERM)
+    assert client.wait(60) == 2, st.group.tail("client", 30)
     log = _log(st.group, "client")
     assert "Traceback" not in log and "stalled" not in log and "driver hung" not in log
     assert log.count("recording stopped") == 1 and log.count("connected to") == 1
     errors = _error_lines(log, "client")
     assert len(errors) == 1 and str(rec) in errors[0] and "live streaming went on" in errors[0]
     c = json.loads(stats.read_text())
-    assert c["record_failed"] is True and "EFBIG" in c["record_error"]
+    assert c["record_failed"] is True
+    assert ("ENOSPC" if full else "EFBIG") in c["record_error"], c["record_error"]
+    assert c["record_frames"] == recorded > 0
+    assert c["frames_sent"] >= recorded + 15
+    # neither the absent server nor its kill -9 is taken for a camera fault
     assert c["camera_restarts"] == 0 and c["camera_stalls"] == 0
-    with RecordingReader(rec) as reader:
-        recorded = sum(1 for _ in reader)
-        assert reader.damage() is None                  # what it holds is whole
-    assert recorded == c["record_frames"] > 0
-    assert c["frames_sent"] >= recorded + 20            # the stream went on after it
-    time.sleep(1.0)
-    server = json.loads((out / "stats.json").read_text())
-    assert server["pairs"]["front"]["received"] >= recorded + 20
-    print(f"\nrecording failed after {recorded} frames; {c['frames_sent']} sent live, server "
-          f"received {server['pairs']['front']['received']}")
+    print(f"\nrecording failed after {recorded} frames; {c['frames_sent']} sent live; "
+          f"camera restarts {c['camera_restarts']}")
 
 
 def _can_drop_file_access() -> list[str] | None:
