@@ -350,7 +350,8 @@ class PairWatch:
     ``check(now_s, last_s, hello)`` takes each pair's last receive time (None: never) and
     the pairs whose client said hello, and returns (level, line) for every change since the
     last call: a pair stale after ``stale_s`` without a frame, back when frames return, and
-    once, ``absent_s`` after ``start_s``, each pair that has not delivered a frame yet."""
+    once, ``absent_s`` after ``start_s``, each pair that has not delivered a frame yet, or,
+    when every pair delivers but no frame set was displayed (``sets_displayed`` 0), that."""
 
     def __init__(self, pairs: Iterable[str], config: LiveStatusConfig, start_s: float) -> None:
         self.config = config
@@ -359,8 +360,8 @@ class PairWatch:
         self.stale: dict[str, float] = {}       # pair -> since when (its last frame)
         self._absent_told = False
 
-    def check(self, now_s: float, last_s: dict[str, float | None],
-              hello: set[str]) -> list[tuple[int, str]]:
+    def check(self, now_s: float, last_s: dict[str, float | None], hello: set[str],
+              sets_displayed: int | None = None) -> list[tuple[int, str]]:
         lines: list[tuple[int, str]] = []
         cfg = self.config
         for pair in self.pairs:
@@ -389,6 +390,11 @@ class PairWatch:
                           f"running, and can it reach this server?)"
                 lines.append((logging.WARNING, f"pair '{pair}' has not appeared "
                                                f"{cfg.absent_s:.0f} s after start: {why}"))
+            if not lines and sets_displayed == 0:
+                lines.append((logging.WARNING, f"every pair delivers, but no frame set was "
+                                               f"displayed {cfg.absent_s:.0f} s after start: "
+                                               f"their trigger indices do not meet (check the "
+                                               f"scene's [trigger] mode)"))
         return lines
 
 
@@ -443,7 +449,8 @@ class LiveStatus:
         now = time.time() if now_s is None else now_s
         last = {k: (v / 1e9 if v is not None else None)
                 for k, v in self.stats.presence().items()}
-        for level, line in self.watch.check(now, last, self.hello()):
+        sets = self.stats.frame_sets_displayed
+        for level, line in self.watch.check(now, last, self.hello(), sets):
             log.log(level, "%s", line)
 
     def write(self) -> None:

@@ -111,6 +111,14 @@ def test_pair_watch_stale_back_and_absent() -> None:
         "pair 'back' has not appeared 10 s after start: its client said hello but no frame "
         "came (its cameras or trigger?)"]
     assert w.check(120.0, {"front": 119.9, "right": None, "back": None}, set()) == []
+    # every pair delivers, yet nothing was shown: said once, at the same mark
+    w = PairWatch(["front", "right"], LiveStatusConfig(absent_s=10.0), start_s=0.0)
+    assert w.check(9.9, {"front": 9.8, "right": 9.8}, set(), sets_displayed=0) == []
+    (level, line), = w.check(10.0, {"front": 9.9, "right": 9.9}, set(), sets_displayed=0)
+    assert level == logging.WARNING and "no frame set was displayed 10 s after start" in line
+    assert w.check(30.0, {"front": 29.9, "right": 29.9}, set(), sets_displayed=0) == []
+    w = PairWatch(["front"], LiveStatusConfig(absent_s=10.0), start_s=0.0)
+    assert w.check(10.0, {"front": 9.9}, set(), sets_displayed=12) == []
 
 
 def test_write_json_atomic_replaces_in_one_step(tmp_path: Path) -> None:
