@@ -231,6 +231,10 @@ class Replayer:
             _, self._links = star_network(self.net, [t.name for t in self.tracks],
                                           seed=self.seed, on_deliver=self._deliverer)
 
+    def never_connected(self) -> list[str]:
+        """Pairs whose socket never completed a handshake with the server."""
+        return [name for name, (_, watch) in self._monitors.items() if watch.connections == 0]
+
     def _rejected(self, exc: ClientRejected) -> None:
         if self.rejection is None:
             self.rejection = exc
@@ -401,6 +405,14 @@ def main(argv: Sequence[str]) -> int:
     rep, stats = asyncio.run(_run())
     if rep.rejection is not None:
         raise rep.rejection
+    silent = rep.never_connected()
+    if silent:
+        # nothing went in: say so instead of exiting 0 with every frame dropped
+        raise ConfigError(f"the server at {server} never answered pair(s) "
+                          f"{', '.join(silent)}: "
+                          f"{sum(stats.sent.get(n, 0) for n in silent)} frames sent, "
+                          f"{sum(stats.dropped_busy.get(n, 0) for n in silent)} dropped",
+                          key="--server", hint="start the server first, or check the address")
     out = stats.as_dict()
     if args.stats:
         Path(args.stats).parent.mkdir(parents=True, exist_ok=True)

@@ -392,6 +392,14 @@ def test_a_damaged_record_costs_that_record_only(tmp_path: Path, cache: Path) ->
     assert summary["partial"] is True and summary["frame_sets"] == 19
     assert f"CRC mismatch at byte {offsets[8]}" in summary["damaged"][str(rec)]
     assert len(list(out.glob("frame_*.ply"))) == 19
+    # a replay into a port nobody listens on says so (it used to exit 0, all dropped)
+    run = subprocess.run([sys.executable, "-m", "common.app.cli", "replay", str(rec),
+                          "--server", f"tcp://127.0.0.1:{port}", "--speed", "8"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2, run.stderr
+    errors = _error_lines(run.stderr, "replay")
+    assert len(errors) == 1 and f"tcp://127.0.0.1:{port} never answered pair(s) front: 0 " \
+        f"frames sent, 19 dropped" in errors[0], errors
     # a replay plays the 19 intact frames (the records after the damage included)
     ctx = zmq.Context.instance()
     pull = ctx.socket(zmq.PULL)
