@@ -262,7 +262,7 @@ class ZmqFrameSender:
     async def _watch(self, mon: zmq.asyncio.Socket) -> None:
         while True:
             try:
-                if not await mon.poll(1000):
+                if not await mon.poll(250):
                     self.watch.tick()
                     continue
                 ev = parse_monitor_message(await mon.recv_multipart())
