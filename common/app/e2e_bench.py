@@ -526,7 +526,9 @@ def view_psnr(scene_path: Path, recordings: Sequence[Path], *, view: tuple[int, 
 def run_render_pc(work: Path, *, pairs: int, fps: float, size: tuple[int, int],
                   view: tuple[int, int], net: str, duration_s: float, render_scale: float,
                   decode_reduction: int | None = None, uniform_decode: bool = False,
-                  preset: str | None = None, quality: bool = True) -> dict[str, Any]:
+                  preset: str | None = None, quality: bool = True,
+                  recordings: Sequence[Path] | None = None,
+                  client_timing: str = "steady") -> dict[str, Any]:
     """The render server alone at studio load: ``pairs`` recordings of the real client chain
     (``relief record --depth estimated``, one pair after another) fed at their recorded rate
     by ``common.app.render_pc_feed`` (the studio network modelled ahead of time, no proxy in
@@ -535,15 +537,18 @@ def run_render_pc(work: Path, *, pairs: int, fps: float, size: tuple[int, int],
     not at all coarser unless ``uniform_decode``. Returns the ``render_pc`` record, the
     feed's figures and the recordings. The server's CPU is read from /proc over the feed, the decode
     workers' share from its own counters; the host's other load (every process but these
-    two) is measured beside it."""
+    two) is measured beside it. ``client_timing``: see ``render_pc_feed.plan_feed``.
+    ``recordings`` (one per pair, of this bench's scene, e.g. an
+    earlier run's) are fed instead of recording the pairs again."""
     from render_server.ingest import decode_reduction as needed_reduction
     port, tport = free_port(), free_port()
     scene_path = work / "render_pc_scene.toml"
     scene = write_run_scene(scene_path, pairs=pairs, fps=fps, size=size, server_port=port,
                             trigger_port=tport, trigger_mode="hardware")
     faces = [p.face for p in scene.pairs]
-    recs = _record_all(scene_path, faces, work / "recordings",
-                       int(round((duration_s + 1) * fps)), depth="estimated", preset=preset)
+    recs = list(recordings) if recordings else _record_all(
+        scene_path, faces, work / "recordings", int(round((duration_s + 1) * fps)),
+        depth="estimated", preset=preset)
     reduction = decode_reduction or needed_reduction(render_scale, view, size)
     group = ProcessGroup(work / "logs-render-pc")
     out = work / "render_pc_server"
@@ -559,8 +564,8 @@ def run_render_pc(work: Path, *, pairs: int, fps: float, size: tuple[int, int],
     load0 = os.getloadavg()[0]
     cpu0, host0, t0 = _cpu_s(server.pid), _host_busy_s(), time.monotonic()
     group.start("feed", *map(str, recs), "--server", scene.server.address, "--net", net,
-                "--duration", str(duration_s), "--stats", str(feed_json),
-                module="common.app.render_pc_feed")
+                "--duration", str(duration_s), "--stats", str(feed_json), "--client-timing",
+                client_timing, module="common.app.render_pc_feed")
     for _ in tqdm(range(int(duration_s + 30)), desc="render PC", unit="s"):
         if group.wait("feed", 1.0) is not None:
             break
@@ -626,7 +631,8 @@ def render_pc_record(stats: dict[str, Any], fed: dict[str, Any], *, pairs: int, 
         "cpu_ms_per_set_total": server_cpu_s * 1e3 / sets,
         "server_cpu_cores": server_cpu_s / max(wall_s, 1e-9),
         "feed_cpu_pct": fed["cpu_pct_of_core"], "feed_late_sends": fed["late_sends"],
-        "network_ms_p95": fed["network_ms_p95"], "load_1m": load_1m,
+        "network_ms_p95": fed["network_ms_p95"], "client_timing": fed.get("timing"),
+        "load_1m": load_1m,
         "others_cpu_cores": max(0.0, host_busy_s - server_cpu_s - float(fed["cpu_s"]))
         / max(wall_s, 1e-9),
         **_loss_fields(lost)}
@@ -711,6 +717,13 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--uniform-decode", action="store_true",
                         help="render PC run: decode every pair at --decode-reduction, whatever "
                              "the view sees of it")
+    parser.add_argument("--recordings", nargs="+", default=None, metavar="REC",
+                        help="render PC run: feed these recordings (one per pair, of the "
+                             "bench's scene) instead of recording the pairs")
+    parser.add_argument("--client-timing", choices=("steady", "recorded"), default="steady",
+                        help="render PC run: every frame sent the recordings' median capture "
+                             "-> send interval after capture (steady: the render PC alone), or "
+                             "each its own (recorded: the recording clients' jitter too)")
     parser.add_argument("--client-stats", default=None,
                         help="a relief client --stats JSON whose ms_capture_to_send_p95 is "
                              "the studio sum's client figure (default: the recordings')")
@@ -748,7 +761,10 @@ def main(argv: Sequence[str]) -> int:
                                 view=args.view_size, net=args.net, duration_s=duration,
                                 render_scale=args.render_scale,
                                 decode_reduction=args.decode_reduction,
-                                uniform_decode=args.uniform_decode, preset=args.record_preset)
+                                uniform_decode=args.uniform_decode, preset=args.record_preset,
+                                recordings=[Path(r) for r in args.recordings]
+                                if args.recordings else None,
+                                client_timing=args.client_timing)
             rpc["record"]["repeat"] = k + 1
             client_ms, source = client_p95(
                 rpc["recordings"], Path(args.client_stats) if args.client_stats else None)

@@ -11,8 +11,14 @@ sleeps until each arrival and sends the recorded message on that pair's own Zero
 with its header re-stamped (capture and send times moved to now, keeping both intervals);
 the payloads go out as recorded, never re-encoded. No proxy, no event loop, no per-byte work.
 
-The studio delivers a frame set per trigger tick; a recording made on a shared host may lack
-frames its client lost (the client PC's figure counts those). The plan keeps the trigger
+By default (``timing="steady"``) every frame leaves its client the recordings' median capture
+-> send interval after its capture, so the five frames of a tick reach the switch together
+and the render PC is measured alone: how far one client's frames lag behind the others is the
+client PC's figure (its capture -> send p95), summed into the studio's budget apart.
+``timing="recorded"`` keeps each frame's own recorded interval instead (the clients' jitter,
+as recorded on this host, included). The studio delivers a frame set per trigger tick; a
+recording made on a shared host may lack frames its client lost (the client PC's figure
+counts those). The plan keeps the trigger
 indices every recording holds and numbers them anew, so the render PC gets 5 complete pairs
 per tick at the recorded rate; the sets left out are reported (``sets_left_out``), and the
 plan loops over the recordings until the run's duration with indices counting upward.
@@ -115,14 +121,21 @@ class FeedPlan:
     network_ns: list[int]
     link_stats: dict[str, dict[str, int]]
     period_ns: int
+    timing: str = "steady"
+    #: the median recorded capture -> send interval (ms): each frame's with "steady" timing
+    client_interval_ms: float = 0.0
 
 
 def plan_feed(recordings: Sequence[Recorded], *, duration_s: float, net: str = "",
-              seed: int = 0, lead_in_s: float = 0.3) -> FeedPlan:
+              seed: int = 0, lead_in_s: float = 0.3, timing: str = "steady") -> FeedPlan:
     """The run's deliveries: the trigger indices every recording holds, numbered anew from
     0 and looped up to ``duration_s``; frame k of every pair captured at ``lead_in_s`` + k
-    periods, sent its recorded interval later, delivered as ``net`` (a ``common.netsim``
-    spec; empty: at once) says, or dropped by it."""
+    periods, sent the recordings' median capture -> send interval later (``timing``
+    "steady") or its own recorded one ("recorded"), delivered as ``net`` (a
+    ``common.netsim`` spec; empty: at once) says, or dropped by it."""
+    if timing not in ("steady", "recorded"):
+        raise ConfigError(f"feed timing must be 'steady' or 'recorded', got '{timing}'",
+                          key="--client-timing")
     names = [r.pair for r in recordings]
     if len(set(names)) != len(names):
         raise ConfigError(f"two recordings are of the same pair: {names}",
@@ -138,6 +151,7 @@ def plan_feed(recordings: Sequence[Recorded], *, duration_s: float, net: str = "
         raise ConfigError("the recordings share no trigger index",
                           hint="record the pairs of one scene with relief record")
     n_sets = max(1, int(duration_s * 1e9 // period))
+    steady = int(np.median([iv for r in recordings for _, iv in r.frames.values()]))
     sched = VirtualScheduler()
     arrivals: list[Delivery] = []
     seq = 0
@@ -159,6 +173,8 @@ def plan_feed(recordings: Sequence[Recorded], *, duration_s: float, net: str = "
         capture_ns = int(lead_in_s * 1e9) + k * period
         for r in recordings:
             parts, interval = r.frames[source]
+            if timing == "steady":
+                interval = steady
             send_ns = capture_ns + interval
             seq += 1
             if not links:
@@ -179,7 +195,8 @@ def plan_feed(recordings: Sequence[Recorded], *, duration_s: float, net: str = "
         link.close()
     return FeedPlan(deliveries=hellos + sorted(arrivals), pairs=names, sets=n_sets,
                     sets_left_out=span - len(shared), first_index=0, last_index=n_sets - 1,
-                    network_ns=network, link_stats=stats, period_ns=period)
+                    network_ns=network, link_stats=stats, period_ns=period,
+                    timing=timing, client_interval_ms=steady / 1e6)
 
 
 def restamp(parts: list[bytes], delivery: Delivery, index: int, now_ns: int) -> list[bytes]:
@@ -252,7 +269,8 @@ def plan_summary(plan: FeedPlan) -> dict[str, Any]:
             "network_ms_p50": float(np.percentile(net, 50)) if net.size else 0.0,
             "network_ms_p95": float(np.percentile(net, 95)) if net.size else 0.0,
             "network_ms_max": float(net.max()) if net.size else 0.0,
-            "network_dropped": dropped, "link": plan.link_stats}
+            "network_dropped": dropped, "link": plan.link_stats, "timing": plan.timing,
+            "client_interval_ms": plan.client_interval_ms}
 
 
 def main(argv: Sequence[str]) -> int:
@@ -263,11 +281,15 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--net", default="", help="the studio network (common.netsim spec)")
     parser.add_argument("--duration", type=float, required=True, help="seconds of frame sets")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--client-timing", choices=("steady", "recorded"), default="steady",
+                        help="frames leave their clients the median recorded interval after "
+                             "capture (steady) or each its own (recorded)")
     parser.add_argument("--stats", required=True, help="write the feed's figures here (JSON)")
     args = parser.parse_args(list(argv))
     t0 = time.perf_counter()
     plan = plan_feed([load_recording(Path(p)) for p in args.recordings],
-                     duration_s=args.duration, net=args.net, seed=args.seed)
+                     duration_s=args.duration, net=args.net, seed=args.seed,
+                     timing=args.client_timing)
     out = {**plan_summary(plan), "plan_s": time.perf_counter() - t0}
     out.update(feed(plan, args.server))
     Path(args.stats).write_text(json.dumps(out))

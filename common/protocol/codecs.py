@@ -467,16 +467,18 @@ def decode_depth_codes(payload: bytes | memoryview, *,
     return _check_bits(_unpredict(r, pred), info.bits)
 
 
-def _blocks(a: npt.NDArray[Any], reduction: int) -> npt.NDArray[Any]:
-    """(h, w) -> (ceil(h / r), r, ceil(w / r), r) view of ``a``, padded with zeros (outside a
-    crop is background and invalid depth, so the padding is what the frame holds there)."""
+def _block_samples(a: npt.NDArray[Any], reduction: int) -> list[npt.NDArray[Any]]:
+    """The r * r strided views (ceil(h / r), ceil(w / r)) of ``a`` (h, w), one per position in
+    the block, ``a`` padded with zeros first (outside a crop is background and invalid depth,
+    so the padding is what the frame holds there). Reducing over these views costs a few
+    whole-array operations instead of one reduction over non-contiguous axes."""
     h, w = a.shape
     rw, rh = reduced_size(w, h, reduction)
     if (rh * reduction, rw * reduction) != (h, w):
         padded = np.zeros((rh * reduction, rw * reduction), a.dtype)
         padded[:h, :w] = a
         a = padded
-    return a.reshape(rh, reduction, rw, reduction)
+    return [a[i::reduction, j::reduction] for i in range(reduction) for j in range(reduction)]
 
 
 def reduce_mask(mask: npt.NDArray[np.bool_], reduction: int) -> npt.NDArray[np.bool_]:
@@ -485,7 +487,10 @@ def reduce_mask(mask: npt.NDArray[np.bool_], reduction: int) -> npt.NDArray[np.b
     _check_reduction(reduction)
     if reduction == 1:
         return mask
-    count = _blocks(mask.view(np.uint8), reduction).sum(axis=(1, 3), dtype=np.uint8)
+    views = _block_samples(mask.view(np.uint8), reduction)
+    count = views[0].copy()
+    for v in views[1:]:
+        count += v
     return count >= (reduction * reduction + 1) // 2
 
 
@@ -496,7 +501,11 @@ def reduce_depth_codes(codes: npt.NDArray[np.uint16], reduction: int) -> npt.NDA
     _check_reduction(reduction)
     if reduction == 1:
         return codes
-    return _blocks(codes, reduction).max(axis=(1, 3))
+    views = _block_samples(codes, reduction)
+    top = views[0].copy()
+    for v in views[1:]:
+        np.maximum(top, v, out=top)
+    return top
 
 
 def _check_bits(q: npt.NDArray[np.uint16], bits: int) -> npt.NDArray[np.uint16]:

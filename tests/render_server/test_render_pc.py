@@ -161,7 +161,12 @@ def _recorded(pair: str, indices: list[int], interval_ns: int) -> Recorded:
 def test_the_feed_plan_keeps_complete_sets_and_models_the_network() -> None:
     recs = [_recorded("front", [3, 4, 5, 6], 30_000_000),
             _recorded("back", [3, 5, 6, 7], 50_000_000)]
-    plan = plan_feed(recs, duration_s=0.24, net="delay=5ms", lead_in_s=0.0)
+    steady = plan_feed(recs, duration_s=0.24, net="delay=5ms", lead_in_s=0.0)
+    # by default every frame leaves its client the median recorded interval after capture
+    assert steady.client_interval_ms == pytest.approx(40.0)
+    assert sorted(d.due_ns / 1e6 for d in steady.deliveries) == pytest.approx(
+        sorted(40.0 * k + 40.0 + 5.0 for k in range(6) for _ in range(2)), abs=1e-3)
+    plan = plan_feed(recs, duration_s=0.24, net="delay=5ms", lead_in_s=0.0, timing="recorded")
     assert plan.sets == 6 and plan.sets_left_out == 5 - 3   # 3, 5, 6 are in both
     by_pair: dict[str, list[Any]] = {"front": [], "back": []}
     for d in plan.deliveries:
