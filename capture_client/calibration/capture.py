@@ -1,0 +1,369 @@
+"""Board views from every pair's own cameras at once, grouped by trigger index.
+
+``capture_studio`` opens each pair's two sources (a synthetic pair must show the board:
+``synthetic://front/left?board=charuco``), pairs left and right frames by trigger, finds
+the board in both (OpenCV, on worker threads) and hands the views to a
+``StudioCollector``. The collector is pure bookkeeping a test can drive without cameras: it
+sees every trigger index once all pairs are past it, so it knows which pairs saw the board
+at the same instant. It keeps, per pair, the views that add coverage (``ViewSelector``), the
+first still run of the origin pair (the origin placement, ``common.studio_frame``) and every
+frame two or more pairs saw together (which ties them together), and says when there is
+enough: every pair has its views, the origin is seen, and every pair is linked to the
+origin pairs through shared views. Progress goes to the terminal as one line per step, with
+each pair's coverage map at the end.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from capture_client.calibrate import BoardSpec, BoardView
+from capture_client.calibration.views import Coverage, PairView, StillTracker, ViewSelector
+from capture_client.sources import Frame, FrameSource, SourceConfig, SourceUri, open_source
+from capture_client.sync import StereoPair, TriggerPairer, TriggerTickListener
+from common.errors import CalibrationError, ConfigError, SourceEnded
+from common.scene import PairConfig, SceneConfig
+from common.studio_frame import origin_diagonal, origin_faces
+from common.synthetic.board import nominal_cameras
+
+log = logging.getLogger(__name__)
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """views: stereo views to keep per pair; links: shared views wanted between two linked
+    pairs; origin_frames: consecutive still frames that make the origin view; min_corners:
+    corners both cameras of a pair must see for a view to count."""
+
+    views: int = 20
+    links: int = 8
+    origin_frames: int = 8
+    min_corners: int = 8
+
+
+@dataclass(frozen=True)
+class LinkView:
+    """One trigger index at which two or more pairs saw the board (both cameras each)."""
+
+    index: int
+    views: dict[str, PairView]
+
+
+@dataclass(frozen=True)
+class StudioViews:
+    """What the capture kept: per pair its views and coverage, the origin pair's still run,
+    the shared views, the image size and how many trigger indices were looked at."""
+
+    size: tuple[int, int]
+    faces: tuple[str, ...]
+    kept: dict[str, list[PairView]]
+    coverage: dict[str, Coverage]
+    counts: dict[str, dict[str, int]]
+    origin_faces: tuple[str, ...]
+    #: per pair that saw it, its views of the still run at the origin (None: not seen)
+    origin: dict[str, list[PairView]] | None
+    links: list[LinkView]
+    frames: int
+
+    def edge_counts(self) -> dict[tuple[str, str], int]:
+        """Shared views per pair of pairs (names in scene order)."""
+        out: dict[tuple[str, str], int] = {}
+        for link in self.links:
+            names = [f for f in self.faces if f in link.views]
+            for i, a in enumerate(names):
+                for b in names[i + 1:]:
+                    out[(a, b)] = out.get((a, b), 0) + 1
+        return out
+
+
+def linked_faces(faces: Sequence[str], origins: Iterable[str],
+                 edges: dict[tuple[str, str], int], min_views: int) -> set[str]:
+    """Pairs reachable from the ``origins`` through edges with at least ``min_views``
+    views."""
+    reached = set(origins)
+    changed = True
+    while changed:
+        changed = False
+        for (a, b), n in edges.items():
+            if n >= min_views and (a in reached) != (b in reached):
+                reached |= {a, b}
+                changed = True
+    return reached & set(faces)
+
+
+class StudioCollector:
+    """Groups the pairs' views by trigger index and keeps what calibration needs (module
+    docstring). ``add`` a pair's views in increasing index, ``end`` a pair whose cameras
+    stopped; ``complete`` says when there is enough."""
+
+    def __init__(self, faces: Sequence[str], size: tuple[int, int],
+                 K_guess: dict[str, F64], config: CaptureConfig) -> None:
+        self.faces = tuple(faces)
+        self.size = size
+        self.config = config
+        self.origin_faces = origin_faces(self.faces)
+        self.origin_face = self.origin_faces[0]
+        self.origin: dict[str, list[PairView]] | None = None
+        self._recent: list[dict[str, PairView]] = []
+        self.selectors = {f: ViewSelector(size, config.views, K_guess[f], config.min_corners)
+                          for f in self.faces}
+        self.still = StillTracker(config.origin_frames)
+        self.links: list[LinkView] = []
+        self._pending: dict[int, dict[str, PairView]] = {}
+        self._last: dict[str, int] = {f: -1 for f in self.faces}
+        self._ended: set[str] = set()
+        self._settled = -1
+
+    def add(self, face: str, view: PairView) -> None:
+        if view.index <= self._last[face]:
+            raise CalibrationError(f"pair '{face}': trigger index {view.index} came after "
+                                   f"{self._last[face]}; its cameras' trigger counters "
+                                   f"restarted. Restart the calibration")
+        self._last[face] = view.index
+        self._pending.setdefault(view.index, {})[face] = view
+        self._settle()
+
+    def end(self, face: str) -> None:
+        self._ended.add(face)
+        self._settle()
+
+    @property
+    def frames(self) -> int:
+        return self._settled + 1
+
+    def _settle(self) -> None:
+        live = [self._last[f] for f in self.faces if f not in self._ended]
+        upto = min(live) if live else max(self._pending, default=self._settled)
+        for index in sorted(i for i in self._pending if i <= upto):
+            self._take(index, self._pending.pop(index))
+            self._settled = max(self._settled, index)
+
+    def _take(self, index: int, views: dict[str, PairView]) -> None:
+        both = {}
+        for face, view in views.items():
+            self.selectors[face].offer(view)
+            if view.common_corners() >= self.config.min_corners:
+                both[face] = view
+        if self.origin is None:
+            self._recent = (self._recent + [views])[-self.config.origin_frames:]
+            origin_view = views.get(self.origin_face)
+            if origin_view is not None:
+                self.still.offer(origin_view)
+            if self.still.found is not None:
+                # every origin pair's views of the still run (they saw the same instants)
+                run = {v.index for v in self.still.found}
+                self.origin = {}
+                for face in self.origin_faces:
+                    mine = [r[face] for r in self._recent
+                            if face in r and r[face].index in run
+                            and r[face].common_corners() >= self.config.min_corners]
+                    if len(mine) == len(run):
+                        self.origin[face] = mine
+                self._recent = []
+        if len(both) >= 2:
+            self.links.append(LinkView(index=index, views=both))
+
+    def edge_counts(self) -> dict[tuple[str, str], int]:
+        return self.result().edge_counts()
+
+    @property
+    def complete(self) -> bool:
+        if self.origin is None or not all(s.done for s in self.selectors.values()):
+            return False
+        reached = linked_faces(self.faces, self.origin, self.edge_counts(),
+                               self.config.links)
+        return reached == set(self.faces)
+
+    def status_line(self) -> str:
+        parts = [f"frame {self.frames:4d}"]
+        origin = "origin ok" if self.origin is not None else \
+            f"origin {len(self.still.run)}/{self.config.origin_frames} still"
+        parts.append(origin)
+        for f, s in self.selectors.items():
+            parts.append(f"{f} {len(s.kept)}/{s.target} ({s.coverage.fraction:.0%})")
+        edges = self.edge_counts()
+        if edges:
+            parts.append("links " + " ".join(f"{a}-{b}:{n}" for (a, b), n in edges.items()))
+        return " | ".join(parts)
+
+    def result(self) -> StudioViews:
+        return StudioViews(
+            size=self.size, faces=self.faces,
+            kept={f: list(s.kept) for f, s in self.selectors.items()},
+            coverage={f: s.coverage for f, s in self.selectors.items()},
+            counts={f: {"seen": s.seen, "one_camera": s.left_only, "poor": s.poor}
+                    for f, s in self.selectors.items()},
+            origin_faces=self.origin_faces, origin=self.origin, links=list(self.links),
+            frames=self.frames)
+
+
+# --------------------------------------------------------------------------- the cameras
+
+def open_pair_sources(scene: SceneConfig, pair: PairConfig,
+                      listener: TriggerTickListener | None) -> tuple[FrameSource, FrameSource,
+                                                                     str]:
+    """The pair's two sources and the sync mode that pairs their frames ('index': by
+    trigger index alone, ``IndexPairer``)."""
+    schemes = {SourceUri.parse(pair.left).scheme, SourceUri.parse(pair.right).scheme}
+    if "synthetic" in schemes:
+        if schemes != {"synthetic"}:
+            raise ConfigError("a pair cannot mix synthetic and real cameras",
+                              key=f"pairs.{pair.face}")
+        from capture_client.sources.synthetic_board import SyntheticBoardSource
+        for side, uri in (("left", pair.left), ("right", pair.right)):
+            if "board" not in SourceUri.parse(uri).params:
+                raise ConfigError(f"synthetic camera '{uri}' shows the walker, not a "
+                                  f"calibration board", file=str(scene.source_path or ""),
+                                  key=f"pairs.{pair.face}.{side}",
+                                  hint="add ?board=charuco to both of the pair's URIs for "
+                                       "the synthetic studio's calibration")
+        # the walk waits for the calibration (nothing is dropped) and numbers its frames
+        sources = [SyntheticBoardSource.from_uri(uri, scene, pace=False)
+                   for uri in (pair.left, pair.right)]
+        return sources[0], sources[1], "index"
+    left = open_source(pair.left, SourceConfig(name=f"{pair.face}.left", fps=scene.frames.fps))
+    right = open_source(pair.right, SourceConfig(name=f"{pair.face}.right",
+                                                 fps=scene.frames.fps))
+    return left, right, scene.trigger.mode
+
+
+class IndexPairer:
+    """Pairs frame-locked cameras (the synthetic walk) by trigger index alone: their clocks
+    say nothing, every frame has its index and its partner comes sooner or later."""
+
+    def __init__(self) -> None:
+        self._waiting: dict[str, dict[int, Frame]] = {"left": {}, "right": {}}
+
+    def push(self, side: str, frame: Frame) -> list[StereoPair]:
+        other = "right" if side == "left" else "left"
+        index = frame.trigger_id if frame.trigger_id is not None else frame.sequence
+        partner = self._waiting[other].pop(index, None)
+        if partner is None:
+            self._waiting[side][index] = frame
+            return []
+        left, right = (frame, partner) if side == "left" else (partner, frame)
+        return [StereoPair(left=left, right=right, trigger_index=index,
+                           skew_ns=right.timestamp_ns - left.timestamp_ns)]
+
+    def flush(self) -> list[StereoPair]:
+        for waiting in self._waiting.values():
+            waiting.clear()
+        return []
+
+
+def _detect(board: BoardSpec, pair: StereoPair) -> tuple[BoardView | None, BoardView | None]:
+    return board.detect(pair.left.image), board.detect(pair.right.image)
+
+
+async def _read_pair(face: str, left: FrameSource, right: FrameSource,
+                     pairer: TriggerPairer | IndexPairer,
+                     out: asyncio.Queue[tuple[str, StereoPair | None]]) -> None:
+    """Pair one pair's frames and hand them on (None when its cameras end)."""
+    async def pump(side: str, source: FrameSource) -> None:
+        while True:
+            try:
+                frame = await source.recv()
+            except SourceEnded:
+                return
+            for pair in pairer.push(side, frame):  # type: ignore[arg-type]
+                await out.put((face, pair))
+
+    try:
+        await asyncio.gather(pump("left", left), pump("right", right))
+        for pair in pairer.flush():
+            await out.put((face, pair))
+    finally:
+        await asyncio.gather(left.stop(), right.stop(), return_exceptions=True)
+    await out.put((face, None))
+
+
+async def capture_studio(scene: SceneConfig, board: BoardSpec, config: CaptureConfig, *,
+                         progress: Callable[[str], None] = print,
+                         workers: int = 2) -> StudioViews:
+    """Read every pair's cameras until the collector has enough (or the cameras end) and
+    return what it kept (module docstring)."""
+    faces = [p.face for p in scene.pairs]
+    size = (scene.frames.width, scene.frames.height)
+    nominal = nominal_cameras(scene)
+    collector = StudioCollector(faces, size, {f: nominal[f][0].K for f in faces}, config)
+    listener = None
+    if scene.trigger.mode == "software" and any(
+            SourceUri.parse(p.left).scheme != "synthetic" for p in scene.pairs):
+        listener = TriggerTickListener(scene.server.trigger_address)
+        listener.start()
+    queue: asyncio.Queue[tuple[str, StereoPair | None]] = asyncio.Queue(maxsize=2 * len(faces))
+    readers = []
+    for pair in scene.pairs:
+        left, right, mode = open_pair_sources(scene, pair, listener)
+        pairer: TriggerPairer | IndexPairer = IndexPairer() if mode == "index" else \
+            TriggerPairer(mode, int(scene.trigger.slop_ms * 1e6),
+                          ticks=listener if mode == "software" else None)
+        readers.append(asyncio.create_task(_read_pair(pair.face, left, right, pairer, queue)))
+    loop = asyncio.get_running_loop()
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="board-detect")
+    progress(f"studio calibration: {len(faces)} pairs ({', '.join(faces)}); step 1: the "
+             f"board held still at the origin (upright at the box centre, facing between the "
+             f"{' and '.join(origin_diagonal(faces))} pairs); step 2: the board walked in front "
+             f"of every pair and between neighbouring pairs")
+    order: dict[str, list[tuple[int, asyncio.Future[tuple[BoardView | None,
+                                                          BoardView | None]]]]] = {
+        f: [] for f in faces}
+    live = set(faces)
+    last_print = 0.0
+    try:
+        while live and not collector.complete:
+            face, pair = await queue.get()
+            if pair is None:
+                for index, fut in order[face]:
+                    lv, rv = await fut
+                    collector.add(face, PairView(index, lv, rv))
+                order[face].clear()
+                collector.end(face)
+                live.discard(face)
+                continue
+            shape = pair.left.image.shape[1], pair.left.image.shape[0]
+            if shape != size:
+                raise CalibrationError(f"pair '{face}': its cameras deliver {shape[0]}x"
+                                       f"{shape[1]} frames but the scene streams {size[0]}x"
+                                       f"{size[1]}; calibrate at the streaming resolution "
+                                       f"(set the cameras' mode or the scene's [frames])")
+            order[face].append((pair.trigger_index,
+                                loop.run_in_executor(pool, _detect, board, pair)))
+            # keep each pair's detections in trigger order, a few in flight
+            while order[face] and (order[face][0][1].done() or len(order[face]) > 2):
+                index, fut = order[face].pop(0)
+                lv, rv = await fut
+                collector.add(face, PairView(index, lv, rv))
+            now = time.monotonic()
+            if now - last_print >= 1.0:
+                progress(collector.status_line())
+                last_print = now
+    finally:
+        for task in readers:
+            task.cancel()
+        await asyncio.gather(*readers, return_exceptions=True)
+        for futs in order.values():
+            for _i, fut in futs:
+                fut.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
+        if listener is not None:
+            listener.stop()
+    progress(collector.status_line())
+    views = collector.result()
+    for face in faces:
+        cov = views.coverage[face]
+        progress(f"{face}: {len(views.kept[face])} views kept, image coverage "
+                 f"{cov.fraction:.0%}, {len(cov.tilts)} tilts, {len(cov.sizes)} distances")
+        for line in cov.map_lines():
+            progress(f"    {line}")
+    return views
