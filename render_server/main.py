@@ -97,7 +97,7 @@ def run_server(scene: SceneConfig, opts: ServerOptions) -> dict[str, object]:
         snap["dual_buffer"] = buffer.stats.as_dict()
         snap["frame_sets"] = loop.sets_displayed
         snap["client_stats"] = dict(services.receiver.client_stats)
-        snap["client_stats_at_start"] = at_start
+        snap["client_stats_at_start"] = dict(at_start)
         if services.clock is not None:
             snap["trigger"] = {"late_ticks": services.clock.late_ticks,
                                "skipped_ticks": services.clock.skipped_ticks}
