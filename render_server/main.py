@@ -166,7 +166,7 @@ def _decode_reduction(text: str) -> int | None:
 
 def _render_scale(text: str, width: int) -> float:
     if text == "auto":
-        return 0.5 if width >= 640 else 1.0
+        return 0.4 if width >= 640 else 1.0
     try:
         value = float(text)
     except ValueError:
@@ -199,8 +199,9 @@ def main(argv: Sequence[str]) -> int:
                              "joystick); default: keyboard+wheel in a window, scripted headless")
     parser.add_argument("--render-scale", default="auto",
                         help="draw the relief at this fraction of the view size and upscale "
-                             "(auto: 0.5 for views 640 px wide or more, where it costs ~0.5 dB "
-                             "and halves the render time on a CPU; else 1)")
+                             "(auto: 0.4 for views 640 px wide or more: on llvmpipe 0.3x the "
+                             "CPU of a full-size render, the 45 deg view within 1 dB of it "
+                             "(relief bench e2e --render-pc); else 1)")
     parser.add_argument("--no-video", action="store_true",
                         help="headless: PNG frames only, no video file")
     parser.add_argument("--decode-reduction", default="auto",

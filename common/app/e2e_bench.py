@@ -503,24 +503,50 @@ def view_psnr(scene_path: Path, recordings: Sequence[Path], *, view: tuple[int, 
                                          scene.box))
         return out
 
-    def psnr(scale: float, r: int, per_pair: bool) -> float:
+    def cpu_ms(fn: Any, repeats: int) -> float:
+        """The least process CPU time (ms) of ``fn`` over ``repeats`` calls after one: what a
+        shared host distorts least."""
+        fn()
+        best = float("inf")
+        for _ in range(repeats):
+            c0 = time.process_time()
+            fn()
+            best = min(best, (time.process_time() - c0) * 1e3)
+        return best
+
+    def psnr(scale: float, r: int, per_pair: bool) -> tuple[float, float, float]:
         renderer = ReliefRenderer(ctx, *view, scene.box, background=scene.background.plate_bgr,
                                   config=ReliefConfig(render_scale=scale))
         try:
-            renderer.set_faces(faces(r, per_pair))
+            shown = faces(r, per_pair)
+            renderer.set_faces(shown)
             renderer.render(cam)
             ours = renderer.read_rgb()[..., ::-1].copy()
-            return view_quality(ours, truth, object_region(sil, renderer.read_depth_m())).psnr_db
+            q = view_quality(ours, truth, object_region(sil, renderer.read_depth_m())).psnr_db
+
+            def decode() -> None:
+                for f in faces(r, per_pair):
+                    f.crop_texels  # noqa: B018 - the texels, as the decode threads build them
+
+            def draw() -> None:
+                for f in shown:
+                    renderer.update_face(f)
+                renderer.render(cam)
+                ctx.finish()
+            return q, cpu_ms(decode, 4), cpu_ms(draw, 6)
         finally:
             renderer.release()
     try:
-        used = psnr(render_scale, reduction, not uniform_decode)
-        full = psnr(1.0, 1, False)
+        used, dec_ms, draw_ms = psnr(render_scale, reduction, not uniform_decode)
+        full, _, _ = psnr(1.0, 1, False)
     finally:
         release_target(target)
         ctx.release()
+    # in-process CPU of one frame set: the five frames decoded into faces, their uploads and
+    # one render of the view (least of several: the parts' own cost on a shared host)
     return {"psnr_db": used, "psnr_full_db": full, "psnr_loss_db": full - used,
-            "psnr_time_s": time_s}
+            "psnr_time_s": time_s, "inproc_cpu_ms_decode_per_set": dec_ms,
+            "inproc_cpu_ms_upload_render": draw_ms}
 
 
 def run_render_pc(work: Path, *, pairs: int, fps: float, size: tuple[int, int],
@@ -709,8 +735,9 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--render-pc", action="store_true",
                         help="also measure the render server alone at studio load (a "
                              "render_pc and a studio record per repeat)")
-    parser.add_argument("--render-scale", type=float, default=0.5,
-                        help="render PC run: the server's --render-scale (default 0.5)")
+    parser.add_argument("--render-scale", type=float, default=0.4,
+                        help="render PC run: the server's --render-scale (default 0.4, the "
+                             "server's auto at 720x576)")
     parser.add_argument("--decode-reduction", type=int, default=None, choices=(1, 2, 4, 8),
                         help="render PC run: the server's --decode-reduction (default: what "
                              "the view needs at the render scale)")
