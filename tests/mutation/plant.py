@@ -255,11 +255,16 @@ def check_imports(copy: Path) -> None:
 _FAILED = re.compile(r"^(?:FAILED|ERROR) (\S+)", re.M)
 
 
+def _leave_out(ids: list[str]) -> list[str]:
+    # a test id is deselected; a module that fails to import is not collected at all
+    return [f"--deselect={i}" if "::" in i else f"--ignore={i}" for i in ids]
+
+
 def run_tests(copy: Path, paths: list[str], deselect: list[str], timeout_s: float,
               first_failure: bool) -> tuple[int | None, str, float]:
     """(exit status or None on timeout, first failing test id, seconds)."""
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfE",
-           "--timeout", "300", *paths, *[f"--deselect={d}" for d in deselect]]
+           "--timeout", "300", *paths, *_leave_out(deselect)]
     if first_failure:
         cmd.insert(3, "-x")
     t0 = time.monotonic()
