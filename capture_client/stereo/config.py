@@ -49,15 +49,17 @@ class MatcherConfig:
     ``aggregation``: ``"sgm"`` (the default preset) aggregates the filter-bank cost along 8
     paths (sgm.py) instead of over a window: ``sgm_p1`` / ``sgm_p2`` are the penalties per
     descriptor channel for a 1-px step and a larger jump (``sgm_reduced_p1`` at half
-    resolution), ``sgm_p2_edge_grey`` lowers P2 across intensity steps,
-    ``sgm_uniqueness`` is the margin a winner needs to count as sure, ``sgm_min_texture``
-    the filter energy below which a pixel has no evidence of its own, ``fill`` fills the
-    pixels that fail the left-right check (occlusions from the surface behind, mismatches
-    from their neighbours) so the map is dense, ``sgm_max_cells`` (ROI pixels x
-    disparities) switches to half resolution, ``sgm_reduced_edge_window_px`` the window with
-    which the full-resolution images then choose the surface at each depth edge
-    (edge_layers.py; 0 = off), ``sgm_subpixel_window_px`` the window of the subpixel
-    re-fit. ``refine_iters`` (with ``refine_sigma_px``, ``refine_robust_grey``,
+    resolution), ``sgm_p2_edge_grey`` lowers P2 across intensity steps, ``sgm_uniqueness``
+    is the margin a winner needs to count as sure, ``sgm_min_texture`` the filter energy
+    below which a pixel has no evidence of its own, ``fill`` fills the pixels that fail the
+    left-right check (occlusions from the surface behind, mismatches from their neighbours)
+    so the map is dense, ``sgm_max_cells`` (ROI pixels x disparities) switches to half
+    resolution, ``sgm_reduced_edge_window_px`` the window with which the full-resolution
+    images then choose the surface at each depth edge (edge_layers.py; 0 = off),
+    ``sgm_reduced_band_px`` the radius of the band of disparities around the half-resolution
+    estimate that is matched again semi-globally at full resolution before that
+    (band_sgm.py; 0 = off), ``sgm_subpixel_window_px`` the window of the subpixel re-fit.
+    ``refine_iters`` (with ``refine_sigma_px``, ``refine_robust_grey``,
     ``refine_texture_grey``): passes of the per-pixel refinement by warping inside a mask
     (refine.py; 0 = off, whole frames never). ``align_rows``: measure the right image's
     vertical offset from each match and move it back before matching (alignment.py; a
@@ -97,6 +99,7 @@ class MatcherConfig:
     sgm_max_cells: int = 6_000_000
     sgm_subpixel_window_px: int = 5
     sgm_reduced_edge_window_px: int = 5
+    sgm_reduced_band_px: int = 0
     refine_iters: int = 0
     refine_sigma_px: float = 1.5
     refine_robust_grey: float = 8.0
@@ -153,6 +156,11 @@ class MatcherConfig:
                                    f"or odd and >= 3, got {w}",
                                    field="sgm_reduced_edge_window_px",
                                    hint="give 5 (the default) or 0 to turn the step off")
+        if not 0 <= self.sgm_reduced_band_px <= 16:
+            raise StereoInputError(f"MatcherConfig.sgm_reduced_band_px must be 0 (off) to 16, "
+                                   f"got {self.sgm_reduced_band_px}",
+                                   field="sgm_reduced_band_px",
+                                   hint="give a few px (the band's radius) or 0")
         self.refine_params()  # checks the refine_* fields
         if not 0.0 <= self.uniqueness < 1.0:
             raise StereoInputError(f"MatcherConfig.uniqueness must be in [0, 1), got "

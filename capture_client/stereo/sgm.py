@@ -34,6 +34,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from capture_client.stereo.band_sgm import BAND_FILTERS, BAND_P1, band_match
+from capture_client.stereo.band_sgm import warm_up as band_warm_up
 from capture_client.stereo.bands import BandRunner, split_even
 from capture_client.stereo.edge_layers import decide_edge_layers
 from capture_client.stereo.edge_layers import warm_up as edge_layers_warm_up
@@ -76,7 +78,9 @@ class SgmParams:
     min_texture: filter energy below which a pixel has no evidence of its own (filled);
     subpixel_window_px: window of the subpixel re-fit on the raw cost (0 = off);
     reduced_edge_window_px: window of the full-resolution choice of surface at the depth
-    edges of a half-resolution match (edge_layers.py; 0 = off).
+    edges of a half-resolution match (edge_layers.py; 0 = off); reduced_band_px: radius of
+    the band of disparities a half-resolution match is searched again over at full
+    resolution (band_sgm.py; 0 = off).
     """
 
     p1: float
@@ -91,6 +95,7 @@ class SgmParams:
     subpixel_window_px: int = 5
     reduced_p1: float = 25.0
     reduced_edge_window_px: int = 5
+    reduced_band_px: int = 0
 
 
 @dataclass
@@ -107,6 +112,13 @@ class Workspace:
 
     def __init__(self) -> None:
         self._bufs: dict[tuple[str, tuple[int, ...]], NDArray[Any]] = {}
+        self._band_bank: SteerableFilterBank | None = None
+
+    def band_bank(self) -> SteerableFilterBank:
+        """The filter bank of the full-resolution band pass (built once)."""
+        if self._band_bank is None:
+            self._band_bank = SteerableFilterBank(BAND_FILTERS)
+        return self._band_bank
 
     def get(self, name: str, shape: tuple[int, ...], dtype: type) -> NDArray[Any]:
         key = (name, shape)
@@ -291,11 +303,54 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
     ms = dict(res.stage_ms)
     ms["filters"] += (t1 - t0) * 1e3
     ms["upsample"] = (t3 - t2) * 1e3
+    if p.reduced_band_px > 0:
+        _full_band(p, left, right, disp, keep & sure, dmin, dmax, roi, run, threads, ws, ms)
+        t3 = time.perf_counter()
     if p.reduced_edge_window_px > 0:
         decide_edge_layers(left, right, disp, d2, float(dmin), float(dmax), roi, mask,
                            window_px=p.reduced_edge_window_px, run=run, threads=threads)
         ms["edges"] = (time.perf_counter() - t3) * 1e3
     return SgmResult(disp, conf, sure.astype(bool), ms)
+
+
+def _full_band(p: SgmParams, left: F32, right: F32, disp: F32, keep: U8, dmin: int,
+               dmax: int, roi: tuple[int, int, int, int], run: BandRunner, threads: int,
+               ws: Workspace, ms: dict[str, float]) -> None:
+    """The upsampled ``disp`` searched again at full resolution over a band of
+    ``2 * p.reduced_band_px + 1`` disparities around it (band_sgm.py), in place: the ROI's
+    rows and every column its matches reach, described by the band's own bank
+    (band_sgm.BAND_FILTERS), its own P1 per channel (BAND_P1) and the match's P2."""
+    t0 = time.perf_counter()
+    bank = ws.band_bank()
+    h, w = left.shape
+    y0, y1, x0, x1 = roi
+    cx0, cx1 = max(0, min(x0, x0 - dmax)), min(w, max(x1, x1 - dmin))
+    margin = bank.margin_px
+    ia, ib = max(0, y0 - margin), min(h, y1 + margin)
+    ja, jb = max(0, cx0 - margin), min(w, cx1 + margin)
+
+    def describe(k: int, _: int) -> NDArray[np.uint8]:
+        img = (left, right)[k]
+        q, _e = bank.features(np.ascontiguousarray(img[ia:ib, ja:jb]))
+        q = q[:, y0 - ia:y1 - ia, cx0 - ja:cx1 - ja]
+        return np.ascontiguousarray(q.transpose(1, 0, 2))      # (H, C, W)
+
+    fl, fr = run(describe, [(0, 0), (1, 1)])
+    t1 = time.perf_counter()
+    sub = disp[y0:y1, cx0:cx1]
+    m8 = (keep[y0:y1, cx0:cx1] & np.isfinite(sub)).astype(np.uint8)
+    grey = np.ascontiguousarray(left[y0:y1, cx0:cx1])
+    nb = -(-(2 * p.reduced_band_px + 1) // 8) * 8
+    shape = (y1 - y0, cx1 - cx0, nb)
+    vols = (ws.get("band_cost", shape, np.int16), ws.get("band_a", shape, np.int16),
+            ws.get("band_b", shape, np.int16))
+    c = bank.channels
+    band = np.ascontiguousarray(sub)
+    band_match(fl, fr, grey, band, m8, p.reduced_band_px, int(round(BAND_P1 * c)),
+               int(round(p.p2 * c)), p.p2_edge_grey, dmin, dmax, run, threads, vols)
+    sub[...] = band
+    ms["filters"] += (t1 - t0) * 1e3
+    ms["band"] = (time.perf_counter() - t1) * 1e3
 
 
 def _coverage(a: NDArray[np.bool_], shape: tuple[int, int]) -> F32:
@@ -321,3 +376,4 @@ def warm_up() -> None:
         m.match(a, b, 0, 16)                      # half resolution
         m.match(a, b, -2, 6, np.ones(a.shape, bool))   # full resolution, masked
     edge_layers_warm_up()
+    band_warm_up()

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from capture_client.stereo.bench.datasets import (
+    ALL_GROUPS,
     GROUPS,
     SCENE_DEFAULT,
     SPLITS,
@@ -21,6 +22,7 @@ from capture_client.stereo.bench.datasets import (
     realtex_frames,
     walk_split,
     walking_frames,
+    whole_frames,
 )
 from capture_client.stereo.bench.methods import make_methods
 from capture_client.stereo.bench.report import plot, run_dataset, summarise, targets
@@ -66,6 +68,11 @@ def build_datasets(args: argparse.Namespace, scene: Any) -> list[_Dataset]:
                                 look_frames(scene, size, n, look if known else None, seeds,
                                             args.camera),
                                 True))
+    if "frame720" in want:
+        for look in looks:
+            out.append(_Dataset(f"frame720_{look}", n720, lambda n=n720, look=look: whole_frames(
+                look_frames(scene, (720, 576), n, look if known else None, seeds, args.camera)),
+                False))
     if "realtex" in want:
         from common.synthetic.realtex import EVAL_SEEDS, TUNE_SEEDS
         n_rt = 2 if quick else len(EVAL_SEEDS if args.split == "eval" else TUNE_SEEDS)
@@ -103,16 +110,17 @@ def main(argv: Sequence[str]) -> int:
                     "saw) or tune (for choosing presets)")
     ap.add_argument("--presets", default="default",
                     help="'default' (the default preset), 'all', or a comma list")
-    ap.add_argument("--datasets", help=f"comma list of groups to run ({','.join(GROUPS)})")
+    ap.add_argument("--datasets", help=f"comma list of groups to run ({','.join(ALL_GROUPS)}; "
+                    f"default {','.join(GROUPS)})")
     ap.add_argument("--camera", help="camera model of the walker looks (common.synthetic."
                     "dvcamera: ideal, dv, dv_progressive; default: the generator's, dv)")
     ap.add_argument("--no-hard-cases", action="store_true")
     args = ap.parse_args(list(argv))
     if args.datasets:
-        bad = sorted(set(args.datasets.split(",")) - set(GROUPS))
+        bad = sorted(set(args.datasets.split(",")) - set(ALL_GROUPS))
         if bad:
             raise ConfigError(f"unknown dataset group {bad[0]!r}", key="--datasets",
-                              hint=f"use some of {', '.join(GROUPS)}")
+                              hint=f"use some of {', '.join(ALL_GROUPS)}")
 
     presets = _presets(args.presets)
     scene = load_scene(_scene_path(args.scene))

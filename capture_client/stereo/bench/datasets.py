@@ -22,8 +22,16 @@ SPLITS = ("tune", "eval")
 #: walker seeds while common.synthetic.looks (named looks with their own seeds) is absent;
 #: the same numbers as its TUNING_SEEDS / EVAL_SEEDS begin with
 FALLBACK_WALK_SEEDS = {"tune": (0, 1), "eval": (1001, 1002)}
-#: dataset groups of the summary and the plot, in order
+#: dataset groups a run holds by default, in order
 GROUPS = ("walk720", "walk256", "realtex", "hard")
+#: groups a run holds when ``--datasets`` names them: ``frame720``, the walker's whole
+#: 720x576 frames matched as ``relief depth`` would (no silhouette, a wide range)
+OPTIONAL_GROUPS = ("frame720",)
+#: every group of the summary and the plot, in order
+ALL_GROUPS = GROUPS + OPTIONAL_GROUPS
+#: disparities a whole walker frame searches beyond the box's range on each side (a user's
+#: range for the whole frame, not the scene's tight one)
+WHOLE_FRAME_MARGIN_PX = 16
 
 F32 = NDArray[np.float32]
 BoolArray = NDArray[np.bool_]
@@ -117,6 +125,14 @@ def look_frames(scene: Any, size: tuple[int, int], n: int, look: str | None,
         out += list(walking_frames(scene, pairs[k % len(pairs)], size, 1, seed=seed,
                                    look=look, camera=camera, times=[t]))
     return out
+
+
+def whole_frames(frames: Sequence[Frame], margin_px: int = WHOLE_FRAME_MARGIN_PX
+                 ) -> list[Frame]:
+    """The walker's frames as whole frames: no silhouette for the matchers, the range widened
+    by ``margin_px`` each side; still scored on the person's pixels (where the truth is)."""
+    return [Frame(f.left, f.right, f.gt, f.valid, None, f.dmin - margin_px, f.dmax + margin_px,
+                  f.rig) for f in frames]
 
 
 def realtex_frames(split: str, size: tuple[int, int], n: int | None) -> list[tuple[str, Frame]]:

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from capture_client.stereo.bench.datasets import F32, GROUPS, Frame
+from capture_client.stereo.bench.datasets import ALL_GROUPS, F32, Frame
 from capture_client.stereo.bench.methods import Method, Prepared, product_postprocessor
 from capture_client.stereo.bench.scoring import Score
 
@@ -126,7 +126,7 @@ def summarise(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per dataset group: median ms and mean bad-2 / missing / MAE per row, and the time
     ratio against SGBM_3WAY (raw) of the same group."""
     out = []
-    for g in GROUPS:
+    for g in ALL_GROUPS:
         rs = [r for r in records if group_of(r["dataset"]) == g and r["bad2"] is not None]
         if not rs:
             continue
@@ -140,7 +140,10 @@ def summarise(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def targets(records: Sequence[dict[str, Any]], preset: str) -> list[dict[str, Any]]:
-    """Issue 12's "must show" lines this bench can judge, each with meets_target."""
+    """Issue 12's "must show" lines this bench can judge, and issue 23's whole-frame lines
+    (realtex and frame720: the default preset at most 0.75x SGBM_3WAY's bad-2 and no
+    slower, precise within 3x its time), each with meets_target."""
+    from capture_client.stereo import DEFAULT_PRESET
     summary = {(s["group"], s["method"], s["preset"]): s for s in summarise(records)}
     out = []
 
@@ -159,6 +162,23 @@ def targets(records: Sequence[dict[str, Any]], preset: str) -> list[dict[str, An
 
     row("realtex", "filterbank", "cv2_sgbm_3way", False, None)
     row("walk720", "filterbank+post", "cv2_sgbm_3way+post", True, 25.0)
+    # whole frames (issue 23): the preset at most 0.75x SGBM's bad-2 and no slower; precise
+    # (offline) within 3x SGBM's time
+    for group in ("realtex", "frame720"):
+        b = summary.get((group, "cv2_sgbm_3way", "default"))
+        if b is None:
+            continue
+        for p, bad_x, time_x in ((DEFAULT_PRESET, 0.75, 1.0), ("precise", None, 3.0)):
+            a = summary.get((group, "filterbank", p))
+            if a is None:
+                continue
+            ok_bad = bad_x is None or a["bad2"] <= bad_x * b["bad2"]
+            ok_time = a["ms_median"] <= time_x * b["ms_median"]
+            what = (f"bad-2 <= {bad_x:g}x cv2_sgbm_3way, time <= {time_x:g}x" if bad_x
+                    else f"time <= {time_x:g}x cv2_sgbm_3way")
+            out.append({"target": f"{group} whole frames: filterbank ({p}) {what}",
+                        "bad2": a["bad2"], "peer_bad2": b["bad2"], "ms": a["ms_median"],
+                        "peer_ms": b["ms_median"], "meets_target": bool(ok_bad and ok_time)})
     hard = [r for r in records if group_of(r["dataset"]) == "hard"
             and r["method"].startswith("filterbank")]
     if hard:
@@ -174,10 +194,10 @@ def plot(records: Sequence[dict[str, Any]], path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = [g for g in GROUPS if any(group_of(r["dataset"]) == g and r["bad2"] is not None
+    groups = [g for g in ALL_GROUPS if any(group_of(r["dataset"]) == g and r["bad2"] is not None
                                        for r in records)]
     if not groups:
-        groups = list(GROUPS[:1])
+        groups = list(ALL_GROUPS[:1])
     ncol = min(2, len(groups))
     nrow = (len(groups) + ncol - 1) // ncol
     fig, axes = plt.subplots(nrow, ncol, figsize=(6.0 * ncol, 4.6 * nrow), squeeze=False)
