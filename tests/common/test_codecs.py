@@ -260,6 +260,34 @@ def test_rvl_corruption_rejected() -> None:
         codecs.encode_depth(blob()[2], DepthCodec(16, "grad", "rvl"))
 
 
+def test_rvl_run_longer_than_its_values_rejected() -> None:
+    """A run pair that claims more valid samples than the stream holds values (symbols
+    below 8 take one nibble each: zeros 0, valid 4, then only the values 1, 1)."""
+    from common.protocol.rvl import rvl_decode
+    body = struct.pack("<II", 4, 4) + bytes([0 | 4 << 4, 1 | 1 << 4])
+    with pytest.raises(CodecError, match="RVL runs overrun"):
+        rvl_decode(body, 4)
+    ok = struct.pack("<II", 4, 6) + bytes([0 | 4 << 4, 2 | 2 << 4, 1 | 4 << 4])
+    assert rvl_decode(ok, 4).tolist() == [1, 2, 1, 3]   # zigzag deltas +1, +1, -1, +2
+
+
+def test_reduction_keeps_the_nearer_surface_and_half_covered_blocks() -> None:
+    """At 1/2: each 2x2 block of depth codes keeps its highest valid code (the nearer
+    surface across a depth edge, never a blend and never the invalid 0), and a block is
+    object where at least half of it is."""
+    codes = np.array([[0, 0, 900, 100],
+                      [0, 0, 100, 100],
+                      [5, 0, 300, 0],
+                      [0, 7, 0, 0]], np.uint16)
+    assert codecs.reduce_depth_codes(codes, 2).tolist() == [[0, 900], [7, 300]]
+    mask = np.array([[1, 0, 1, 1],
+                     [1, 0, 0, 0],
+                     [0, 0, 1, 1],
+                     [0, 1, 1, 1]], bool)
+    # blocks: 2 of 4, 2 of 4, 1 of 4, 4 of 4
+    assert codecs.reduce_mask(mask, 2).tolist() == [[True, True], [False, True]]
+
+
 def test_12_bit_code_above_range_rejected() -> None:
     h = np.full((4, 4), 0.5, np.float32)
     p = bytearray(codecs.encode_depth(h, DepthCodec(16, "none", "raw")))

@@ -25,6 +25,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -54,8 +55,8 @@ AREA_TESTS: dict[str, tuple[str, ...]] = {
     "codecs": ("tests/common/test_codecs.py", "tests/common/test_wire.py",
                "tests/reliability/test_fuzz_inputs.py"),
     "stereo": ("tests/capture_client/stereo",),
-    "losses": ("tests/render_server/test_server_losses.py", "tests/common/test_e2e_bench.py",
-               "tests/integration/test_demo_gate.py"),
+    "losses": ("tests/common/test_losses.py", "tests/render_server/test_server_losses.py",
+               "tests/common/test_e2e_bench.py", "tests/integration/test_demo_gate.py"),
     "render": ("tests/render_server/render", "tests/render_server/test_bench.py"),
     "relief": ("tests/reliability/test_hard_cases_e2e.py", "tests/common/test_geometry.py"),
 }
@@ -330,6 +331,8 @@ def main(argv: list[str]) -> int:
         for m in chosen:
             print(f"{m.id:4s} {m.area:8s} {m.path:40s} {m.what}")
         return 0
+    # a stopped run still removes its scratch copy
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     outcomes: list[Outcome] = []
     bases: dict[str, AreaBaseline] = {}
     with tempfile.TemporaryDirectory(prefix="relief-plant-") as tmp:
