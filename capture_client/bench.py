@@ -151,7 +151,10 @@ async def _stream(cfg: PipelineConfig, rig: StereoRig,
     bar = tqdm(total=repeat * len(frames), desc=f"client {rig.left.width}x{rig.left.height}",
                unit="frame", disable=not progress, leave=False)
 
+    paced_ms: list[float] = []
+
     async def send(out: ProcessedPair) -> None:
+        paced_ms.append((time.time_ns() - out.packet.capture_ns) / 1e6)
         if timed:
             k = out.packet.trigger_index
             sent[k] = (time.perf_counter(), out, out.packet.serialize())
@@ -178,8 +181,8 @@ async def _stream(cfg: PipelineConfig, rig: StereoRig,
         wall_s = time.perf_counter() - t0
         cpu_s = time.process_time() - cpu0
         timed = False
-        paced = await _paced(runner, frames, base + repeat * len(frames), paced_s, fps) \
-            if paced_s > 0 else {}
+        paced = await _paced(runner, frames, base + repeat * len(frames), paced_s, fps,
+                             paced_ms) if paced_s > 0 else {}
     finally:
         bar.close()
         runner.close()
@@ -190,12 +193,14 @@ async def _stream(cfg: PipelineConfig, rig: StereoRig,
 
 
 async def _paced(runner: Any, frames: list[tuple[NDArray[np.uint8], NDArray[np.uint8]]],
-                 first: int, seconds: float, fps: float) -> dict[str, Any]:
+                 first: int, seconds: float, fps: float, sent_ms: list[float]
+                 ) -> dict[str, Any]:
     """Frames handed over at ``fps`` as a camera delivers them (``submit``: dropped when every
-    worker is busy), capture instant = hand-over; the share processed and the runner's
-    capture -> send counters over this pass only."""
+    worker is busy), capture instant = hand-over; the share processed and the capture ->
+    send latency of this pass (``sent_ms``: filled by the send callback the runner calls for
+    each frame in order, the instant ``relief client``'s ``ms_capture_to_send_*`` end)."""
     stats = runner.stats
-    stats.capture_to_send_ms.clear()
+    sent_ms.clear()
     pairs0, done0 = stats.pairs_in, stats.processed
     n = max(1, int(round(seconds * fps)))
     t0 = time.perf_counter()
@@ -207,8 +212,13 @@ async def _paced(runner: Any, frames: list[tuple[NDArray[np.uint8], NDArray[np.u
         runner.submit(left, right, first + k, time.time_ns())
     await runner.drain()
     pairs, done = stats.pairs_in - pairs0, stats.processed - done0
+    lat = np.asarray(sent_ms, np.float64)
+    p50, p95, top = (np.percentile(lat, 50), np.percentile(lat, 95), lat.max()) \
+        if lat.size else (-1.0, -1.0, -1.0)
     return {"paced_fps": fps, "paced_pairs_in": pairs, "paced_processed": done,
-            "pairs_processed_pct": 100.0 * done / max(1, pairs), **stats.latency_counters()}
+            "pairs_processed_pct": 100.0 * done / max(1, pairs),
+            "ms_capture_to_send_p50": float(p50), "ms_capture_to_send_p95": float(p95),
+            "ms_capture_to_send_max": float(top)}
 
 
 def run_row(scene: SceneConfig, cfg: ClientBenchConfig, *, progress: bool = True

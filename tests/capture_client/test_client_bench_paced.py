@@ -6,10 +6,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from capture_client import bench
 from common.app.cli import main as relief_main
 
 
+@pytest.mark.slow   # the whole client chain warmed up and run (~5 s quiet, ~15 s at load 6)
 def test_paced_pass_reports_share_processed_and_capture_to_send(tmp_path: Path) -> None:
     out = tmp_path / "client.json"
     assert relief_main(["bench", "client", "--json", str(out), "--size", "192x160",
