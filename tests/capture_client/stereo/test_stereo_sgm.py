@@ -225,3 +225,18 @@ def test_the_aggregation_is_the_same_upside_down(size: tuple[int, int], time_s: 
     np.testing.assert_array_equal(np.isnan(d), np.isnan(d_up))
     # measured: at most 1e-6 px apart (float rounding in the subpixel fit)
     assert np.nanmax(np.abs(d - d_up)) < 1e-3
+
+
+@pytest.mark.parametrize(("shift", "dmin", "dmax"), [(7.0, 7, 61), (61.0, 8, 61)])
+def test_half_resolution_finds_a_surface_on_an_odd_range_end(shift: float, dmin: int,
+                                                            dmax: int) -> None:
+    """A surface exactly on an odd first or last disparity of a range matched at half
+    resolution: the halved range must still reach it (rounded outwards), so the estimate
+    is the surface, not the next even disparity 1 px off."""
+    p = plane_pair(480, 256, shift, seed=5, noise=1.0)
+    with FilterBankMatcher(sgm_max_cells=1_000_000) as m:
+        r = m.match_full(p.left, p.right, dmin, dmax)
+    assert "upsample" in r.stage_ms
+    d = r.disparity[p.valid]
+    # measured: 99.8-100 % within 0.5 px; the range rounded inwards: none
+    assert np.mean(np.abs(d - shift) <= 0.5) > 0.95
