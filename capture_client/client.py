@@ -132,6 +132,9 @@ class CaptureClient:
             "frames_sent": self.frames_sent,
             "send_dropped": self.sender.stats.dropped_busy if self.sender else 0,
             "bytes_sent": self.sender.stats.bytes_sent if self.sender else 0}
+        if self.sender is not None:   # what the handshake watch saw (accepted now, how often)
+            c.update(server_accepted=int(self.sender.watch.accepted),
+                     server_connections=self.sender.watch.connections)
         if self._recorder is not None:
             c.update(self._recorder.counters())
         for k, v in r.stage_ms.items():

@@ -319,6 +319,8 @@ def test_absent_server_and_failing_recording_are_named_and_the_stream_goes_on(
     assert c["frames_sent"] >= recorded + 15
     # neither the absent server nor its kill -9 is taken for a camera fault
     assert c["camera_restarts"] == 0 and c["camera_stalls"] == 0
+    # accepted once, not connected at the end (the server is gone)
+    assert (c["server_connections"], c["server_accepted"]) == (1, 0)
     print(f"\nrecording failed after {recorded} frames; {c['frames_sent']} sent live; "
           f"camera restarts {c['camera_restarts']}")
 
