@@ -115,6 +115,7 @@ class StudioCollector:
         self.origin_face = self.origin_faces[0]
         self.origin: dict[str, list[PairView]] | None = None
         self._recent: list[dict[str, PairView]] = []
+        self._origin_run: set[int] = set()
         self.selectors = {f: ViewSelector(size, config.views, K_guess[f], config.min_corners)
                           for f in self.faces}
         self.still = StillTracker(config.origin_frames)
@@ -170,7 +171,11 @@ class StudioCollector:
                     if len(mine) == len(run):
                         self.origin[face] = mine
                 self._recent = []
-        if len(both) >= 2:
+                # the still run ties its pairs to the studio frame itself: as shared views
+                # they would count one pose many times
+                self.links = [link for link in self.links if link.index not in run]
+                self._origin_run = run
+        if len(both) >= 2 and index not in self._origin_run:
             self.links.append(LinkView(index=index, views=both))
 
     def edge_counts(self) -> dict[tuple[str, str], int]:
@@ -180,9 +185,14 @@ class StudioCollector:
     def complete(self) -> bool:
         if self.origin is None or not all(s.done for s in self.selectors.values()):
             return False
-        reached = linked_faces(self.faces, self.origin, self.edge_counts(),
-                               self.config.links)
-        return reached == set(self.faces)
+        edges = self.edge_counts()
+        reached = linked_faces(self.faces, self.origin, edges, self.config.links)
+        if reached != set(self.faces):
+            return False
+        # every pair also shares views of its own with a neighbour (the origin run alone
+        # ties the origin pairs through one board pose)
+        shared = {f: sum(n for e, n in edges.items() if f in e) for f in self.faces}
+        return len(self.faces) == 1 or min(shared.values()) >= self.config.links
 
     def status_line(self) -> str:
         parts = [f"frame {self.frames:4d}"]

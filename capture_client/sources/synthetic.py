@@ -166,9 +166,14 @@ class SyntheticSource(ThreadedFrameSource):
     def from_uri(cls, uri: str, scene: SceneConfig, *, cycle: SyntheticCycle | None = None,
                  pace: bool = True, max_frames: int | None = None,
                  cycle_config: SyntheticCycleConfig | None = None,
-                 trigger: TriggerTickListener | None = None) -> SyntheticSource:
-        """``synthetic://FACE/SIDE[?frames=N]``; pass the pair's shared ``cycle`` if made."""
+                 trigger: TriggerTickListener | None = None) -> ThreadedFrameSource:
+        """``synthetic://FACE/SIDE[?frames=N]``; pass the pair's shared ``cycle`` if made.
+        ``?board=charuco`` is the calibration walk instead of the walker
+        (``capture_client.sources.synthetic_board``)."""
         u = SourceUri.parse(uri)
+        if "board" in u.params:
+            from capture_client.sources.synthetic_board import SyntheticBoardSource
+            return SyntheticBoardSource.from_uri(uri, scene, pace=pace, trigger=trigger)
         u.check_params({"frames", "look", "camera"})
         face, _, side = u.location.strip("/").partition("/")
         if cycle is None:

@@ -20,6 +20,7 @@ BENCHES: dict[str, str] = {
     "e2e": "common.app.e2e_bench",
     "transport": "common.app.transport_bench",
     "export": "common.export.bench",
+    "calibration": "common.app.calibration_bench",
 }
 
 

@@ -33,12 +33,14 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
              "synthetic scene + clients + network simulator + server on this machine"),
     "record": ("capture_client.recording", "main", "record a pair's stream to a file"),
     "calibrate": ("capture_client.calibrate", "main",
-                  "stereo calibration of a pair from ChArUco / chessboard captures"),
+                  "stereo calibration of a pair from ChArUco / chessboard captures; "
+                  "'calibrate studio': every pair from its cameras, in one studio frame"),
     "depth": ("capture_client.stereo.cli", "main",
               "disparity map of an already rectified image pair"),
     "synth": ("common.synthetic.cli", "main", "write a synthetic ground-truth dataset"),
     "bench": ("common.app.bench_cli", "main",
-              "benchmarks: stereo | client | codec | render | e2e | transport | export"),
+              "benchmarks: stereo | client | codec | render | e2e | transport | export | "
+              "calibration"),
     "netsim": ("common.netsim.proxy", "main", "network-simulator proxy between clients and server"),
     "keys": ("common.app.keys", "main", "generate CURVE key pairs for clients and the server"),
     "export": ("common.export.cli", "main",

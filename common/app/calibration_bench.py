@@ -1,0 +1,234 @@
+"""``relief bench calibration``: what a studio calibration is worth in the novel view.
+
+The studio calibration's end-to-end figure. A synthetic studio whose cameras stand off the
+scene file's nominal rig (``synthetic://...?board=charuco``: the true cameras are moved by a
+few cm and degrees) is calibrated by ``relief calibrate studio`` as a process (or its
+``--calib-dir`` is reused). Then the walker is rendered through each pair's *true* physical
+left camera, and the renderer's faces are built as the product would build them under three
+calibrations: the true cameras, the recovered calibration files, and the scene file's
+nominal rig (what an uncalibrated studio would use). Under each, the rectified left image
+is what that calibration's rectification makes of the true camera (the walker ray-cast
+along the true ray of every rectified pixel, ``seen_through``: no resampling, so the
+figures differ by the calibration only), the relief comes from an exact matcher (each
+pixel's true surface point found in both true frames and triangulated with that
+calibration's rectified cameras), and the faces go through the server's relief renderer
+(``render_server.render``). The novel views between the pairs are scored against the
+walker's exact render over the object (``render_server.bench.view_quality``), so the only
+difference between the figures is the calibration. Records: ``kind: "calibration_view"``
+with ``calibration`` (``true`` / ``recovered`` / ``nominal``), ``azimuth_deg``,
+``psnr_db``, ``ssim``, ``width``, ``height``; one ``kind: "calibration_poses"`` per pair
+with the recovered pose's error against the truth; and the studio report's cross-pair
+figure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import subprocess
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import moderngl
+import numpy as np
+from numpy.typing import NDArray
+
+from capture_client.sources import SourceUri
+from capture_client.sources.synthetic_board import board_walk
+from common.bench import bench_parser, format_table, write_report
+from common.camera import PinholeCamera
+from common.errors import ReliefError
+from common.geometry import StereoRig, load_calibration, simple_rig_cameras
+from common.scene import SceneConfig, load_scene
+from common.synthetic.groundtruth import walker_for
+from render_server.bench import object_region, truth_view, view_quality
+from render_server.gl import offscreen_target, release_target
+from render_server.render import FaceTexture, ReliefRenderer, face_from_points
+from render_server.render.proxy import face_bounds
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+#: the walker's instant every view is scored at
+TIME_S = 0.5
+
+
+def board_scene_text(text: str) -> str:
+    """A scene TOML whose synthetic sources show the calibration board (``?board=charuco``)."""
+    return re.sub(r'"(synthetic://[a-z]+/[a-z]+)"', r'"\1?board=charuco"', text)
+
+
+def true_cameras(scene: SceneConfig) -> dict[str, tuple[PinholeCamera, PinholeCamera]]:
+    """Every pair's true cameras, as its synthetic board sources see the studio."""
+    return {p.face: (board_walk(scene, p.face, "left", SourceUri.parse(p.left)).camera,
+                     board_walk(scene, p.face, "right", SourceUri.parse(p.right)).camera)
+            for p in scene.pairs}
+
+
+def seen_through(rig: StereoRig, true_left: PinholeCamera) -> PinholeCamera:
+    """The camera whose pixels are ``rig``'s rectified left pixels and whose rays are the
+    true ones: rectified pixel -> (this calibration) physical pixel -> (the truth) world
+    ray. This calibration's lens distortion is left out of the rays (it is a fraction of a
+    pixel for a calibrated synthetic camera); the relief geometry keeps it."""
+    R1 = rig._rectification[0]
+    M = rig.rect_left.K @ R1 @ np.linalg.inv(rig.left.K) @ true_left.K @ true_left.R
+    _angles, K, R = cv2.RQDecomp3x3(M)[:3]
+    signs = np.diag(np.sign(np.diag(K)))  # K with a positive diagonal, R a rotation
+    K, R = K @ signs, signs @ R
+    if np.linalg.det(R) < 0:
+        K, R = -K, -R
+    K = K / K[2, 2]
+    return PinholeCamera(K=K, R=R, t=-R @ true_left.center_m, width=rig.left.width,
+                         height=rig.left.height)
+
+
+def _exact_face(rig: StereoRig, true_left: PinholeCamera, true_right: PinholeCamera,
+                scene: SceneConfig, time_s: float) -> FaceTexture:
+    """The face the product would make of the true frames under ``rig``'s calibration, with
+    an exact matcher (module docstring)."""
+    walker = walker_for(scene)
+    view = walker.render(seen_through(rig, true_left), time_s, noise=False)
+    sil = np.asarray(view.silhouette, bool) & np.all(np.isfinite(view.points_m), axis=-1)
+    ys, xs = np.nonzero(sil)
+    # each pixel's true surface point as both true frames show it, placed where this
+    # calibration's rectification puts those two image points, then triangulated with
+    # this calibration's rectified cameras: the point an exact matcher gives under it
+    surface = np.asarray(view.points_m, np.float64)[ys, xs]
+    R1, R2, P1, P2, _ = rig._rectification
+    rect = []
+    for true_cam, cam, R, P in ((true_left, rig.left, R1, P1), (true_right, rig.right, R2, P2)):
+        uv, _z = true_cam.project(surface)
+        rect.append(cv2.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.dist, R=R, P=P)
+                    .reshape(-1, 2))
+    depth = rig.disparity_to_depth(rect[0][:, 0] - rect[1][:, 0])
+    points = np.full(view.points_m.shape, np.nan)
+    points[ys, xs] = rig.rect_left.backproject(rect[0], depth)
+    face = face_from_points(rig.rect_left, view.color, sil, points, rig.face, scene.box)
+    return dataclasses.replace(face, crop=face_bounds(face.texel_heights()).crop)
+
+
+def rigs_for(scene: SceneConfig, calibration: str, calib_dir: Path | None,
+             truth: dict[str, tuple[PinholeCamera, PinholeCamera]]) -> list[StereoRig]:
+    """Each pair's rig under ``calibration``: ``true``, ``recovered`` (``calib_dir``) or
+    ``nominal`` (the scene file's rig)."""
+    w, h = scene.frames.width, scene.frames.height
+    rigs = []
+    for pair in scene.pairs:
+        if calibration == "true":
+            left, right = truth[pair.face]
+        elif calibration == "recovered":
+            assert calib_dir is not None
+            left, right, _cid = load_calibration(calib_dir / f"{pair.face}.json", w, h)
+        else:
+            assert pair.rig is not None
+            left, right = simple_rig_cameras(pair.rig, scene.box, w, h)
+        rigs.append(StereoRig(face=pair.face, box=scene.box, left=left, right=right,
+                              calibration_id=calibration))
+    return rigs
+
+
+def calibrate(scene_path: Path, out_dir: Path, views: int) -> dict[str, Any]:
+    """``relief calibrate studio`` as a process; its report."""
+    args = [sys.executable, "-m", "common.app.cli", "calibrate", "studio", "--scene",
+            str(scene_path), "--out-dir", str(out_dir), "--views", str(views)]
+    done = subprocess.run(args, capture_output=True, text=True, check=False, timeout=1800)
+    if done.returncode != 0:
+        raise ReliefError(f"relief calibrate studio failed ({done.returncode}): "
+                          f"{done.stderr.strip()[-800:]}")
+    return dict(json.loads((out_dir / "report.json").read_text()))
+
+
+def view_records(scene: SceneConfig, calib_dir: Path, azimuths: Sequence[float],
+                 calibrations: Sequence[str] = ("true", "recovered", "nominal")
+                 ) -> tuple[list[dict[str, Any]], list[NDArray[np.uint8]]]:
+    """One ``calibration_view`` record per calibration and azimuth, and the rendered views."""
+    w, h = scene.frames.width, scene.frames.height
+    truth = true_cameras(scene)
+    walker = walker_for(scene)
+    ctx = moderngl.create_standalone_context(backend="egl")
+    fbo = offscreen_target(ctx, w, h)
+    fbo.use()
+    renderer = ReliefRenderer(ctx, w, h, scene.box, background=scene.background.plate_bgr)
+    views = {az: truth_view(scene, walker, az, (w, h), TIME_S) for az in azimuths}
+    records, images = [], []
+    try:
+        for calibration in calibrations:
+            rigs = rigs_for(scene, calibration, calib_dir, truth)
+            renderer.set_faces([_exact_face(rig, *truth[rig.face], scene, TIME_S)
+                                for rig in rigs])
+            for az in azimuths:
+                view, sil, gt = views[az]
+                renderer.render(view)
+                ours = renderer.read_rgb()[..., ::-1].copy()
+                q = view_quality(ours, gt, object_region(sil, renderer.read_depth_m()))
+                records.append({"kind": "calibration_view", "calibration": calibration,
+                                "azimuth_deg": az, "width": w, "height": h,
+                                "region": "object", "psnr_db": q.psnr_db, "ssim": q.ssim,
+                                "region_px": q.region_px})
+                images.append(ours)
+    finally:
+        renderer.release()
+        release_target(fbo)
+        ctx.release()
+    return records, images
+
+
+def pose_records(report: dict[str, Any]) -> list[dict[str, Any]]:
+    out = []
+    for face, p in report["pairs"].items():
+        t = p.get("truth", {})
+        out.append({"kind": "calibration_poses", "pair": face, "rms_px": p["rms_px"],
+                    "views": p["views"], "position_error_mm": t.get("position_error_mm"),
+                    "rotation_error_deg": t.get("rotation_error_deg"),
+                    "position_sigma_mm": p["position_sigma_mm"],
+                    "rotation_sigma_deg": p["rotation_sigma_deg"],
+                    "cross_pair_mm_p95": report["cross_pair_mm_p95"]})
+    return out
+
+
+def main(argv: Sequence[str]) -> int:
+    parser = bench_parser("calibration", __doc__, quick="calibrates at 360x288")
+    parser.add_argument("--scene", type=Path, default=SCENES / "four_pairs.toml",
+                        help="a synthetic scene; its sources are switched to the board")
+    parser.add_argument("--calib-dir", type=Path, default=None,
+                        help="reuse this relief calibrate studio output (else calibrate now)")
+    parser.add_argument("--views", type=int, default=20, help="board views per pair")
+    parser.add_argument("--azimuth", type=float, action="append", default=None,
+                        help="novel-view azimuth (deg); repeatable (default 45)")
+    args = parser.parse_args(list(argv))
+    azimuths = args.azimuth or [45.0]
+    with tempfile.TemporaryDirectory(prefix="relief-calbench-") as tmp:
+        work = Path(tmp)
+        text = board_scene_text(args.scene.read_text(encoding="utf-8"))
+        if args.quick:
+            text = re.sub(r"(?m)^width = \d+", "width = 360", text)
+            text = re.sub(r"(?m)^height = \d+", "height = 288", text)
+        scene_path = work / "scene.toml"
+        scene_path.write_text(text, encoding="utf-8")
+        scene = load_scene(scene_path)
+        calib_dir = args.calib_dir
+        if calib_dir is None:
+            calib_dir = work / "calibration"
+            report = calibrate(scene_path, calib_dir, args.views)
+        else:
+            report = dict(json.loads((calib_dir / "report.json").read_text()))
+        results = pose_records(report)
+        views, _images = view_records(scene, calib_dir, azimuths)
+        results += views
+    print(format_table([r for r in results if r["kind"] == "calibration_poses"],
+                       ["pair", "views", "rms_px", "position_error_mm", "rotation_error_deg",
+                        "position_sigma_mm", "rotation_sigma_deg"]))
+    print()
+    print(format_table(views, ["calibration", "azimuth_deg", "width", "height", "psnr_db",
+                               "ssim"]))
+    print(f"cross-pair p95 {report['cross_pair_mm_p95']:.2f} mm")
+    write_report(args.json, results, bench="calibration", scene=str(args.scene),
+                 cross_pair_mm_p95=report["cross_pair_mm_p95"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
