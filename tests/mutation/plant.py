@@ -7,8 +7,9 @@ product file, with the tests that should catch it. The script copies the reposit
 scratch folder (never touching the working tree: others edit it meanwhile), runs each
 area's tests once unmutated (tests that fail there are left out and reported), then plants
 each mutant in turn, runs that area's tests with ``-x`` and puts the file back. A mutant
-whose text is no longer in its file is reported as stale, so the table keeps up with the
-code. The score of an area is killed / (killed + survived).
+whose text is no longer in its file is reported as stale (and one whose planted file does
+not compile as invalid), so the table keeps up with the code. The score of an area is
+killed / (killed + survived).
 
     .venv/bin/python tests/mutation/plant.py [--only AREA,...] [--tests-from REV]
                                              [--json OUT.json] [--list]
@@ -119,8 +120,7 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("C3", "codecs", _COD, "negative depth residuals decoded as positive",
            "return (z >> 1) ^ (-(z & 1).view(np.int16)).view(np.uint16)", "return z >> 1"),
     Mutant("C4", "codecs", _COD, "a reduced depth block takes its farthest sample",
-           "return _blocks(codes, reduction).max(axis=(1, 3))",
-           "return _blocks(codes, reduction).min(axis=(1, 3))"),
+           "        np.maximum(top, v, out=top)", "        np.minimum(top, v, out=top)"),
     Mutant("C5", "codecs", _COD, "reduced silhouette needs more than half its block",
            "return count >= (reduction * reduction + 1) // 2",
            "return count > (reduction * reduction + 1) // 2"),
@@ -135,7 +135,7 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("S2", "stereo", _SGM, "a padding disparity candidate kept as an estimate",
            "    disp[disp > dmax + 0.5] = np.nan", "    pass"),
     Mutant("S3", "stereo", _SGM, "winners at the range's ends counted as sure",
-           "        sure &= (disp > dmin + 0.5) & (disp < dmax - 0.5)\n", ""),
+           "        sure &= (disp > dmin + 0.5) & (disp < dmax - 0.5)\n", "        pass\n"),
     Mutant("S4", "stereo", _SGM, "occlusion fill off",
            "    if p.fill:\n", "    if False:\n"),
     Mutant("S5", "stereo", _SGM, "half-resolution disparity not scaled back up",
@@ -193,7 +193,7 @@ class Outcome:
     id: str
     area: str
     what: str
-    result: str                 # killed, survived, stale, timeout
+    result: str                 # killed, survived, stale, invalid, timeout
     caught_by: str = ""
     seconds: float = 0.0
 
@@ -302,7 +302,12 @@ def plant(copy: Path, m: Mutant, paths: list[str], base: AreaBaseline) -> Outcom
     if original.count(m.old) != 1:
         return Outcome(m.id, m.area, m.what, "stale",
                        f"text found {original.count(m.old)} times in {m.path}")
-    target.write_text(original.replace(m.old, m.new), encoding="utf-8")
+    planted = original.replace(m.old, m.new)
+    try:
+        compile(planted, m.path, "exec")
+    except SyntaxError as exc:
+        return Outcome(m.id, m.area, m.what, "invalid", f"does not compile: {exc.msg}")
+    target.write_text(planted, encoding="utf-8")
     try:
         rc, caught, secs = run_tests(copy, paths, base.deselected,
                                      max(120.0, 3.0 * base.seconds), first_failure=True)
@@ -354,14 +359,14 @@ def main(argv: list[str]) -> int:
                 outcomes.append(o)
                 print(f"  {o.id:4s} {o.result:8s} {o.seconds:5.0f} s  {o.what}"
                       f"{'  <- ' + o.caught_by if o.caught_by else ''}", flush=True)
-    print(f"\n{'area':8s} {'killed':>6s} {'survived':>8s} {'stale':>5s} {'score':>6s}")
+    print(f"\n{'area':8s} {'killed':>6s} {'survived':>8s} {'not run':>7s} {'score':>6s}")
     for area in bases:
         mine = [o for o in outcomes if o.area == area]
         k = sum(o.result in ("killed", "timeout") for o in mine)
         s = sum(o.result == "survived" for o in mine)
-        st = sum(o.result == "stale" for o in mine)
+        st = sum(o.result in ("stale", "invalid") for o in mine)
         score = f"{100.0 * k / (k + s):.0f} %" if k + s else "-"
-        print(f"{area:8s} {k:6d} {s:8d} {st:5d} {score:>6s}")
+        print(f"{area:8s} {k:6d} {s:8d} {st:7d} {score:>6s}")
     if args.json:
         args.json.write_text(json.dumps({"tests_from": args.tests_from,
                                          "areas": {a: asdict(b) for a, b in bases.items()},
