@@ -389,7 +389,8 @@ RENDER_PC_COLUMNS = ("repeat", "render_scale", "decode_reduction", "uniform_deco
                      "sets_total", "sets_displayed", "sets_displayed_pct",
                      "ms_receive_to_display_p50", "ms_receive_to_display_p95", "display_fps",
                      "cpu_ms_per_set_decode", "cpu_ms_per_set_assemble",
-                     "cpu_ms_per_set_render", "server_cpu_cores", "feed_cpu_pct",
+                     "cpu_ms_per_set_render", "sets_per_s_cpu_bound_2cores",
+                     "server_cpu_cores", "feed_cpu_pct",
                      "psnr_db", "psnr_loss_db", "load_1m", "others_cpu_cores", "meets_target")
 STUDIO_COLUMNS = ("repeat", "ms_client_p95", "ms_network_p95", "ms_render_p95",
                   "ms_total_p95", "target_ms", "meets_target", "client_source")
@@ -655,6 +656,9 @@ def render_pc_record(stats: dict[str, Any], fed: dict[str, Any], *, pairs: int, 
         "cpu_ms_per_set_assemble": deliver_s * 1e3 / sets,
         "cpu_ms_per_set_render": max(0.0, server_cpu_s - decode_s - deliver_s) * 1e3 / sets,
         "cpu_ms_per_set_total": server_cpu_s * 1e3 / sets,
+        # the sets per second two cores give at that CPU cost if nothing else runs (an upper
+        # bound, as the client bench's fps_cpu_bound_2cores): what a shared host shows least
+        "sets_per_s_cpu_bound_2cores": 2.0 * sets / max(server_cpu_s, 1e-9),
         "server_cpu_cores": server_cpu_s / max(wall_s, 1e-9),
         "feed_cpu_pct": fed["cpu_pct_of_core"], "feed_late_sends": fed["late_sends"],
         "network_ms_p95": fed["network_ms_p95"], "client_timing": fed.get("timing"),

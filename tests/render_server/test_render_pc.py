@@ -145,7 +145,8 @@ def test_the_render_loop_records_receive_to_display_and_tells_the_view(
                    receive_wall_ns=now - (30 - 10 * i) * 1_000_000)
     assert loop.step()
     rx = stats.snapshot()["stage_ms"]["receive_display"]
-    assert rx["max"] == pytest.approx(30.0, abs=15.0) and rx["max"] - rx["p50"] >= 9.0
+    # one display instant for all four: the samples are 30, 20, 10 and 0 ms apart
+    assert rx["max"] >= 30.0 and rx["max"] - rx["mean"] == pytest.approx(15.0, abs=0.5)
     assert len(interest.eyes) == 1
     np.testing.assert_allclose(interest.eyes[0],
                                ViewControl(four_pair_scene, opts).camera(0.0, 0.0).center_m,
@@ -207,6 +208,7 @@ def test_render_pc_and_studio_records() -> None:
     assert rec["cpu_ms_per_set_assemble"] == pytest.approx(5.0)
     assert rec["cpu_ms_per_set_render"] == pytest.approx(45.0)
     assert rec["server_cpu_cores"] == pytest.approx(1.5)
+    assert rec["sets_per_s_cpu_bound_2cores"] == pytest.approx(2 * 100 / 6.0)
     assert rec["others_cpu_cores"] == pytest.approx((7.0 - 6.0 - 0.1) / 4.0)
     assert not render_pc_meets_target(rec)    # 98.96 % of the sets
     assert render_pc_meets_target({**rec, "sets_displayed_pct": 99.0, "psnr_loss_db": 0.4})
