@@ -20,8 +20,8 @@ import numpy as np
 
 from common.errors import ConfigError, RecordingError
 
-#: the preset of a single pair of files: full resolution on whole frames too (bad-2 on the
-#: realtex tuning pairs 1.49 % against the real-time preset's 1.68 %, at about 5x its time)
+#: the preset of a single pair of files: full resolution on whole frames too (a pair of
+#: files has no frame budget; README: its figures beside the real-time preset's)
 OFFLINE_PRESET = "precise"
 
 

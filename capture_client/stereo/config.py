@@ -171,10 +171,12 @@ class MatcherConfig:
                             self.refine_texture_grey)
 
 
+#: the five-channel bank (first and second derivatives) of a match inside a silhouette
+_FIVE_CHANNELS = FilterBankConfig(sigmas_px=(1.5,), orders=(1, 2),
+                                  orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0)))
 _BALANCED = MatcherConfig(
     filters=FilterBankConfig(sigmas_px=(1.5,)), aggregation="sgm", refine_iters=3,
-    mask_filters=FilterBankConfig(sigmas_px=(1.5,), orders=(1, 2),
-                                  orientations_deg=((0.0, 90.0), (0.0, 60.0, 120.0))))
+    mask_filters=_FIVE_CHANNELS)
 
 #: ROI pixels x disparities above which even ``precise`` matches at half resolution
 PRECISE_MAX_CELLS = 100_000_000
@@ -194,10 +196,12 @@ PRESETS: dict[str, MatcherConfig] = {
     # mean error within 8 px of the silhouette 0.72 -> 0.66 px)
     "balanced": _BALANCED,
     # balanced at full resolution on whole frames too, for offline work (``relief depth``'s
-    # default): realtex tuning pairs bad-2 1.68 -> 1.49 % at 5x the time (188 against 35 ms
-    # at 720x576, range 53). Above PRECISE_MAX_CELLS (~600 MB of cost and path volumes) it
-    # still halves the resolution rather than run out of memory.
-    "precise": dataclasses.replace(_BALANCED, sgm_max_cells=PRECISE_MAX_CELLS),
+    # default), with the five-channel bank there as well and without the subpixel re-fit on
+    # the raw cost (each cheaper, and on the tuning split no worse: realtex and the
+    # walker's whole frames, see the bench records). Above PRECISE_MAX_CELLS (~600 MB of
+    # cost and path volumes) it still halves the resolution rather than run out of memory.
+    "precise": dataclasses.replace(_BALANCED, sgm_max_cells=PRECISE_MAX_CELLS,
+                                   filters=_FIVE_CHANNELS, sgm_subpixel_window_px=0),
     # the window matcher of the earlier releases (sparse: NaN where the window cannot decide)
     "window": MatcherConfig(filters=FilterBankConfig(sigmas_px=(1.5,)), window_px=5,
                             coarse_to_fine="auto", fine_level=1),
