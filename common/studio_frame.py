@@ -3,10 +3,13 @@
 Every pair's pose (``world_from_left`` in its calibration) is in one studio frame, the one
 the scene's box is written in: world y up, +z towards the front pair, +x towards the right
 pair, metres. A crew fixes it by standing the calibration board at the origin placement:
-upright, the printed pattern's centre at the box centre, the print turned to face halfway
-between the front and the right pair (45 degrees from each; ``origin_diagonal`` for scenes
-without them). ``relief calibrate studio`` takes that still view as the frame's definition,
-and the synthetic board stands its board there, so both sides share one definition.
+upright on a stand that turns in quarter turns, the printed pattern's centre at the box
+centre, the print facing halfway between the front and the right pair (45 degrees from
+each), held still, then turned a quarter turn to face between the right and back pairs,
+and so on round (``placement_order``). Each still placement is a board pose known exactly
+in the studio frame; ``relief calibrate studio`` takes them as the frame's definition, and
+the synthetic board stands its board there, so both sides share one definition. Several
+placements average out what one view of a far board gets wrong.
 
 Board coordinates are OpenCV's: origin at the printed pattern's top-left corner, x along
 its rows, y down its columns, z into the board (away from whoever reads the print); a
@@ -74,29 +77,43 @@ def board_axes(facing: F64, up: F64) -> F64:
     return np.column_stack([x_b, y_b, z_b])
 
 
-def origin_diagonal(faces: Sequence[str]) -> tuple[str, ...]:
-    """The placement the scene's pairs use: the first diagonal with both of its pairs in the
-    scene, else the first with one of them, else the top pair alone."""
-    for need in (2, 1):
-        for diagonal in DIAGONALS:
-            if sum(f in faces for f in diagonal) >= need:
-                return diagonal
+def origin_placements(faces: Sequence[str]) -> tuple[tuple[str, ...], ...]:
+    """The origin placements for the scene's pairs, in the order a crew makes them: the
+    board on a stand that turns in quarter turns about the box centre's vertical, facing
+    each diagonal that has a pair of the scene on it in turn (front-right, right-back,
+    back-left, left-front); for a top pair alone, the board leant back facing the front."""
+    out = tuple(d for d in DIAGONALS if any(f in faces for f in d))
+    if out:
+        return out
     if "top" in faces:
-        return ("top",)
+        return (("top",),)
     raise ConfigError("the scene has no camera pair to define the studio origin", key="pairs")
 
 
-def origin_faces(faces: Sequence[str]) -> tuple[str, ...]:
-    """The scene's pairs that see the origin placement, in the diagonal's order."""
-    return tuple(f for f in origin_diagonal(faces) if f in faces)
+def origin_diagonal(faces: Sequence[str]) -> tuple[str, ...]:
+    """The first placement: the first diagonal with both of its pairs in the scene, else
+    the first with one of them (``origin_placements``' first turn then starts there)."""
+    placements = origin_placements(faces)
+    for diagonal in placements:
+        if all(f in faces for f in diagonal):
+            return diagonal
+    return placements[0]
 
 
-def origin_board_pose(faces: Sequence[str], box: BoxConfig,
+def placement_order(faces: Sequence[str]) -> tuple[tuple[str, ...], ...]:
+    """``origin_placements`` starting at ``origin_diagonal`` (the quarter turns go on from
+    there)."""
+    placements = origin_placements(faces)
+    k = placements.index(origin_diagonal(faces))
+    return placements[k:] + placements[:k]
+
+
+def origin_board_pose(diagonal: Sequence[str], box: BoxConfig,
                       size_m: tuple[float, float]) -> BoardPose:
-    """Where the origin placement puts a pattern of ``size_m`` (w, h) metres: its centre at
-    the box centre, upright (top edge up), the print facing halfway between the diagonal's
-    two sides of the box, e.g. between +z (front) and +x (right); for a top pair alone,
-    facing the front and leant back 45 degrees."""
-    facing = np.asarray(_FACING[origin_diagonal(faces)], float)
+    """Where the origin placement facing ``diagonal`` puts a pattern of ``size_m`` (w, h)
+    metres: its centre at the box centre, upright (top edge up), the print facing halfway
+    between the diagonal's two sides of the box, e.g. between +z (front) and +x (right);
+    for ``("top",)``, facing the front and leant back 45 degrees."""
+    facing = np.asarray(_FACING[tuple(diagonal)], float)
     R = board_axes(facing, np.array([0.0, 1.0, 0.0]))
     return BoardPose.centred(np.asarray(box.centre_m, float), R, size_m)

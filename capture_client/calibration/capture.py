@@ -31,7 +31,7 @@ from capture_client.sources import Frame, FrameSource, SourceConfig, SourceUri, 
 from capture_client.sync import StereoPair, TriggerPairer, TriggerTickListener
 from common.errors import CalibrationError, ConfigError, SourceEnded
 from common.scene import PairConfig, SceneConfig
-from common.studio_frame import origin_diagonal, origin_faces
+from common.studio_frame import placement_order
 from common.synthetic.board import nominal_cameras
 
 log = logging.getLogger(__name__)
@@ -60,6 +60,15 @@ class LinkView:
 
 
 @dataclass(frozen=True)
+class OriginRun:
+    """One origin placement held still: the diagonal it faced and, per pair that saw it,
+    its views of the run."""
+
+    diagonal: tuple[str, ...]
+    views: dict[str, list[PairView]]
+
+
+@dataclass(frozen=True)
 class StudioViews:
     """What the capture kept: per pair its views and coverage, the origin pair's still run,
     the shared views, the image size and how many trigger indices were looked at."""
@@ -69,9 +78,8 @@ class StudioViews:
     kept: dict[str, list[PairView]]
     coverage: dict[str, Coverage]
     counts: dict[str, dict[str, int]]
-    origin_faces: tuple[str, ...]
-    #: per pair that saw it, its views of the still run at the origin (None: not seen)
-    origin: dict[str, list[PairView]] | None
+    #: the origin placements found, in the order they were made (empty: none)
+    origin: list[OriginRun]
     links: list[LinkView]
     frames: int
 
@@ -111,9 +119,10 @@ class StudioCollector:
         self.faces = tuple(faces)
         self.size = size
         self.config = config
-        self.origin_faces = origin_faces(self.faces)
-        self.origin_face = self.origin_faces[0]
-        self.origin: dict[str, list[PairView]] | None = None
+        self.placements = placement_order(self.faces)
+        self.origin: list[OriginRun] = []
+        self._origin_open = True
+        self._last_origin = -1
         self._recent: list[dict[str, PairView]] = []
         self._origin_run: set[int] = set()
         self.selectors = {f: ViewSelector(size, config.views, K_guess[f], config.min_corners)
@@ -155,38 +164,61 @@ class StudioCollector:
             self.selectors[face].offer(view)
             if view.common_corners() >= self.config.min_corners:
                 both[face] = view
-        if self.origin is None:
-            self._recent = (self._recent + [views])[-self.config.origin_frames:]
-            origin_view = views.get(self.origin_face)
-            if origin_view is not None:
-                self.still.offer(origin_view)
-            if self.still.found is not None:
-                # every origin pair's views of the still run (they saw the same instants)
-                run = {v.index for v in self.still.found}
-                self.origin = {}
-                for face in self.origin_faces:
-                    mine = [r[face] for r in self._recent
-                            if face in r and r[face].index in run
-                            and r[face].common_corners() >= self.config.min_corners]
-                    if len(mine) == len(run):
-                        self.origin[face] = mine
-                self._recent = []
-                # the still run ties its pairs to the studio frame itself: as shared views
-                # they would count one pose many times
-                self.links = [link for link in self.links if link.index not in run]
-                self._origin_run = run
+        if self._origin_open:
+            self._track_origin(index, views, both)
         if len(both) >= 2 and index not in self._origin_run:
             self.links.append(LinkView(index=index, views=both))
+
+    def _track_origin(self, index: int, views: dict[str, PairView],
+                      both: dict[str, PairView]) -> None:
+        """The origin placements: still runs, in turn, seen by exactly the pairs of the
+        next placement's diagonal; after the first, the next must follow within a few
+        seconds (else the origin is done and the board is being walked)."""
+        k = len(self.origin)
+        if k and index - self._last_origin > max(4 * self.config.origin_frames, 100):
+            self._origin_open = False
+            return
+        diagonal = self.placements[k]
+        present = [f for f in diagonal if f in self.faces]
+        self._recent = (self._recent + [views])[-self.config.origin_frames:]
+        if set(both) == set(present):
+            self.still.offer(both[present[0]])
+        else:
+            self.still.offer(PairView(index, None, None))
+        if self.still.found is None:
+            return
+        run = {v.index for v in self.still.found}
+        seen = {}
+        for face in present:
+            mine = [r[face] for r in self._recent if face in r and r[face].index in run]
+            if len(mine) == len(run):
+                seen[face] = mine
+        self.origin.append(OriginRun(diagonal=tuple(diagonal), views=seen))
+        self._origin_run |= run
+        # a still run ties its pairs to the studio frame itself: as shared views it would
+        # count one pose many times
+        self.links = [link for link in self.links if link.index not in run]
+        self._last_origin = index
+        self._recent = []
+        self.still = StillTracker(self.config.origin_frames)
+        if len(self.origin) == len(self.placements):
+            self._origin_open = False
+
+    @property
+    def origin_faces(self) -> set[str]:
+        """Pairs some origin placement ties to the studio frame."""
+        return {f for run in self.origin for f in run.views}
 
     def edge_counts(self) -> dict[tuple[str, str], int]:
         return self.result().edge_counts()
 
     @property
     def complete(self) -> bool:
-        if self.origin is None or not all(s.done for s in self.selectors.values()):
+        if self._origin_open or not self.origin or \
+                not all(s.done for s in self.selectors.values()):
             return False
         edges = self.edge_counts()
-        reached = linked_faces(self.faces, self.origin, edges, self.config.links)
+        reached = linked_faces(self.faces, self.origin_faces, edges, self.config.links)
         if reached != set(self.faces):
             return False
         # every pair also shares views of its own with a neighbour (the origin run alone
@@ -196,8 +228,12 @@ class StudioCollector:
 
     def status_line(self) -> str:
         parts = [f"frame {self.frames:4d}"]
-        origin = "origin ok" if self.origin is not None else \
-            f"origin {len(self.still.run)}/{self.config.origin_frames} still"
+        if self._origin_open:
+            origin = f"origin {len(self.origin)}/{len(self.placements)} placements " \
+                     f"({len(self.still.run)}/{self.config.origin_frames} still)"
+        else:
+            origin = f"origin ok ({len(self.origin)} placements)" if self.origin else \
+                "no origin"
         parts.append(origin)
         for f, s in self.selectors.items():
             parts.append(f"{f} {len(s.kept)}/{s.target} ({s.coverage.fraction:.0%})")
@@ -213,7 +249,7 @@ class StudioCollector:
             coverage={f: s.coverage for f, s in self.selectors.items()},
             counts={f: {"seen": s.seen, "one_camera": s.left_only, "poor": s.poor}
                     for f, s in self.selectors.items()},
-            origin_faces=self.origin_faces, origin=self.origin, links=list(self.links),
+            origin=list(self.origin), links=list(self.links),
             frames=self.frames)
 
 
@@ -321,10 +357,11 @@ async def capture_studio(scene: SceneConfig, board: BoardSpec, config: CaptureCo
         readers.append(asyncio.create_task(_read_pair(pair.face, left, right, pairer, queue)))
     loop = asyncio.get_running_loop()
     pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="board-detect")
+    first = " and ".join(collector.placements[0])
     progress(f"studio calibration: {len(faces)} pairs ({', '.join(faces)}); step 1: the "
-             f"board held still at the origin (upright at the box centre, facing between the "
-             f"{' and '.join(origin_diagonal(faces))} pairs); step 2: the board walked in front "
-             f"of every pair and between neighbouring pairs")
+             f"board on its stand at the box centre, held still facing between the {first} "
+             f"pairs, then each quarter turn ({len(collector.placements)} placements); step "
+             f"2: the board walked in front of every pair and between neighbouring pairs")
     order: dict[str, list[tuple[int, asyncio.Future[tuple[BoardView | None,
                                                           BoardView | None]]]]] = {
         f: [] for f in faces}

@@ -131,16 +131,15 @@ def _inverse(a: tuple[F64, F64]) -> tuple[F64, F64]:
 
 
 def initial_poses(faces: list[str], calibs: Mapping[str, StereoCalibration],
-                  origin: Mapping[str, BoardView], origin_pose: BoardPose,
+                  origin: Mapping[str, tuple[BoardView, BoardPose]],
                   links: list[LinkView], min_links: int
                   ) -> tuple[dict[str, tuple[F64, F64]], list[tuple[F64, F64]]]:
-    """Left-from-world of every pair (the origin pairs from their left views of the origin
-    board, the others walked out from them through the shared views) and world-from-board
-    of every shared view. Raises CalibrationError naming a pair no chain of at least
-    ``min_links`` shared views reaches."""
-    board_from_world = _inverse((origin_pose.R, origin_pose.t))
-    poses = {f: _compose(_pnp(v, calibs[f].K1, calibs[f].dist1), board_from_world)
-             for f, v in origin.items()}
+    """Left-from-world of every pair (the origin pairs from their left view of an origin
+    board and its known pose, the others walked out from them through the shared views)
+    and world-from-board of every shared view. Raises CalibrationError naming a pair no
+    chain of at least ``min_links`` shared views reaches."""
+    poses = {f: _compose(_pnp(v, calibs[f].K1, calibs[f].dist1), _inverse((pose.R, pose.t)))
+             for f, (v, pose) in origin.items()}
     origin_names = " and ".join(f"'{f}'" for f in origin)
     pnp: dict[tuple[int, str], tuple[F64, F64]] = {}
     for j, link in enumerate(links):
@@ -192,7 +191,8 @@ BOARD_PARAMS = 6
 @dataclass
 class _Studio:
     """The adjustment's observations and fixed parts, flattened: per corner its pair,
-    board slot (the last slot is the fixed origin board), camera side, board point, pixel."""
+    board slot (the last slots are the fixed origin boards), camera side, board point,
+    pixel."""
 
     pair: NDArray[np.intp]
     board: NDArray[np.intp]
@@ -200,7 +200,7 @@ class _Studio:
     X_b: F64
     uv: F64
     dist_fixed: F64       # (P, 2, 5): p1, p2, k3 as the pair calibration left them
-    origin: BoardPose
+    fixed: list[BoardPose]  # the origin placements' boards, in slots n_boards, n_boards + 1..
     n_pairs: int
     n_boards: int
 
@@ -208,8 +208,8 @@ class _Studio:
         P, B = self.n_pairs, self.n_boards
         xp = x[:PAIR_PARAMS * P].reshape(P, PAIR_PARAMS)
         xb = x[PAIR_PARAMS * P:].reshape(B, BOARD_PARAMS)
-        Rb = np.concatenate([rodrigues(xb[:, :3]), self.origin.R[None]])
-        tb = np.concatenate([xb[:, 3:], self.origin.t[None]])
+        Rb = np.concatenate([rodrigues(xb[:, :3]), np.stack([p.R for p in self.fixed])])
+        tb = np.concatenate([xb[:, 3:], np.stack([p.t for p in self.fixed])])
         intr = xp[:, 12:].reshape(P, 2, 6)
         return rodrigues(xp[:, :3]), xp[:, 3:6], rodrigues(xp[:, 6:9]), xp[:, 9:12], intr, \
             Rb, tb
@@ -353,18 +353,23 @@ def _refined_calibration(calib: StereoCalibration, xp: F64, dist_fixed: F64,
 
 
 def register(faces: list[str], calibs: Mapping[str, StereoCalibration], views: StudioViews,
-             origin_pose: BoardPose, *, min_links: int = 4) -> Registration:
-    """The adjusted studio from the capture's views (module docstring); ``origin_pose``:
-    where the origin placement puts the board."""
+             origin_poses: list[BoardPose], *, min_links: int = 4) -> Registration:
+    """The adjusted studio from the capture's views (module docstring); ``origin_poses``:
+    where each of ``views.origin``'s placements puts the board."""
     if not views.origin:
         raise CalibrationError("no origin view")
-    origin = {f: (mean_view([v.left for v in run if v.left is not None]),
-                  mean_view([v.right for v in run if v.right is not None]))
-              for f, run in views.origin.items()}
-    origin_run = {v.index for run in views.origin.values() for v in run}
+    # each placement's views, averaged per camera over its still run
+    origin = [(pose, {f: (mean_view([v.left for v in run_views if v.left is not None]),
+                          mean_view([v.right for v in run_views if v.right is not None]))
+                      for f, run_views in run.views.items()})
+              for pose, run in zip(origin_poses, views.origin, strict=True)]
+    first: dict[str, tuple[BoardView, BoardPose]] = {}
+    for pose, seen_by in origin:
+        for f, (lv, _rv) in seen_by.items():
+            first.setdefault(f, (lv, pose))
+    origin_run = {v.index for run in views.origin for vs in run.views.values() for v in vs}
     links = views.links
-    init, _link_boards = initial_poses(faces, calibs, {f: lr[0] for f, lr in origin.items()},
-                                       origin_pose, links, min_links)
+    init, _link_boards = initial_poses(faces, calibs, first, links, min_links)
     # every (pair, trigger index) view: the kept ones and the shared ones, once each
     seen: dict[tuple[str, int], PairView] = {}
     for face in faces:
@@ -399,9 +404,10 @@ def register(faces: list[str], calibs: Mapping[str, StereoCalibration], views: S
         uv.append(view.image_px.astype(np.float64))
 
     B = len(indices)
-    for face, (lv, rv) in origin.items():
-        add(faces.index(face), B, 0, lv)
-        add(faces.index(face), B, 1, rv)
+    for k, (_pose, seen_by) in enumerate(origin):
+        for face, (lv, rv) in seen_by.items():
+            add(faces.index(face), B + k, 0, lv)
+            add(faces.index(face), B + k, 1, rv)
     for (face, index), v in seen.items():
         assert v.left is not None and v.right is not None
         add(faces.index(face), slot[index], 0, v.left)
@@ -411,7 +417,8 @@ def register(faces: list[str], calibs: Mapping[str, StereoCalibration], views: S
     studio = _Studio(pair=np.concatenate(pair).astype(np.intp),
                      board=np.concatenate(board).astype(np.intp),
                      side=np.concatenate(side).astype(np.intp), X_b=np.concatenate(X_b),
-                     uv=np.concatenate(uv), dist_fixed=dist_fixed, origin=origin_pose,
+                     uv=np.concatenate(uv), dist_fixed=dist_fixed,
+                     fixed=[pose for pose, _seen in origin],
                      n_pairs=len(faces), n_boards=B)
     x0 = np.concatenate([_pair_vector(calibs[f], init[f]) for f in faces]
                         + [board_x.ravel()])

@@ -41,7 +41,7 @@ from capture_client.sources import SourceUri
 from common.cliargs import summary
 from common.errors import CalibrationError
 from common.scene import SceneConfig, load_scene
-from common.studio_frame import origin_board_pose, origin_diagonal
+from common.studio_frame import origin_board_pose, placement_order
 
 #: a pair whose corners in the shared views are farther than this (px RMS) is refused
 MAX_REGISTRATION_RMS_PX = 1.0
@@ -101,18 +101,19 @@ def run_studio(scene: SceneConfig, out_dir: Path, board: BoardSpec, capture: Cap
                progress: Any = print) -> dict[str, Any]:
     """The whole command (module docstring); returns the report it wrote."""
     views = asyncio.run(capture_studio(scene, board, capture, progress=progress))
-    if views.origin is None:
-        diagonal = " and ".join(origin_diagonal(views.faces))
+    if not views.origin:
+        first = placement_order(views.faces)[0]
         raise CalibrationError(
-            f"no origin view: the '{views.origin_faces[0]}' pair never saw the board held "
-            f"still for {capture.origin_frames} frames. Stand the board upright with its "
-            f"centre at the box centre, facing halfway between the {diagonal} pairs, before "
-            f"walking it round, and run again")
+            f"no origin view: the {' and '.join(first)} pairs never saw the board held still "
+            f"for {capture.origin_frames} frames with only them seeing it. Stand the board "
+            f"upright on its stand with its centre at the box centre, facing halfway between "
+            f"the {' and '.join(first)} pairs, before walking it round, and run again")
     calibs = calibrate_pairs(views, board, capture.views, max_rms_px)
     progress("pairs calibrated: " + ", ".join(f"{f} {c.rms_px:.3f} px ({c.views} views)"
                                               for f, c in calibs.items()))
     faces = list(views.faces)
-    origin = origin_board_pose(faces, scene.box, board.pattern_m)
+    origin = [origin_board_pose(run.diagonal, scene.box, board.pattern_m)
+              for run in views.origin]
     reg = register(faces, calibs, views, origin, min_links=max(3, capture.links // 2))
     for face, pose in reg.poses.items():
         if pose.rms_px > MAX_REGISTRATION_RMS_PX:
@@ -146,9 +147,10 @@ def run_studio(scene: SceneConfig, out_dir: Path, board: BoardSpec, capture: Cap
     report: dict[str, Any] = {
         "scene": str(scene.source_path) if scene.source_path else scene.name,
         "board": board.to_dict(), "image_size": list(views.size), "frames": views.frames,
-        "origin": {"pairs": list(views.origin), "frames": capture.origin_frames,
-                   "board_centre_m": list(scene.box.centre_m),
-                   "facing_between": list(origin_diagonal(faces))},
+        "origin": {"board_centre_m": list(scene.box.centre_m),
+                   "frames_per_placement": capture.origin_frames,
+                   "placements": [{"facing_between": list(run.diagonal),
+                                   "seen_by": list(run.views)} for run in views.origin]},
         "pairs": pairs, "registration_rms_px": reg.rms_px,
         "shared_views": len(views.links),
         "cross_pair_mm_p95": check.mm_p95, "cross_pair_mm_max": check.mm_max,

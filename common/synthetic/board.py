@@ -10,7 +10,7 @@ hardware. Three parts, all deterministic from a seed:
   that returned the scene file would fail its check against this truth.
 - ``studio_script``: the crew's walk, one board pose per trigger index, shared by every
   camera of every pair (the same trigger index is the same instant everywhere): first the
-  board held still at the studio origin (``common.studio_frame``),
+  board held still at each of the studio's origin placements (``common.studio_frame``),
   then a sweep in front of each pair (near and far, across the image, tilted) for its
   intrinsics, then the board at the box between each two neighbouring pairs, facing both,
   which ties them together.
@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from common.camera import F64, PinholeCamera, look_at
 from common.geometry import rotation_about, simple_rig_cameras
 from common.scene import FACE_DEFAULT_ANGLES_DEG, BoxConfig, SceneConfig, SimpleRig
-from common.studio_frame import BoardPose, board_axes, origin_board_pose
+from common.studio_frame import BoardPose, board_axes, origin_board_pose, placement_order
 
 U8 = NDArray[np.uint8]
 
@@ -113,8 +113,8 @@ def studio_truth(nominal: Mapping[str, tuple[PinholeCamera, PinholeCamera]], see
 
 @dataclass(frozen=True)
 class ScriptPlan:
-    """How long each part of the crew's walk is: frames held still at the origin, poses in
-    front of each pair, poses between each two neighbouring pairs."""
+    """How long each part of the crew's walk is: frames held still at each origin
+    placement, poses in front of each pair, poses between each two neighbouring pairs."""
 
     origin_frames: int = 8
     per_pair: int = 24
@@ -180,8 +180,9 @@ def studio_script(box: BoxConfig, cameras: Mapping[str, tuple[PinholeCamera, Pin
     p = plan or ScriptPlan()
     rng = np.random.default_rng([seed, 7341])
     c = np.asarray(box.centre_m, float)
-    origin = origin_board_pose(list(cameras), box, size_m)
-    poses = [origin] * p.origin_frames
+    poses = []
+    for diagonal in placement_order(list(cameras)):
+        poses += [origin_board_pose(diagonal, box, size_m)] * p.origin_frames
     faces = list(cameras)
     mids = {face: _mid_camera(*cameras[face], c) for face in faces}
     for face in faces:

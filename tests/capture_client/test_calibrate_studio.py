@@ -20,7 +20,7 @@ from capture_client.sources import SourceUri
 from capture_client.sources.synthetic_board import board_walk
 from common.geometry import StereoRig, load_calibration
 from common.scene import load_scene
-from common.studio_frame import origin_board_pose, origin_diagonal
+from common.studio_frame import origin_board_pose, origin_diagonal, placement_order
 from common.synthetic.board import nominal_cameras, render_board_view, studio_truth
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -124,12 +124,19 @@ def test_origin_placement_defines_the_studio_frame() -> None:
     scene = load_scene(ROOT / "common" / "scenes" / "four_pairs.toml")
     faces = [p.face for p in scene.pairs]
     assert origin_diagonal(faces) == ("front", "right")
-    pose = origin_board_pose(faces, scene.box, STUDIO_BOARD.pattern_m)
+    assert placement_order(faces) == (("front", "right"), ("right", "back"), ("back", "left"),
+                                      ("left", "front"))
+    pose = origin_board_pose(("front", "right"), scene.box, STUDIO_BOARD.pattern_m)
     assert np.allclose(pose.centre_m(STUDIO_BOARD.pattern_m), scene.box.centre_m)
     assert np.allclose(pose.normal, np.array([1.0, 0.0, 1.0]) / np.sqrt(2))
     assert np.allclose(-pose.R[:, 1], [0, 1, 0])  # the print's top edge is up (world y)
     assert np.isclose(np.linalg.det(pose.R), 1.0)
+    turned = origin_board_pose(("right", "back"), scene.box, STUDIO_BOARD.pattern_m)
+    assert np.allclose(turned.normal, np.array([1.0, 0.0, -1.0]) / np.sqrt(2))  # a quarter turn
+    assert np.allclose(turned.centre_m(STUDIO_BOARD.pattern_m), scene.box.centre_m)
     assert origin_diagonal(["back", "left"]) == ("back", "left")
+    assert placement_order(["back", "left"]) == (("back", "left"), ("left", "front"),
+                                                 ("right", "back"))
     assert origin_diagonal(["left"]) == ("back", "left")  # the first diagonal it is on
 
 
@@ -137,7 +144,7 @@ def test_rendered_board_corners_are_where_the_true_camera_puts_them() -> None:
     scene = load_scene(ROOT / "common" / "scenes" / "four_pairs.toml")
     faces = [p.face for p in scene.pairs]
     truth = studio_truth(nominal_cameras(scene), seed=1)
-    pose = origin_board_pose(faces, scene.box, STUDIO_BOARD.pattern_m)
+    pose = origin_board_pose(origin_diagonal(faces), scene.box, STUDIO_BOARD.pattern_m)
     image, margin = STUDIO_BOARD.print_image(60)
     corners = STUDIO_BOARD.charuco_board().getChessboardCorners().astype(np.float64)
     for cam in truth["front"]:
@@ -183,26 +190,29 @@ def _view(index: int, shift: float = 0.0) -> PairView:
     return PairView(index=index, left=bv, right=bv)
 
 
-def test_collector_finds_the_origin_run_and_the_shared_views() -> None:
+def test_collector_finds_the_origin_placements_and_the_shared_views() -> None:
     K = np.array([[700.0, 0, 360], [0, 700.0, 288], [0, 0, 1]])
-    c = StudioCollector(["front", "right", "back"], (720, 576), {f: K for f in
-                                                                  ("front", "right", "back")},
+    faces = ("front", "right", "back")
+    c = StudioCollector(faces, (720, 576), {f: K for f in faces},
                         CaptureConfig(views=3, links=2, origin_frames=3))
-    # the board moves, then stands still for 3 frames before front and right, then moves on
+    # the board moves, stands still for 3 frames before front and right (the first
+    # placement), turns, stands still before right and back (the second), then is walked
     script = [(0, {"front": 0.0}), (1, {"front": 5.0}), (2, {"front": 9.0, "right": 1.0}),
               (3, {"front": 9.1, "right": 1.0}), (4, {"front": 9.0, "right": 1.1}),
-              (5, {"front": 30.0, "back": 2.0}), (6, {"right": 0.0, "back": 3.0}),
-              (7, {"right": 50.0, "back": 60.0})]
+              (5, {"right": 20.0, "back": 2.0}), (6, {"right": 20.0, "back": 2.1}),
+              (7, {"right": 20.1, "back": 2.0}), (8, {"front": 30.0, "back": 2.0}),
+              (9, {"right": 0.0, "back": 3.0}), (10, {"right": 50.0, "back": 60.0})]
     for index, seen in script:
         for face, shift in seen.items():
             c.add(face, _view(index, shift))
-    for face in ("front", "right", "back"):
+    for face in faces:
         c.end(face)
     views = c.result()
-    assert views.origin is not None
-    assert [v.index for v in views.origin["front"]] == [2, 3, 4]
-    assert [v.index for v in views.origin["right"]] == [2, 3, 4]
-    # the still run is the origin, not shared views (it would count one pose three times)
-    assert [link.index for link in views.links] == [5, 6, 7]
+    assert [run.diagonal for run in views.origin] == [("front", "right"), ("right", "back")]
+    assert [v.index for v in views.origin[0].views["front"]] == [2, 3, 4]
+    assert [v.index for v in views.origin[0].views["right"]] == [2, 3, 4]
+    assert [v.index for v in views.origin[1].views["back"]] == [5, 6, 7]
+    # still runs are the origin, not shared views (they would count one pose three times)
+    assert [link.index for link in views.links] == [8, 9, 10]
     assert views.edge_counts() == {("front", "back"): 1, ("right", "back"): 2}
-    assert views.frames == 8
+    assert views.frames == 11
