@@ -171,8 +171,8 @@ class StudioCollector:
 
     def _track_origin(self, index: int, views: dict[str, PairView],
                       both: dict[str, PairView]) -> None:
-        """The origin placements: still runs, in turn, seen by exactly the pairs of the
-        next placement's diagonal; after the first, the next must follow within a few
+        """The origin placements: still runs, in turn, seen only by pairs of the next
+        placement's diagonal; after the first, the next must follow within a few
         seconds (else the origin is done and the board is being walked)."""
         k = len(self.origin)
         if k and index - self._last_origin > max(4 * self.config.origin_frames, 100):
@@ -181,8 +181,14 @@ class StudioCollector:
         diagonal = self.placements[k]
         present = [f for f in diagonal if f in self.faces]
         self._recent = (self._recent + [views])[-self.config.origin_frames:]
-        if set(both) == set(present):
-            self.still.offer(both[present[0]])
+        # only pairs of this diagonal see it (a pair there may be blind: it is then left
+        # out, and refused for its own views later); a pair sees it when its left camera
+        # does (its right one, 6 degrees further round, may see it too obliquely)
+        seeing = [f for f in present if (v := views.get(f)) is not None and
+                  v.left is not None and len(v.left.ids) >= self.config.min_corners]
+        others = [f for f, v in both.items() if f not in present]
+        if seeing and not others:
+            self.still.offer(views[seeing[0]])
         else:
             self.still.offer(PairView(index, None, None))
         if self.still.found is None:

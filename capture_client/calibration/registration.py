@@ -359,14 +359,16 @@ def register(faces: list[str], calibs: Mapping[str, StereoCalibration], views: S
     if not views.origin:
         raise CalibrationError("no origin view")
     # each placement's views, averaged per camera over its still run
-    origin = [(pose, {f: (mean_view([v.left for v in run_views if v.left is not None]),
-                          mean_view([v.right for v in run_views if v.right is not None]))
-                      for f, run_views in run.views.items()})
-              for pose, run in zip(origin_poses, views.origin, strict=True)]
+    origin: list[tuple[BoardPose, dict[str, tuple[BoardView | None, BoardView | None]]]] = [
+        (pose, {f: (mean_view([v.left for v in run_views if v.left is not None]),
+                    mean_view([v.right for v in run_views if v.right is not None]))
+                for f, run_views in run.views.items()})
+        for pose, run in zip(origin_poses, views.origin, strict=True)]
     first: dict[str, tuple[BoardView, BoardPose]] = {}
     for pose, seen_by in origin:
         for f, (lv, _rv) in seen_by.items():
-            first.setdefault(f, (lv, pose))
+            if lv is not None and len(lv.ids) >= 4:
+                first.setdefault(f, (lv, pose))
     origin_run = {v.index for run in views.origin for vs in run.views.values() for v in vs}
     links = views.links
     init, _link_boards = initial_poses(faces, calibs, first, links, min_links)
@@ -406,8 +408,9 @@ def register(faces: list[str], calibs: Mapping[str, StereoCalibration], views: S
     B = len(indices)
     for k, (_pose, seen_by) in enumerate(origin):
         for face, (lv, rv) in seen_by.items():
-            add(faces.index(face), B + k, 0, lv)
-            add(faces.index(face), B + k, 1, rv)
+            for s, view in ((0, lv), (1, rv)):
+                if view is not None and len(view.ids) >= 4:
+                    add(faces.index(face), B + k, s, view)
     for (face, index), v in seen.items():
         assert v.left is not None and v.right is not None
         add(faces.index(face), slot[index], 0, v.left)

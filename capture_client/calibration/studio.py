@@ -101,6 +101,7 @@ def run_studio(scene: SceneConfig, out_dir: Path, board: BoardSpec, capture: Cap
                progress: Any = print) -> dict[str, Any]:
     """The whole command (module docstring); returns the report it wrote."""
     views = asyncio.run(capture_studio(scene, board, capture, progress=progress))
+    calibs = calibrate_pairs(views, board, capture.views, max_rms_px)
     if not views.origin:
         first = placement_order(views.faces)[0]
         raise CalibrationError(
@@ -108,7 +109,6 @@ def run_studio(scene: SceneConfig, out_dir: Path, board: BoardSpec, capture: Cap
             f"for {capture.origin_frames} frames with only them seeing it. Stand the board "
             f"upright on its stand with its centre at the box centre, facing halfway between "
             f"the {' and '.join(first)} pairs, before walking it round, and run again")
-    calibs = calibrate_pairs(views, board, capture.views, max_rms_px)
     progress("pairs calibrated: " + ", ".join(f"{f} {c.rms_px:.3f} px ({c.views} views)"
                                               for f, c in calibs.items()))
     faces = list(views.faces)

@@ -160,10 +160,11 @@ class StillTracker:
         self.found: list[PairView] | None = None
 
     def offer(self, view: PairView) -> None:
+        """The next view of the tracked pair (its left camera decides)."""
         if self.found is not None:
             return
-        if view.left is None or view.right is None or not self._still(view):
-            self.run = [view] if view.left is not None and view.right is not None else []
+        if view.left is None or not self._still(view):
+            self.run = [view] if view.left is not None else []
             return
         self.run.append(view)
         if len(self.run) >= self.frames:
@@ -184,16 +185,21 @@ class StillTracker:
         return float(np.sqrt(np.mean(np.sum(d * d, axis=1)))) <= self.still_px
 
 
-def mean_view(views: list[BoardView]) -> BoardView:
-    """One view from several of a board held still: the corners every view found, their
-    pixel positions averaged (less noise than any one frame)."""
-    ids = views[0].ids
-    for v in views[1:]:
-        ids = np.intersect1d(ids, v.ids)
-    px = []
+def mean_view(views: list[BoardView]) -> BoardView | None:
+    """One view from several of a board held still: each corner found in at least half of
+    them, its pixel position averaged over those (less noise than any one frame); None
+    when no corner is."""
+    if not views:
+        return None
+    seen: dict[int, list[NDArray[np.float64]]] = {}
+    obj: dict[int, NDArray[np.float32]] = {}
     for v in views:
-        _c, _a, b = np.intersect1d(ids, v.ids, return_indices=True)
-        px.append(v.image_px[b].astype(np.float64))
-    _c, _a, b0 = np.intersect1d(ids, views[0].ids, return_indices=True)
-    return BoardView(ids=ids.astype(np.int32), object_m=views[0].object_m[b0],
-                     image_px=np.mean(px, axis=0).astype(np.float32))
+        for i, o, p in zip(v.ids.tolist(), v.object_m, v.image_px, strict=True):
+            seen.setdefault(i, []).append(p.astype(np.float64))
+            obj[i] = o
+    ids = sorted(i for i, ps in seen.items() if 2 * len(ps) >= len(views))
+    if not ids:
+        return None
+    return BoardView(ids=np.array(ids, np.int32), object_m=np.stack([obj[i] for i in ids]),
+                     image_px=np.stack([np.mean(seen[i], axis=0) for i in ids])
+                     .astype(np.float32))
