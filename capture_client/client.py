@@ -79,9 +79,20 @@ def _open_pair(scene: SceneConfig, pair: PairConfig, opts: ClientOptions,
     if "synthetic" in schemes:
         raise ConfigError("a pair cannot mix synthetic and real cameras",
                           key=f"pairs.{pair.face}")
-    left = open_source(pair.left, SourceConfig(name=f"{pair.face}.left", fps=scene.frames.fps))
+    # replayed files rebase their media time at one instant shared by both, so their
+    # timestamps compare (a live camera's clock ignores it)
+    epoch_ns = time.monotonic_ns()
+    left = open_source(pair.left, SourceConfig(name=f"{pair.face}.left", fps=scene.frames.fps,
+                                               epoch_ns=epoch_ns))
     right = open_source(pair.right, SourceConfig(name=f"{pair.face}.right",
-                                                 fps=scene.frames.fps))
+                                                 fps=scene.frames.fps, epoch_ns=epoch_ns))
+    if left.frame_locked != right.frame_locked:
+        raise ConfigError(f"only one camera of the pair is frame-locked ({pair.left} vs "
+                          f"{pair.right}): two files of one take pair by index only when both "
+                          "number their frames", key=f"pairs.{pair.face}",
+                          hint="give both URIs trigger=index, or neither")
+    if left.frame_locked:
+        return left, right, "index"   # one take's two files: by index, never by time
     return left, right, scene.trigger.mode
 
 
@@ -102,7 +113,7 @@ class CaptureClient:
         if self.sender is not None and self.listener is None:
             check_live_trigger(scene, face)   # a studio of synthetic pairs needs the ticks
         cfg = PipelineConfig(preset=opts.preset, workers=opts.workers,
-                             stereo_threads=opts.stereo_threads)
+                             stereo_threads=opts.stereo_threads, matte=scene.background.matte)
         self.runner = make_runner(self.rig, cfg, self._send)
         self.client_id = f"{socket.gethostname()}-{face}-{uuid.uuid4().hex[:6]}"
         self._stop = asyncio.Event()
@@ -139,15 +150,19 @@ class CaptureClient:
             c.update(self._recorder.counters())
         for k, v in r.stage_ms.items():
             c[f"ms_{k}"] = round(v, 3)
+        c.update(r.latency_counters())
         # the rig's vertical misalignment the matchers compensate (0 while aligned)
         c["stereo_row_shift_px"] = round(max((p.matcher.row_shift_px
                                               for p in self.runner.processors), key=abs,
                                              default=0.0), 2)
         if self.capture is not None:
             s = self.capture.stats.sync
+            gate = self.capture.stats.gate
             c.update(sync_pairs=s.pairs, unpaired_left=s.unpaired_left,
                      unpaired_right=s.unpaired_right,
-                     dropped_pairs=self.capture.stats.dropped_pairs)
+                     dropped_pairs=self.capture.stats.dropped_pairs,
+                     gate_held_back=gate.held_back if gate is not None else 0,
+                     lossless=int(self.capture.lossless))
             c.update(self.capture.stats.camera_counters())
         return c
 
@@ -177,14 +192,20 @@ class CaptureClient:
             self.listener.start()
         left, right, mode = _open_pair(self.scene, self.pair, self.opts, self.listener)
         ticks = self.listener if mode == "software" else None
-        pairer = TriggerPairer(mode, int(self.scene.trigger.slop_ms * 1e6), ticks=ticks)
-        gate = SyncGate(pairer, stable_pairs=3)
+        lossless = left.can_wait and right.can_wait
+        pairer = TriggerPairer(mode, int(self.scene.trigger.slop_ms * 1e6), ticks=ticks,
+                               max_pending=64 if lossless else 8)
+        # frame-locked files pair exactly by index: there is no sync to settle, and a take
+        # loses none of its first frames to the gate
+        gate = None if mode == "index" else SyncGate(pairer, stable_pairs=3)
         # a camera that stalls or fails is restarted with backoff; while the server's ticks
-        # are missing (software trigger) no frames is expected, not a stall
-        watchdog = WatchdogConfig.for_fps(self.scene.frames.fps)
+        # are missing (software trigger) no frames is expected, not a stall. A file that
+        # waits for the chain is not stalled (and restarting it would read it again)
+        watchdog = None if lossless else WatchdogConfig.for_fps(self.scene.frames.fps)
         self.capture = StereoCapture(left, right, pairer, gate=gate, watchdog=watchdog,
                                      trigger_alive=self._ticks_alive(watchdog)
-                                     if self.listener is not None else None)
+                                     if self.listener is not None and watchdog is not None
+                                     else None)
         if self.sender is not None:
             self.sender.start()
         if self.opts.record is not None:
@@ -232,8 +253,15 @@ class CaptureClient:
                         stop_wait.cancel()
                         raise
                     checked = True
-                self.runner.submit(pair.left.image, pair.right.image, pair.trigger_index,
-                                   mono_to_wall_ns(pair.left.timestamp_ns))
+                if self._raw is not None:
+                    self._raw.write(pair)
+                capture_ns = mono_to_wall_ns(pair.left.timestamp_ns)
+                if lossless:   # a source that can wait makes the chain wait: nothing dropped
+                    await self.runner.submit_wait(pair.left.image, pair.right.image,
+                                                  pair.trigger_index, capture_ns)
+                else:
+                    self.runner.submit(pair.left.image, pair.right.image, pair.trigger_index,
+                                       capture_ns)
             stop_wait.cancel()
             await self.runner.drain()
         finally:

@@ -26,13 +26,13 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from common.errors import ConfigError
+from common.scene import MatteConfig
 
 log = logging.getLogger(__name__)
 
@@ -40,70 +40,6 @@ U8 = NDArray[np.uint8]
 
 #: key used when 'auto' finds no saturated color in the first frame (a chroma blue)
 DEFAULT_KEY_BGR: tuple[int, int, int] = (185, 80, 25)
-
-
-@dataclass(frozen=True)
-class MatteConfig:
-    """Blue-screen key parameters (HSV: hue in degrees, saturation and value 0-255).
-
-    key_bgr: the background color, or 'auto' (median of the first frame's border, or the
-    whole frame, over its saturated pixels). A pixel is background when its hue is within
-    ``hue_band_deg`` of the key's, S >= max(sat_floor, sat_min_frac * S_key) and
-    V >= max(value_floor, value_min_frac * V_key).
-    """
-
-    key_bgr: tuple[int, int, int] | Literal["auto"] = "auto"
-    auto_region: Literal["border", "frame"] = "border"
-    border_frac: float = 0.08
-    hue_band_deg: float = 24.0
-    sat_min_frac: float = 0.4
-    sat_floor: int = 60
-    value_min_frac: float = 0.22
-    value_floor: int = 30
-    speck_area_px: int = 16
-    hole_area_px: int = 64
-    open_px: int = 0
-    close_px: int = 0
-    despill_px: int = 2
-    edge_chroma_dist: float = 0.07
-    edge_coverage: bool = True
-
-    def __post_init__(self) -> None:
-        if self.key_bgr != "auto":
-            key = self.key_bgr
-            if (not isinstance(key, tuple | list) or len(key) != 3
-                    or not all(isinstance(c, int | np.integer) and 0 <= c <= 255 for c in key)):
-                raise ConfigError(f"must be 'auto' or three integers 0-255 (B, G, R), got "
-                                  f"{key!r}", key="key_bgr")
-        if self.auto_region not in ("border", "frame"):
-            raise ConfigError(f"must be 'border' or 'frame', got {self.auto_region!r}",
-                              key="auto_region")
-        if not 0.0 < self.border_frac <= 0.5:
-            raise ConfigError(f"must be in (0, 0.5], got {self.border_frac!r}", key="border_frac")
-        if not 0.0 < self.hue_band_deg <= 180.0:
-            raise ConfigError(f"must be in (0, 180] degrees, got {self.hue_band_deg!r}",
-                              key="hue_band_deg")
-        if not 0.0 <= self.edge_chroma_dist <= 1.0:
-            raise ConfigError(f"must be in [0, 1] (0 disables), got {self.edge_chroma_dist!r}",
-                              key="edge_chroma_dist")
-        for name in ("sat_min_frac", "value_min_frac"):
-            if not 0.0 <= float(getattr(self, name)) <= 1.0:
-                raise ConfigError(f"must be in [0, 1], got {getattr(self, name)!r}", key=name)
-        for name in ("sat_floor", "value_floor"):
-            if not 0 <= int(getattr(self, name)) <= 255:
-                raise ConfigError(f"must be in 0-255, got {getattr(self, name)!r}", key=name)
-        for name in ("speck_area_px", "hole_area_px", "open_px", "close_px", "despill_px"):
-            if int(getattr(self, name)) < 0:
-                raise ConfigError(f"must be >= 0, got {getattr(self, name)!r}", key=name)
-
-    @classmethod
-    def from_background(cls, background: Any, **overrides: Any) -> MatteConfig:
-        """From the scene's ``BackgroundConfig`` (key, hue_band_deg, min_saturation, min_value)."""
-        key = background.key
-        return cls(key_bgr="auto" if key == "auto" else tuple(int(c) for c in key),
-                   hue_band_deg=float(background.hue_band_deg),
-                   sat_floor=int(background.min_saturation),
-                   value_floor=int(background.min_value), **overrides)
 
 
 @dataclass(frozen=True)
@@ -136,7 +72,10 @@ def _valid_u8(valid: NDArray[Any] | None, shape: tuple[int, ...] | None = None) 
     return np.where(v.astype(bool, copy=False), 255, 0).astype(np.uint8)
 
 
-def key_from_frame(frame: U8, config: MatteConfig = MatteConfig()) -> tuple[int, int, int]:
+DEFAULT_MATTE = MatteConfig()
+
+
+def key_from_frame(frame: U8, config: MatteConfig = DEFAULT_MATTE) -> tuple[int, int, int]:
     """The 'auto' key: per-channel median of the saturated, not-dark pixels of the frame's
     border strip (``auto_region='border'``) or whole frame, BGR.
 
@@ -157,7 +96,7 @@ def key_from_frame(frame: U8, config: MatteConfig = MatteConfig()) -> tuple[int,
         if not len(pixels):
             continue
         hsv = cv2.cvtColor(pixels.reshape(-1, 1, 3), cv2.COLOR_BGR2HSV).reshape(-1, 3)
-        good = (hsv[:, 1] >= max(config.sat_floor, 60)) & (hsv[:, 2] >= max(config.value_floor,
+        good = (hsv[:, 1] >= max(config.min_saturation, 60)) & (hsv[:, 2] >= max(config.min_value,
                                                                              40))
         if good.sum() >= max(16, 0.05 * len(pixels)):
             med = np.median(pixels[good], axis=0)
@@ -172,8 +111,8 @@ def _hsv_ranges(key_bgr: tuple[int, int, int],
     """``cv2.inRange`` (low, high) HSV bounds of the background (two when the hue wraps)."""
     key_hsv = cv2.cvtColor(np.array([[key_bgr]], dtype=np.uint8), cv2.COLOR_BGR2HSV)[0, 0]
     kh, ks, kv = int(key_hsv[0]), int(key_hsv[1]), int(key_hsv[2])
-    s_lo = int(np.ceil(max(config.sat_floor, config.sat_min_frac * ks)))
-    v_lo = int(np.ceil(max(config.value_floor, config.value_min_frac * kv)))
+    s_lo = int(np.ceil(max(config.min_saturation, config.sat_min_frac * ks)))
+    v_lo = int(np.ceil(max(config.min_value, config.value_min_frac * kv)))
     half = int(np.floor(config.hue_band_deg / 2.0 + 1e-9))     # OpenCV hue is degrees / 2
     if 2 * half + 1 >= 180:
         hues = [(0, 179)]
@@ -295,7 +234,7 @@ def _despill(frame: U8, fg: U8, key_bgr: tuple[int, int, int], width_px: int) ->
 
 
 def matte_frame(frame: U8, key_bgr: tuple[int, int, int],
-                config: MatteConfig = MatteConfig(), *,
+                config: MatteConfig = DEFAULT_MATTE, *,
                 valid: NDArray[Any] | None = None) -> MatteResult:
     """Key ``frame`` (H, W, 3) uint8 BGR against ``key_bgr``: silhouette, object, alpha.
 
@@ -377,11 +316,11 @@ class BlueScreenMatte:
         self.config = config if config is not None else MatteConfig()
         self._valid8 = _valid_u8(valid)
         self.key_bgr: tuple[int, int, int] | None = (
-            None if self.config.key_bgr == "auto" else tuple(self.config.key_bgr))  # type: ignore[assignment]
+            None if self.config.key == "auto" else tuple(self.config.key))  # type: ignore[assignment]
 
     def fit(self, first_frame: U8) -> tuple[int, int, int]:
         """Fix the key color (BGR) from ``first_frame`` when the config says 'auto'."""
-        if self.config.key_bgr == "auto":
+        if self.config.key == "auto":
             self.key_bgr = key_from_frame(first_frame, self.config)
         else:
             _check_frame(first_frame)

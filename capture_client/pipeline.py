@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable
@@ -28,13 +29,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from capture_client.matting import BlueScreenMatte, MatteConfig
+from capture_client.matting import BlueScreenMatte
 from capture_client.stereo import FilterBankMatcher, make_config
 from capture_client.stereo.postprocess import DisparityPostprocessor, PostprocessConfig
+from capture_client.stereo.row_alignment import AlignmentStep, RowAlignment
 from common.drop_oldest import DropOldest
 from common.errors import ConfigError
 from common.geometry import StereoRig
 from common.protocol import wire
+from common.scene import MatteConfig
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +64,64 @@ class PipelineConfig:
     #: rectify only the windows the chain reads (the object region, the right columns the
     #: silhouette's disparities reach, + this context for the filters); 0: whole frames
     rectify_context_px: int = 32
+    #: the blue-screen key: the scene's ``[background]`` (``SceneConfig.background.matte``)
+    matte: MatteConfig = field(default_factory=MatteConfig)
+    #: a frame uses the row offset measured this many frames before it (row_alignment.py):
+    #: the stream is the same for any number of workers
+    align_lag_frames: int = 2
+
+
+class StreamState:
+    """What one pair's stream learns, held once and shared by every worker's
+    :class:`PairProcessor`: the matte's key and the rig's row offset.
+
+    Each is a function of the frames' places in the stream (0, 1, 2 ... as submitted), not of
+    which worker took which frame, so one worker and two give the same stream. The 'auto' key
+    is fitted on frame 0 (the other frames wait for it); an explicit key is used as it is.
+    """
+
+    def __init__(self, matte: MatteConfig, align_lag_frames: int = 2) -> None:
+        self.alignment = RowAlignment(lag=align_lag_frames)
+        self._key: tuple[int, int, int] | None = (
+            None if matte.key == "auto" else (int(matte.key[0]), int(matte.key[1]),
+                                              int(matte.key[2])))
+        self._fit_failed = False
+        self._cond = threading.Condition()
+        self._next_index = 0
+
+    def next_index(self) -> int:
+        """The next place in the stream, for a caller that processes frames in order."""
+        with self._cond:
+            n = self._next_index
+            self._next_index += 1
+            return n
+
+    def claim(self, index: int) -> None:
+        """Frame ``index`` is taken (a runner numbers its frames itself)."""
+        with self._cond:
+            self._next_index = max(self._next_index, index + 1)
+
+    def matte_key(self, index: int, fit: Callable[[], tuple[int, int, int]]
+                  ) -> tuple[int, int, int]:
+        """The stream's key; frame 0 fits it with ``fit()`` ('auto'), later frames wait for
+        that (or fit their own if frame 0 could not)."""
+        with self._cond:
+            while self._key is None and index != 0 and not self._fit_failed:
+                self._cond.wait()
+            if self._key is not None:
+                return self._key
+        try:
+            key = fit()
+        except BaseException:
+            with self._cond:
+                self._fit_failed = True
+                self._cond.notify_all()
+            raise
+        with self._cond:
+            if self._key is None and index == 0:
+                self._key = key
+                self._cond.notify_all()
+            return key if self._key is None else self._key
 
 
 @dataclass(frozen=True)
@@ -254,16 +315,19 @@ class PairProcessor:
     """Synchronous chain for one camera pair (one per client; reusable across frames)."""
 
     def __init__(self, rig: StereoRig, config: PipelineConfig, *,
-                 matte_config: MatteConfig | None = None) -> None:
+                 stream: StreamState | None = None) -> None:
         self.rig = rig
         self.config = config
+        # what the stream learns is shared with the other workers' processors
+        self.stream = stream if stream is not None else StreamState(config.matte,
+                                                                    config.align_lag_frames)
         # the rectified borders hold no camera data and the object stays inside the box:
         # nothing else is ever foreground (built once per calibration)
         self.valid = object_region(rig, config)
-        self.matte = BlueScreenMatte(matte_config, valid=self.valid)
-        self._fitted = False
+        self.matte = BlueScreenMatte(config.matte, valid=self.valid)
         self.matcher = FilterBankMatcher(make_config(config.preset,
-                                                     threads=max(1, config.stereo_threads)))
+                                                     threads=max(1, config.stereo_threads)),
+                                         alignment=self.stream.alignment)
         self.postprocessor = DisparityPostprocessor(config.postprocess)
         self.dmin, self.dmax = rig.disparity_range_px(config.disparity_margin_px)
         self.rectify = WindowRectifier(rig, self.valid, self.dmin, self.dmax,
@@ -277,8 +341,8 @@ class PairProcessor:
         """Run stereo, post-processing, relief and encoding once on a made-up textured pair
         (an object-sized ellipse at the middle of the range) so that first-call costs —
         compiled kernels loading, buffers, thread pools — are paid before the cameras
-        start, not as dropped frames. The matte's key is left alone (it is fitted on the
-        first real frame)."""
+        start, not as dropped frames. The stream's state is left alone (the key is fitted
+        on the first real frame, the row offset measured there)."""
         h, w = self.rig.left.height, self.rig.left.width
         rng = np.random.default_rng(0)
         texture = cv2.GaussianBlur(rng.integers(0, 256, (h, w + 64), dtype=np.uint8), (3, 3), 0)
@@ -289,7 +353,9 @@ class PairProcessor:
         mask = np.zeros((h, w), np.uint8)
         cv2.ellipse(mask, (w // 2, h // 2), (max(1, w // 10), max(1, h // 3)), 0, 0, 360, 1, -1)
         sil = mask.astype(bool)
-        result = self.matcher.match_full(left, right, self.dmin, self.dmax, mask=sil)
+        scratch = RowAlignment().begin(0)   # a throwaway place: the stream's stays as it is
+        result = self.matcher.match_full(left, right, self.dmin, self.dmax, mask=sil,
+                                         step=scratch)
         disparity = self.postprocessor(result.disparity, sil).disparity
         height = self.relief(disparity, sil)
         wire.FramePacket.from_images(
@@ -298,7 +364,21 @@ class PairProcessor:
             quality=self.config.jpeg_quality).serialize()
 
     def process(self, left_raw: NDArray[np.uint8], right_raw: NDArray[np.uint8], *,
-                trigger_index: int, capture_ns: int) -> ProcessedPair:
+                trigger_index: int, capture_ns: int, index: int | None = None
+                ) -> ProcessedPair:
+        """One pair-frame through the chain. ``index``: its place in the stream (the
+        runner's numbering); None: the frame after the last one this stream saw."""
+        if index is None:
+            index = self.stream.next_index()
+        step = self.stream.alignment.begin(index)   # may wait for an earlier measurement
+        try:
+            return self._process(left_raw, right_raw, trigger_index, capture_ns, index, step)
+        finally:
+            step.close()
+
+    def _process(self, left_raw: NDArray[np.uint8], right_raw: NDArray[np.uint8],
+                 trigger_index: int, capture_ns: int, index: int,
+                 step: AlignmentStep) -> ProcessedPair:
         ms: dict[str, float] = {}
         t = time.perf_counter()
 
@@ -308,18 +388,17 @@ class PairProcessor:
             ms[name] = ms.get(name, 0.0) + (now - t) * 1e3
             t = now
 
+        # the 'auto' key is the median of the whole first frame's border strip
+        self.matte.key_bgr = self.stream.matte_key(
+            index, lambda: self.matte.fit(self.rig.rectify(left_raw, right_raw)[0]))
         left = self.rectify.left(left_raw)
         lap("rectify")
-        if not self._fitted:
-            # the 'auto' key is the median of the whole first frame's border strip
-            self.matte.fit(self.rig.rectify(left_raw, right_raw)[0])
-            self._fitted = True
         matte = self.matte.apply(left)
         sil = np.asarray(matte.silhouette, dtype=bool)
         lap("matte")
         right = self.rectify.right(right_raw, sil)
         lap("rectify")   # both halves of the rectification count as one stage
-        result = self.matcher.match_full(left, right, self.dmin, self.dmax, mask=sil)
+        result = self.matcher.match_full(left, right, self.dmin, self.dmax, mask=sil, step=step)
         lap("stereo")
         disparity = self.postprocessor(result.disparity, sil).disparity
         lap("postprocess")
@@ -335,6 +414,10 @@ class PairProcessor:
                              silhouette_px=int(sil.sum()), disparity=disparity)
 
 
+#: frames whose capture -> send latency the runner keeps for its percentiles
+LATENCY_WINDOW = 2048
+
+
 @dataclass
 class RunnerStats:
     pairs_in: int = 0
@@ -343,18 +426,36 @@ class RunnerStats:
     dropped_stale: int = 0
     errors: int = 0
     stage_ms: dict[str, float] = field(default_factory=dict)
+    #: ms from each sent frame's capture instant to the moment it was handed to the sender
+    #: (the last LATENCY_WINDOW frames)
+    capture_to_send_ms: deque[float] = field(
+        default_factory=lambda: deque(maxlen=LATENCY_WINDOW))
 
     def add_stages(self, ms: dict[str, float]) -> None:
         for k, v in ms.items():   # exponential moving average: what the HUD wants
             self.stage_ms[k] = v if k not in self.stage_ms else 0.9 * self.stage_ms[k] + 0.1 * v
 
+    def latency_counters(self) -> dict[str, float]:
+        """``ms_capture_to_send_p50`` / ``_p95`` / ``_max`` over the recent frames (-1 before
+        the first frame is sent)."""
+        lat = np.asarray(self.capture_to_send_ms, dtype=np.float64)
+        if lat.size == 0:
+            return {"ms_capture_to_send_p50": -1.0, "ms_capture_to_send_p95": -1.0,
+                    "ms_capture_to_send_max": -1.0}
+        p50, p95 = np.percentile(lat, [50, 95])
+        return {"ms_capture_to_send_p50": round(float(p50), 2),
+                "ms_capture_to_send_p95": round(float(p95), 2),
+                "ms_capture_to_send_max": round(float(lat.max()), 2)}
+
 
 def make_runner(rig: StereoRig, config: PipelineConfig,
                 send: Callable[[ProcessedPair], Awaitable[None]]) -> PipelineRunner:
     """The worker setup ``relief client`` runs: one :class:`PairProcessor` per worker (each
-    with its own matcher and matte), ``config.workers`` pairs in flight."""
-    return PipelineRunner([PairProcessor(rig, config) for _ in range(max(1, config.workers))],
-                          send)
+    with its own matcher and matte buffers, all sharing the stream's one
+    :class:`StreamState`), ``config.workers`` pairs in flight."""
+    stream = StreamState(config.matte, config.align_lag_frames)
+    return PipelineRunner([PairProcessor(rig, config, stream=stream)
+                           for _ in range(max(1, config.workers))], send)
 
 
 class PipelineRunner:
@@ -372,6 +473,9 @@ class PipelineRunner:
                  send: Callable[[ProcessedPair], Awaitable[None]]) -> None:
         if not processors:
             raise ValueError("PipelineRunner needs at least one PairProcessor")
+        if any(p.stream is not processors[0].stream for p in processors):
+            raise ValueError("a PipelineRunner's processors must share one StreamState "
+                             "(make_runner builds them so)")
         # one processor per worker: matchers and mattes keep per-frame scratch state
         self._free = list(processors)
         self.processors = list(processors)
@@ -383,6 +487,7 @@ class PipelineRunner:
         self._pending: DropOldest[tuple[NDArray[np.uint8], NDArray[np.uint8], int, int]] = \
             DropOldest(1)
         self._last_sent = -1
+        self._next_index = 0            # each launched frame's place in the stream
         self._order: deque[int] = deque()                      # launched, not yet sent
         self._done: dict[int, ProcessedPair | None] = {}        # processed (None: failed)
         self._send_lock = asyncio.Lock()
@@ -421,19 +526,20 @@ class PipelineRunner:
         self._inflight += 1
         self._idle.clear()
         self._order.append(trigger_index)
-        task = asyncio.create_task(self._work(left, right, trigger_index, capture_ns))
+        index, self._next_index = self._next_index, self._next_index + 1
+        task = asyncio.create_task(self._work(left, right, trigger_index, capture_ns, index))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
     async def _work(self, left: NDArray[np.uint8], right: NDArray[np.uint8], trigger_index: int,
-                    capture_ns: int) -> None:
+                    capture_ns: int, index: int) -> None:
         loop = asyncio.get_running_loop()
         proc = self._free.pop()
         out: ProcessedPair | None = None
         try:
             out = await loop.run_in_executor(
                 None, lambda: proc.process(left, right, trigger_index=trigger_index,
-                                           capture_ns=capture_ns))
+                                           capture_ns=capture_ns, index=index))
         except asyncio.CancelledError:
             self._done[trigger_index] = None
             raise
@@ -468,6 +574,8 @@ class PipelineRunner:
                 self._last_sent = k
                 self.stats.processed += 1
                 self.stats.add_stages(out.stage_ms)
+                self.stats.capture_to_send_ms.append(
+                    (time.time_ns() - out.packet.capture_ns) / 1e6)
                 try:
                     await self.send(out)
                 except asyncio.CancelledError:

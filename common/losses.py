@@ -1,12 +1,14 @@
 """Where frames are lost: one vocabulary for the demo, the e2e bench and the replay.
 
-A frame can be lost at the camera (a pair that never formed: a camera's or the capture
-queue dropped it, or one camera's frame had no partner), in the client (the pipeline was
-busy, the frame went stale, processing failed), at the send (the socket's queue was
-full), in the network, or at the server (late, superseded, skipped, other: see
-``render_server.stats``). Every run reports a ``losses`` mapping with one count per place
-(``PLACES``, in pipeline order) and ``drops`` as their sum, so a figure never hides a loss
-that happened elsewhere.
+A frame can be lost at the camera (a pair that never formed because a camera's or the
+capture queue dropped a frame, or a camera could not read it: a take's missing or corrupt
+file), at the pairing (both cameras delivered, but the frames found no partner: a time
+check, a counter realignment), at the sync gate (a pair that formed while sync was not yet
+established, held back), in the client (the pipeline was busy, the frame went stale,
+processing failed), at the send (the socket's queue was full), in the network, or at the
+server (late, superseded, skipped, other: see ``render_server.stats``). Every run reports a
+``losses`` mapping with one count per place (``PLACES``, in pipeline order) and ``drops``
+as their sum, so a figure never hides a loss that happened elsewhere.
 
 How many frames were lost before the server is known exactly: the trigger indices of the
 run that no frame arrived for (the server's ``upstream_gaps``). Where they were lost comes
@@ -21,19 +23,26 @@ from collections.abc import Mapping
 from typing import Any
 
 #: the places, in pipeline order
-PLACES = ("camera", "client_busy", "client_stale", "client_error", "send", "network",
-          "server_late", "server_superseded", "server_skipped", "server_other")
+PLACES = ("camera", "pairing", "gate", "client_busy", "client_stale", "client_error", "send",
+          "network", "server_late", "server_superseded", "server_skipped", "server_other")
 
-_CLIENT_COUNTERS = {"client_busy": ("dropped_busy",), "client_stale": ("dropped_stale",),
-                    "client_error": ("errors",), "send": ("send_dropped",)}
+_CLIENT_COUNTERS = {"gate": ("gate_held_back",), "client_busy": ("dropped_busy",),
+                    "client_stale": ("dropped_stale",), "client_error": ("errors",),
+                    "send": ("send_dropped",)}
 
 
-def _camera(counters: Mapping[str, Any]) -> int:
-    # a pair that never formed left, on each side, a frame the camera's queue dropped or a
-    # frame without a partner: the larger side's count is the lost pairs
-    sides = (int(counters.get(f"unpaired_{s}", 0)) + int(counters.get(f"camera_dropped_{s}", 0))
-             for s in ("left", "right"))
-    return int(counters.get("dropped_pairs", 0)) + max(sides)
+def _unformed(counters: Mapping[str, Any]) -> tuple[int, int]:
+    """(camera, pairing): the pairs that never formed, by cause.
+
+    A pair that never formed left, on each side, a frame the camera lost (its queue dropped
+    it or it could not be read) or a frame without a partner: the larger side's count is the
+    pairs lost. Each frame a camera lost is one of them (the same instant lost by both
+    cameras is one pair), the rest found no partner at the pairing."""
+    lost = {s: int(counters.get(f"camera_dropped_{s}", 0)) +
+            int(counters.get(f"camera_failed_{s}", 0)) for s in ("left", "right")}
+    unformed = max(int(counters.get(f"unpaired_{s}", 0)) + lost[s] for s in ("left", "right"))
+    camera = min(unformed, lost["left"] + lost["right"])
+    return int(counters.get("dropped_pairs", 0)) + camera, unformed - camera
 
 
 def client_losses(end: Mapping[str, Any], start: Mapping[str, Any] | None = None
@@ -41,7 +50,8 @@ def client_losses(end: Mapping[str, Any], start: Mapping[str, Any] | None = None
     """A client's losses by place between two snapshots of its counters (``start`` None:
     over its whole life)."""
     start = start or {}
-    out = {"camera": max(0, _camera(end) - _camera(start))}
+    (cam_end, pair_end), (cam_start, pair_start) = _unformed(end), _unformed(start)
+    out = {"camera": max(0, cam_end - cam_start), "pairing": max(0, pair_end - pair_start)}
     for place, keys in _CLIENT_COUNTERS.items():
         out[place] = sum(max(0, int(end.get(k, 0)) - int(start.get(k, 0))) for k in keys)
     return out

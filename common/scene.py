@@ -29,11 +29,12 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
+import numbers
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from common.config_table import ConfigTable
 from common.errors import ConfigError
@@ -66,13 +67,70 @@ class BoxConfig:
 
 
 @dataclass(frozen=True)
-class BackgroundConfig:
-    """Blue-screen key color (BGR 0-255, or 'auto': median of the first frame) and the plate."""
+class MatteConfig:
+    """The blue-screen key: the scene's ``[background]`` settings, by the same names, as
+    ``capture_client.matting`` uses them (HSV: hue in degrees, saturation and value 0-255).
 
-    key: str | tuple[int, int, int] = "auto"
-    hue_band_deg: float = 20.0
+    key: the background color (B, G, R), or 'auto' (median of the first frame's border, or
+    the whole frame, over its saturated pixels). A pixel is background when its hue is
+    within ``hue_band_deg`` of the key's, S >= max(min_saturation, sat_min_frac * S_key) and
+    V >= max(min_value, value_min_frac * V_key). The rest tune the clean-up (specks, holes,
+    morphology, despill, edge coverage) and rarely need setting.
+    """
+
+    key: tuple[int, int, int] | Literal["auto"] = "auto"
+    auto_region: Literal["border", "frame"] = "border"
+    border_frac: float = 0.08
+    hue_band_deg: float = 24.0
+    sat_min_frac: float = 0.4
     min_saturation: int = 60
+    value_min_frac: float = 0.22
     min_value: int = 30
+    speck_area_px: int = 16
+    hole_area_px: int = 64
+    open_px: int = 0
+    close_px: int = 0
+    despill_px: int = 2
+    edge_chroma_dist: float = 0.07
+    edge_coverage: bool = True
+
+    def __post_init__(self) -> None:
+        if self.key != "auto":
+            key = self.key
+            if (not isinstance(key, tuple | list) or len(key) != 3
+                    or not all(isinstance(c, numbers.Integral) and 0 <= int(c) <= 255
+                               for c in key)):
+                raise ConfigError(f"must be 'auto' or three integers 0-255 (B, G, R), got "
+                                  f"{key!r}", key="key")
+        if self.auto_region not in ("border", "frame"):
+            raise ConfigError(f"must be 'border' or 'frame', got {self.auto_region!r}",
+                              key="auto_region")
+        if not 0.0 < self.border_frac <= 0.5:
+            raise ConfigError(f"must be in (0, 0.5], got {self.border_frac!r}", key="border_frac")
+        if not 0.0 < self.hue_band_deg <= 180.0:
+            raise ConfigError(f"must be in (0, 180] degrees, got {self.hue_band_deg!r}",
+                              key="hue_band_deg")
+        if not 0.0 <= self.edge_chroma_dist <= 1.0:
+            raise ConfigError(f"must be in [0, 1] (0 disables), got {self.edge_chroma_dist!r}",
+                              key="edge_chroma_dist")
+        for name in ("sat_min_frac", "value_min_frac"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise ConfigError(f"must be in [0, 1], got {getattr(self, name)!r}", key=name)
+        for name in ("min_saturation", "min_value"):
+            if not 0 <= int(getattr(self, name)) <= 255:
+                raise ConfigError(f"must be in 0-255, got {getattr(self, name)!r}", key=name)
+        for name in ("speck_area_px", "hole_area_px", "open_px", "close_px", "despill_px"):
+            if int(getattr(self, name)) < 0:
+                raise ConfigError(f"must be >= 0, got {getattr(self, name)!r}", key=name)
+
+
+@dataclass(frozen=True)
+class BackgroundConfig:
+    """The ``[background]`` table: the blue-screen key the clients' matte uses (``matte``,
+    one :class:`MatteConfig` from this file to the matting stage) and the plate the render
+    server shows instead of the screen."""
+
+    matte: MatteConfig = field(default_factory=lambda: MatteConfig())
     plate_bgr: tuple[int, int, int] = (40, 40, 40)
     #: an image that replaces the blue screen in the rendered view (else plate_bgr)
     plate_image: Path | None = None
@@ -206,6 +264,32 @@ def _rig(sec: ConfigTable, face: str) -> SimpleRig:
     return rig
 
 
+def _matte_config(sec: ConfigTable) -> MatteConfig:
+    """The ``[background]`` table's key settings, each by its :class:`MatteConfig` name."""
+    key_raw = sec.get("key", (str, list), "auto")
+    if isinstance(key_raw, str):
+        if key_raw != "auto":
+            raise sec.error("key", f"must be 'auto' or [B, G, R], got '{key_raw}'")
+        key: Literal["auto"] | tuple[int, int, int] = "auto"
+    else:
+        if len(key_raw) != 3 or not all(isinstance(v, int) and 0 <= v <= 255 for v in key_raw):
+            raise sec.error("key", f"must be [B, G, R] integers 0-255, got {key_raw!r}")
+        key = (key_raw[0], key_raw[1], key_raw[2])
+    values: dict[str, Any] = {"key": key}
+    for f in fields(MatteConfig):
+        if f.name == "key" or not sec.has(f.name):
+            continue
+        default = getattr(MatteConfig, f.name)
+        kind: Any = (int, float) if isinstance(default, float) else type(default)
+        value = sec.get(f.name, kind)
+        values[f.name] = float(value) if isinstance(default, float) else value
+    try:
+        return MatteConfig(**values)
+    except ConfigError as exc:   # the range checks name the setting: add where it is
+        name = exc.key or "key"
+        raise sec.error(name, str(exc).split(": ", 1)[-1]) from None
+
+
 def _keys_dir(raw: str | None, base_dir: Path | None) -> Path | None:
     if raw is None:
         return None
@@ -226,17 +310,7 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
     box_s.finish()
 
     bg_s = root.table("background")
-    key_raw = bg_s.get("key", (str, list), "auto")
-    if isinstance(key_raw, str):
-        if key_raw != "auto":
-            raise ConfigError(f"must be 'auto' or [B, G, R], got '{key_raw}'", file=file,
-                              key="background.key")
-        key: str | tuple[int, int, int] = "auto"
-    else:
-        if len(key_raw) != 3 or not all(isinstance(v, int) and 0 <= v <= 255 for v in key_raw):
-            raise ConfigError(f"must be [B, G, R] integers 0-255, got {key_raw!r}", file=file,
-                              key="background.key")
-        key = (key_raw[0], key_raw[1], key_raw[2])
+    matte = _matte_config(bg_s)
     plate = bg_s.vector("plate_bgr", 3, (40, 40, 40))
     plate_image_raw = bg_s.get("plate_image", str, None)
     plate_image = None
@@ -245,10 +319,8 @@ def parse_scene(data: Mapping[str, Any], *, file: str | None = None,
         if not plate_image.is_absolute() and base_dir is not None:
             plate_image = base_dir / plate_image
     background = BackgroundConfig(
-        key=key, hue_band_deg=bg_s.get("hue_band_deg", float, 20.0),
-        min_saturation=bg_s.get("min_saturation", int, 60),
-        min_value=bg_s.get("min_value", int, 30),
-        plate_bgr=(int(plate[0]), int(plate[1]), int(plate[2])), plate_image=plate_image)
+        matte=matte, plate_bgr=(int(plate[0]), int(plate[1]), int(plate[2])),
+        plate_image=plate_image)
     bg_s.finish()
 
     fr_s = root.table("frames")

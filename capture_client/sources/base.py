@@ -213,11 +213,15 @@ class Pacer:
 
 @dataclass(frozen=True)
 class SourceStats:
-    """Counters of one source: frames the driver delivered, handed to the consumer, dropped."""
+    """Counters of one source: frames the driver delivered, handed to the consumer, dropped
+    by the hand-over queue, and frames it could not read at all (a missing or corrupt file
+    of a take: ``failed``, each named in ``problems``)."""
 
     captured: int
     delivered: int
     dropped: int
+    failed: int = 0
+    problems: tuple[str, ...] = ()
 
 
 class FrameSource:
@@ -233,6 +237,20 @@ class FrameSource:
     @property
     def name(self) -> str:
         return self.config.name
+
+    @property
+    def can_wait(self) -> bool:
+        """Whether the source can wait for its consumer (a file or a take read with
+        ``pace=0``): then nothing it delivers may be dropped downstream as busy or stale,
+        the chain applies back-pressure instead. Live cameras cannot wait."""
+        return False
+
+    @property
+    def frame_locked(self) -> bool:
+        """Whether every frame's ``trigger_id`` is its index in a file whose partner file
+        is locked to it frame by frame (``trigger=index``, a raw take): such frames pair by
+        index alone, never by timestamps."""
+        return False
 
     async def start(self) -> None:
         """Open the device; raises DeviceError / ConfigError with what to do."""
@@ -279,6 +297,10 @@ class ThreadedFrameSource(FrameSource):
     #: how the driver clock relates to CLOCK_MONOTONIC (see MonotonicRebaser)
     trust_monotonic_timestamps = True
 
+    @property
+    def can_wait(self) -> bool:
+        return self._backpressure
+
     def __init__(self, config: SourceConfig, *, backpressure: bool = False) -> None:
         super().__init__(config)
         self._backpressure = backpressure
@@ -296,6 +318,7 @@ class ThreadedFrameSource(FrameSource):
         self._captured = 0
         self._delivered = 0
         self._dropped = 0
+        self._failed: list[str] = []   # frames the driver could not read (reader thread)
         self._ended = False
         self._stopped = False
         self._generation = 0
@@ -401,7 +424,15 @@ class ThreadedFrameSource(FrameSource):
     @property
     def stats(self) -> SourceStats:
         return SourceStats(captured=self._captured, delivered=self._delivered,
-                           dropped=self._dropped)
+                           dropped=self._dropped, failed=len(self._failed),
+                           problems=tuple(self._failed))
+
+    def skip_unreadable(self, what: str, frames: int = 1) -> None:
+        """For ``read_frame``: ``frames`` frames of the stream cannot be read (a missing or
+        corrupt file inside a take, a video cut short); logged once, naming them, and
+        counted as failed, and the reader goes on with the next one."""
+        self._failed.extend([what] * frames)
+        log.error("source %s: %s; skipped (the rest of the take goes on)", self.name, what)
 
     # -- reader thread --------------------------------------------------------------------
     def _post(self, item: Any, generation: int | None = None) -> None:

@@ -8,7 +8,8 @@ whose output is read in exact frame-size chunks (720x576 PAL, 720x480 NTSC). A D
 testable without a camcorder. Subprocesses get argument lists, never shell strings.
 Query parameters: ``standard`` (pal | ntsc; files are detected from the DIF header),
 ``tool`` (auto | dvgrab | ffmpeg), ``deinterlace`` (0/1), ``pace`` (files: real time or
-as fast as consumed), ``fps``.
+as fast as consumed), ``fps``, ``trigger=index`` (files: each frame's index in the file is
+its trigger id, for the two frame-locked files of one take: they pair by that index alone).
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ class DvFirewireSource(ThreadedFrameSource):
 
     def __init__(self, config: SourceConfig, *, guid: str | None = None,
                  file: str | None = None, standard: str | None = None, tool: str = "auto",
-                 deinterlace: bool = False) -> None:
+                 deinterlace: bool = False, trigger_from_index: bool = False) -> None:
         # live DV has no usable capture timestamps (arrival time it is); files have media time
         self.trust_monotonic_timestamps = file is None
         super().__init__(config, backpressure=file is not None and not config.pace)
@@ -91,6 +92,10 @@ class DvFirewireSource(ThreadedFrameSource):
         self.standard = standard
         self.tool = tool
         self.deinterlace = deinterlace
+        if trigger_from_index and file is None:
+            raise ConfigError("trigger=index numbers the frames of a DV file; a live camcorder "
+                              "has no frame index", key="source")
+        self.trigger_from_index = trigger_from_index
         self._grabber: subprocess.Popen[bytes] | None = None
         self._decoder: subprocess.Popen[bytes] | None = None
         self._input: IO[bytes] | None = None
@@ -102,7 +107,11 @@ class DvFirewireSource(ThreadedFrameSource):
 
     @classmethod
     def from_uri(cls, uri: SourceUri, config: SourceConfig) -> DvFirewireSource:
-        uri.check_params({"standard", "tool", "deinterlace", "pace", "fps"})
+        uri.check_params({"standard", "tool", "deinterlace", "pace", "fps", "trigger"})
+        trigger = uri.params.get("trigger", "none")
+        if trigger not in ("index", "none"):
+            raise ConfigError(f"source URI '{uri.text}': trigger must be 'index' or 'none', "
+                              f"got '{trigger}'", key="source")
         config = replace(config, fps=uri.get_float("fps", config.fps),
                          pace=uri.get_bool("pace", config.pace))
         file = uri.path if uri.path not in ("", "/") and not uri.netloc else None
@@ -112,7 +121,12 @@ class DvFirewireSource(ThreadedFrameSource):
                               f"file (dv1394:///path/take.dv), not both", key="source")
         return cls(config, guid=guid, file=file, standard=uri.params.get("standard"),
                    tool=uri.params.get("tool", "auto"),
-                   deinterlace=uri.get_bool("deinterlace", False))
+                   deinterlace=uri.get_bool("deinterlace", False),
+                   trigger_from_index=trigger == "index")
+
+    @property
+    def frame_locked(self) -> bool:
+        return self.trigger_from_index
 
     @property
     def frame_size(self) -> tuple[int, int]:
@@ -193,7 +207,8 @@ class DvFirewireSource(ThreadedFrameSource):
             return image, None, None
         assert self._pacer is not None
         self._pacer.wait(index, self._stop_event)
-        return image, int(round(index * 1e9 / self._fps)), None
+        return (image, int(round(index * 1e9 / self._fps)),
+                index if self.trigger_from_index else None)
 
     @staticmethod
     def _read_exact(stream: IO[bytes], size: int) -> bytes | None:

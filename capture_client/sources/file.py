@@ -6,8 +6,15 @@ given with ``start=``). Query parameters: ``fps`` (default: the video's own rate
 scene's, else 25), ``loop`` (restart at the end instead of ending), ``pace`` (1: deliver
 in real time at ``fps``, dropping the oldest frame if the consumer is slow, like a camera;
 0: as fast as the consumer takes frames, losing none), ``trigger=index`` (stamp each frame
-with its index in the file as the trigger id, for recordings whose two files are frame-locked).
-Timestamps are media time (index / fps), rebased once onto CLOCK_MONOTONIC.
+with its index in the file as the trigger id, for recordings whose two files are frame-locked:
+they pair by that index alone). Timestamps are media time (index / fps), rebased once onto
+CLOCK_MONOTONIC at the pair's common epoch when the client gives one.
+
+A take must arrive whole or say what it lost: an image of a sequence that is missing or cannot
+be decoded (between the first and the last file of the sequence), and the frames a video
+announces but does not deliver, are logged by name, counted as failed
+(:meth:`ThreadedFrameSource.skip_unreadable`) and skipped; the frame index, and so the
+trigger id, of every later frame stays that of its file.
 """
 
 from __future__ import annotations
@@ -49,6 +56,8 @@ class FileSource(ThreadedFrameSource):
         self._pacer: Pacer | None = None
         self._index = 0  # frames emitted, across loops
         self._file_index = 0  # position inside the file
+        self._loops = 0  # times the file was rewound
+        self._length: int | None = None  # frames the file holds (announced, for a video)
 
     @classmethod
     def from_uri(cls, uri: SourceUri, config: SourceConfig) -> FileSource:
@@ -66,6 +75,10 @@ class FileSource(ThreadedFrameSource):
                    start_index=uri.get_int("start"), trigger_from_index=trigger == "index")
 
     @property
+    def frame_locked(self) -> bool:
+        return self.trigger_from_index
+
+    @property
     def fps(self) -> float | None:
         """The replay rate (known once the file is open)."""
         return self._fps
@@ -79,6 +92,7 @@ class FileSource(ThreadedFrameSource):
                 raise ConfigError(f"image sequence starts with "
                                   f"{self._sequence_path(self._start_index)}, which does not "
                                   f"exist", file=self.path, hint="check start= in the URI")
+            self._length = self._last_index() - self._start_index + 1
         else:
             if not os.path.isfile(self.path):
                 raise ConfigError("video file does not exist", file=self.path)
@@ -89,6 +103,8 @@ class FileSource(ThreadedFrameSource):
             if self._fps is None:
                 file_fps = float(self._capture.get(cv2.CAP_PROP_FPS) or 0.0)
                 self._fps = file_fps if 0 < file_fps < 1000 else None
+            count = int(self._capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+            self._length = count if count > 0 else None
         if self._fps is None:
             self._fps = DEFAULT_FPS
         self._pacer = Pacer(self._fps if self.config.pace else None, self.config.epoch_ns)
@@ -101,7 +117,10 @@ class FileSource(ThreadedFrameSource):
             image = self._next_image()
         if image is None:
             raise SourceEnded(f"{self.path}: end of file after {self._index} frames")
-        index = self._index
+        # the frame's place in the take (file position across loops): a skipped file
+        # leaves a gap here, so the later frames keep their partners
+        index = (self._index if self._length is None
+                 else self._loops * self._length + self._file_index - 1)
         self._pacer.wait(index, self._stop_event)
         self._index += 1
         media_ns = int(round(index * 1e9 / self._fps))
@@ -118,6 +137,19 @@ class FileSource(ThreadedFrameSource):
             return self.path  # a single still image
         return _PATTERN.sub(lambda m: m.group(0) % index, self.path, count=1)
 
+    def _last_index(self) -> int:
+        """The highest index of the sequence's files in its folder (the start index for a
+        single still image)."""
+        assert self._start_index is not None
+        if not _PATTERN.search(self.path):
+            return self._start_index
+        folder, name = os.path.split(self.path)
+        head, tail = _PATTERN.split(name, maxsplit=1)
+        numbered = re.compile(re.escape(head) + r"(\d+)" + re.escape(tail) + "$")
+        found = [int(m.group(1)) for f in os.listdir(folder or ".")
+                 if (m := numbered.match(f)) is not None]
+        return max([self._start_index, *found])
+
     def _find_first_index(self) -> int:
         for index in (0, 1):
             if os.path.exists(self._sequence_path(index)):
@@ -127,24 +159,35 @@ class FileSource(ThreadedFrameSource):
                           file=self.path, hint="pass start=N in the URI if numbering starts later")
 
     def _next_image(self) -> NDArray[np.uint8] | None:
+        """The next frame of the file, skipping (and counting) the ones that cannot be read;
+        None at the end."""
         if self._capture is not None:
             ok, image = self._capture.read()
             if not ok:
+                if self._length is not None and self._file_index < self._length:
+                    self.skip_unreadable(f"{self.path} ends after {self._file_index} of the "
+                                         f"{self._length} frames it announces",
+                                         self._length - self._file_index)
+                    self._file_index = self._length
                 return None
-        else:
-            assert self._start_index is not None
-            if not _PATTERN.search(self.path) and self._file_index > 0:
-                return None
+            self._file_index += 1
+            return np.ascontiguousarray(image)
+        assert self._start_index is not None and self._length is not None
+        while self._file_index < self._length:
             path = self._sequence_path(self._start_index + self._file_index)
+            self._file_index += 1
             if not os.path.exists(path):
-                return None
+                self.skip_unreadable(f"{path} is missing")
+                continue
             image = cv2.imread(path, cv2.IMREAD_COLOR)
             if image is None:
-                raise ConfigError("OpenCV cannot decode this image", file=path)
-        self._file_index += 1
-        return np.ascontiguousarray(image)
+                self.skip_unreadable(f"{path} cannot be decoded (corrupt or not an image)")
+                continue
+            return np.ascontiguousarray(image)
+        return None
 
     def _rewind(self) -> None:
+        self._loops += 1
         self._file_index = 0
         if self._capture is not None:
             self._capture.set(cv2.CAP_PROP_POS_FRAMES, 0)

@@ -42,6 +42,7 @@ from capture_client.stereo.filterbank import SteerableFilterBank
 from capture_client.stereo.inputs import check_image, grey_region
 from capture_client.stereo.pyramid import PyramidParams, pyramid_match
 from capture_client.stereo.refine import refine_disparity
+from capture_client.stereo.row_alignment import CONFIRM_ROWS, AlignmentStep, RowAlignment
 from capture_client.stereo.sgm import SgmParams, Workspace, sgm_match
 from capture_client.stereo.window import EdgeCosts, MatchJob, WindowAggregator
 from common.errors import StereoInputError
@@ -52,8 +53,6 @@ log = logging.getLogger("capture_client.stereo")
 
 #: most matches of one frame while its row offset converges (alignment.py)
 ALIGN_PASSES = 3
-#: frames of a stream between two measurements of its row offset
-ALIGN_EVERY = 8
 #: largest row offset compensated (a rig further off needs recalibrating)
 MAX_ROW_SHIFT = 6.0
 
@@ -80,7 +79,8 @@ class FilterBankMatcher:
     >>> disp = m.match(left, right, -20, 20, mask=silhouette)
     """
 
-    def __init__(self, config: MatcherConfig | str = DEFAULT_PRESET, **options: Any) -> None:
+    def __init__(self, config: MatcherConfig | str = DEFAULT_PRESET, *,
+                 alignment: RowAlignment | None = None, **options: Any) -> None:
         if isinstance(config, str):
             config = make_config(config, **options)
         elif options:
@@ -94,15 +94,15 @@ class FilterBankMatcher:
         self._pool: ThreadPoolExecutor | None = None
         # per thread: two pipeline workers may share one matcher
         self._workspaces = threading.local()
-        # the stream's vertical misalignment (alignment.py), rows the right image moves up
-        self._row_shift = 0.0
-        self._align_countdown = 0
+        # the stream's vertical misalignment (alignment.py): this matcher's own, or the
+        # one a pipeline's workers share (row_alignment.py)
+        self.alignment = alignment if alignment is not None else RowAlignment()
 
     @property
     def row_shift_px(self) -> float:
         """Rows the right image is moved up to meet the left's on this stream (alignment.py;
         0 while the rig is aligned)."""
-        return self._row_shift
+        return self.alignment.shift_px
 
     def close(self) -> None:
         """Stop the worker threads (idempotent)."""
@@ -133,8 +133,24 @@ class FilterBankMatcher:
         return self.match_full(left, right, min_disparity, max_disparity, mask).disparity
 
     def match_full(self, left: NDArray[Any], right: NDArray[Any], min_disparity: int,
-                   max_disparity: int, mask: NDArray[np.bool_] | None = None) -> MatchResult:
-        """Like :meth:`match`, also returning the confidence and per-stage timings."""
+                   max_disparity: int, mask: NDArray[np.bool_] | None = None, *,
+                   step: AlignmentStep | None = None) -> MatchResult:
+        """Like :meth:`match`, also returning the confidence and per-stage timings.
+
+        ``step``: the frame's place in a stream whose row offset several matchers share
+        (``RowAlignment.begin``; the caller closes it); None: the next frame of this
+        matcher's own stream."""
+        if step is not None or not self.config.align_rows:
+            return self._match_full(left, right, min_disparity, max_disparity, mask, step)
+        own = self.alignment.begin(self.alignment.next_index())
+        try:
+            return self._match_full(left, right, min_disparity, max_disparity, mask, own)
+        finally:
+            own.close()
+
+    def _match_full(self, left: NDArray[Any], right: NDArray[Any], min_disparity: int,
+                    max_disparity: int, mask: NDArray[np.bool_] | None,
+                    step: AlignmentStep | None) -> MatchResult:
         t0 = time.perf_counter()
         left_a, right_a = np.asarray(left), np.asarray(right)
         if left_a.shape != right_a.shape:
@@ -190,15 +206,13 @@ class FilterBankMatcher:
         agg_mask = m if (m is not None and self.config.masked_aggregation) else None
         stage_ms["prepare"] = (time.perf_counter() - t0) * 1e3
         roi = (y0, y1, x0, x1)
-        if not self.config.align_rows:
+        if not self.config.align_rows or step is None:
             job = MatchJob(gl, gr, dmin_e, dmax_e, x0, x1, bad_l, bad_r, agg_mask)
             return self._dispatch(job, m, roi, pyramid, stage_ms)
-        # the right image moved by the stream's row offset (alignment.py); every
-        # ALIGN_EVERY-th frame measures it again, and one whose own match shows half a row
-        # more is matched again with it
-        shift = self._row_shift
-        check = self._align_countdown <= 0
-        self._align_countdown = ALIGN_EVERY - 1 if check else self._align_countdown - 1
+        # the right image moved by the stream's row offset (alignment.py); the frames the
+        # schedule names measure it again (row_alignment.py), and one whose own match shows
+        # half a row more is matched again with it
+        shift, check = step.shift_px, step.measure
         align_ms = 0.0     # the measurements, and every pass after the first
         for k in range(ALIGN_PASSES):
             t_p = time.perf_counter()
@@ -216,12 +230,11 @@ class FilterBankMatcher:
             if off is None or abs(off) < 0.5 or k == ALIGN_PASSES - 1:
                 break
             shift = float(np.clip(shift + off, -MAX_ROW_SHIFT, MAX_ROW_SHIFT))
-        if abs(shift - self._row_shift) >= 0.5:
-            self._align_countdown = 0       # confirm on the next frame
+        if abs(shift - step.shift_px) >= CONFIRM_ROWS:
             log.warning("stereo: the right image's rows lie %.1f px %s the left's (the rig's "
                         "rectification is off: recalibrate); matching with them moved back",
                         abs(shift), "below" if shift > 0 else "above")
-        self._row_shift = shift
+        step.report(shift)
         res.row_shift_px = shift
         return res
 

@@ -82,6 +82,9 @@ class StereoCaptureStats:
                 # frames a camera's hand-over queue dropped (its reader outran the loop)
                 "camera_dropped_left": src["left"].dropped if "left" in src else 0,
                 "camera_dropped_right": src["right"].dropped if "right" in src else 0,
+                # frames a camera could not read at all (a take's missing or corrupt file)
+                "camera_failed_left": src["left"].failed if "left" in src else 0,
+                "camera_failed_right": src["right"].failed if "right" in src else 0,
                 "camera_stalls": sum(h.stalls for h in hs),
                 "camera_errors": sum(h.errors for h in hs),
                 "camera_restarts": sum(h.restarts for h in hs),
@@ -91,12 +94,23 @@ class StereoCaptureStats:
                 "camera_recovery_ms_max": round(max(worst) * 1e3, 1) if worst else -1.0}
 
 
+#: lossless capture: frames one side may hold unpaired before its reader waits for the other
+LOSSLESS_AHEAD = 4
+
+
 class StereoCapture:
     """``await recv() -> StereoPair`` from two sources: reads both, pairs, gates, queues.
 
     The hand-over queue holds ``queue_pairs`` pairs and drops the oldest (latest wins); pairs
-    the gate holds back while not synced never reach the queue. When either source ends the
-    pairer is flushed and ``recv`` raises SourceEnded once the queue is empty.
+    the gate holds back while not synced never reach the queue (``stats.gate.held_back``
+    counts them). When either source ends the pairer is flushed and ``recv`` raises
+    SourceEnded once the queue is empty.
+
+    Two sources that can wait (``FrameSource.can_wait``: files and takes read with
+    ``pace=0``) make the capture lossless: a full queue makes the readers wait instead of
+    dropping, neither side reads more than ``LOSSLESS_AHEAD`` frames ahead of the other's
+    pairing, and both files are read to their end so that every frame is either paired or
+    counted.
 
     With a ``watchdog``, a camera that delivers nothing for ``stall_s`` or raises (a
     DeviceError, a driver failure) is reported and restarted (``FrameSource.restart``) with
@@ -115,6 +129,9 @@ class StereoCapture:
         self.watchdog = watchdog
         self._trigger_alive = trigger_alive
         self._queue_pairs = queue_pairs
+        self.lossless = left.can_wait and right.can_wait
+        self._moved = asyncio.Event()   # lossless: a pair was taken or a side moved on
+        self._order = asyncio.Lock()    # pairs reach the queue in the order they formed
         self._queue: asyncio.Queue[StereoPair | BaseException | None] | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._dropped = 0
@@ -169,6 +186,7 @@ class StereoCapture:
         if self._ended and self._queue.empty():
             raise SourceEnded("stereo capture ended")
         item = await self._queue.get()
+        self._moved.set()
         if item is None:
             self._ended = True
             self._queue.put_nowait(None)
@@ -248,22 +266,35 @@ class StereoCapture:
                        max_recovery_s=max(took, h.max_recovery_s or 0.0))
             log.warning("camera %s (%s) delivers again, %.2f s after the fault", source.name,
                         side, took)
-            self._take(side, frame)
+            await self._take(side, frame)
             return True
 
-    def _take(self, side: Side, frame: Frame) -> bool:
-        """Pair one frame; True when the other side ended and nothing later can pair."""
+    async def _take(self, side: Side, frame: Frame) -> bool:
+        """Pair one frame; True when the other side ended and nothing later can pair (a
+        lossless capture reads on to the end: every frame is paired or counted)."""
         self._last_ns[side] = frame.timestamp_ns
-        self._offer(self.pairer.push(side, frame))
+        async with self._order:
+            await self._offer(self.pairer.push(side, frame))
         other: Side = "right" if side == "left" else "left"
         done = self._done_at.get(other)
-        return done is not None and frame.timestamp_ns > done + self.pairer.slop_ns
+        return not self.lossless and done is not None and \
+            frame.timestamp_ns > done + self.pairer.slop_ns
+
+    async def _wait_for_partner(self, side: Side) -> None:
+        """Lossless: hold this side's reader while it is ``LOSSLESS_AHEAD`` frames ahead of
+        the other side (until the other side catches up or ends)."""
+        other: Side = "right" if side == "left" else "left"
+        while self.pairer.pending(side) >= LOSSLESS_AHEAD and other not in self._done_at:
+            self._moved.clear()
+            await self._moved.wait()
 
     async def _pump(self, side: Side, source: FrameSource) -> None:
         assert self._queue is not None
         other: Side = "right" if side == "left" else "left"
         try:
             while True:
+                if self.lossless:
+                    await self._wait_for_partner(side)
                 try:
                     frame = await self._next(side, source)
                 except (SourceEnded, asyncio.CancelledError):
@@ -281,7 +312,9 @@ class StereoCapture:
                     if not await self._recover(side, source, f"failed ({exc})"):
                         break
                     continue
-                if self._take(side, frame):
+                ended = await self._take(side, frame)
+                self._moved.set()
+                if ended:
                     break  # the other side ended: nothing later can find a partner
         except SourceEnded:
             pass
@@ -292,16 +325,21 @@ class StereoCapture:
             self._queue.put_nowait(exc)
             return
         self._done_at.setdefault(side, self._last_ns.get(side, -1))
-        if other in self._done_at or self._last_ns.get(other, -1) > \
-                self._done_at[side] + self.pairer.slop_ns:
-            self._offer(self.pairer.flush())
+        self._moved.set()
+        if other in self._done_at or (not self.lossless and self._last_ns.get(other, -1) >
+                                      self._done_at[side] + self.pairer.slop_ns):
+            async with self._order:
+                await self._offer(self.pairer.flush())
             self._queue.put_nowait(None)
 
-    def _offer(self, pairs: list[StereoPair]) -> None:
+    async def _offer(self, pairs: list[StereoPair]) -> None:
         assert self._queue is not None
         for pair in pairs:
             if self.gate is not None and not self.gate.admit(pair):
                 continue
+            while self.lossless and self._queue.qsize() >= self._queue_pairs:
+                self._moved.clear()
+                await self._moved.wait()   # the consumer takes its time: nothing is dropped
             while self._queue.qsize() >= self._queue_pairs:
                 old = self._queue.get_nowait()
                 if isinstance(old, StereoPair):

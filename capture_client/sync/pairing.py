@@ -13,6 +13,10 @@ pair in arrival order and emits :class:`StereoPair` objects in one of three mode
   pairer only needs a :class:`TickLookup`). Every pair in the studio then shares the index.
 - ``free``: nearest timestamps within the slop, ROS ApproximateTime-style: a pair is formed
   only when each frame is the other's best match, and every frame is used at most once.
+- ``index``: frame-locked files (``trigger=index``, a raw take): the trigger id is the frame's
+  index in its file and pairs by that index alone. Timestamps are never compared and never
+  realign anything: a frame whose partner is missing is counted (and named in the log), the
+  rest of the take pairs as it is.
 
 The slop must stay below half the frame period, so that two different instants can never
 be within slop of each other. Counters (pairs, unpaired / rejected frames, skew) are exposed
@@ -41,6 +45,7 @@ class SyncMode(enum.StrEnum):
     HARDWARE = "hardware"
     SOFTWARE = "software"
     FREE = "free"
+    INDEX = "index"
 
 
 @dataclass(frozen=True)
@@ -57,7 +62,7 @@ class SyncConfig:
             object.__setattr__(self, "mode", SyncMode(self.mode))
         except ValueError:
             raise ConfigError(f"unknown sync mode '{self.mode}'", key="sync.mode",
-                              hint="hardware, software or free") from None
+                              hint="hardware, software, free or index") from None
         if self.slop_ns <= 0:
             raise ConfigError(f"slop must be > 0 ns, got {self.slop_ns}", key="sync.slop_ns")
         if self.stable_pairs < 1 or self.max_pending < 1:
@@ -163,11 +168,13 @@ class TriggerPairer:
         self._frames[side] += 1
         if self.mode is SyncMode.FREE:
             return self._push_free(side, frame)
-        if self.mode is SyncMode.HARDWARE:
+        if self.mode in (SyncMode.HARDWARE, SyncMode.INDEX):
             if frame.trigger_id is None:
                 self._untagged += 1
                 self._unpaired[side] += 1
                 return []
+            if self.mode is SyncMode.INDEX:
+                return self._push_keyed(side, frame, frame.trigger_id)
             return self._push_hardware(side, frame)
         assert self._ticks is not None
         index = self._ticks.index_for(frame.timestamp_ns, self.slop_ns)
@@ -187,6 +194,10 @@ class TriggerPairer:
                 self._free[side].clear()
         else:
             for side in ("left", "right"):
+                if self.mode is SyncMode.INDEX:
+                    for k, f in self._keyed[side].items():
+                        log.error("frame %d of %s has no partner (the other file ended "
+                                  "first): not paired", k, f.source)
                 self._unpaired[side] += len(self._keyed[side])
                 self._keyed[side].clear()
         return out
@@ -206,6 +217,10 @@ class TriggerPairer:
             counter_offset=self._offset, skew_ns_last=self._skew_last,
             skew_ns_mean_abs=(self._skew_sum_abs / self._pairs) if self._pairs else None,
             skew_ns_max_abs=self._skew_max_abs)
+
+    def pending(self, side: Side) -> int:
+        """Frames of ``side`` waiting for a partner."""
+        return len(self._free[side] if self.mode is SyncMode.FREE else self._keyed[side])
 
     @property
     def trouble(self) -> int:
@@ -240,6 +255,9 @@ class TriggerPairer:
             self._unpaired[side] += 1
         self._last_key[side] = key
         partner = theirs.get(key)
+        if partner is not None and self.mode is SyncMode.INDEX:
+            del theirs[key]
+            return [self._emit(side, frame, partner, key)]
         if partner is not None:
             if abs(partner.timestamp_ns - frame.timestamp_ns) <= self._check_ns():
                 del theirs[key]
@@ -296,6 +314,9 @@ class TriggerPairer:
         for s in ("left", "right"):
             buf = self._keyed[s]
             for k in [k for k in buf if k < key]:
+                if self.mode is SyncMode.INDEX:
+                    log.error("frame %d of %s has no partner (the other file has no frame "
+                              "%d): not paired", k, buf[k].source, k)
                 del buf[k]
                 self._unpaired[s] += 1
         self._floor = key + 1

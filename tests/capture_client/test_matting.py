@@ -140,7 +140,7 @@ def test_auto_key_ignores_rectification_margins_and_falls_back():
     assert key_from_frame(frame) == (180, 70, 20)
     grey = np.full((50, 50, 3), 128, np.uint8)
     assert key_from_frame(grey) == DEFAULT_KEY_BGR
-    m = BlueScreenMatte(MatteConfig(key_bgr=(180, 70, 20)))
+    m = BlueScreenMatte(MatteConfig(key=(180, 70, 20)))
     assert m.fit(grey) == (180, 70, 20)      # explicit keys are not refitted
 
 
@@ -155,8 +155,8 @@ def test_class_matches_pure_function_and_autofits_on_first_apply(walker):
 
 
 def test_bad_config_and_inputs():
-    with pytest.raises(ConfigError, match="key_bgr"):
-        MatteConfig(key_bgr=(300, 0, 0))
+    with pytest.raises(ConfigError, match="'key'"):
+        MatteConfig(key=(300, 0, 0))
     with pytest.raises(ConfigError, match="hue_band_deg"):
         MatteConfig(hue_band_deg=0.0)
     with pytest.raises(ConfigError, match="speck_area_px"):
@@ -167,13 +167,19 @@ def test_bad_config_and_inputs():
         matte_frame(np.zeros((10, 10, 3), np.float32), (185, 80, 25))
 
 
-def test_from_scene_background_config():
-    from common.scene import BackgroundConfig
-    cfg = MatteConfig.from_background(BackgroundConfig(key=(170, 60, 10), hue_band_deg=30.0,
-                                                       min_saturation=70, min_value=35))
-    assert cfg.key_bgr == (170, 60, 10) and cfg.hue_band_deg == 30.0
-    assert cfg.sat_floor == 70 and cfg.value_floor == 35
-    assert MatteConfig.from_background(BackgroundConfig()).key_bgr == "auto"
+def test_the_scene_background_table_is_the_matte_config(tmp_path):
+    from common.scene import load_scene
+    scene = tmp_path / "s.toml"
+    scene.write_text(
+        '[background]\nkey = [170, 60, 10]\nhue_band_deg = 30\nmin_saturation = 70\n'
+        'min_value = 35\ndespill_px = 3\n[pairs.front]\nleft = "synthetic://front/left"\n'
+        'right = "synthetic://front/right"\n')
+    cfg = load_scene(scene).background.matte
+    assert cfg == MatteConfig(key=(170, 60, 10), hue_band_deg=30.0, min_saturation=70,
+                              min_value=35, despill_px=3)
+    scene.write_text(scene.read_text().replace("hue_band_deg = 30", "hue_band_deg = 0"))
+    with pytest.raises(ConfigError, match=r"s\.toml: key 'background\.hue_band_deg'"):
+        load_scene(scene)
 
 
 def test_fast_at_full_size(walker, matte):
@@ -201,7 +207,7 @@ def test_pixels_outside_the_valid_area_are_never_foreground():
     r = matte_frame(frame, key, valid=valid)
     assert cv2.boundingRect(r.silhouette.astype(np.uint8)) == (50, 20, 20, 50)
     assert not r.object_bgr[~valid].any() and not r.alpha[~valid].any()
-    m = BlueScreenMatte(MatteConfig(key_bgr=key), valid=valid)
+    m = BlueScreenMatte(MatteConfig(key=key), valid=valid)
     np.testing.assert_array_equal(m.apply(frame).silhouette, r.silhouette)
     with pytest.raises(ValueError, match="valid mask"):
         m.apply(np.full((40, 40, 3), key, np.uint8))

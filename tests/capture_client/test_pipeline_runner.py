@@ -12,9 +12,16 @@ from pathlib import Path
 
 import numpy as np
 
-from capture_client.pipeline import PairProcessor, PipelineConfig, PipelineRunner, ProcessedPair
+from capture_client.matting import BlueScreenMatte
+from capture_client.pipeline import (
+    PairProcessor,
+    PipelineConfig,
+    PipelineRunner,
+    ProcessedPair,
+    StreamState,
+)
 from common.geometry import StereoRig
-from common.scene import load_scene
+from common.scene import MatteConfig, load_scene
 from common.synthetic.groundtruth import walker_for
 
 SCENE = Path(__file__).resolve().parents[2] / "common" / "scenes" / "one_pair.toml"
@@ -30,11 +37,11 @@ class HeldProcessor(PairProcessor):
         super().__init__(*args, **kwargs)  # type: ignore[arg-type]
         self.hold, self.release = hold, release
 
-    def process(self, left_raw, right_raw, *, trigger_index, capture_ns):  # type: ignore[no-untyped-def,override]
+    def process(self, left_raw, right_raw, *, trigger_index, capture_ns, index=None):  # type: ignore[no-untyped-def,override]
         if trigger_index in self.hold:
             assert self.release.wait(10.0)
         return super().process(left_raw, right_raw, trigger_index=trigger_index,
-                               capture_ns=capture_ns)
+                               capture_ns=capture_ns, index=index)
 
 
 def _frames() -> tuple[StereoRig, list[tuple[np.ndarray, np.ndarray]]]:
@@ -45,11 +52,22 @@ def _frames() -> tuple[StereoRig, list[tuple[np.ndarray, np.ndarray]]]:
                   w.render(rig.right, t, anchor_camera=rig.left).color) for t in (0.0, 0.2)]
 
 
+def _held_workers(rig: StereoRig, frames: list[tuple[np.ndarray, np.ndarray]],
+                  hold: set[int], release: threading.Event) -> list[HeldProcessor]:
+    """Two workers on one stream whose frames never wait for each other: its key is given
+    (no frame waits for frame 0's fit) and a frame's row offset is the one measured 8 frames
+    before it (these streams are shorter)."""
+    key = BlueScreenMatte().fit(rig.rectify(*frames[0])[0])
+    config = PipelineConfig(preset="fast", matte=MatteConfig(key=key), align_lag_frames=8)
+    stream = StreamState(config.matte, config.align_lag_frames)
+    return [HeldProcessor(rig, config, stream=stream, hold=hold, release=release)
+            for _ in range(2)]
+
+
 def test_frames_are_sent_in_order_and_failures_do_not_block() -> None:
     rig, frames = _frames()
     release = threading.Event()
-    procs = [HeldProcessor(rig, PipelineConfig(preset="fast"), hold={0}, release=release)
-             for _ in range(2)]
+    procs = _held_workers(rig, frames, {0}, release)
     sent: list[int] = []
     sent_at: dict[int, float] = {}
 
@@ -85,8 +103,7 @@ def test_frames_are_sent_in_order_and_failures_do_not_block() -> None:
 def test_a_source_that_cannot_wait_loses_frames_as_busy_only() -> None:
     rig, frames = _frames()
     release = threading.Event()
-    procs = [HeldProcessor(rig, PipelineConfig(preset="fast"), hold={0, 1}, release=release)
-             for _ in range(2)]
+    procs = _held_workers(rig, frames, {0, 1}, release)
     sent: list[int] = []
 
     async def send(out: ProcessedPair) -> None:

@@ -92,9 +92,10 @@ def test_every_place_counts_and_drops_is_their_sum() -> None:
     at_end = {"dropped_busy": 5, "dropped_stale": 1, "unpaired_left": 2, "unpaired_right": 4,
               "dropped_pairs": 1, "errors": 1, "send_dropped": 4}
     client = client_losses(at_end, at_start)
-    # camera: 1 pair dropped + the wider unpaired side grew from 2 to 4
-    assert client == {"camera": 3, "client_busy": 2, "client_stale": 0, "client_error": 1,
-                      "send": 3}
+    # camera: 1 pair dropped by the capture queue; pairing: the wider unpaired side grew
+    # from 2 to 4 with no camera losing a frame
+    assert client == {"camera": 1, "pairing": 2, "gate": 0, "client_busy": 2,
+                      "client_stale": 0, "client_error": 1, "send": 3}
     server = server_losses({"losses": {"late": 2, "superseded": 1, "skipped": 0, "other": 1}})
     losses = total(client, server, {"network": 2})
     assert list(losses) == list(PLACES)
@@ -105,7 +106,7 @@ def test_every_place_counts_and_drops_is_their_sum() -> None:
         total({"gremlins": 1})
 
 
-def test_frames_a_camera_queue_dropped_are_camera_losses_once() -> None:
+def test_frames_a_camera_lost_are_camera_losses_once() -> None:
     # tick 3 dropped by the left camera's queue: the right's frame 3 has no partner
     assert client_losses({"camera_dropped_left": 1, "unpaired_right": 1})["camera"] == 1
     # tick 3 dropped on both sides: nothing unpaired, still one pair lost
@@ -113,6 +114,14 @@ def test_frames_a_camera_queue_dropped_are_camera_losses_once() -> None:
     # left lost tick 3, right lost tick 5: two pairs, each side's frame of the other unpaired
     assert client_losses({"camera_dropped_left": 1, "camera_dropped_right": 1,
                           "unpaired_left": 1, "unpaired_right": 1})["camera"] == 2
+    # a take's right frame 5 missing: left frame 5 is unpaired, one pair lost, at the camera
+    lost = client_losses({"camera_failed_right": 1, "unpaired_left": 1})
+    assert (lost["camera"], lost["pairing"]) == (1, 0)
+    # both cameras delivered frame 5 but a time check refused it: a pairing loss
+    lost = client_losses({"unpaired_left": 1, "unpaired_right": 1})
+    assert (lost["camera"], lost["pairing"]) == (0, 1)
+    # the gate held 3 formed pairs back while sync settled
+    assert client_losses({"gate_held_back": 3})["gate"] == 3
 
 
 def test_an_exact_loss_count_is_shared_out_where_the_counters_say() -> None:

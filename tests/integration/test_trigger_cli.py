@@ -76,12 +76,13 @@ def test_a_client_keeps_up_with_the_ticks_alone(tmp_path: Path) -> None:
         assert done.returncode == 0, done.stderr[-2000:]
         s = json.loads(stats.read_text())
         # the ticks drove both cameras 20 times; a tick that formed no pair is counted as a
-        # camera loss (a fresh cache renders the synthetic cycle first, and the ticks kept
-        # meanwhile arrive in a burst that can overflow a camera's hand-over queue)
+        # camera or pairing loss (a fresh cache renders the synthetic cycle first, and the
+        # ticks kept meanwhile arrive in a burst that can overflow a camera's hand-over queue)
         assert s["camera_captured"] == 2 * 20, s
         for side in ("left", "right"):
             assert s["sync"][f"{side}_frames"] + s[f"camera_dropped_{side}"] == 20, s
-        assert client_losses(s)["camera"] == 20 - s["sync_pairs"], s
+        lost = client_losses(s)
+        assert lost["camera"] + lost["pairing"] == 20 - s["sync_pairs"], s
         # measured: 20 pairs formed, 18 processed (the sync gate holds the first ones until
         # sync holds), at a load of 8 on 2 cores with a fresh cache; 2 pairs of margin each
         assert s["sync_pairs"] >= 18 and s["processed"] >= 16, s

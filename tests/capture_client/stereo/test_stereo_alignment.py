@@ -93,7 +93,7 @@ def test_an_aligned_pair_is_matched_exactly_as_without_the_check() -> None:
 
 
 def test_a_rig_knocked_mid_stream_is_caught_within_the_check_interval() -> None:
-    from capture_client.stereo.matcher import ALIGN_EVERY
+    from capture_client.stereo.row_alignment import ALIGN_EVERY
     p = walker_pair(128, 128, 0.3, seed=6)
     knocked = _down(p.right, 2)
     with FilterBankMatcher(make_config("default")) as m:
