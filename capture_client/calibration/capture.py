@@ -16,11 +16,16 @@ each pair's coverage map at the end.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import json
 import logging
+import signal
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -82,6 +87,8 @@ class StudioViews:
     origin: list[OriginRun]
     links: list[LinkView]
     frames: int
+    #: ``capture_studio(only=...)``: every view in which a camera found the board
+    recorded: dict[str, list[PairView]] | None = None
 
     def edge_counts(self) -> dict[tuple[str, str], int]:
         """Shared views per pair of pairs (names in scene order)."""
@@ -115,8 +122,12 @@ class StudioCollector:
     stopped; ``complete`` says when there is enough."""
 
     def __init__(self, faces: Sequence[str], size: tuple[int, int],
-                 K_guess: dict[str, F64], config: CaptureConfig) -> None:
+                 K_guess: dict[str, F64], config: CaptureConfig, *,
+                 record: bool = False) -> None:
         self.faces = tuple(faces)
+        #: with ``record``: every view in which a camera found the board, per pair
+        self.recorded: dict[str, list[PairView]] | None = {f: [] for f in faces} \
+            if record else None
         self.size = size
         self.config = config
         self.placements = placement_order(self.faces)
@@ -140,6 +151,8 @@ class StudioCollector:
                                    f"{self._last[face]}; its cameras' trigger counters "
                                    f"restarted. Restart the calibration")
         self._last[face] = view.index
+        if self.recorded is not None and (view.left is not None or view.right is not None):
+            self.recorded[face].append(view)
         self._pending.setdefault(view.index, {})[face] = view
         self._settle()
 
@@ -256,6 +269,8 @@ class StudioCollector:
             counts={f: {"seen": s.seen, "one_camera": s.left_only, "poor": s.poor}
                     for f, s in self.selectors.items()},
             origin=list(self.origin), links=list(self.links),
+            recorded=None if self.recorded is None else
+            {f: list(v) for f, v in self.recorded.items()},
             frames=self.frames)
 
 
@@ -340,27 +355,36 @@ async def _read_pair(face: str, left: FrameSource, right: FrameSource,
 
 
 async def capture_studio(scene: SceneConfig, board: BoardSpec, config: CaptureConfig, *,
-                         progress: Callable[[str], None] = print,
-                         workers: int = 2) -> StudioViews:
+                         progress: Callable[[str], None] = print, workers: int = 2,
+                         only: str | None = None, seconds: float | None = None
+                         ) -> StudioViews:
     """Read every pair's cameras until the collector has enough (or the cameras end) and
-    return what it kept (module docstring)."""
-    faces = [p.face for p in scene.pairs]
+    return what it kept (module docstring). ``only``: read that pair's cameras alone (on
+    its own client PC) and keep every view in which a camera found the board
+    (``StudioViews.recorded``), until its cameras end, ``seconds`` pass or Ctrl-C."""
+    pairs = [scene.pair(only)] if only else list(scene.pairs)
+    faces = [p.face for p in pairs]
     size = (scene.frames.width, scene.frames.height)
     nominal = nominal_cameras(scene)
-    collector = StudioCollector(faces, size, {f: nominal[f][0].K for f in faces}, config)
+    collector = StudioCollector(faces, size, {f: nominal[f][0].K for f in faces}, config,
+                                record=only is not None)
     listener = None
     if scene.trigger.mode == "software" and any(
-            SourceUri.parse(p.left).scheme != "synthetic" for p in scene.pairs):
+            SourceUri.parse(p.left).scheme != "synthetic" for p in pairs):
         listener = TriggerTickListener(scene.server.trigger_address)
         listener.start()
     queue: asyncio.Queue[tuple[str, StereoPair | None]] = asyncio.Queue(maxsize=2 * len(faces))
     readers = []
-    for pair in scene.pairs:
+    for pair in pairs:
         left, right, mode = open_pair_sources(scene, pair, listener)
         pairer: TriggerPairer | IndexPairer = IndexPairer() if mode == "index" else \
             TriggerPairer(mode, int(scene.trigger.slop_ms * 1e6),
                           ticks=listener if mode == "software" else None)
         readers.append(asyncio.create_task(_read_pair(pair.face, left, right, pairer, queue)))
+    stop = asyncio.Event()
+    with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+        asyncio.get_running_loop().add_signal_handler(signal.SIGINT, stop.set)
+    deadline = None if seconds is None else time.monotonic() + seconds
     loop = asyncio.get_running_loop()
     pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="board-detect")
     first = " and ".join(collector.placements[0])
@@ -374,8 +398,13 @@ async def capture_studio(scene: SceneConfig, board: BoardSpec, config: CaptureCo
     live = set(faces)
     last_print = 0.0
     try:
-        while live and not collector.complete:
-            face, pair = await queue.get()
+        while live and (only is not None or not collector.complete) and not stop.is_set():
+            if deadline is not None and time.monotonic() > deadline:
+                break
+            try:
+                face, pair = await asyncio.wait_for(queue.get(), timeout=0.5)
+            except TimeoutError:
+                continue
             if pair is None:
                 for index, fut in order[face]:
                     lv, rv = await fut
@@ -402,6 +431,8 @@ async def capture_studio(scene: SceneConfig, board: BoardSpec, config: CaptureCo
                 progress(collector.status_line())
                 last_print = now
     finally:
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            asyncio.get_running_loop().remove_signal_handler(signal.SIGINT)
         for task in readers:
             task.cancel()
         await asyncio.gather(*readers, return_exceptions=True)
@@ -413,6 +444,10 @@ async def capture_studio(scene: SceneConfig, board: BoardSpec, config: CaptureCo
             listener.stop()
     progress(collector.status_line())
     views = collector.result()
+    if only is not None:
+        # what was read so far counts too (Ctrl-C, the time limit)
+        collector.end(only)
+        views = collector.result()
     for face in faces:
         cov = views.coverage[face]
         progress(f"{face}: {len(views.kept[face])} views kept, image coverage "
@@ -420,3 +455,67 @@ async def capture_studio(scene: SceneConfig, board: BoardSpec, config: CaptureCo
         for line in cov.map_lines():
             progress(f"    {line}")
     return views
+
+
+# --------------------------------------------------------------------------- views files
+
+VIEWS_FORMAT = "relief-board-views/1"
+
+
+def _view_dict(v: BoardView | None) -> dict[str, Any] | None:
+    if v is None:
+        return None
+    return {"ids": v.ids.tolist(), "px": np.round(v.image_px.astype(np.float64), 4).tolist()}
+
+
+def save_views(path: Path, face: str, views: Sequence[PairView], size: tuple[int, int],
+               board: BoardSpec) -> None:
+    """One pair's board views (``capture_studio(only=...)``) as JSON, for
+    ``load_views`` on the machine that runs the studio calibration."""
+    data = {"format": VIEWS_FORMAT, "pair": face, "image_size": list(size),
+            "board": board.to_dict(),
+            "views": [{"index": v.index, "left": _view_dict(v.left),
+                       "right": _view_dict(v.right)} for v in views]}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data))
+    tmp.replace(path)
+
+
+def load_views(path: Path, board: BoardSpec) -> tuple[str, tuple[int, int], list[PairView]]:
+    """(pair, image size, views) of a ``save_views`` file made with the same ``board``."""
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError("board views file not found", file=str(path),
+                          hint="run 'relief calibrate studio --pair P' on that pair's client "
+                               "PC and copy its file here") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"cannot read board views: {exc}", file=str(path)) from None
+    if data.get("format") != VIEWS_FORMAT:
+        raise ConfigError(f"not a relief board views file (format {data.get('format')!r})",
+                          file=str(path))
+    if data.get("board") != board.to_dict():
+        raise ConfigError(f"captured with another board ({data.get('board')})",
+                          file=str(path), key="board",
+                          hint="give the same --board/--squares/--square-mm/--marker-mm/"
+                               "--dictionary as the capture")
+    corners = board.charuco_board().getChessboardCorners() if board.kind == "charuco" \
+        else None
+
+    def view(d: dict[str, Any] | None) -> BoardView | None:
+        if d is None:
+            return None
+        ids = np.asarray(d["ids"], np.int32)
+        if corners is not None:
+            obj = corners[ids].astype(np.float32)
+        else:
+            nx = board.squares_x - 1
+            obj = np.stack([(ids % nx + 1) * board.square_m, (ids // nx + 1) * board.square_m,
+                            np.zeros(len(ids))], axis=1).astype(np.float32)
+        return BoardView(ids=ids, object_m=obj,
+                         image_px=np.asarray(d["px"], np.float32).reshape(-1, 2))
+
+    views = [PairView(int(v["index"]), view(v["left"]), view(v["right"]))
+             for v in data["views"]]
+    w, h = (int(x) for x in data["image_size"])
+    return str(data["pair"]), (w, h), views

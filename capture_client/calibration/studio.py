@@ -8,7 +8,10 @@ see the same corner, and writes ``D/<pair>.json`` (the calibration the scene's
 ``calibration`` key points at, with ``world_from_left``) and ``D/report.json``. A pair with
 too few or too poor views, one that cannot be linked to the others, or a studio whose pairs
 disagree is refused with one line that names the pair and what to do (exit status 2), and
-no calibration file is written. With synthetic sources that show the board
+no calibration file is written. Where each pair's cameras hang on its own client PC,
+``--pair P`` on every client PC at once captures that pair's views into
+``D/<pair>.views.json`` (the trigger index ties them together), and ``--from-views`` on one
+machine calibrates from those files. With synthetic sources that show the board
 (``synthetic://front/left?board=charuco``) the report also holds each pair's error against
 the true cameras.
 """
@@ -34,14 +37,22 @@ from capture_client.calibrate import (
     calibrate_views,
     with_world_pose,
 )
-from capture_client.calibration.capture import CaptureConfig, StudioViews, capture_studio
+from capture_client.calibration.capture import (
+    CaptureConfig,
+    StudioCollector,
+    StudioViews,
+    capture_studio,
+    load_views,
+    save_views,
+)
 from capture_client.calibration.check import cross_pair_check, truth_errors
 from capture_client.calibration.registration import register
 from capture_client.sources import SourceUri
 from common.cliargs import summary
-from common.errors import CalibrationError
+from common.errors import CalibrationError, ConfigError
 from common.scene import SceneConfig, load_scene
 from common.studio_frame import origin_board_pose, placement_order
+from common.synthetic.board import nominal_cameras
 
 #: a pair whose corners in the shared views are farther than this (px RMS) is refused
 MAX_REGISTRATION_RMS_PX = 1.0
@@ -96,11 +107,38 @@ def _synthetic_truth(scene: SceneConfig) -> dict[str, Any] | None:
     return out
 
 
+def views_from_files(scene: SceneConfig, folder: Path, board: BoardSpec,
+                     capture: CaptureConfig) -> StudioViews:
+    """The studio's views from every pair's ``<pair>.views.json`` in ``folder`` (each
+    captured on its own client PC), grouped by trigger index as a live capture would."""
+    faces = [p.face for p in scene.pairs]
+    size = (scene.frames.width, scene.frames.height)
+    nominal = nominal_cameras(scene)
+    collector = StudioCollector(faces, size, {f: nominal[f][0].K for f in faces}, capture)
+    merged = []
+    for face in faces:
+        path = folder / f"{face}.views.json"
+        pair, got_size, views = load_views(path, board)
+        if pair != face or got_size != size:
+            raise ConfigError(f"holds pair '{pair}' at {got_size[0]}x{got_size[1]}, the scene "
+                              f"wants '{face}' at {size[0]}x{size[1]}", file=str(path))
+        merged += [(v.index, faces.index(face), v) for v in views]
+    for _index, k, view in sorted(merged, key=lambda t: (t[0], t[1])):
+        collector.add(faces[k], view)
+    for face in faces:
+        collector.end(face)
+    return collector.result()
+
+
 def run_studio(scene: SceneConfig, out_dir: Path, board: BoardSpec, capture: CaptureConfig,
                *, max_rms_px: float = 1.0, max_cross_mm: float = MAX_CROSS_PAIR_MM,
-               progress: Any = print) -> dict[str, Any]:
-    """The whole command (module docstring); returns the report it wrote."""
-    views = asyncio.run(capture_studio(scene, board, capture, progress=progress))
+               progress: Any = print, from_views: bool = False) -> dict[str, Any]:
+    """The whole command (module docstring); returns the report it wrote. ``from_views``:
+    the pairs' views from ``out_dir/<pair>.views.json`` instead of their cameras."""
+    if from_views:
+        views = views_from_files(scene, out_dir, board, capture)
+    else:
+        views = asyncio.run(capture_studio(scene, board, capture, progress=progress))
     calibs = calibrate_pairs(views, board, capture.views, max_rms_px)
     if not views.origin:
         first = placement_order(views.faces)[0]
@@ -205,6 +243,15 @@ def main(argv: Sequence[str]) -> int:
                         help="refuse a pair above this reprojection error")
     parser.add_argument("--max-cross-mm", type=float, default=MAX_CROSS_PAIR_MM,
                         help="refuse when two pairs place a shared corner farther apart (p95)")
+    parser.add_argument("--pair", default=None,
+                        help="capture only this pair's cameras (on its own client PC, all "
+                             "pairs at once) into OUT_DIR/<pair>.views.json, until they end, "
+                             "--seconds pass or Ctrl-C")
+    parser.add_argument("--seconds", type=float, default=None,
+                        help="with --pair: stop capturing after this long")
+    parser.add_argument("--from-views", action="store_true",
+                        help="calibrate from every pair's OUT_DIR/<pair>.views.json "
+                             "instead of reading cameras")
     add_board_arguments(parser, STUDIO_BOARD)
     args = parser.parse_args(list(argv))
     if args.views < 3 or args.links < 1 or args.origin_frames < 1:
@@ -218,7 +265,23 @@ def main(argv: Sequence[str]) -> int:
     def progress(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
+    if args.pair is not None:
+        if args.from_views:
+            raise ConfigError("--pair captures one pair's views, --from-views calibrates "
+                              "from them: give one of the two")
+        face = scene.pair(args.pair).face
+        views = asyncio.run(capture_studio(scene, board, capture, progress=progress,
+                                           only=face, seconds=args.seconds))
+        assert views.recorded is not None
+        args.out_dir.mkdir(parents=True, exist_ok=True)
+        path = args.out_dir / f"{face}.views.json"
+        save_views(path, face, views.recorded[face], views.size, board)
+        print(f"wrote {path}: {len(views.recorded[face])} frames with the board in "
+              f"{views.frames} frames; copy it to the machine that runs 'relief calibrate "
+              f"studio --from-views'")
+        return 0
     report = run_studio(scene, args.out_dir, board, capture, max_rms_px=args.max_rms_px,
-                        max_cross_mm=args.max_cross_mm, progress=progress)
+                        max_cross_mm=args.max_cross_mm, progress=progress,
+                        from_views=args.from_views)
     _print_summary(report, args.out_dir)
     return 0

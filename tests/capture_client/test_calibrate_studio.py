@@ -13,11 +13,18 @@ import cv2
 import numpy as np
 import pytest
 
-from capture_client.calibrate import STUDIO_BOARD, BoardView, StereoCalibration, with_world_pose
-from capture_client.calibration.capture import CaptureConfig, StudioCollector
+from capture_client.calibrate import (
+    STUDIO_BOARD,
+    BoardSpec,
+    BoardView,
+    StereoCalibration,
+    with_world_pose,
+)
+from capture_client.calibration.capture import CaptureConfig, StudioCollector, load_views
 from capture_client.calibration.views import PairView
 from capture_client.sources import SourceUri
 from capture_client.sources.synthetic_board import board_walk
+from common.errors import ConfigError
 from common.geometry import StereoRig, load_calibration
 from common.scene import load_scene
 from common.studio_frame import origin_board_pose, origin_diagonal, placement_order
@@ -29,15 +36,15 @@ WALK = "board=charuco&per_pair=12&per_link=10&origin_frames=6"
 
 
 def _scene(tmp_path: Path, right_extra: str = "", faces: tuple[str, ...] = ("front", "right"),
-           width: int = 720, height: int = 576) -> Path:
+           width: int = 720, height: int = 576, walk: str = WALK) -> Path:
     angles = {"front": 0, "right": 90, "back": 180, "left": 270}
     lines = ['name = "studio_test"', "seed = 3", "[box]", "centre_m = [0.0, 1.0, 0.0]",
              "size_m = [1.2, 2.0, 1.2]", "[frames]", f"width = {width}",
              f"height = {height}", "fps = 25", "[trigger]", 'mode = "software"']
     for face in faces:
         extra = right_extra if face == "right" else ""
-        lines += [f"[pairs.{face}]", f'left = "synthetic://{face}/left?{WALK}{extra}"',
-                  f'right = "synthetic://{face}/right?{WALK}{extra}"',
+        lines += [f"[pairs.{face}]", f'left = "synthetic://{face}/left?{walk}{extra}"',
+                  f'right = "synthetic://{face}/right?{walk}{extra}"',
                   f"rig = {{ distance_m = 3.5, azimuth_deg = {angles[face]}, elevation_deg = 0,"
                   f" verge_deg = 6, fov_deg = 50 }}"]
     path = tmp_path / "scene.toml"
@@ -100,7 +107,8 @@ def test_studio_recovers_the_true_poses_and_writes_loadable_files(tmp_path: Path
 @pytest.mark.slow
 def test_a_blurred_pair_is_refused_naming_it(tmp_path: Path) -> None:
     # the right pair's cameras are badly out of focus: they cannot find the board
-    scene_path = _scene(tmp_path, right_extra="&defocus_px=4")
+    scene_path = _scene(tmp_path, right_extra="&defocus_px=4",
+                        walk="board=charuco&per_pair=6&per_link=4&origin_frames=6")
     out = tmp_path / "calib"
     done = _run(scene_path, out)
     assert done.returncode == 2
@@ -216,3 +224,35 @@ def test_collector_finds_the_origin_placements_and_the_shared_views() -> None:
     assert [link.index for link in views.links] == [8, 9, 10]
     assert views.edge_counts() == {("front", "back"): 1, ("right", "back"): 2}
     assert views.frames == 11
+
+
+@pytest.mark.slow
+def test_each_pair_captured_on_its_own_pc_then_calibrated_from_the_files(tmp_path: Path) -> None:
+    scene_path = _scene(tmp_path, walk="board=charuco&per_pair=9&per_link=8&origin_frames=6")
+    out = tmp_path / "calib"
+    # both client PCs capture at once, each its own pair's cameras
+    procs = [subprocess.Popen([sys.executable, "-m", "common.app.cli", "calibrate", "studio",
+                               "--scene", str(scene_path), "--out-dir", str(out), "--pair",
+                               face, "--origin-frames", "6"], cwd=ROOT, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+             for face in ("front", "right")]
+    for proc in procs:
+        stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr[-1500:]
+        assert "views.json" in stdout
+    saved = json.loads((out / "front.views.json").read_text())
+    assert saved["pair"] == "front" and len(saved["views"]) > 20
+    done = _run(scene_path, out, "--from-views", "--views", "8")
+    assert done.returncode == 0, done.stderr[-1500:]
+    report = json.loads((out / "report.json").read_text())
+    truth = _truth(scene_path)
+    for face in ("front", "right"):
+        left, _right, _cid = load_calibration(out / f"{face}.json", 720, 576)
+        assert np.linalg.norm(left.center_m - truth[face][0].center_m) * 1e3 < 4.0
+        assert _angle_deg(left.R, truth[face][0].R) < 0.08
+    assert report["cross_pair_mm_p95"] < 2.0
+    # a views file from another board is refused naming it
+    other = BoardSpec(squares_x=8, squares_y=6, square_m=0.1, marker_m=0.07,
+                      dictionary="DICT_4X4_50")
+    with pytest.raises(ConfigError, match="front.views.json.*another board"):
+        load_views(out / "front.views.json", other)
