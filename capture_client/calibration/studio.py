@@ -27,6 +27,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import cv2
+
 from capture_client.calibrate import (
     STUDIO_BOARD,
     BoardSpec,
@@ -229,9 +231,9 @@ def _print_summary(report: dict[str, Any], out_dir: Path) -> None:
 
 def main(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="relief calibrate studio", description=summary(__doc__))
-    parser.add_argument("--scene", required=True, help="the studio's scene TOML")
-    parser.add_argument("--out-dir", required=True, type=Path,
-                        help="folder for <pair>.json and report.json")
+    parser.add_argument("--scene", help="the studio's scene TOML (required)")
+    parser.add_argument("--out-dir", type=Path,
+                        help="folder for <pair>.json and report.json (required)")
     parser.add_argument("--views", type=int, default=CaptureConfig().views,
                         help="board views to keep per pair (a pair with fewer than half is "
                              "refused)")
@@ -252,8 +254,26 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--from-views", action="store_true",
                         help="calibrate from every pair's OUT_DIR/<pair>.views.json "
                              "instead of reading cameras")
+    parser.add_argument("--print-board", type=Path, default=None, metavar="PNG",
+                        help="write the board (the board flags) as an image to print at "
+                             "--dpi, and exit")
+    parser.add_argument("--dpi", type=float, default=150.0, help="with --print-board")
     add_board_arguments(parser, STUDIO_BOARD)
     args = parser.parse_args(list(argv))
+    if args.print_board is not None:
+        board = board_from_args(args)
+        px = max(20, round(board.square_m / 0.0254 * args.dpi))
+        image, _margin = board.print_image(px)
+        if not cv2.imwrite(str(args.print_board), image):
+            raise ConfigError("cannot write the board image", file=str(args.print_board))
+        w_mm, h_mm = (image.shape[1] / px * board.square_m * 1e3,
+                      image.shape[0] / px * board.square_m * 1e3)
+        print(f"wrote {args.print_board}: print it at {args.dpi:g} dpi, {w_mm:.0f} x "
+              f"{h_mm:.0f} mm with the margin; squares must measure {board.square_m * 1e3:g} "
+              f"mm, markers {board.marker_m * 1e3:g} mm (check with a ruler)")
+        return 0
+    if args.scene is None or args.out_dir is None:
+        parser.error("--scene and --out-dir are required")
     if args.views < 3 or args.links < 1 or args.origin_frames < 1:
         raise CalibrationError("--views must be at least 3, --links and --origin-frames at "
                                "least 1")
