@@ -1,18 +1,20 @@
 """Every pair's pose in the studio frame, and one bundle adjustment of the whole studio.
 
 Each pair is first calibrated on its own (OpenCV: intrinsics, left -> right). The origin
-view (the board held still at the placement ``common.studio_frame`` defines) gives the
+placements (the board held still at the poses ``common.studio_frame`` defines) give the
 origin pairs' poses in the studio (``X_l = R X_w + t``); every frame two pairs saw together
 gives one pair's pose from the other's (a pose graph walked outwards from the origin). Then
-everything is refined together, the origin board held fixed: every camera's focal lengths,
+everything is refined together, the origin boards held fixed: every camera's focal lengths,
 principal point and radial distortion (k1, k2), every pair's left -> right extrinsics and
 studio pose, and the board's pose at every trigger index any pair kept, by minimising the
 reprojection error of every corner in every camera that saw it (Levenberg-Marquardt on the
-sparse normal equations, Jacobian by grouped central differences, a Huber loss against a
-stray corner). A view at the box seen by two pairs pins each camera's pointing much better
-than the pair's own views could, so this is where the principal points and the poses settle
-together. The result carries each pose's uncertainty (the Gauss-Newton covariance at the
-solution) and each pair's reprojection RMS.
+sparse normal equations, solved exactly: scipy's ``least_squares`` with a sparse Jacobian
+solves its steps inexactly (LSMR) and crept for hundreds of iterations on this problem;
+Jacobian by grouped central differences, a Huber loss against a stray corner). A view at the
+box seen by two pairs pins each camera's pointing much better than the pair's own views
+could, so this is where the principal points and the poses settle together. The result
+carries each pose's uncertainty (the Gauss-Newton covariance at the solution) and each
+pair's reprojection RMS.
 """
 
 from __future__ import annotations
@@ -132,12 +134,11 @@ def _inverse(a: tuple[F64, F64]) -> tuple[F64, F64]:
 
 def initial_poses(faces: list[str], calibs: Mapping[str, StereoCalibration],
                   origin: Mapping[str, tuple[BoardView, BoardPose]],
-                  links: list[LinkView], min_links: int
-                  ) -> tuple[dict[str, tuple[F64, F64]], list[tuple[F64, F64]]]:
-    """Left-from-world of every pair (the origin pairs from their left view of an origin
-    board and its known pose, the others walked out from them through the shared views)
-    and world-from-board of every shared view. Raises CalibrationError naming a pair no
-    chain of at least ``min_links`` shared views reaches."""
+                  links: list[LinkView], min_links: int) -> dict[str, tuple[F64, F64]]:
+    """Left-from-world (R, t) of every pair: the origin pairs from their left view of an
+    origin board and its known pose, the others walked out from them through the shared
+    views. Raises CalibrationError naming a pair no chain of at least ``min_links`` shared
+    views reaches."""
     poses = {f: _compose(_pnp(v, calibs[f].K1, calibs[f].dist1), _inverse((pose.R, pose.t)))
              for f, (v, pose) in origin.items()}
     origin_names = " and ".join(f"'{f}'" for f in origin)
@@ -174,11 +175,7 @@ def initial_poses(faces: list[str], calibs: Mapping[str, StereoCalibration],
             f"with any other pair (need {min_links}, by a chain of pairs reaching the origin "
             f"pair {origin_names}). Hold the board between the {f} pair and a neighbouring "
             f"pair, facing both, and run again")
-    boards = []
-    for j, link in enumerate(links):
-        face = next(f for f in link.views if f in poses)
-        boards.append(_compose(_inverse(poses[face]), pnp[(j, face)]))
-    return poses, boards
+    return poses
 
 
 
@@ -371,7 +368,7 @@ def register(faces: list[str], calibs: Mapping[str, StereoCalibration], views: S
                 first.setdefault(f, (lv, pose))
     origin_run = {v.index for run in views.origin for vs in run.views.values() for v in vs}
     links = views.links
-    init, _link_boards = initial_poses(faces, calibs, first, links, min_links)
+    init = initial_poses(faces, calibs, first, links, min_links)
     # every (pair, trigger index) view: the kept ones and the shared ones, once each
     seen: dict[tuple[str, int], PairView] = {}
     for face in faces:
