@@ -308,9 +308,11 @@ def band_fields(errors: Sequence[BandError]) -> dict[str, float | None]:
 
 
 def facing(view: PinholeCamera, camera: PinholeCamera) -> bool:
-    """Whether ``camera`` looks at the object from the viewer's side (optical axes less
-    than 90 deg apart): the faces that color the view."""
-    return float(np.asarray(view.R)[2] @ np.asarray(camera.R)[2]) > 0.0
+    """Whether ``camera`` colors the view: their optical axes less than the renderer's
+    ``fade_zero_deg`` apart (beyond it a face's color weight is 0; a pair seen side-on
+    colors nothing)."""
+    cos_zero = float(np.cos(np.radians(ReliefConfig().fade_zero_deg)))
+    return float(np.asarray(view.R)[2] @ np.asarray(camera.R)[2]) > cos_zero
 
 
 def _quality_record(ctx: moderngl.Context, r: ReliefRenderer, view: PinholeCamera,

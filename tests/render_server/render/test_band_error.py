@@ -72,4 +72,6 @@ def test_facing_faces_are_the_ones_on_the_viewers_side(rig_and_faces) -> None:  
     assert facing(orbit_camera(scene.box, 0.0, 0.0, 3.5, 64, 64, 50.0), cam)
     assert facing(orbit_camera(scene.box, 60.0, 0.0, 3.5, 64, 64, 50.0), cam)
     assert not facing(orbit_camera(scene.box, 180.0, 0.0, 3.5, 64, 64, 50.0), cam)
+    # a pair seen exactly side-on colors nothing (its axis at 90 deg, cos ~ 1e-16)
+    assert not facing(orbit_camera(scene.box, 90.0, 0.0, 3.5, 64, 64, 50.0), cam)
     assert band_fields([])["band_err_px"] is None
