@@ -240,3 +240,16 @@ def test_half_resolution_finds_a_surface_on_an_odd_range_end(shift: float, dmin:
     d = r.disparity[p.valid]
     # measured: 99.8-100 % within 0.5 px; the range rounded inwards: none
     assert np.mean(np.abs(d - shift) <= 0.5) > 0.95
+
+
+def test_a_winner_on_the_range_end_is_never_sure() -> None:
+    """A plane at 10 px matched over -5..3: the winners that land on the range's last
+    candidate may be minima outside the range, so they are kept with the least confidence
+    (0.01), never sure; a matcher that trusted them reported up to 1.0 there."""
+    p = plane_pair(128, 64, 10.0, seed=3)
+    with FilterBankMatcher() as m:
+        r = m.match_full(p.left, p.right, -5, 3)
+    d, c = r.disparity[p.valid], r.confidence[p.valid]
+    at_end = np.abs(d - 3.0) < 0.5
+    assert at_end.sum() > 100                                 # measured: 10 % of the plane
+    assert c[at_end].max() <= 0.01
