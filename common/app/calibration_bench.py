@@ -36,7 +36,6 @@ from typing import Any
 import cv2
 import moderngl
 import numpy as np
-from numpy.typing import NDArray
 
 from capture_client.sources import SourceUri
 from capture_client.sources.synthetic_board import board_walk
@@ -52,13 +51,19 @@ from render_server.render import FaceTexture, ReliefRenderer, face_from_points
 from render_server.render.proxy import face_bounds
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
-#: the walker's instant every view is scored at
-TIME_S = 0.5
+#: the walker's instants every view is scored at (the mean over them is reported too: one
+#: instant's figure moves by a few tenths of a dB with a sub-pixel shift of the texture grid)
+TIMES_S = (0.3, 0.4, 0.5, 0.6, 0.7)
 
 
-def board_scene_text(text: str) -> str:
-    """A scene TOML whose synthetic sources show the calibration board (``?board=charuco``)."""
-    return re.sub(r'"(synthetic://[a-z]+/[a-z]+)"', r'"\1?board=charuco"', text)
+#: ``--quick``: a shorter calibration walk (and fewer views kept per pair)
+QUICK_WALK = "&per_pair=14&per_link=8&origin_frames=6"
+
+
+def board_scene_text(text: str, walk: str = "") -> str:
+    """A scene TOML whose synthetic sources show the calibration board (``?board=charuco``
+    and the walk parameters ``walk``)."""
+    return re.sub(r'"(synthetic://[a-z]+/[a-z]+)"', rf'"\1?board=charuco{walk}"', text)
 
 
 def true_cameras(scene: SceneConfig) -> dict[str, tuple[PinholeCamera, PinholeCamera]]:
@@ -130,10 +135,12 @@ def rigs_for(scene: SceneConfig, calibration: str, calib_dir: Path | None,
     return rigs
 
 
-def calibrate(scene_path: Path, out_dir: Path, views: int) -> dict[str, Any]:
+def calibrate(scene_path: Path, out_dir: Path, views: int, origin_frames: int = 8
+              ) -> dict[str, Any]:
     """``relief calibrate studio`` as a process; its report."""
     args = [sys.executable, "-m", "common.app.cli", "calibrate", "studio", "--scene",
-            str(scene_path), "--out-dir", str(out_dir), "--views", str(views)]
+            str(scene_path), "--out-dir", str(out_dir), "--views", str(views),
+            "--origin-frames", str(origin_frames)]
     done = subprocess.run(args, capture_output=True, text=True, check=False, timeout=1800)
     if done.returncode != 0:
         raise ReliefError(f"relief calibrate studio failed ({done.returncode}): "
@@ -142,9 +149,12 @@ def calibrate(scene_path: Path, out_dir: Path, views: int) -> dict[str, Any]:
 
 
 def view_records(scene: SceneConfig, calib_dir: Path, azimuths: Sequence[float],
+                 times_s: Sequence[float] = TIMES_S,
                  calibrations: Sequence[str] = ("true", "recovered", "nominal")
-                 ) -> tuple[list[dict[str, Any]], list[NDArray[np.uint8]]]:
-    """One ``calibration_view`` record per calibration and azimuth, and the rendered views."""
+                 ) -> list[dict[str, Any]]:
+    """One ``calibration_view`` record per calibration, azimuth and instant, and one with
+    ``time_s: "mean"`` (PSNR and SSIM averaged over the instants) per calibration and
+    azimuth."""
     w, h = scene.frames.width, scene.frames.height
     truth = true_cameras(scene)
     walker = walker_for(scene)
@@ -152,28 +162,38 @@ def view_records(scene: SceneConfig, calib_dir: Path, azimuths: Sequence[float],
     fbo = offscreen_target(ctx, w, h)
     fbo.use()
     renderer = ReliefRenderer(ctx, w, h, scene.box, background=scene.background.plate_bgr)
-    views = {az: truth_view(scene, walker, az, (w, h), TIME_S) for az in azimuths}
-    records, images = [], []
+    records: list[dict[str, Any]] = []
     try:
-        for calibration in calibrations:
-            rigs = rigs_for(scene, calibration, calib_dir, truth)
-            renderer.set_faces([_exact_face(rig, *truth[rig.face], scene, TIME_S)
-                                for rig in rigs])
-            for az in azimuths:
-                view, sil, gt = views[az]
-                renderer.render(view)
-                ours = renderer.read_rgb()[..., ::-1].copy()
-                q = view_quality(ours, gt, object_region(sil, renderer.read_depth_m()))
-                records.append({"kind": "calibration_view", "calibration": calibration,
-                                "azimuth_deg": az, "width": w, "height": h,
-                                "region": "object", "psnr_db": q.psnr_db, "ssim": q.ssim,
-                                "region_px": q.region_px})
-                images.append(ours)
+        for t in times_s:
+            views = {az: truth_view(scene, walker, az, (w, h), t) for az in azimuths}
+            for calibration in calibrations:
+                rigs = rigs_for(scene, calibration, calib_dir, truth)
+                renderer.set_faces([_exact_face(rig, *truth[rig.face], scene, t)
+                                    for rig in rigs])
+                for az in azimuths:
+                    view, sil, gt = views[az]
+                    renderer.render(view)
+                    ours = renderer.read_rgb()[..., ::-1].copy()
+                    q = view_quality(ours, gt, object_region(sil, renderer.read_depth_m()))
+                    records.append({"kind": "calibration_view", "calibration": calibration,
+                                    "azimuth_deg": az, "time_s": t, "width": w, "height": h,
+                                    "region": "object", "psnr_db": q.psnr_db, "ssim": q.ssim,
+                                    "region_px": q.region_px})
     finally:
         renderer.release()
         release_target(fbo)
         ctx.release()
-    return records, images
+    for calibration in calibrations:
+        for az in azimuths:
+            mine = [r for r in records if r["calibration"] == calibration
+                    and r["azimuth_deg"] == az]
+            records.append({"kind": "calibration_view", "calibration": calibration,
+                            "azimuth_deg": az, "time_s": "mean", "width": w, "height": h,
+                            "region": "object",
+                            "psnr_db": float(np.mean([r["psnr_db"] for r in mine])),
+                            "ssim": float(np.mean([r["ssim"] for r in mine])),
+                            "region_px": int(np.mean([r["region_px"] for r in mine]))})
+    return records
 
 
 def pose_records(report: dict[str, Any]) -> list[dict[str, Any]]:
@@ -190,7 +210,8 @@ def pose_records(report: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def main(argv: Sequence[str]) -> int:
-    parser = bench_parser("calibration", __doc__, quick="calibrates at 360x288")
+    parser = bench_parser("calibration", __doc__,
+                          quick="a shorter calibration walk, 12 views per pair, one instant")
     parser.add_argument("--scene", type=Path, default=SCENES / "four_pairs.toml",
                         help="a synthetic scene; its sources are switched to the board")
     parser.add_argument("--calib-dir", type=Path, default=None,
@@ -202,28 +223,28 @@ def main(argv: Sequence[str]) -> int:
     azimuths = args.azimuth or [45.0]
     with tempfile.TemporaryDirectory(prefix="relief-calbench-") as tmp:
         work = Path(tmp)
-        text = board_scene_text(args.scene.read_text(encoding="utf-8"))
-        if args.quick:
-            text = re.sub(r"(?m)^width = \d+", "width = 360", text)
-            text = re.sub(r"(?m)^height = \d+", "height = 288", text)
+        text = board_scene_text(args.scene.read_text(encoding="utf-8"),
+                                QUICK_WALK if args.quick else "")
         scene_path = work / "scene.toml"
         scene_path.write_text(text, encoding="utf-8")
         scene = load_scene(scene_path)
         calib_dir = args.calib_dir
         if calib_dir is None:
             calib_dir = work / "calibration"
-            report = calibrate(scene_path, calib_dir, args.views)
+            report = calibrate(scene_path, calib_dir, 12 if args.quick else args.views,
+                               origin_frames=6 if args.quick else 8)
         else:
             report = dict(json.loads((calib_dir / "report.json").read_text()))
         results = pose_records(report)
-        views, _images = view_records(scene, calib_dir, azimuths)
+        views = view_records(scene, calib_dir, azimuths,
+                             times_s=(TIMES_S[2],) if args.quick else TIMES_S)
         results += views
     print(format_table([r for r in results if r["kind"] == "calibration_poses"],
                        ["pair", "views", "rms_px", "position_error_mm", "rotation_error_deg",
                         "position_sigma_mm", "rotation_sigma_deg"]))
     print()
-    print(format_table(views, ["calibration", "azimuth_deg", "width", "height", "psnr_db",
-                               "ssim"]))
+    print(format_table(views, ["calibration", "azimuth_deg", "time_s", "width", "height",
+                               "psnr_db", "ssim"]))
     print(f"cross-pair p95 {report['cross_pair_mm_p95']:.2f} mm")
     write_report(args.json, results, bench="calibration", scene=str(args.scene),
                  cross_pair_mm_p95=report["cross_pair_mm_p95"])

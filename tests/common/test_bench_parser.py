@@ -16,7 +16,8 @@ from common.bench import bench_parser
 SHARED = {"stereo": {"--plot", "--repeat", "--frames"}, "client": {"--plot", "--repeat",
                                                                     "--frames"},
           "codec": {"--plot", "--repeat", "--frames"}, "render": {"--plot"},
-          "e2e": {"--plot", "--repeat"}, "transport": set(), "export": {"--frames"}}
+          "e2e": {"--plot", "--repeat"}, "transport": set(), "export": {"--frames"},
+          "calibration": set()}
 
 
 def _help(kind: str, capsys: pytest.CaptureFixture[str]) -> str:
