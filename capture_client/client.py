@@ -36,6 +36,7 @@ from capture_client.sync import (
     TriggerTickListener,
     WatchdogConfig,
 )
+from capture_client.take import RawTakeWriter
 from common.clock import mono_to_wall_ns
 from common.errors import ConfigError, SourceEnded
 from common.geometry import StereoRig
@@ -61,6 +62,13 @@ class ClientOptions:
     synthetic_frames: int
     local_clock: bool = False   # ignore the server's trigger ticks (recording alone)
     stereo_threads: int = 1
+    #: also write every synchronised pair, as it came, into this raw take folder
+    raw: Path | None = None
+    #: a progress bar over the pairs processed (offline commands)
+    progress: bool = False
+    #: an offline command: replayed files are read as fast as the chain takes them
+    #: (``pace=0``) unless their URI says ``pace=1``
+    offline: bool = False
 
 
 def _open_pair(scene: SceneConfig, pair: PairConfig, opts: ClientOptions,
@@ -83,9 +91,10 @@ def _open_pair(scene: SceneConfig, pair: PairConfig, opts: ClientOptions,
     # timestamps compare (a live camera's clock ignores it)
     epoch_ns = time.monotonic_ns()
     left = open_source(pair.left, SourceConfig(name=f"{pair.face}.left", fps=scene.frames.fps,
-                                               epoch_ns=epoch_ns))
+                                               epoch_ns=epoch_ns, pace=not opts.offline))
     right = open_source(pair.right, SourceConfig(name=f"{pair.face}.right",
-                                                 fps=scene.frames.fps, epoch_ns=epoch_ns))
+                                                 fps=scene.frames.fps, epoch_ns=epoch_ns,
+                                                 pace=not opts.offline))
     if left.frame_locked != right.frame_locked:
         raise ConfigError(f"only one camera of the pair is frame-locked ({pair.left} vs "
                           f"{pair.right}): two files of one take pair by index only when both "
@@ -118,10 +127,14 @@ class CaptureClient:
         self.client_id = f"{socket.gethostname()}-{face}-{uuid.uuid4().hex[:6]}"
         self._stop = asyncio.Event()
         self._recorder: RecordingBranch | None = None
+        self._raw: RawTakeWriter | None = None   # relief record --raw
+        self._progress: Any = None
         self.frames_sent = 0
         self.capture: StereoCapture | None = None
 
     async def _send(self, out: ProcessedPair) -> None:
+        if self._progress is not None:
+            self._progress.update(1)
         if self._recorder is not None:   # a side branch: a failing recording never raises
             self._recorder.write(out.packet.serialize())
         if self.sender is not None and await self.sender.send(out.packet):
@@ -148,6 +161,8 @@ class CaptureClient:
                      server_connections=self.sender.watch.connections)
         if self._recorder is not None:
             c.update(self._recorder.counters())
+        if self._raw is not None:
+            c.update(self._raw.counters())
         for k, v in r.stage_ms.items():
             c[f"ms_{k}"] = round(v, 3)
         c.update(r.latency_counters())
@@ -213,6 +228,8 @@ class CaptureClient:
             self._recorder = RecordingBranch(
                 self.opts.record, scene=self.scene.name, pair=self.pair.face,
                 on_failed=(lambda _exc: self.stop()) if self.sender is None else None)
+        if self.opts.raw is not None:
+            self._raw = RawTakeWriter(self.opts.raw, scene=self.scene, rig=self.rig)
         hello = wire.ClientHello(pair=self.pair.face, client_id=self.client_id,
                                  calibration_id=self.rig.calibration_id,
                                  width=self.rig.left.width, height=self.rig.left.height,
@@ -230,6 +247,13 @@ class CaptureClient:
                  self.runner.processors[0].dmax, self.opts.preset)
         try:
             await self.capture.start()
+            if self.opts.progress:
+                from tqdm import tqdm
+                total = min(n for n in (left.length, right.length, self.opts.frames, 1 << 62)
+                            if n is not None)
+                self._progress = tqdm(total=total if total < 1 << 62 else None,
+                                      desc=f"{self.pair.face} ({self.opts.preset})",
+                                      unit="pair")
             stop_wait = asyncio.create_task(self._stop.wait())
             checked = False
             while not self._stop.is_set():
@@ -281,10 +305,17 @@ class CaptureClient:
                     self.listener.stop()
                 if self._recorder is not None:
                     self._recorder.close()
+                if self._raw is not None:
+                    self._raw.close()
+                if self._progress is not None:
+                    self._progress.close()
         health = self.capture.stats.health or {}
+        sources = self.capture.stats.sources or {}
         out = {"pair": self.pair.face, "client_id": self.client_id, **self.counters(),
                "sync": asdict(self.capture.stats.sync),
-               "cameras": {side: asdict(h) for side, h in health.items()}}
+               "cameras": {side: asdict(h) for side, h in health.items()},
+               # what a camera could not read, each by name (a take's missing file)
+               "problems": [p for src in sources.values() for p in src.problems]}
         if self._recorder is not None:
             out.update(self._recorder.summary())
             if self._recorder.error is not None and self.sender is None:

@@ -23,10 +23,7 @@ recording cut anywhere still replays every complete record.
 from __future__ import annotations
 
 import argparse
-import asyncio
-import dataclasses
 import logging
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -34,10 +31,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from capture_client.offline import OfflineSummary, run_client
+from capture_client.sources.base import SourceUri
 from common.cliargs import parse_size, summary
 from common.errors import ConfigError
 from common.geometry import StereoRig
-from common.losses import client_losses
 from common.protocol import wire
 from common.protocol.recording import RecordingWriter
 from common.scene import SceneConfig, load_scene
@@ -80,7 +78,9 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--scene", required=True, help="scene TOML")
     parser.add_argument("--pair", required=True, help="camera pair (box face)")
     parser.add_argument("--out", required=True, help="recording file to write")
-    parser.add_argument("--frames", type=int, default=50, help="frames to record (default 50)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="frames to record (default: every frame of a file source, 50 "
+                             "from synthetic cameras)")
     parser.add_argument("--depth", choices=("estimated", "gt"), default="estimated",
                         help="stereo pipeline (estimated) or synthetic ground truth (gt)")
     parser.add_argument("--size", type=parse_size, default=None,
@@ -95,60 +95,58 @@ def main(argv: Sequence[str]) -> int:
                         help="synthetic sources: where rendered cycles are cached")
     parser.add_argument("--synthetic-frames", type=int, default=None,
                         help="synthetic sources: frames in the walking loop (default: up to 50)")
+    parser.add_argument("--raw", default=None,
+                        help="also write every synchronised camera pair, as it came, into this "
+                             "raw take folder (relief process re-processes it)")
     args = parser.parse_args(list(argv))
-    if args.frames < 1:
+    if args.frames is not None and args.frames < 1:
         raise ConfigError(f"must be at least 1, got {args.frames}", key="--frames")
     scene = load_scene(args.scene)
-    scene.pair(args.pair)
+    pair = scene.pair(args.pair)
     out = Path(args.out)
+    synthetic = all(SourceUri.parse(u).scheme == "synthetic" for u in (pair.left, pair.right))
+    frames = args.frames if args.frames is not None or not synthetic else 50
     if args.depth == "gt":
-        n = record_ground_truth(scene, args.pair, out, args.frames, size=args.size)
-        print(f"recorded {args.frames} ground-truth frames of '{args.pair}' to {out} "
+        n = record_ground_truth(scene, args.pair, out, frames or 50, size=args.size)
+        print(f"recorded {frames or 50} ground-truth frames of '{args.pair}' to {out} "
               f"({n / 1e6:.1f} MB)")
         return 0
-    result = record_pipeline(scene, args.pair, out, args.frames, size=args.size,
+    result = record_pipeline(scene, args.pair, out, frames, size=args.size,
                              preset=args.preset, workers=args.workers,
                              stereo_threads=args.stereo_threads, server=args.server,
                              cache_dir=Path(args.cache_dir) if args.cache_dir else None,
-                             synthetic_frames=args.synthetic_frames)
-    lost = client_losses(result)
-    print(f"recorded {result['processed']} of {result['pairs_in']} camera pairs of "
-          f"'{args.pair}' through the client chain to {out}; lost: "
-          + (", ".join(f"{k} {v}" for k, v in lost.items() if v) or "none"))
-    return 0
+                             synthetic_frames=args.synthetic_frames,
+                             raw=Path(args.raw) if args.raw else None,
+                             warmup_frames=12 if synthetic else 0, progress=True)
+    report = OfflineSummary.from_result(result, out)
+    print(f"relief record: {report.line()}")
+    if args.raw:
+        print(f"relief record: raw take {args.raw}: {result.get('raw_frames', 0)} camera pairs "
+              f"written, {result.get('raw_dropped', 0)} lost")
+    return report.exit_status
 
 
-def record_pipeline(scene: SceneConfig, face: str, out: Path, frames: int, *,
+def record_pipeline(scene: SceneConfig, face: str, out: Path, frames: int | None, *,
                     size: tuple[int, int] | None = None, preset: str | None = None,
                     workers: int = 2, stereo_threads: int = 1, server: str | None = None,
                     cache_dir: Path | None = None, synthetic_frames: int | None = None,
-                    warmup_frames: int = 12) -> dict[str, Any]:
-    """Record ``frames`` camera pairs of ``face`` through the real client; its final
-    counters are appended to the recording (a ClientStats record) and returned.
+                    warmup_frames: int = 12, raw: Path | None = None,
+                    progress: bool = False) -> dict[str, Any]:
+    """Record ``frames`` camera pairs of ``face`` (None: every pair its sources hold) through
+    the real client (``capture_client.offline.run_client``); its final counters are appended
+    to the recording (a ClientStats record) and returned.
 
     A short run of ``warmup_frames`` goes first in the same process, recorded nowhere: the
     stereo kernels compile on a client's first frames (over a second here), and a recording
-    should show the client at work, as a studio's clients are after their first seconds."""
+    of live (synthetic) cameras should show the client at work, as a studio's clients are
+    after their first seconds. Sources that can wait need none (nothing is lost meanwhile)."""
     import tempfile
-
-    from capture_client.client import CaptureClient, ClientOptions
-    from capture_client.sources.synthetic import default_cache_dir
-    opts = ClientOptions(server=server, frames=frames, size=size,
-                         preset=preset or scene.pair(face).stereo_preset,
-                         workers=max(1, workers), stereo_threads=max(1, stereo_threads),
-                         record=out, stats_out=None, cache_dir=cache_dir or default_cache_dir(),
-                         synthetic_frames=synthetic_frames or min(frames, 50),
-                         local_clock=True)
+    kwargs: dict[str, Any] = dict(preset=preset, workers=workers, stereo_threads=stereo_threads,
+                                  size=size, cache_dir=cache_dir,
+                                  synthetic_frames=synthetic_frames)
     if warmup_frames > 0:
         with tempfile.TemporaryDirectory() as tmp:
-            warm = dataclasses.replace(opts, frames=warmup_frames,
-                                       record=Path(tmp) / "warmup.relrec")
-            asyncio.run(CaptureClient(scene, face, warm).run())
-    opts = dataclasses.replace(opts, local_clock=server is None)
-    result = asyncio.run(CaptureClient(scene, face, opts).run())
-    counters = {k: v for k, v in result.items()
-                if isinstance(v, int | float) and not isinstance(v, bool)}
-    with RecordingWriter.append(out) as w:
-        w.write(wire.ClientStats(pair=face, sent_ns=time.time_ns(),
-                                 counters=counters).serialize())
-    return result
+            run_client(scene, face, Path(tmp) / "warmup.relrec", frames=warmup_frames,
+                       progress=False, **kwargs)
+    return run_client(scene, face, out, frames=frames, server=server, raw=raw,
+                      progress=progress, **kwargs)

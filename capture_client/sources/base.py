@@ -246,6 +246,11 @@ class FrameSource:
         return False
 
     @property
+    def length(self) -> int | None:
+        """Frames the source will deliver, where it knows (a file, once open); else None."""
+        return None
+
+    @property
     def frame_locked(self) -> bool:
         """Whether every frame's ``trigger_id`` is its index in a file whose partner file
         is locked to it frame by frame (``trigger=index``, a raw take): such frames pair by
@@ -318,7 +323,8 @@ class ThreadedFrameSource(FrameSource):
         self._captured = 0
         self._delivered = 0
         self._dropped = 0
-        self._failed: list[str] = []   # frames the driver could not read (reader thread)
+        self._failed = 0               # frames the driver could not read (reader thread)
+        self._problems: list[str] = []   # ... what each time, by name
         self._ended = False
         self._stopped = False
         self._generation = 0
@@ -424,14 +430,15 @@ class ThreadedFrameSource(FrameSource):
     @property
     def stats(self) -> SourceStats:
         return SourceStats(captured=self._captured, delivered=self._delivered,
-                           dropped=self._dropped, failed=len(self._failed),
-                           problems=tuple(self._failed))
+                           dropped=self._dropped, failed=self._failed,
+                           problems=tuple(self._problems))
 
     def skip_unreadable(self, what: str, frames: int = 1) -> None:
         """For ``read_frame``: ``frames`` frames of the stream cannot be read (a missing or
         corrupt file inside a take, a video cut short); logged once, naming them, and
         counted as failed, and the reader goes on with the next one."""
-        self._failed.extend([what] * frames)
+        self._failed += frames
+        self._problems.append(what)
         log.error("source %s: %s; skipped (the rest of the take goes on)", self.name, what)
 
     # -- reader thread --------------------------------------------------------------------

@@ -52,6 +52,16 @@ def detect_standard(header: bytes) -> str | None:
     return "pal" if header[3] & 0x80 else "ntsc"
 
 
+#: bytes of one DV frame on tape / in a raw .dv file (12 / 10 DIF sequences of 150 blocks)
+DV_FRAME_BYTES: dict[str, int] = {"pal": 144_000, "ntsc": 120_000}
+
+
+def dv_frame_bytes(header: bytes) -> int | None:
+    """Bytes per frame of the raw DV stream whose first bytes are ``header`` (None: not DV)."""
+    standard = detect_standard(header)
+    return None if standard is None else DV_FRAME_BYTES[standard]
+
+
 def decoder_command(ffmpeg: str, *, deinterlace: bool = False) -> list[str]:
     """The DV -> raw BGR decoder, reading DV on stdin and writing frames on stdout."""
     cmd = [ffmpeg, "-hide_banner", "-loglevel", "error", "-nostdin", "-f", "dv",

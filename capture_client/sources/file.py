@@ -79,6 +79,10 @@ class FileSource(ThreadedFrameSource):
         return self.trigger_from_index
 
     @property
+    def length(self) -> int | None:
+        return None if self.loop else self._length
+
+    @property
     def fps(self) -> float | None:
         """The replay rate (known once the file is open)."""
         return self._fps
@@ -103,8 +107,7 @@ class FileSource(ThreadedFrameSource):
             if self._fps is None:
                 file_fps = float(self._capture.get(cv2.CAP_PROP_FPS) or 0.0)
                 self._fps = file_fps if 0 < file_fps < 1000 else None
-            count = int(self._capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
-            self._length = count if count > 0 else None
+            self._length = self._video_length()
         if self._fps is None:
             self._fps = DEFAULT_FPS
         self._pacer = Pacer(self._fps if self.config.pace else None, self.config.epoch_ns)
@@ -136,6 +139,18 @@ class FileSource(ThreadedFrameSource):
         if not _PATTERN.search(self.path):
             return self.path  # a single still image
         return _PATTERN.sub(lambda m: m.group(0) % index, self.path, count=1)
+
+    def _video_length(self) -> int | None:
+        """Frames the video holds: a raw DV stream by its size (fixed-size frames; OpenCV's
+        count for it is an estimate from a nominal duration), else the container's count."""
+        assert self._capture is not None
+        if Path(self.path).suffix.lower() == ".dv":
+            from capture_client.sources.dv1394 import dv_frame_bytes
+            with open(self.path, "rb") as fh:
+                frame_bytes = dv_frame_bytes(fh.read(80))
+            return os.path.getsize(self.path) // frame_bytes if frame_bytes else None
+        count = int(self._capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        return count if count > 0 else None
 
     def _last_index(self) -> int:
         """The highest index of the sequence's files in its folder (the start index for a

@@ -31,7 +31,10 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
                "replay recordings through the network simulator into a server"),
     "demo": ("common.app.demo", "main",
              "synthetic scene + clients + network simulator + server on this machine"),
-    "record": ("capture_client.recording", "main", "record a pair's stream to a file"),
+    "record": ("capture_client.recording", "main",
+               "record a pair's stream to a file (and, with --raw, its camera frames)"),
+    "process": ("capture_client.offline", "main",
+                "process a raw take or a pair's files into a recording, every frame, any preset"),
     "calibrate": ("capture_client.calibrate", "main",
                   "stereo calibration of a pair from ChArUco / chessboard captures; "
                   "'calibrate studio': every pair from its cameras, in one studio frame"),
