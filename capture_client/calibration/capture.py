@@ -266,7 +266,7 @@ class StudioCollector:
             size=self.size, faces=self.faces,
             kept={f: list(s.kept) for f, s in self.selectors.items()},
             coverage={f: s.coverage for f, s in self.selectors.items()},
-            counts={f: {"seen": s.seen, "one_camera": s.left_only, "poor": s.poor}
+            counts={f: {"seen": s.seen, "one_camera": s.one_camera, "poor": s.poor}
                     for f, s in self.selectors.items()},
             origin=list(self.origin), links=list(self.links),
             recorded=None if self.recorded is None else
@@ -368,9 +368,15 @@ async def capture_studio(scene: SceneConfig, board: BoardSpec, config: CaptureCo
     nominal = nominal_cameras(scene)
     collector = StudioCollector(faces, size, {f: nominal[f][0].K for f in faces}, config,
                                 record=only is not None)
+    real = any(SourceUri.parse(p.left).scheme != "synthetic" for p in pairs)
+    if real and scene.trigger.mode == "free" and len(scene.pairs) > 1:
+        raise ConfigError("trigger mode 'free' numbers each pair's frames on its own, so no "
+                          "frame of one pair can be matched with another's",
+                          file=str(scene.source_path or ""), key="trigger.mode",
+                          hint="calibrate the studio with mode = \"software\" (relief "
+                               "trigger on the render host) or \"hardware\"")
     listener = None
-    if scene.trigger.mode == "software" and any(
-            SourceUri.parse(p.left).scheme != "synthetic" for p in pairs):
+    if scene.trigger.mode == "software" and real:
         listener = TriggerTickListener(scene.server.trigger_address)
         listener.start()
     queue: asyncio.Queue[tuple[str, StereoPair | None]] = asyncio.Queue(maxsize=2 * len(faces))
@@ -443,11 +449,10 @@ async def capture_studio(scene: SceneConfig, board: BoardSpec, config: CaptureCo
         if listener is not None:
             listener.stop()
     progress(collector.status_line())
+    # what was read so far counts too (Ctrl-C, the time limit)
+    for face in live:
+        collector.end(face)
     views = collector.result()
-    if only is not None:
-        # what was read so far counts too (Ctrl-C, the time limit)
-        collector.end(only)
-        views = collector.result()
     for face in faces:
         cov = views.coverage[face]
         progress(f"{face}: {len(views.kept[face])} views kept, image coverage "

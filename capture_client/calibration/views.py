@@ -122,7 +122,7 @@ class ViewSelector:
         self.coverage = Coverage()
         self.kept: list[PairView] = []
         self.seen = 0       # frames where both cameras found the board
-        self.left_only = 0  # frames where only one camera did
+        self.one_camera = 0  # frames where only one camera did
         self.poor = 0       # both found it, but too few common corners
 
     @property
@@ -133,7 +133,7 @@ class ViewSelector:
         """Take the view if it adds coverage (and the pair still needs views)."""
         if view.left is None or view.right is None:
             if view.left is not None or view.right is not None:
-                self.left_only += 1
+                self.one_camera += 1
             return False
         if view.common_corners() < self.min_corners:
             self.poor += 1
