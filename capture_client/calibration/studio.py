@@ -193,15 +193,17 @@ def run_studio(scene: SceneConfig, out_dir: Path, board: BoardSpec, capture: Cap
                                    "seen_by": list(run.views)} for run in views.origin]},
         "pairs": pairs, "registration_rms_px": reg.rms_px,
         "shared_views": len(views.links),
-        "cross_pair_mm_p95": check.mm_p95, "cross_pair_mm_max": check.mm_max,
+        # null for a one-pair studio: no corner is seen by two pairs
+        "cross_pair_mm_p95": check.mm_p95 if check.points else None,
+        "cross_pair_mm_max": check.mm_max if check.points else None,
         "cross_pair_points": check.points,
         "cross_pair_mm_p95_by_pairs": {f"{a}-{b}": v
                                        for (a, b), v in check.per_edge_mm_p95.items()},
-        "cross_pair_corner_mm_p95": check.corner_mm_p95,
-        "ok": bool(check.mm_p95 <= max_cross_mm)}
+        "cross_pair_corner_mm_p95": check.corner_mm_p95 if check.points else None,
+        "ok": bool(check.points == 0 or check.mm_p95 <= max_cross_mm)}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2))
-    if not check.mm_p95 <= max_cross_mm:
+    if check.points and not check.mm_p95 <= max_cross_mm:
         raise CalibrationError(
             f"pairs disagree: a board corner seen by two pairs is placed {check.mm_p95:.1f} mm "
             f"apart (p95; limit {max_cross_mm} mm), worst between {check.worst_pair()}; a pair "
@@ -223,8 +225,11 @@ def _print_summary(report: dict[str, Any], out_dir: Path) -> None:
             line += f"  {p['truth']['position_error_mm']:.2f} / " \
                     f"{p['truth']['rotation_error_deg']:.4f}"
         print(line)
-    print(f"cross-pair check: shared corners {report['cross_pair_points']}, p95 "
-          f"{report['cross_pair_mm_p95']:.2f} mm, max {report['cross_pair_mm_max']:.2f} mm")
+    if report["cross_pair_points"]:
+        print(f"cross-pair check: shared corners {report['cross_pair_points']}, p95 "
+              f"{report['cross_pair_mm_p95']:.2f} mm, max {report['cross_pair_mm_max']:.2f} mm")
+    else:
+        print("cross-pair check: no corner seen by two pairs (a one-pair studio)")
     print(f"wrote {out_dir}/<pair>.json and {out_dir / 'report.json'}; point each pair's "
           f"'calibration' key in the scene at its file")
 
