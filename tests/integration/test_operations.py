@@ -134,10 +134,19 @@ def studio_stopper() -> Iterator[list[Studio]]:
         s.group.stop(grace_s=10)
 
 
-def _record_gt(scene: Path, out: Path, frames: int) -> None:
+@pytest.fixture(scope="module")
+def front_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """20 ground-truth frames of pair 'front' at 96x80 (relief record), shared read-only:
+    the pair's rig is the same in every scene these tests write."""
+    root = tmp_path_factory.mktemp("rec")
+    scene = root / "scene.toml"
+    write_run_scene(scene, pairs=1, fps=10.0, size=(96, 80), server_port=free_port(),
+                    trigger_port=free_port(), trigger_mode="hardware")
+    out = root / "front.relrec"
     subprocess.run([sys.executable, "-m", "common.app.cli", "record", "--scene", str(scene),
-                    "--pair", "front", "--out", str(out), "--frames", str(frames),
-                    "--depth", "gt"], check=True, capture_output=True, timeout=120)
+                    "--pair", "front", "--out", str(out), "--frames", "20", "--depth", "gt"],
+                   check=True, capture_output=True, timeout=120)
+    return out
 
 
 def _received(out: Path, pair: str = "front") -> int:
@@ -145,13 +154,12 @@ def _received(out: Path, pair: str = "front") -> int:
 
 
 def test_refused_clients_exit_2_and_replay_uses_the_scene_keys(
-        tmp_path: Path, cache: Path, keys: tuple[Path, Path],
+        tmp_path: Path, cache: Path, keys: tuple[Path, Path], front_recording: Path,
         studio_stopper: list[Studio]) -> None:
     studio_keys, other = keys
     st = Studio.make(tmp_path, cache, keys=studio_keys)
     studio_stopper.append(st)
-    rec = tmp_path / "front.relrec"
-    _record_gt(st.scene, rec, 20)
+    rec = front_recording
     out = tmp_path / "out"
     st.server(out, "--status-every", "0.5")
     cases = {
@@ -204,16 +212,16 @@ def test_refused_clients_exit_2_and_replay_uses_the_scene_keys(
 
 
 def test_server_rewrites_stats_json_and_names_stale_back_and_absent_pairs(
-        tmp_path: Path, cache: Path, studio_stopper: list[Studio]) -> None:
+        tmp_path: Path, cache: Path, front_recording: Path,
+        studio_stopper: list[Studio]) -> None:
     st = Studio.make(tmp_path, cache, pairs=2)          # front and right; right never comes
     studio_stopper.append(st)
-    rec = tmp_path / "front.relrec"
-    _record_gt(st.scene, rec, 20)
+    rec = front_recording
     out = tmp_path / "out"
-    st.server(out, "--status-every", "0.5", "--absent-after", "3")
+    st.server(out, "--status-every", "0.5", "--absent-after", "2")
     st.group.start("replay", "replay", str(rec), "--server", f"tcp://127.0.0.1:{st.port}",
                    "--loop")
-    _wait_log(st.group, "server", "pair 'right' has not appeared 3 s after start: no hello "
+    _wait_log(st.group, "server", "pair 'right' has not appeared 2 s after start: no hello "
                                   "and no frame", 30)
     replay = st.group.procs["replay"]
     replay.send_signal(signal.SIGSTOP)                   # the pair's sender freezes
@@ -371,13 +379,13 @@ def test_unreadable_key_and_unworkable_trigger_are_refused_at_start(
     assert "mode = \"software\"" in errors[0]
 
 
-def test_a_damaged_record_costs_that_record_only(tmp_path: Path, cache: Path) -> None:
+def test_a_damaged_record_costs_that_record_only(tmp_path: Path, front_recording: Path) -> None:
     port = free_port()
     scene = tmp_path / "scene.toml"
     write_run_scene(scene, pairs=1, fps=10.0, size=(96, 80), server_port=port,
                     trigger_port=free_port(), trigger_mode="hardware")
     rec = tmp_path / "front.relrec"
-    _record_gt(scene, rec, 20)
+    shutil.copy(front_recording, rec)
     with RecordingReader(rec) as reader:
         offsets = [r.offset for r in reader]
     data = bytearray(rec.read_bytes())
