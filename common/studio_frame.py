@@ -24,8 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from common.camera import PinholeCamera
 from common.errors import ConfigError
-from common.scene import BoxConfig
+from common.geometry import simple_rig_cameras
+from common.scene import FACE_DEFAULT_ANGLES_DEG, BoxConfig, SceneConfig, SimpleRig
 
 F64 = NDArray[np.float64]
 
@@ -117,3 +119,18 @@ def origin_board_pose(diagonal: Sequence[str], box: BoxConfig,
     facing = np.asarray(_FACING[tuple(diagonal)], float)
     R = board_axes(facing, np.array([0.0, 1.0, 0.0]))
     return BoardPose.centred(np.asarray(box.centre_m, float), R, size_m)
+
+
+def nominal_cameras(scene: SceneConfig) -> dict[str, tuple[PinholeCamera, PinholeCamera]]:
+    """Every pair's cameras where the scene file places them, at the scene's frame size:
+    its simple ``rig``, or for a pair that names a calibration file instead (which the
+    studio calibration may be about to write) the default rig of its face."""
+    out = {}
+    for pair in scene.pairs:
+        rig = pair.rig
+        if rig is None:
+            az, el = FACE_DEFAULT_ANGLES_DEG[pair.face]
+            rig = SimpleRig(azimuth_deg=az, elevation_deg=el)
+        out[pair.face] = simple_rig_cameras(rig, scene.box, scene.frames.width,
+                                            scene.frames.height)
+    return out

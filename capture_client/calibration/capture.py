@@ -36,8 +36,7 @@ from capture_client.sources import Frame, FrameSource, SourceConfig, SourceUri, 
 from capture_client.sync import StereoPair, TriggerPairer, TriggerTickListener
 from common.errors import CalibrationError, ConfigError, SourceEnded
 from common.scene import PairConfig, SceneConfig
-from common.studio_frame import placement_order
-from common.synthetic.board import nominal_cameras
+from common.studio_frame import nominal_cameras, placement_order
 
 log = logging.getLogger(__name__)
 

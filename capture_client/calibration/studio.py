@@ -53,8 +53,7 @@ from capture_client.sources import SourceUri
 from common.cliargs import summary
 from common.errors import CalibrationError, ConfigError
 from common.scene import SceneConfig, load_scene
-from common.studio_frame import origin_board_pose, placement_order
-from common.synthetic.board import nominal_cameras
+from common.studio_frame import nominal_cameras, origin_board_pose, placement_order
 
 #: a pair whose corners in the shared views are farther than this (px RMS) is refused
 MAX_REGISTRATION_RMS_PX = 1.0

@@ -31,10 +31,9 @@ from capture_client.sources.base import Pacer, SourceConfig, SourceUri, Threaded
 from common.camera import PinholeCamera
 from common.errors import ConfigError, SourceEnded
 from common.scene import SceneConfig
-from common.studio_frame import BoardPose
+from common.studio_frame import BoardPose, nominal_cameras
 from common.synthetic.board import (
     ScriptPlan,
-    nominal_cameras,
     render_board_view,
     studio_script,
     studio_truth,

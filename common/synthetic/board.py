@@ -34,9 +34,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.camera import F64, PinholeCamera, look_at
-from common.geometry import rotation_about, simple_rig_cameras
-from common.scene import FACE_DEFAULT_ANGLES_DEG, BoxConfig, SceneConfig, SimpleRig
-from common.studio_frame import BoardPose, board_axes, origin_board_pose, placement_order
+from common.geometry import rotation_about
+from common.scene import BoxConfig
+from common.studio_frame import (
+    BoardPose,
+    board_axes,
+    origin_board_pose,
+    placement_order,
+)
 
 U8 = NDArray[np.uint8]
 
@@ -81,21 +86,6 @@ def perturbed_pair(left: PinholeCamera, right: PinholeCamera, rng: np.random.Gen
         K[1, 2] += rng.uniform(-centre_px, centre_px) * scale
         out.append(PinholeCamera(K=K, R=R, t=-R @ C, width=cam.width, height=cam.height))
     return out[0], out[1]
-
-
-def nominal_cameras(scene: SceneConfig) -> dict[str, tuple[PinholeCamera, PinholeCamera]]:
-    """Every pair's cameras where the scene file places them, at the scene's frame size:
-    its simple ``rig``, or for a pair that names a calibration file instead (which the
-    studio calibration may be about to write) the default rig of its face."""
-    out = {}
-    for pair in scene.pairs:
-        rig = pair.rig
-        if rig is None:
-            az, el = FACE_DEFAULT_ANGLES_DEG[pair.face]
-            rig = SimpleRig(azimuth_deg=az, elevation_deg=el)
-        out[pair.face] = simple_rig_cameras(rig, scene.box, scene.frames.width,
-                                            scene.frames.height)
-    return out
 
 
 def studio_truth(nominal: Mapping[str, tuple[PinholeCamera, PinholeCamera]], seed: int,

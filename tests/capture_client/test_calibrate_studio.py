@@ -27,8 +27,13 @@ from capture_client.sources.synthetic_board import board_walk
 from common.errors import ConfigError
 from common.geometry import StereoRig, load_calibration
 from common.scene import load_scene
-from common.studio_frame import origin_board_pose, origin_diagonal, placement_order
-from common.synthetic.board import nominal_cameras, render_board_view, studio_truth
+from common.studio_frame import (
+    nominal_cameras,
+    origin_board_pose,
+    origin_diagonal,
+    placement_order,
+)
+from common.synthetic.board import render_board_view, studio_truth
 
 ROOT = Path(__file__).resolve().parents[2]
 #: a short walk: 6 still frames at the origin, 12 poses per pair, 10 between the two pairs
