@@ -297,9 +297,20 @@ def open_pair_sources(scene: SceneConfig, pair: PairConfig,
         sources = [SyntheticBoardSource.from_uri(uri, scene, pace=False)
                    for uri in (pair.left, pair.right)]
         return sources[0], sources[1], "index"
-    left = open_source(pair.left, SourceConfig(name=f"{pair.face}.left", fps=scene.frames.fps))
-    right = open_source(pair.right, SourceConfig(name=f"{pair.face}.right",
-                                                 fps=scene.frames.fps))
+    # recorded takes are read as fast as they are taken (nothing lost); live cameras ignore
+    # it; both of a pair's files rebase their media time at one instant
+    epoch_ns = time.monotonic_ns()
+    left, right = (open_source(uri, SourceConfig(name=f"{pair.face}.{side}",
+                                                 fps=scene.frames.fps, pace=False,
+                                                 epoch_ns=epoch_ns))
+                   for side, uri in (("left", pair.left), ("right", pair.right)))
+    if left.frame_locked and right.frame_locked:
+        return left, right, "index"   # one take's two files: by frame index alone
+    if "file" in schemes:
+        raise ConfigError("a recorded calibration walk pairs its frames, in every pair, by "
+                          "their index in the files", key=f"pairs.{pair.face}",
+                          file=str(scene.source_path or ""),
+                          hint="give every pair's two file:// URIs ?trigger=index")
     return left, right, scene.trigger.mode
 
 
@@ -367,7 +378,7 @@ async def capture_studio(scene: SceneConfig, board: BoardSpec, config: CaptureCo
     nominal = nominal_cameras(scene)
     collector = StudioCollector(faces, size, {f: nominal[f][0].K for f in faces}, config,
                                 record=only is not None)
-    real = any(SourceUri.parse(p.left).scheme != "synthetic" for p in pairs)
+    real = any(SourceUri.parse(p.left).scheme not in ("synthetic", "file") for p in pairs)
     if real and scene.trigger.mode == "free" and len(scene.pairs) > 1:
         raise ConfigError("trigger mode 'free' numbers each pair's frames on its own, so no "
                           "frame of one pair can be matched with another's",

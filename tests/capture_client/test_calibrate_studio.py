@@ -261,3 +261,33 @@ def test_each_pair_captured_on_its_own_pc_then_calibrated_from_the_files(tmp_pat
                       dictionary="DICT_4X4_50")
     with pytest.raises(ConfigError, match="front.views.json.*another board"):
         load_views(out / "front.views.json", other)
+
+
+@pytest.mark.slow
+def test_a_recorded_walk_in_image_files_calibrates_like_the_cameras(tmp_path: Path) -> None:
+    # the walk recorded as one frame-locked image sequence per camera (a take on disk):
+    # the same path as real cameras (file sources, pairing by frame index)
+    synth = _scene(tmp_path, walk="board=charuco&per_pair=9&per_link=8&origin_frames=6")
+    scene = load_scene(synth)
+    lines = synth.read_text().splitlines()
+    for pair in scene.pairs:
+        for side, uri in (("left", pair.left), ("right", pair.right)):
+            walk = board_walk(scene, pair.face, side, SourceUri.parse(uri))
+            folder = tmp_path / "take" / pair.face
+            folder.mkdir(parents=True, exist_ok=True)
+            for i in range(len(walk.poses)):
+                cv2.imwrite(str(folder / f"{side}_{i:04d}.png"),
+                            walk.frame(i, 0 if side == "left" else 1))
+            lines = [ln.replace(f'"{uri}"', f'"file://{folder}/{side}_%04d.png?trigger=index"')
+                     for ln in lines]
+    files = tmp_path / "files.toml"
+    files.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "calib"
+    done = _run(files, out, "--views", "8")
+    assert done.returncode == 0, done.stderr[-1500:]
+    truth = _truth(synth)
+    for face in ("front", "right"):
+        left, _right, _cid = load_calibration(out / f"{face}.json", 720, 576)
+        assert np.linalg.norm(left.center_m - truth[face][0].center_m) * 1e3 < 4.0
+        assert _angle_deg(left.R, truth[face][0].R) < 0.08
+    assert json.loads((out / "report.json").read_text())["cross_pair_mm_p95"] < 2.0
