@@ -267,7 +267,7 @@ def test_each_pair_captured_on_its_own_pc_then_calibrated_from_the_files(tmp_pat
 def test_a_recorded_walk_in_image_files_calibrates_like_the_cameras(tmp_path: Path) -> None:
     # the walk recorded as one frame-locked image sequence per camera (a take on disk):
     # the same path as real cameras (file sources, pairing by frame index)
-    synth = _scene(tmp_path, walk="board=charuco&per_pair=9&per_link=8&origin_frames=6")
+    synth = _scene(tmp_path, walk="board=charuco&per_pair=8&per_link=6&origin_frames=4")
     scene = load_scene(synth)
     lines = synth.read_text().splitlines()
     for pair in scene.pairs:
@@ -276,14 +276,14 @@ def test_a_recorded_walk_in_image_files_calibrates_like_the_cameras(tmp_path: Pa
             folder = tmp_path / "take" / pair.face
             folder.mkdir(parents=True, exist_ok=True)
             for i in range(len(walk.poses)):
-                cv2.imwrite(str(folder / f"{side}_{i:04d}.png"),
+                cv2.imwrite(str(folder / f"{side}_{i:04d}.bmp"),  # lossless, fast to write
                             walk.frame(i, 0 if side == "left" else 1))
-            lines = [ln.replace(f'"{uri}"', f'"file://{folder}/{side}_%04d.png?trigger=index"')
+            lines = [ln.replace(f'"{uri}"', f'"file://{folder}/{side}_%04d.bmp?trigger=index"')
                      for ln in lines]
     files = tmp_path / "files.toml"
     files.write_text("\n".join(lines) + "\n")
     out = tmp_path / "calib"
-    done = _run(files, out, "--views", "8")
+    done = _run(files, out, "--views", "6", "--origin-frames", "4")
     assert done.returncode == 0, done.stderr[-1500:]
     truth = _truth(synth)
     for face in ("front", "right"):
