@@ -15,6 +15,7 @@ from common.errors import ReliefError
 BENCHES: dict[str, str] = {
     "stereo": "capture_client.stereo.bench",
     "client": "capture_client.bench",
+    "take": "capture_client.take_bench",
     "codec": "common.app.codec_bench",
     "render": "render_server.bench",
     "e2e": "common.app.e2e_bench",
