@@ -8,7 +8,9 @@ relief, encode, every frame, as ``relief process`` runs it) at the default and t
 preset, and once more with OpenCV's StereoSGBM (MODE_SGBM_3WAY, the stereo bench's settings)
 in the matcher's seat, on the very same rectified images, silhouette, range and
 post-processing. Each packet is decoded as the server does and lifted to world points
-(``common.points``); each point is compared with the true surface point on its pixel's ray:
+(``common.points``); each point is compared with the true surface point on its pixel's ray
+at the instant its row was exposed (an interlaced DV camera's second field, rows 0, 2, 4 ...,
+shows the figure 20 ms after the first):
 
 - ``mm_median`` / ``mm_p90``: |error| in mm of the streamed points on the person (inside
   the true silhouette), ``within_20mm_pct`` the share within 20 mm;
@@ -103,24 +105,33 @@ class TakeTruth:
 
 
 def take(scene: SceneConfig, face: str, look: str, seed: int, frames: int,
-         size: tuple[int, int]) -> list[TakeTruth]:
+         size: tuple[int, int], camera: str | None = None) -> list[TakeTruth]:
     """``frames`` instants of the walker (seed ``seed``, look ``look``) through the pair's
-    DV cameras, 0.2 s apart, with their truth."""
+    cameras (``camera``: None = DV-PAL, interlaced), 0.2 s apart, with their truth."""
     scene = dataclasses.replace(scene, seed=seed)
     out = []
     for i in range(frames):
         t = 0.2 * i
-        left, right = camera_frames(scene, face, t, size=size, look=look)
-        truth = stereo_sample(scene, face, t, size=size, seed=seed, look=look)
-        cam = truth.rig.rect_left
-        ys, xs = np.mgrid[0:cam.height, 0:cam.width]
-        rays = np.stack([(xs - cam.K[0, 2]) / cam.K[0, 0], (ys - cam.K[1, 2]) / cam.K[1, 1],
-                         np.ones_like(xs, dtype=np.float64)], axis=-1)
-        world_rays = rays @ cam.R          # R^T applied to each row vector
-        z = truth.depth_mm.astype(np.float64) / 1e3
-        points = cam.center_m + z[..., None] * world_rays
-        out.append(TakeTruth(left, right, np.asarray(truth.silhouette, bool), points))
+        left, right = camera_frames(scene, face, t, size=size, look=look, camera=camera)
+        first = stereo_sample(scene, face, t, size=size, seed=seed, look=look, camera=camera)
+        points, sil = _true_points(first)
+        if first.field_dt_s > 0:   # rows 0, 2, 4 ... are the second field's
+            later = stereo_sample(scene, face, t + first.field_dt_s, size=size, seed=seed,
+                                  look=look, camera=camera)
+            points[0::2], sil[0::2] = (a[0::2] for a in _true_points(later))
+        out.append(TakeTruth(left, right, sil, points))
     return out
+
+
+def _true_points(sample: Any) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """(H, W, 3) world point of each rectified-left pixel's true surface, and the silhouette."""
+    cam = sample.rig.rect_left
+    ys, xs = np.mgrid[0:cam.height, 0:cam.width]
+    rays = np.stack([(xs - cam.K[0, 2]) / cam.K[0, 0], (ys - cam.K[1, 2]) / cam.K[1, 1],
+                     np.ones_like(xs, dtype=np.float64)], axis=-1)
+    world_rays = rays @ cam.R          # R^T applied to each row vector
+    z = sample.depth_mm.astype(np.float64) / 1e3
+    return cam.center_m + z[..., None] * world_rays, np.asarray(sample.silhouette, bool).copy()
 
 
 def score(packets: list[wire.FramePacket], truths: list[TakeTruth], rig: StereoRig
@@ -184,14 +195,15 @@ async def _stream(rig: StereoRig, config: PipelineConfig, method: str,
 
 def run_take(scene: SceneConfig, face: str, look: str, seed: int, split: str, frames: int,
              size: tuple[int, int], rows: Sequence[tuple[str, str]] = ROWS,
-             workers: int = 2) -> list[dict[str, Any]]:
-    truths = take(scene, face, look, seed, frames, size)
+             workers: int = 2, camera: str | None = None) -> list[dict[str, Any]]:
+    truths = take(scene, face, look, seed, frames, size, camera)
     rig = StereoRig.from_pair(scene.pair(face), scene, size=size)
     records = []
     for method, preset in rows:
         config = PipelineConfig(preset=preset, workers=workers, matte=scene.background.matte)
         packets, wall = asyncio.run(_stream(rig, config, method, truths))
         rec: dict[str, Any] = {"dataset": f"take_{look}_{seed}", "split": split,
+                               "camera": camera or "dv",
                                "method": method, "preset": preset, "width": size[0],
                                "height": size[1], "frames": len(packets),
                                **score(packets, truths, rig),
@@ -230,6 +242,8 @@ def main(argv: Sequence[str]) -> int:
                     help="looks x seeds taken from the split (default 4, quick 1)")
     ap.add_argument("--size", type=parse_size, default=None, help="WxH (default 720x576)")
     ap.add_argument("--workers", type=int, default=PipelineConfig.workers)
+    ap.add_argument("--camera", choices=("dv", "dv_progressive", "ideal"), default="dv",
+                    help="the synthetic cameras (default: interlaced DV-PAL)")
     args = ap.parse_args(list(argv))
     scene = load_scene(args.scene)
     scene.pair(args.pair)
@@ -242,7 +256,7 @@ def main(argv: Sequence[str]) -> int:
     plan = [(looks[i % len(looks)], seeds[i % len(seeds)]) for i in range(n_takes)]
     for look, seed in tqdm(plan, desc="takes", unit="take"):
         records += run_take(scene, args.pair, look, seed, args.split, frames, size,
-                            workers=max(1, args.workers))
+                            workers=max(1, args.workers), camera=args.camera)
     write_report(args.json, records, bench="take", scene=str(args.scene), split=args.split)
     print(format_table(records, COLUMNS))
     if args.plot:
