@@ -17,7 +17,7 @@ SHARED = {"stereo": {"--plot", "--repeat", "--frames"}, "client": {"--plot", "--
                                                                     "--frames"},
           "codec": {"--plot", "--repeat", "--frames"}, "render": {"--plot"},
           "e2e": {"--plot", "--repeat"}, "transport": set(), "export": {"--frames"},
-          "calibration": set()}
+          "calibration": set(), "take": {"--plot", "--frames"}}
 
 
 def _help(kind: str, capsys: pytest.CaptureFixture[str]) -> str:
