@@ -133,3 +133,22 @@ def test_free_mode_waits_for_a_nearer_frame_from_the_faster_camera() -> None:
     assert all(p.skew_ns == -9_000_000 for p in pairs)
     s = pairer.stats
     assert (s.pairs, s.unpaired_left, s.unpaired_right) == (N, N, 0)
+
+
+def test_index_mode_pairs_by_trigger_id_whatever_the_timestamps() -> None:
+    """Frame-locked sources (``trigger=index``) pair by id alone: the right frame of
+    instant 5 stamped three periods late (a file's media time) still pairs with its left
+    frame, and a frame whose partner never comes is counted, not paired with a neighbour."""
+    pairer = TriggerPairer("index", SLOP_NS)
+    pairs = []
+    for i in range(N):
+        pairs += pairer.push("left", _frame("left", i, counter=True))
+        if i != 8:
+            skew = 3 * PERIOD_NS if i == 5 else 0
+            pairs += pairer.push("right", _frame("right", i, skew, counter=True))
+    pairs += pairer.flush()
+    assert [p.trigger_index for p in pairs] == [i for i in range(N) if i != 8]
+    assert all(p.left.trigger_id == p.right.trigger_id for p in pairs)
+    assert [p.skew_ns for p in pairs if p.trigger_index == 5] == [3 * PERIOD_NS]
+    s = pairer.stats
+    assert (s.pairs, s.unpaired_left, s.unpaired_right, s.rejected_time) == (N - 1, 1, 0, 0)
