@@ -15,8 +15,8 @@ killed / (killed + survived).
                                              [--json OUT.json] [--list]
 
 ``--tests-from REV`` runs the current product code against the tests of an older commit
-(the score before a change of tests). It does not run in CI: a full run takes 10-15
-minutes on 2 cores.
+(the score before a change of tests). It does not run in CI: a full run takes about 11
+minutes on 2 busy cores.
 """
 
 from __future__ import annotations
