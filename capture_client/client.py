@@ -19,13 +19,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from capture_client.pipeline import (
-    PipelineConfig,
-    ProcessedPair,
-    check_camera_frame,
-    make_runner,
-)
+from capture_client.pipeline import PipelineConfig, ProcessedPair, make_runner
 from capture_client.recording_branch import RecordingBranch
+from capture_client.rectify import check_camera_frame
 from capture_client.sender import SenderConfig, ZmqFrameSender
 from capture_client.sources import FrameSource, SourceConfig, SourceUri, open_source
 from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig, SyntheticSource

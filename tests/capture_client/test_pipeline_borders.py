@@ -15,7 +15,8 @@ import cv2
 import numpy as np
 import pytest
 
-from capture_client.pipeline import PairProcessor, PipelineConfig, rectified_valid_mask
+from capture_client.pipeline import PairProcessor, PipelineConfig
+from capture_client.rectify import rectified_valid_mask
 from common.geometry import StereoRig
 from common.protocol import wire
 from common.scene import load_scene

@@ -13,13 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from capture_client.matting import BlueScreenMatte
-from capture_client.pipeline import (
-    PairProcessor,
-    PipelineConfig,
-    PipelineRunner,
-    ProcessedPair,
-    StreamState,
-)
+from capture_client.pipeline import PairProcessor, PipelineConfig, ProcessedPair
+from capture_client.runner import PipelineRunner
+from capture_client.stream_state import StreamState
 from common.geometry import StereoRig
 from common.scene import MatteConfig, load_scene
 from common.synthetic.groundtruth import walker_for

@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from capture_client.pipeline import PairProcessor, PipelineConfig, ReliefMapper
+from capture_client.pipeline import PairProcessor, PipelineConfig
+from capture_client.rectify import silhouette_box
+from capture_client.relief import ReliefMapper
 from common.errors import ConfigError
 from common.geometry import StereoRig
 from common.scene import load_scene
@@ -49,7 +51,7 @@ def test_windowed_rectification_streams_the_same_packets(face: str, size: tuple[
         windowed.close()
         whole.close()
     # the right window is much less than the frame: that is the point
-    win = windowed.rectify.right_window(np.isfinite(a.disparity))
+    win = windowed.rectify.right_window(silhouette_box(np.isfinite(a.disparity)))
     assert (win.y1 - win.y0) * (win.x1 - win.x0) < 0.8 * size[0] * size[1]
 
 
