@@ -29,7 +29,7 @@ class ReliefMapper:
         n = rig.face_normal
         e = rig.face_half_extent_m
         grad = np.linalg.inv(cam.K).T @ (cam.R @ n)      # g(u, v) = (u, v, 1) . grad
-        a = float((cam.center_m - np.asarray(rig.box.centre_m)) @ n)
+        a = float((cam.centre_m - np.asarray(rig.box.centre_m)) @ n)
         self.alpha = np.float32((a + e) / (2 * e))
         self.beta = cam.focal_px * rig.baseline_m / (2 * e)
         self.offset = np.float32(rig.disparity_offset_px)

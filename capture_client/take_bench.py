@@ -131,7 +131,7 @@ def _true_points(sample: Any) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
                      np.ones_like(xs, dtype=np.float64)], axis=-1)
     world_rays = rays @ cam.R          # R^T applied to each row vector
     z = sample.depth_mm.astype(np.float64) / 1e3
-    return cam.center_m + z[..., None] * world_rays, np.asarray(sample.silhouette, bool).copy()
+    return cam.centre_m + z[..., None] * world_rays, np.asarray(sample.silhouette, bool).copy()
 
 
 def score(packets: list[wire.FramePacket], truths: list[TakeTruth], rig: StereoRig

@@ -58,7 +58,7 @@ class PinholeCamera:
         return cls(K=K, R=R, t=t, width=width, height=height)
 
     @property
-    def center_m(self) -> F64:
+    def centre_m(self) -> F64:
         """Camera centre in world coordinates (m)."""
         return -self.R.T @ self.t
 

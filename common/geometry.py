@@ -203,7 +203,7 @@ class StereoRig:
 
     @cached_property
     def baseline_m(self) -> float:
-        return float(np.linalg.norm(self.rect_right.center_m - self.rect_left.center_m))
+        return float(np.linalg.norm(self.rect_right.centre_m - self.rect_left.centre_m))
 
     @cached_property
     def disparity_offset_px(self) -> float:
@@ -316,7 +316,7 @@ class StereoRig:
         n_c = cam.R @ n
         denom = rays_c @ n_c
         with np.errstate(divide="ignore", invalid="ignore"):
-            return (plane_d - float(n @ cam.center_m)) / denom
+            return (plane_d - float(n @ cam.centre_m)) / denom
 
 
 def points_to_height(points_m: NDArray[np.floating], box: BoxConfig, face: str) -> F32:

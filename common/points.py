@@ -63,7 +63,7 @@ def relief_depth_m(camera: PinholeCamera, xs: NDArray[np.integer] | NDArray[np.f
         + (2.0 * np.asarray(height01, np.float64) - 1.0) * e
     denom = _rays(camera, xs, ys) @ n
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = (plane_d - float(n @ camera.center_m)) / denom
+        z = (plane_d - float(n @ camera.centre_m)) / denom
     return np.where(np.isfinite(z) & (np.abs(denom) > 1e-9), z, np.nan)
 
 
@@ -74,7 +74,7 @@ def lift_heights(camera: PinholeCamera, xs: NDArray[np.integer] | NDArray[np.flo
     """World points (N, 3) and camera depths (N,) of pixels at relief heights (see
     :func:`relief_depth_m`); rows are NaN where the depth is."""
     z = relief_depth_m(camera, xs, ys, height01, box, normal)
-    return camera.center_m + z[:, None] * _rays(camera, xs, ys), z
+    return camera.centre_m + z[:, None] * _rays(camera, xs, ys), z
 
 
 def pair_points(camera: PinholeCamera, bgr: NDArray[np.uint8], mask: NDArray[np.bool_],

@@ -257,7 +257,7 @@ class RenderLoop:
             self.fps_ema = 1 / dt if self.fps_ema == 0 else 0.95 * self.fps_ema + 0.05 / dt
         view = self.control.camera(now - self._t_start, dt)
         if self.interest is not None:
-            self.interest.look_from(view.center_m)
+            self.interest.look_from(view.centre_m)
         t0 = time.perf_counter()
         hud = self.hud.state(self._fs, self.fps_ema)   # inside the render time, as it was
         if self._have_faces:

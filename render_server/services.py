@@ -104,7 +104,7 @@ class ServerServices:
         # pairs the view sees obliquely or not at all decoded coarser (ingest.ViewInterest)
         self.interest = None if opts.uniform_decode else ViewInterest(
             {p.face: faces.rig(p.face, scene.frames.width, scene.frames.height)
-             .rect_left.center_m for p in scene.pairs}, np.asarray(scene.box.centre_m),
+             .rect_left.centre_m for p in scene.pairs}, np.asarray(scene.box.centre_m),
             reduction=reduction)
         self.receiver = ZmqFrameReceiver(
             IngestConfig.for_scene(scene, opts.bind, reduction=reduction), stats,

@@ -144,7 +144,7 @@ def truth_errors(calib: StereoCalibration, left: PinholeCamera,
     rec_l, rec_r = calib.cameras()
     out = {}
     for name, rec, true in (("", rec_l, left), ("right_", rec_r, right)):
-        out[f"{name}position_error_mm"] = float(np.linalg.norm(rec.center_m - true.center_m)
+        out[f"{name}position_error_mm"] = float(np.linalg.norm(rec.centre_m - true.centre_m)
                                                 * 1e3)
         out[f"{name}rotation_error_deg"] = rotation_angle_deg(rec.R, true.R)
         out[f"{name}focal_error_pct"] = float((rec.K[0, 0] / true.K[0, 0] - 1) * 100)

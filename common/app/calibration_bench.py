@@ -86,7 +86,7 @@ def seen_through(rig: StereoRig, true_left: PinholeCamera) -> PinholeCamera:
     if np.linalg.det(R) < 0:
         K, R = -K, -R
     K = K / K[2, 2]
-    return PinholeCamera(K=K, R=R, t=-R @ true_left.center_m, width=rig.left.width,
+    return PinholeCamera(K=K, R=R, t=-R @ true_left.centre_m, width=rig.left.width,
                          height=rig.left.height)
 
 

@@ -490,9 +490,9 @@ def view_psnr(scene_path: Path, recordings: Sequence[Path], *, view: tuple[int, 
     target.use()
     cam, sil, truth = truth_view(scene, walker_for(scene), 45.0, view, time_s)
     def faces(r: int, per_pair: bool) -> list[FaceTexture]:
-        interest = ViewInterest({k: c.center_m for k, c in cameras.items()},
+        interest = ViewInterest({k: c.centre_m for k, c in cameras.items()},
                                 np.asarray(scene.box.centre_m), reduction=r)
-        interest.look_from(cam.center_m)
+        interest.look_from(cam.centre_m)
         out = []
         for pair, recorded in frames.items():
             msg = wire.parse(recorded[index][0])

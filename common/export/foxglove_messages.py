@@ -157,7 +157,7 @@ class FoxgloveTopics:
         from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Vector3
         out = []
         for pair, cam in cameras:
-            c = cam.center_m
+            c = cam.centre_m
             q = Rotation.from_matrix(cam.R.T).as_quat()   # x, y, z, w
             out.append(FrameTransform(timestamp=_stamp(ns), parent_frame_id=WORLD_FRAME,
                                       child_frame_id=camera_frame_id(pair),

@@ -66,13 +66,13 @@ def perturbed_pair(left: PinholeCamera, right: PinholeCamera, rng: np.random.Gen
     right camera moved against the left (up to ``right_turn_deg`` / ``right_shift_m``) and
     each camera's focal length and principal point changed (up to ``focal_rel`` and
     ``centre_px`` at 720 px wide, scaled with the width)."""
-    mid = (left.center_m + right.center_m) / 2
+    mid = (left.centre_m + right.centre_m) / 2
     dR = _random_turn(rng, turn_deg)
     d = rng.normal(size=3)
     dt = d / np.linalg.norm(d) * rng.uniform(0.5, 1.0) * shift_m
     out = []
     for i, cam in enumerate((left, right)):
-        C = mid + dR @ (cam.center_m - mid) + dt
+        C = mid + dR @ (cam.centre_m - mid) + dt
         R = cam.R @ dR.T
         if i == 1:
             R = _random_turn(rng, right_turn_deg) @ R
@@ -112,7 +112,7 @@ class ScriptPlan:
 
 
 def _mid_camera(left: PinholeCamera, right: PinholeCamera, target: F64) -> PinholeCamera:
-    eye = (left.center_m + right.center_m) / 2
+    eye = (left.centre_m + right.centre_m) / 2
     up = -left.R[1]
     R, t = look_at(eye, target, up)
     return PinholeCamera(K=left.K, R=R, t=t, width=left.width, height=left.height)
@@ -142,7 +142,7 @@ def _sweep(cam: PinholeCamera, size_m: tuple[float, float], n: int,
               @ rotation_about(np.array([0, 0, 1.0]), math.radians(roll)))
         R_cb = Rt  # board axes in camera coordinates: x right, y down, z away
         R_wb = cam.R.T @ R_cb
-        centre = cam.center_m + cam.R.T @ np.array([ox, oy, d])
+        centre = cam.centre_m + cam.R.T @ np.array([ox, oy, d])
         poses.append(BoardPose.centred(centre, R_wb, size_m))
     return poses
 
@@ -178,11 +178,11 @@ def studio_script(box: BoxConfig, cameras: Mapping[str, tuple[PinholeCamera, Pin
     for face in faces:
         poses += _sweep(mids[face], size_m, p.per_pair, rng)
     half = np.asarray(box.half_m, float)
-    for a, b in _links(box, {f: m.center_m for f, m in mids.items()}, faces):
+    for a, b in _links(box, {f: m.centre_m for f, m in mids.items()}, faces):
         for _ in range(p.per_link):
             centre = c + rng.uniform(-0.35, 0.35, 3) * half
-            ea = mids[a].center_m - centre
-            eb = mids[b].center_m - centre
+            ea = mids[a].centre_m - centre
+            eb = mids[b].centre_m - centre
             facing = ea / np.linalg.norm(ea) + eb / np.linalg.norm(eb)
             up = np.array([0.0, 1.0, 0.0])
             if abs(facing[1]) > 0.5 * np.linalg.norm(facing):  # a link with the top pair
@@ -245,7 +245,7 @@ def sees_print(cam: PinholeCamera, pose: BoardPose, size_m: tuple[float, float],
     """Whether the camera faces the printed side within ``max_angle_deg`` and the whole
     board is in front of it."""
     centre = pose.centre_m(size_m)
-    to_cam = cam.center_m - centre
+    to_cam = cam.centre_m - centre
     cos = float(pose.normal @ to_cam / np.linalg.norm(to_cam))
     if cos < math.cos(math.radians(max_angle_deg)):
         return False

@@ -385,7 +385,7 @@ class WalkerScene:
         material is kept on a sphere; 10 degrees of margin cover the other camera of a pair.
         """
         torso = next(p for p in parts if p.name == "torso")
-        dist = float(np.linalg.norm(torso.centre_m - cam.center_m))
+        dist = float(np.linalg.norm(torso.centre_m - cam.centre_m))
         kinv = np.linalg.inv(cam.K)
         corners = np.array([[0, 0, 1], [cam.width - 1, 0, 1], [0, cam.height - 1, 1],
                             [cam.width - 1, cam.height - 1, 1]], dtype=np.float64) @ kinv.T
@@ -393,7 +393,7 @@ class WalkerScene:
         cosines = corners @ axis_cam / np.linalg.norm(corners, axis=1)
         half_angle = float(np.arccos(np.clip(cosines.min(), -1, 1))) + np.radians(10.0)
         radius = dist * np.sin(min(half_angle, np.radians(80.0)))
-        centre = cam.center_m + dist * cam.R[2]
+        centre = cam.centre_m + dist * cam.R[2]
         ball = ellipsoid("torso", "shirt", centre, torso.axes, (radius, radius, radius))
         return ball
 
@@ -454,7 +454,7 @@ class WalkerScene:
         h, w = camera.height, camera.width
         kinv = np.linalg.inv(camera.K)
         M = camera.R.T @ kinv                # world ray direction = M @ (u, v, 1)
-        eye = camera.center_m
+        eye = camera.centre_m
 
         t_best = np.full((h, w), np.inf)
         idx = np.full((h, w), -1, dtype=np.int16)

@@ -292,8 +292,8 @@ class ReliefRenderer:
 
     def facing_faces(self, view_camera: PinholeCamera) -> list[int]:
         """Slots whose camera looks at the box from the viewer's side."""
-        return facing_faces(view_camera.center_m,
-                            [s.face.camera.center_m for s in self._faces.slots],
+        return facing_faces(view_camera.centre_m,
+                            [s.face.camera.centre_m for s in self._faces.slots],
                             self._box_centre, self.config.min_facing)
 
     def proxy_triangles(self, active: list[int]) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
@@ -412,11 +412,11 @@ class ReliefRenderer:
             m[j] = P[:, 3]
             hn[j], hb[j] = height_plane(f.normal, f.half_extent_m, self._box_centre)
             size[j] = (cam.width, cam.height)
-            centre[j] = cam.center_m
+            centre[j] = cam.centre_m
             layers[j] = s.layer
         prog["u_view_proj"].write(vp_bytes)  # type: ignore[union-attr]
         self._set(prog, "u_n_facing", n_facing)
-        self._set(prog, "u_eye", tuple(view.center_m))
+        self._set(prog, "u_eye", tuple(view.centre_m))
         tight = cfg.proxy == "tight"
         if tight:
             self._update_proxy(active)

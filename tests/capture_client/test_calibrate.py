@@ -81,7 +81,7 @@ def test_charuco_recovers_focal_baseline_and_vergence(charuco_views) -> None:
     lefts, rights = charuco_views
     calib = calibrate_stereo(lefts, rights, CalibrationConfig(board=BoardSpec()))
     left_cam, right_cam = _rig()
-    true_baseline = float(np.linalg.norm(left_cam.center_m - right_cam.center_m))
+    true_baseline = float(np.linalg.norm(left_cam.centre_m - right_cam.centre_m))
     assert calib.views == 12 and calib.rms_px < 0.5
     assert calib.K1[0, 0] == pytest.approx(left_cam.focal_px, rel=0.01)
     assert calib.K2[1, 1] == pytest.approx(right_cam.focal_px, rel=0.01)
@@ -119,7 +119,7 @@ def test_calibration_file_round_trip_and_id(tmp_path: Path, charuco_views) -> No
     assert again.id == calib.id and len(calib.id) == 16
     assert np.allclose(again.P2, calib.P2) and again.image_size == (W, H)
     left, right = again.cameras()
-    assert np.allclose(right.center_m, -calib.R.T @ calib.T)
+    assert np.allclose(right.centre_m, -calib.R.T @ calib.T)
     data["T"][0] += 0.01  # a hand edit changes the content but not the id
     path.write_text(json.dumps(data))
     with pytest.raises(ConfigError, match="id no longer matches"):
@@ -160,5 +160,5 @@ def test_chessboard_and_cli(tmp_path: Path) -> None:
     calib = StereoCalibration.load(out)
     left_cam, right_cam = _rig()
     assert calib.baseline_m == pytest.approx(
-        float(np.linalg.norm(left_cam.center_m - right_cam.center_m)), rel=0.03)
+        float(np.linalg.norm(left_cam.centre_m - right_cam.centre_m)), rel=0.03)
     assert calib.K1[0, 0] == pytest.approx(left_cam.focal_px, rel=0.015)

@@ -95,12 +95,12 @@ def test_studio_recovers_the_true_poses_and_writes_loadable_files(tmp_path: Path
         left, right, cid = load_calibration(out / f"{face}.json", 720, 576)
         assert cid == entry["calibration_id"]
         true_l, true_r = truth[face]
-        err_mm = np.linalg.norm(left.center_m - true_l.center_m) * 1e3
+        err_mm = np.linalg.norm(left.centre_m - true_l.centre_m) * 1e3
         assert err_mm < 4.0, (face, err_mm)
         assert _angle_deg(left.R, true_l.R) < 0.08
-        assert np.linalg.norm(right.center_m - true_r.center_m) * 1e3 < 4.0
+        assert np.linalg.norm(right.centre_m - true_r.centre_m) * 1e3 < 4.0
         # and the answer is not the scene file's rig: that is centimetres off
-        assert np.linalg.norm(nominal[face][0].center_m - true_l.center_m) * 1e3 > 10
+        assert np.linalg.norm(nominal[face][0].centre_m - true_l.centre_m) * 1e3 > 10
         assert entry["truth"]["position_error_mm"] == pytest.approx(err_mm, abs=0.01)
         rig = StereoRig(face=face, box=scene.box, left=left, right=right, calibration_id=cid)
         assert rig.rect_left.K[0, 0] > 0  # rectifiable
@@ -191,7 +191,7 @@ def test_calibration_file_with_a_studio_pose_round_trips(tmp_path: Path) -> None
     mine_l, mine_r = calib.cameras()
     assert cid == calib.id
     assert np.allclose(left.R, R_w) and np.allclose(left.t, t_w)
-    assert np.allclose(right.center_m, mine_r.center_m) and np.allclose(right.R, mine_r.R)
+    assert np.allclose(right.centre_m, mine_r.centre_m) and np.allclose(right.R, mine_r.R)
 
 
 def _view(index: int, shift: float = 0.0) -> PairView:
@@ -253,7 +253,7 @@ def test_each_pair_captured_on_its_own_pc_then_calibrated_from_the_files(tmp_pat
     truth = _truth(scene_path)
     for face in ("front", "right"):
         left, _right, _cid = load_calibration(out / f"{face}.json", 720, 576)
-        assert np.linalg.norm(left.center_m - truth[face][0].center_m) * 1e3 < 4.0
+        assert np.linalg.norm(left.centre_m - truth[face][0].centre_m) * 1e3 < 4.0
         assert _angle_deg(left.R, truth[face][0].R) < 0.08
     assert report["cross_pair_mm_p95"] < 2.0
     # a views file from another board is refused naming it
@@ -288,6 +288,6 @@ def test_a_recorded_walk_in_image_files_calibrates_like_the_cameras(tmp_path: Pa
     truth = _truth(synth)
     for face in ("front", "right"):
         left, _right, _cid = load_calibration(out / f"{face}.json", 720, 576)
-        assert np.linalg.norm(left.center_m - truth[face][0].center_m) * 1e3 < 4.0
+        assert np.linalg.norm(left.centre_m - truth[face][0].centre_m) * 1e3 < 4.0
         assert _angle_deg(left.R, truth[face][0].R) < 0.08
     assert json.loads((out / "report.json").read_text())["cross_pair_mm_p95"] < 2.0

@@ -102,9 +102,9 @@ def _check_height_against_the_rig(case: str, rig: StereoRig, height01: np.ndarra
     e = float(np.abs(n) @ np.asarray(scene.box.half_m))
     rays = left.pixel_rays()[ok]
     # ((X - c) . n + e) / (2 e) = h along X = C + t ray
-    t = ((2 * e * height01[ok] - e) - (left.center_m - np.asarray(scene.box.centre_m)) @ n) \
+    t = ((2 * e * height01[ok] - e) - (left.centre_m - np.asarray(scene.box.centre_m)) @ n) \
         / (rays @ n)
-    uv, _ = right.project(left.center_m + t[:, None] * rays)
+    uv, _ = right.project(left.centre_m + t[:, None] * rays)
     v, u = np.nonzero(ok)
     assert np.abs(uv[:, 1] - v).max() < 0.01, case            # rectified: the same row
     err = np.abs(u - uv[:, 0] - truth.disparity_gt[ok])

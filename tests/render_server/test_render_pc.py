@@ -149,7 +149,7 @@ def test_the_render_loop_records_receive_to_display_and_tells_the_view(
     assert rx["max"] >= 30.0 and rx["max"] - rx["mean"] == pytest.approx(15.0, abs=0.5)
     assert len(interest.eyes) == 1
     np.testing.assert_allclose(interest.eyes[0],
-                               ViewControl(four_pair_scene, opts).camera(0.0, 0.0).center_m,
+                               ViewControl(four_pair_scene, opts).camera(0.0, 0.0).centre_m,
                                atol=0.5)
     assert buffer.stats.handed_out == 1 and buffer.stats.handed_out_complete == 1
 

@@ -31,7 +31,7 @@ def test_pose_convention_front_right_above() -> None:
 def test_home_camera_looks_at_box_centre() -> None:
     c = _ctl()
     cam = c.update(ControlState(), 0.04)
-    np.testing.assert_allclose(cam.center_m, [0, 1, 4], atol=1e-12)
+    np.testing.assert_allclose(cam.centre_m, [0, 1, 4], atol=1e-12)
     np.testing.assert_allclose(cam.R[2], [0, 0, -1], atol=1e-12)  # looking towards -z
     uv, z = cam.project(np.array(TARGET))
     np.testing.assert_allclose(uv, [31.5, 23.5], atol=1e-9)
@@ -46,7 +46,7 @@ def test_rate_mode_integrates_steering_into_azimuth() -> None:
         c.update(ControlState(steering=0.5), 0.04)   # 1 s at 45 deg/s
     assert c.pose.azimuth_deg == pytest.approx(45.0)
     # steering right moves the camera towards +x ('right' pair)
-    assert c.camera().center_m[0] == pytest.approx(4 * math.sin(math.radians(45)))
+    assert c.camera().centre_m[0] == pytest.approx(4 * math.sin(math.radians(45)))
     c.update(ControlState(), 1.0)                   # centred wheel: hold still
     assert c.pose.azimuth_deg == pytest.approx(45.0)
     c.update(ControlState(steering=-1.0), 2.5)      # 45 - 225 = -180 (wraps into [-180, 180))
@@ -96,7 +96,7 @@ def test_buttons_step_elevation_clamp_and_reset() -> None:
     c = _ctl(elevation_step_deg=10.0, max_elevation_deg=25.0, min_elevation_deg=-5.0)
     c.update(ControlState(events={Action.ELEVATION_UP}), 0.04)
     assert c.pose.elevation_deg == pytest.approx(10.0)
-    assert c.camera().center_m[1] == pytest.approx(1 + 4 * math.sin(math.radians(10)))
+    assert c.camera().centre_m[1] == pytest.approx(1 + 4 * math.sin(math.radians(10)))
     for _ in range(3):
         c.update(ControlState(events={Action.ELEVATION_UP}), 0.04)
     assert c.pose.elevation_deg == 25.0
@@ -149,6 +149,6 @@ def test_orbit_pose_reproduces_the_pair_camera_at_its_azimuth(face_az_el) -> Non
     rig = SimpleRig(distance_m=3.5, azimuth_deg=az, elevation_deg=el, fov_deg=50.0)
     left, _ = simple_rig_cameras(rig, box, 64, 48)
     cam = OrbitPose(az, el, 3.5).camera(box.centre_m, 64, 48, 50.0)
-    np.testing.assert_allclose(cam.center_m, left.center_m, atol=1e-9)
+    np.testing.assert_allclose(cam.centre_m, left.centre_m, atol=1e-9)
     np.testing.assert_allclose(cam.R, left.R, atol=1e-9)
     np.testing.assert_allclose(cam.K, left.K, atol=1e-9)

@@ -22,7 +22,7 @@ def test_path_orbits_at_given_speed_elevation_radius() -> None:
     assert path.pose_at(9.0).azimuth_deg == pytest.approx(-135.0)  # 225 wraps to -135
     cam = path.camera_at(4.5, 32, 24)         # azimuth 90: on the +x side
     el = math.radians(15)
-    np.testing.assert_allclose(cam.center_m, [3 * math.cos(el), 1 + 3 * math.sin(el), 0],
+    np.testing.assert_allclose(cam.centre_m, [3 * math.cos(el), 1 + 3 * math.sin(el), 0],
                                atol=1e-9)
     # deterministic: a second path built from the same config gives the same camera
     again = ScriptedPath(ScriptedPathConfig(start_azimuth_deg=-45, azimuth_speed_deg_s=30,
@@ -81,7 +81,7 @@ def test_controller_follows_scripted_path_exactly() -> None:
     el = math.radians(20)
     eye = target + 3.5 * np.array([math.cos(el), math.sin(el), 0.0])
     for cam in (ctl.camera(), path.camera_at(2.0, 32, 24)):
-        np.testing.assert_allclose(cam.center_m, eye, atol=1e-9)
+        np.testing.assert_allclose(cam.centre_m, eye, atol=1e-9)
         # the optical axis points from the eye at the target, which lands on the image centre
         axis = cam.R[2]
         np.testing.assert_allclose(axis, (target - eye) / np.linalg.norm(target - eye),

@@ -31,7 +31,7 @@ LEGS = (((-0.30, -0.40, -0.06), (-0.12, 0.40, 0.06), (40, 40, 220)),
 
 def _cast(cam: PinholeCamera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(hit mask, camera z (m, NaN = miss), BGR uint8) of the legs seen by ``cam``."""
-    o = cam.center_m
+    o = cam.centre_m
     d = cam.pixel_rays().reshape(-1, 3)
     best = np.full(len(d), np.inf)
     color = np.zeros((len(d), 3))

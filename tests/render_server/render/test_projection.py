@@ -58,7 +58,7 @@ def test_scaled_camera_keeps_normalised_image_positions() -> None:
     uv, _ = cam.project(X)
     uv_s, _ = small.project(X)
     np.testing.assert_allclose((uv_s + 0.5) / [360, 230], (uv + 0.5) / [720, 576], atol=1e-12)
-    np.testing.assert_array_equal(small.center_m, cam.center_m)
+    np.testing.assert_array_equal(small.centre_m, cam.centre_m)
 
 
 def test_facing_faces_by_angle_to_the_viewer() -> None:

@@ -57,7 +57,7 @@ def make_face() -> FaceTexture:
 def reference_render(view: PinholeCamera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(covered mask, BGR float color, camera z) by brute-force numpy ray-casting."""
     cam = face_camera()
-    o = view.center_m
+    o = view.centre_m
     d = view.pixel_rays().reshape(-1, 3)
     lo_b, hi_b = np.array(BOX.centre_m) - 0.5, np.array(BOX.centre_m) + 0.5
     with np.errstate(divide="ignore"):
