@@ -20,7 +20,6 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from capture_client.stereo.holes import _as_disp, _as_mask, _fill_holes
 from common.errors import StereoInputError
 
 F32 = NDArray[np.float32]
@@ -74,6 +73,27 @@ class PostprocessConfig:
 class PostprocessResult:
     disparity: F32
     stage_ms: dict[str, float] = field(default_factory=dict)
+
+
+def _as_disp(disparity: NDArray[Any]) -> F32:
+    d = np.asarray(disparity)
+    if d.ndim != 2:
+        raise StereoInputError(f"disparity must be (H, W), got shape {d.shape}",
+                               field="disparity", hint="give one disparity map per call")
+    out = d.astype(np.float32, copy=True)
+    out[~np.isfinite(out)] = np.nan
+    return out
+
+
+def _as_mask(mask: NDArray[Any] | None, shape: tuple[int, ...]) -> BoolArray | None:
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.shape != shape:
+        raise StereoInputError(f"silhouette shape {m.shape} does not match the disparity "
+                               f"{shape}", field="silhouette",
+                               hint="give the mask the disparity was matched with")
+    return m.astype(bool, copy=False)
 
 
 def crop_to_silhouette(disparity: F32, silhouette: BoolArray | None) -> F32:
@@ -246,6 +266,23 @@ def _fill_holes(out: F32, known: BoolArray, sil: BoolArray | None, max_iters: in
         r, c = np.divmod(done, pw)
         out[r - p, c - p] = flat_v[done]
     return out
+
+
+def fill_holes(disparity: F32, silhouette: BoolArray | None = None, max_iters: int = 24) -> F32:
+    """Fill invalid pixels inside the silhouette from valid neighbours: each iteration gives
+    every hole pixel touching valid ones the mean of its valid 3x3 neighbours. Values never
+    come from outside the silhouette. Without a silhouette only enclosed holes are filled
+    (invalid regions that do not touch the image border: the unmatched strip beside the
+    border of a general pair is no hole, and filling it was most of the 19 ms this step took
+    on a maskless 720x576 frame). Only the hole pixels are visited (their 3x3 sums gathered,
+    or box-filtered over their bounding box when they are many)."""
+    out = _as_disp(disparity)
+    if out.size == 0:
+        return out
+    sil = _as_mask(silhouette, out.shape)
+    if sil is not None:
+        out[~sil] = np.nan
+    return _fill_holes(out, np.isfinite(out), sil, max_iters)
 
 
 def _enclosed(holes: BoolArray) -> BoolArray:
