@@ -73,8 +73,8 @@ def estimated_frames(width: int, height: int, count: int) -> list[Frame]:
     import tempfile
     from pathlib import Path
 
-    from capture_client.replay import load_track
     from common.app.launch import free_port, write_run_scene
+    from common.protocol.tracks import load_track
     with tempfile.TemporaryDirectory(prefix="codec-bench-") as tmp:
         folder = Path(tmp)
         scene = folder / "scene.toml"
