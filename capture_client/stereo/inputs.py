@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from capture_client.stereo.postprocess import fill_holes
+from capture_client.stereo.holes import fill_holes
 from common.errors import StereoInputError
 
 F32 = NDArray[np.float32]

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from capture_client.stereo.holes import as_disparity, as_silhouette, fill_holes_known
 from common.errors import StereoInputError
 
 F32 = NDArray[np.float32]
@@ -75,32 +76,11 @@ class PostprocessResult:
     stage_ms: dict[str, float] = field(default_factory=dict)
 
 
-def _as_disp(disparity: NDArray[Any]) -> F32:
-    d = np.asarray(disparity)
-    if d.ndim != 2:
-        raise StereoInputError(f"disparity must be (H, W), got shape {d.shape}",
-                               field="disparity", hint="give one disparity map per call")
-    out = d.astype(np.float32, copy=True)
-    out[~np.isfinite(out)] = np.nan
-    return out
-
-
-def _as_mask(mask: NDArray[Any] | None, shape: tuple[int, ...]) -> BoolArray | None:
-    if mask is None:
-        return None
-    m = np.asarray(mask)
-    if m.shape != shape:
-        raise StereoInputError(f"silhouette shape {m.shape} does not match the disparity "
-                               f"{shape}", field="silhouette",
-                               hint="give the mask the disparity was matched with")
-    return m.astype(bool, copy=False)
-
-
 def crop_to_silhouette(disparity: F32, silhouette: BoolArray | None) -> F32:
     """NaN outside the silhouette (a copy)."""
-    out = _as_disp(disparity)
+    out = as_disparity(disparity)
     if silhouette is not None:
-        out[~_as_mask(silhouette, out.shape)] = np.nan  # type: ignore[operator]
+        out[~as_silhouette(silhouette, out.shape)] = np.nan  # type: ignore[operator]
     return out
 
 
@@ -160,9 +140,9 @@ def remove_specks(disparity: F32, max_size_px: int = 100, max_diff_px: float = 1
     itself is thinner than ``keep_thin_px`` (what a morphological opening of that size
     removes): a thin limb is small because the silhouette is, not because it is noise
     (thin_limbs hard case: bad-2 after post 1.92 -> see bench)."""
-    out = _as_disp(disparity)
+    out = as_disparity(disparity)
     _remove_specks(out, np.isfinite(out), max_size_px, max_diff_px,
-                   _as_mask(silhouette, out.shape), keep_thin_px)
+                   as_silhouette(silhouette, out.shape), keep_thin_px)
     return out
 
 
@@ -196,103 +176,9 @@ def remove_spikes(disparity: F32, threshold_px: float = 2.0) -> F32:
     or fewer valid both are sentinels, so a sparse or thin region is never judged — a 2 px
     limb beside holes used to be compared with a median of its hole-filling and removed).
     Compared in 1/16 px fixed point."""
-    out = _as_disp(disparity)
+    out = as_disparity(disparity)
     _remove_spikes(out, np.isfinite(out), threshold_px)
     return out
-
-
-def _fill_holes(out: F32, known: BoolArray, sil: BoolArray | None, max_iters: int) -> F32:
-    """:func:`fill_holes` on a clean map (NaN outside ``sil`` and wherever not ``known``),
-    in place; ``known`` its valid pixels."""
-    if sil is not None:
-        known = known & sil
-    target = ~known if sil is None else (sil & ~known)
-    if not target.any() or not known.any():
-        return out
-    if sil is None:
-        target = _enclosed(target)
-        if not target.any():
-            return out
-    hh, ww = out.shape
-    # every hole pixel needs its 3x3 neighbours in the flat arrays: pad by 1 px of zeros
-    # only when a hole touches the edge (the post-processor's crop has a margin)
-    pad = bool(target[0].any() or target[-1].any() or target[:, 0].any()
-               or target[:, -1].any())
-    p = 1 if pad else 0
-    pw = ww + 2 * p
-    vals = np.zeros((hh + 2 * p, pw), np.float32)
-    wts = np.zeros((hh + 2 * p, pw), np.float32)
-    inner = (slice(p, p + hh), slice(p, p + ww))
-    np.copyto(vals[inner], out, where=known)
-    wts[inner] = known
-    flat_v, flat_w = vals.ravel(), wts.ravel()
-    ys, xs = np.nonzero(target)
-    idx = (ys + p) * pw + (xs + p)
-    filled_all: list[NDArray[np.intp]] = []
-    # a hole pixel's own value and weight are 0: its 8 neighbours are its whole 3x3 sum
-    offsets = np.array([dy * pw + dx for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
-    # few holes (the usual dense map): their neighbour sums gathered directly; many (a
-    # sparse map): box sums over the holes' bounding box. Holes only shrink, so the choice
-    # made on the first box holds.
-    box = (int(ys.min()), int(ys.max()) + 3, int(xs.min()), int(xs.max()) + 3)
-    gather = idx.size * 8 < (box[1] - box[0]) * (box[3] - box[2])
-    for _ in range(max_iters):
-        if idx.size == 0:
-            break
-        if gather:
-            nb = idx[:, None] + offsets
-            num = flat_v.take(nb).sum(axis=1)
-            den = flat_w.take(nb).sum(axis=1)
-        else:
-            rows = idx // pw
-            cols = idx - rows * pw
-            y0, y1 = max(0, int(rows.min()) - 1), int(rows.max()) + 2
-            x0, x1 = max(0, int(cols.min()) - 1), int(cols.max()) + 2
-            box_v = cv2.boxFilter(vals[y0:y1, x0:x1], -1, (3, 3), normalize=False,
-                                  borderType=cv2.BORDER_CONSTANT)
-            box_w = cv2.boxFilter(wts[y0:y1, x0:x1], -1, (3, 3), normalize=False,
-                                  borderType=cv2.BORDER_CONSTANT)
-            num, den = box_v[rows - y0, cols - x0], box_w[rows - y0, cols - x0]
-        grow = den > 0.5
-        if not grow.any():
-            break
-        filled = idx[grow]
-        flat_v[filled] = num[grow] / den[grow]
-        flat_w[filled] = 1.0
-        filled_all.append(filled)
-        idx = idx[~grow]
-    if filled_all:
-        done = np.concatenate(filled_all)
-        r, c = np.divmod(done, pw)
-        out[r - p, c - p] = flat_v[done]
-    return out
-
-
-def fill_holes(disparity: F32, silhouette: BoolArray | None = None, max_iters: int = 24) -> F32:
-    """Fill invalid pixels inside the silhouette from valid neighbours: each iteration gives
-    every hole pixel touching valid ones the mean of its valid 3x3 neighbours. Values never
-    come from outside the silhouette. Without a silhouette only enclosed holes are filled
-    (invalid regions that do not touch the image border: the unmatched strip beside the
-    border of a general pair is no hole, and filling it was most of the 19 ms this step took
-    on a maskless 720x576 frame). Only the hole pixels are visited (their 3x3 sums gathered,
-    or box-filtered over their bounding box when they are many)."""
-    out = _as_disp(disparity)
-    if out.size == 0:
-        return out
-    sil = _as_mask(silhouette, out.shape)
-    if sil is not None:
-        out[~sil] = np.nan
-    return _fill_holes(out, np.isfinite(out), sil, max_iters)
-
-
-def _enclosed(holes: BoolArray) -> BoolArray:
-    """The connected (8-neighbour) regions of ``holes`` that do not touch the image border."""
-    hh, ww = holes.shape
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(holes.view(np.uint8), connectivity=8)
-    x, y, w, h = (stats[:, i] for i in range(4))
-    inner = (x > 0) & (y > 0) & (x + w < ww) & (y + h < hh)
-    inner[0] = False
-    return inner[labels]
 
 
 def _smooth(out: F32, valid: BoolArray, sigma_px: float, range_px: float) -> F32:
@@ -316,8 +202,8 @@ def smooth_within(disparity: F32, silhouette: BoolArray | None = None, sigma_px:
     """Bilateral smoothing of the valid pixels (inside the silhouette if given): neighbours
     outside the silhouette, invalid ones, and ones across a depth edge (>> ``range_px``) get
     ~zero weight, so nothing bleeds over the silhouette. Invalid pixels stay NaN."""
-    out = _as_disp(disparity)
-    sil = _as_mask(silhouette, out.shape)
+    out = as_disparity(disparity)
+    sil = as_silhouette(silhouette, out.shape)
     valid = np.isfinite(out)
     if sil is not None:
         valid &= sil
@@ -346,7 +232,7 @@ class DisparityPostprocessor:
         if d_in.ndim != 2:
             raise StereoInputError(f"disparity must be (H, W), got shape {d_in.shape}",
                                    field="disparity", hint="give one disparity map per call")
-        sil = _as_mask(silhouette, d_in.shape)
+        sil = as_silhouette(silhouette, d_in.shape)
         ms: dict[str, float] = {}
         t0 = time.perf_counter()
         # crop works only inside the silhouette's bounding box: the rest is NaN anyway
@@ -360,7 +246,7 @@ class DisparityPostprocessor:
             box = (max(0, y - m), min(d_in.shape[0], y + h + m),
                    max(0, x - m), min(d_in.shape[1], x + w + m))
         y0, y1, x0, x1 = box if box is not None else (0, d_in.shape[0], 0, d_in.shape[1])
-        sub = _as_disp(d_in[y0:y1, x0:x1])
+        sub = as_disparity(d_in[y0:y1, x0:x1])
         ssub = None if sil is None else np.ascontiguousarray(sil[y0:y1, x0:x1])
         valid = np.isfinite(sub)     # kept equal to isfinite(sub) by every step
         fixed: tuple[NDArray[np.int16], float] | None = None
@@ -387,7 +273,7 @@ class DisparityPostprocessor:
             if ssub is not None:
                 sub[~ssub] = np.nan
                 valid &= ssub
-            sub = _fill_holes(sub, valid, ssub, cfg.fill_max_iters)
+            sub = fill_holes_known(sub, valid, ssub, cfg.fill_max_iters)
             valid = np.isfinite(sub)
             lap("fill_holes")
         if cfg.smooth:
@@ -411,14 +297,14 @@ def postprocess(disparity: NDArray[Any], silhouette: NDArray[Any] | None = None,
 def disparity_to_depth_mm(disparity: NDArray[Any], rig: Any) -> F32:
     """Rectified-left depth (mm) of a disparity map via ``rig.disparity_to_depth`` (a
     common.geometry.StereoRig); NaN where the disparity is invalid or at/after infinity."""
-    d = _as_disp(disparity)
+    d = as_disparity(disparity)
     z = np.asarray(rig.disparity_to_depth(d), dtype=np.float64) * 1e3
     return np.where(np.isfinite(z), z, np.nan).astype(np.float32)
 
 
 def disparity_to_height(disparity: NDArray[Any], rig: Any) -> F32:
     """Relief height in [0, 1] for the rig's face (1 on the face plane); NaN where invalid."""
-    d = _as_disp(disparity)
+    d = as_disparity(disparity)
     h = np.asarray(rig.disparity_to_height(d), dtype=np.float32)
     h[~np.isfinite(d)] = np.nan
     return h

@@ -40,7 +40,7 @@ from capture_client.stereo.bands import BandRunner, split_even
 from capture_client.stereo.edge_layers import decide_edge_layers
 from capture_client.stereo.edge_layers import warm_up as edge_layers_warm_up
 from capture_client.stereo.filterbank import SteerableFilterBank
-from capture_client.stereo.postprocess import fill_holes
+from capture_client.stereo.holes import fill_holes
 from capture_client.stereo.sgm_kernels import (
     COST_CAP,
     LR_MISMATCH,

@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from capture_client.stereo.holes import fill_holes
 from capture_client.stereo.postprocess import (
     STEPS,
     DisparityPostprocessor,
     crop_to_silhouette,
     disparity_to_depth_mm,
     disparity_to_height,
-    fill_holes,
     remove_specks,
     remove_spikes,
     smooth_within,
