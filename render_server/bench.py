@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.bench import bench_parser, format_table, time_call, write_report
+from common.bench.takes import record_pairs
 from common.camera import PinholeCamera
 from common.errors import ConfigError
 from common.geometry import StereoRig, scene_rigs
@@ -117,39 +118,21 @@ def recording_scene(scene_path: Path, out: Path) -> Path:
 
 def record_estimated(scene_path: Path, size: tuple[int, int], work: Path) -> list[Path]:
     """One recording per pair of the scene through the client's real path, made by
-    ``relief record --depth estimated`` as a process (one pair after another), so this bench
+    ``relief record --depth estimated`` as a process (``common.bench.takes``), so this bench
     never imports the client: the raw camera frames (sensor noise included), rectify,
     blue-screen matte, stereo core, post-processing, relief height and the wire packet, as
-    ``relief client`` makes them. Kept between runs, keyed by scene, size, frames and commit."""
-    import subprocess
-    import sys
-
-    from common.bench import git_commit
-    from common.errors import ReliefError
+    ``relief client`` makes them, of a copy of the scene at ``RECORD_FPS`` with a synthetic
+    loop of ``ESTIMATED_FRAMES``. Kept between runs, keyed by scene, size, frames and commit."""
     scene = load_scene(scene_path)
-    key = f"{scene.scene_id}-{size[0]}x{size[1]}-{ESTIMATED_FRAMES}-{RECORD_FPS}-{git_commit()}"
     folder = work / f"estimated-{size[0]}x{size[1]}"
-    stamp = folder / "key.txt"
-    paths = [folder / f"{pair.face}.relrec" for pair in scene.pairs]
-    if stamp.exists() and stamp.read_text() == key and all(p.exists() for p in paths):
-        return paths
     folder.mkdir(parents=True, exist_ok=True)
-    stamp.unlink(missing_ok=True)
     t0 = time.perf_counter()
-    run_scene = recording_scene(scene_path, folder / "scene.toml")
-    for pair, path in zip(scene.pairs, paths, strict=True):
-        path.unlink(missing_ok=True)
-        args = [sys.executable, "-m", "common.app.cli", "record", "--scene", str(run_scene),
-                "--pair", pair.face, "--out", str(path), "--frames", str(ESTIMATED_FRAMES),
-                "--depth", "estimated", "--size", f"{size[0]}x{size[1]}",
-                "--synthetic-frames", str(ESTIMATED_FRAMES), "--cache-dir", str(work / "cache")]
-        done = subprocess.run(args, capture_output=True, text=True, check=False, timeout=900)
-        if done.returncode != 0:
-            raise ReliefError(f"relief record failed for pair '{pair.face}' ({done.returncode})"
-                              f": {done.stderr.strip()[-1500:]}")
-    log.info("recorded %d pairs at %dx%d in %.1f s", len(paths), *size,
+    paths = record_pairs(recording_scene(scene_path, folder / "scene.toml"),
+                         [pair.face for pair in scene.pairs], folder, frames=ESTIMATED_FRAMES,
+                         depth="estimated", size=size, synthetic_frames=ESTIMATED_FRAMES,
+                         cache_dir=work / "cache")
+    log.info("recordings of %d pairs at %dx%d ready in %.1f s", len(paths), *size,
              time.perf_counter() - t0)
-    stamp.write_text(key)
     return paths
 
 

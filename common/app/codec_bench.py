@@ -66,37 +66,25 @@ def synthetic_frames(width: int, height: int, count: int) -> list[Frame]:
 
 def estimated_frames(width: int, height: int, count: int) -> list[Frame]:
     """``count`` frames of the front pair as the client streams them: recorded through the
-    real client chain (``relief record --depth estimated``, a subprocess: the CLI is the
-    contract) and decoded from its packets, spread over a short recording."""
-    import subprocess
-    import sys
+    real client chain (``relief record --depth estimated`` as a process, the CLI being the
+    contract: ``common.bench.takes``) and decoded from its packets, spread over a short
+    recording."""
     import tempfile
-    from pathlib import Path
 
     from common.app.launch import free_port, write_run_scene
+    from common.bench.takes import record_pairs
     from common.protocol.tracks import load_track
     with tempfile.TemporaryDirectory(prefix="codec-bench-") as tmp:
         folder = Path(tmp)
         scene = folder / "scene.toml"
         write_run_scene(scene, pairs=1, fps=25.0, size=(width, height),
                         server_port=free_port(), trigger_port=free_port())
-        rec = folder / "front.relrec"
-        n = max(12, 6 * count)
-        run = subprocess.run([sys.executable, "-m", "common.app.cli", "record", "--scene",
-                              str(scene), "--pair", "front", "--out", str(rec), "--frames",
-                              str(n), "--depth", "estimated", "--cache-dir",
-                              str(folder / "cache")], capture_output=True, text=True,
-                             timeout=900, check=False)
-        if run.returncode != 0:
-            raise RuntimeError(f"relief record failed ({run.returncode}): {run.stderr[-2000:]}")
-        track = load_track(rec)
-    packets = [wire.parse(e.parts) for e in track.entries if e.trigger is not None]
-    if not packets:
-        raise RuntimeError(f"the client recorded no frame at {width}x{height}")
+        rec, = record_pairs(scene, ["front"], folder, frames=max(12, 6 * count),
+                            depth="estimated", cache_dir=folder / "cache", progress=False)
+        packets = list(load_track(rec).packets().values())   # a recording has >= 1 frame
     picks = [packets[round(i * (len(packets) - 1) / max(1, count - 1))] for i in range(count)]
     out = []
     for pkt in picks:
-        assert isinstance(pkt, wire.FramePacket)
         dec = pkt.decode()
         out.append(Frame(dec.bgr, dec.mask.astype(bool), dec.height01.astype(np.float32),
                          "walker-client", depth="estimated"))

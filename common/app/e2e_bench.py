@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -68,6 +67,7 @@ from common.app.host_jitter import load as load_jitter
 from common.app.launch import ProcessGroup, free_port, write_run_scene
 from common.app.stall_injector import StallInjector, StallPlan
 from common.bench import bench_parser, format_table, write_report
+from common.bench.takes import record_pairs
 from common.cliargs import parse_size
 from common.losses import (
     PLACES,
@@ -107,44 +107,14 @@ def meets_target(rec: dict[str, Any]) -> bool | None:
         and p95 <= 100.0
 
 
-def _record_all(scene_path: Path, faces: list[str], rec_dir: Path, frames: int, *,
-                depth: str, preset: str | None = None) -> list[Path]:
-    """One recording per pair, kept between runs (same scene, frames, depth and commit).
-
-    ``relief record`` as a process per pair, one pair after another (the bench never
-    imports the client): ``estimated`` through the real client chain, ``gt`` the scene's
-    exact relief (no stereo)."""
-    from common.bench import git_commit
-    from common.scene import load_scene
-    scene = load_scene(scene_path)
-    key = f"{scene.scene_id}-{frames}-{depth}-{preset}-{git_commit()}"
-    folder = rec_dir / depth
-    stamp = folder / "key.txt"
-    paths = [folder / f"{f}.relrec" for f in faces]
-    if stamp.exists() and stamp.read_text() == key and all(p.exists() for p in paths):
-        return paths
-    folder.mkdir(parents=True, exist_ok=True)
-    stamp.unlink(missing_ok=True)
-    logs = folder / "logs"
-    logs.mkdir(exist_ok=True)
-    for face, path in tqdm(list(zip(faces, paths, strict=True)), desc=f"record ({depth})",
-                           unit="pair"):
-        path.unlink(missing_ok=True)
-        args = [sys.executable, "-m", "common.app.cli", "record", "--scene", str(scene_path),
-                "--pair", face, "--out", str(path), "--frames", str(frames),
-                "--depth", depth]
-        if depth == "estimated":
-            args += ["--cache-dir", str(rec_dir / "cache")]
-        if preset and depth == "estimated":
-            args += ["--preset", preset]
-        with open(logs / f"{face}.log", "wb") as log:
-            rc = subprocess.run(args, stdout=log, stderr=subprocess.STDOUT, check=False,
-                                timeout=600 + frames).returncode
-        if rc != 0:
-            raise RuntimeError(f"relief record for '{face}' failed ({rc}):\n"
-                               + (logs / f"{face}.log").read_text(errors="replace")[-2000:])
-    stamp.write_text(key)
-    return paths
+def _record(scene_path: Path, faces: list[str], rec_dir: Path, frames: int, depth: str,
+            preset: str | None) -> list[Path]:
+    """One recording per pair in ``rec_dir/<depth>`` (``common.bench.takes``): ``estimated``
+    through the real client chain at ``preset``, ``gt`` the scene's exact relief (no stereo)."""
+    estimated = depth == "estimated"
+    return record_pairs(scene_path, faces, rec_dir / depth, frames=frames, depth=depth,
+                        preset=preset if estimated else None,
+                        cache_dir=rec_dir / "cache" if estimated else None)
 
 
 def name_latency(rec: dict[str, Any], latency_from: dict[str, str]) -> None:
@@ -268,8 +238,7 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
     # a pipeline recording covers the whole run once (what the client lost is in it once);
     # a ground-truth one is short and loops
     frames = int(round((duration_s + 1) * fps)) if depth == "estimated" else record_frames
-    recs = _record_all(scene_path, faces, work / "recordings", frames, depth=depth,
-                       preset=preset)
+    recs = _record(scene_path, faces, work / "recordings", frames, depth, preset)
     group = ProcessGroup(work / "logs-replay")
     out = work / "replay_server"
     group.start("server", "server", "--scene", str(scene_path), "--headless", "--out",
@@ -573,9 +542,9 @@ def run_render_pc(work: Path, *, pairs: int, fps: float, size: tuple[int, int],
     scene = write_run_scene(scene_path, pairs=pairs, fps=fps, size=size, server_port=port,
                             trigger_port=tport, trigger_mode="hardware")
     faces = [p.face for p in scene.pairs]
-    recs = list(recordings) if recordings else _record_all(
+    recs = list(recordings) if recordings else _record(
         scene_path, faces, work / "recordings", int(round((duration_s + 1) * fps)),
-        depth="estimated", preset=preset)
+        "estimated", preset)
     reduction = decode_reduction or needed_reduction(render_scale, view, size)
     group = ProcessGroup(work / "logs-render-pc")
     out = work / "render_pc_server"

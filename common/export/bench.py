@@ -1,7 +1,7 @@
 """``relief bench export``: export speed and size of every format on a synthetic take.
 
 Records the 5-pair 720x576 synthetic take (``five_pairs`` scene, ``relief record --depth gt``
-through the CLI, cached by scene, frames and size), then exports it once per format after an
+through the CLI, cached by scene, frames, size and commit), then exports it once per format after an
 untimed warm-up export of two frame sets (imports, first ffmpeg start). Each record: format,
 pairs, width, height, frame_sets, ``sets_per_s`` (wall clock), ``cpu_s_per_set`` (this
 process and its ffmpeg children), ``bytes_per_set`` and ``points_per_set`` (the fused cloud).
@@ -11,10 +11,7 @@ beside it.
 
 from __future__ import annotations
 
-import os
 import resource
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Sequence
@@ -22,10 +19,12 @@ from pathlib import Path
 from typing import Any
 
 from common.bench import bench_parser, format_table, write_report
+from common.bench.takes import record_pairs
 from common.cliargs import parse_size
 from common.errors import ReliefError
 from common.export import FORMATS, export_take
 from common.export.take import Take
+from common.protocol.tracks import load_track
 from common.scene import load_scene
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "five_pairs.toml"
@@ -35,26 +34,12 @@ COLUMNS = ("format", "pairs", "width", "height", "frame_sets", "sets_per_s", "cp
 
 def record_take(scene_path: Path, frames: int, size: tuple[int, int], cache: Path
                 ) -> list[Path]:
-    """One ground-truth recording per pair of the scene (reused when already there)."""
+    """One ground-truth recording per pair of the scene (``common.bench.takes``: reused
+    while the scene, frames, size and commit are the same)."""
     scene = load_scene(scene_path)
-    folder = cache / f"{scene.name}-{size[0]}x{size[1]}-{frames}"
-    folder.mkdir(parents=True, exist_ok=True)
-    recs = []
-    for pair in scene.pairs:
-        rec = folder / f"{pair.face}.relrec"
-        if not rec.exists():
-            part = rec.with_name(rec.name + ".part")
-            done = subprocess.run([sys.executable, "-m", "common.app.cli", "record", "--scene",
-                                   str(scene_path), "--pair", pair.face, "--out", str(part),
-                                   "--frames", str(frames), "--depth", "gt", "--size",
-                                   f"{size[0]}x{size[1]}"], capture_output=True, text=True,
-                                  check=False)
-            if done.returncode != 0:
-                raise ReliefError(f"relief record failed for pair '{pair.face}': "
-                                  f"{done.stderr.strip()[-300:]}")
-            os.replace(part, rec)
-        recs.append(rec)
-    return recs
+    return record_pairs(scene_path, [pair.face for pair in scene.pairs],
+                        cache / f"{scene.name}-{size[0]}x{size[1]}-{frames}", frames=frames,
+                        depth="gt", size=size)
 
 
 def _cpu_s() -> float:
@@ -84,14 +69,8 @@ def bench_format(take: Take, fmt: str, out: Path) -> dict[str, Any]:
 
 
 def _size(take: Take) -> tuple[int, int]:
-    from common.protocol import wire
-    from common.protocol.recording import RecordingReader
-    with RecordingReader(take.tracks[0].path) as r:
-        for rec in r:
-            msg = wire.parse(rec.parts)
-            if isinstance(msg, wire.FramePacket):
-                return msg.width, msg.height
-    raise ReliefError(f"{take.tracks[0].path}: no frames")
+    first = next(iter(load_track(take.tracks[0].path).packets().values()))
+    return first.width, first.height
 
 
 def main(argv: Sequence[str]) -> int:

@@ -11,7 +11,7 @@ import pytest
 from common.app.e2e_bench import (
     _host_figures,
     _loss_fields,
-    _record_all,
+    _record,
     meets_target,
     name_latency,
 )
@@ -138,9 +138,10 @@ def test_an_exact_loss_count_is_shared_out_where_the_counters_say() -> None:
 def test_recordings_are_made_by_relief_record_processes_and_kept(tmp_path: Path) -> None:
     """The replay's ground-truth recordings come from ``relief record --depth gt`` run as a
     process per pair (its log kept beside them), and a second call with the same scene,
-    frames and depth reuses them."""
+    frames and depth reuses them (``common.bench.takes``, in the work folder's
+    ``recordings/<depth>``)."""
     scene = Path(__file__).resolve().parents[2] / "common" / "scenes" / "four_pairs.toml"
-    paths = _record_all(scene, ["front"], tmp_path, 2, depth="gt")
+    paths = _record(scene, ["front"], tmp_path, 2, "gt", None)
     assert [p.name for p in paths] == ["front.relrec"]
     assert "recorded 2 ground-truth frames" in (tmp_path / "gt" / "logs" / "front.log"
                                                 ).read_text()
@@ -150,5 +151,5 @@ def test_recordings_are_made_by_relief_record_processes_and_kept(tmp_path: Path)
                     if isinstance(m, wire.FramePacket)]
     assert triggers == [0, 1]
     stamp = paths[0].stat().st_mtime_ns
-    assert _record_all(scene, ["front"], tmp_path, 2, depth="gt") == paths
+    assert _record(scene, ["front"], tmp_path, 2, "gt", None) == paths
     assert paths[0].stat().st_mtime_ns == stamp
