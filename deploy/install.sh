@@ -51,5 +51,5 @@ echo "compiling the stereo kernels (numba, cached on disk)"
 # numba keys its cache on each source file, not on the compile options the kernels share
 # (sgm_kernels.JIT_OPTIONS): an install over an older checkout compiles them afresh
 find capture_client -path '*/__pycache__/*' \( -name '*.nbi' -o -name '*.nbc' \) -delete
-.venv/bin/python -c "from capture_client.stereo.sgm import warm_up; warm_up()"
+.venv/bin/python -c "from capture_client.stereo.warm_up import warm_up; warm_up()"
 echo "relief installed in $(pwd)/.venv (activate with: source .venv/bin/activate)"

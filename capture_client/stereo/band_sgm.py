@@ -270,7 +270,7 @@ def band_match(fl: U8, fr: U8, grey: F32, disp: F32, mask: U8, radius: int, p1: 
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) the kernels on a tiny band, for sgm.warm_up."""
+    """Compile (or load from the cache) the kernels on a tiny band, for stereo.warm_up."""
     rng = np.random.default_rng(0)
     fl = rng.integers(0, 255, (16, 2, 40), dtype=np.uint8)
     fr = np.roll(fl, -3, axis=2)

@@ -185,7 +185,7 @@ def _decide(left: F32, right: F32, disp: F32, lo: F32, hi: F32, ys: NDArray[np.i
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) the kernel on a tiny step, for sgm.warm_up."""
+    """Compile (or load from the cache) the kernel on a tiny step, for stereo.warm_up."""
     rng = np.random.default_rng(0)
     left = rng.uniform(0, 255, (32, 64)).astype(np.float32)
     right = np.roll(left, -2, axis=1)

@@ -35,10 +35,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from capture_client.stereo.band_sgm import BAND_FILTERS, BAND_P1, band_match
-from capture_client.stereo.band_sgm import warm_up as band_warm_up
 from capture_client.stereo.bands import BandRunner, split_even
 from capture_client.stereo.edge_layers import decide_edge_layers
-from capture_client.stereo.edge_layers import warm_up as edge_layers_warm_up
 from capture_client.stereo.filterbank import SteerableFilterBank
 from capture_client.stereo.holes import fill_holes
 from capture_client.stereo.sgm_kernels import (
@@ -58,8 +56,7 @@ from capture_client.stereo.sgm_kernels import (
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 
-__all__ = ["COST_CAP", "P2_CAP", "SgmParams", "SgmResult", "Workspace", "sgm_match",
-           "warm_up"]
+__all__ = ["COST_CAP", "P2_CAP", "SgmParams", "SgmResult", "Workspace", "sgm_match"]
 
 
 # ---------------------------------------------------------------------------- driver
@@ -362,18 +359,3 @@ def _coverage(a: NDArray[np.bool_], shape: tuple[int, int]) -> F32:
 def _bands(rows: int, threads: int) -> list[tuple[int, int]]:
     return split_even(0, rows, threads, 16)
 
-
-def warm_up() -> None:
-    """Compile (or load from numba's on-disk cache) every kernel on a tiny pair, both the
-    full- and the half-resolution paths, so the first real frame does not pay for it. The
-    install script runs it once: a fresh machine compiles for ~20 s, later starts load the
-    cache in ~0.3 s."""
-    from capture_client.stereo.matcher import FilterBankMatcher
-    rng = np.random.default_rng(0)
-    a = rng.integers(0, 255, (48, 96), dtype=np.uint8)
-    b = np.roll(a, -3, axis=1)
-    with FilterBankMatcher(sgm_max_cells=10_000) as m:
-        m.match(a, b, 0, 16)                      # half resolution
-        m.match(a, b, -2, 6, np.ones(a.shape, bool))   # full resolution, masked
-    edge_layers_warm_up()
-    band_warm_up()
