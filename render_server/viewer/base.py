@@ -1,8 +1,9 @@
 """The viewer seam: where rendered frames go (a window, or PNG frames and a video file).
 
 ``Viewer`` is the one base class the server talks to; ``WindowViewer`` (glfw) and
-``HeadlessViewer`` (EGL, offscreen) are siblings, chosen once by ``open_viewer`` so the
-server never branches on platform. Both draw every frame into their own offscreen
+``HeadlessViewer`` (EGL, offscreen) are siblings, chosen once by
+``render_server.viewer.open_viewer`` (the package imports them; this base imports neither),
+so the server never branches on platform. Both draw every frame into their own offscreen
 framebuffer (so screenshots and headless output read the same pixels), overlay the HUD,
 then present it: the window blits it to the screen, the headless viewer writes files. A
 frame shown with ``keep=False`` (the server's "waiting for ..." card before every pair has
@@ -195,11 +196,3 @@ class Viewer(abc.ABC):
         self._img_prog["u_tex"].value = 0
         self._img_vao.render(moderngl.TRIANGLES, vertices=3)
 
-
-def open_viewer(config: ViewerConfig, *, headless: bool) -> Viewer:
-    """The one place the backend is chosen."""
-    if headless:
-        from render_server.viewer.headless import HeadlessViewer
-        return HeadlessViewer(config)
-    from render_server.viewer.window import WindowViewer
-    return WindowViewer(config)
