@@ -122,7 +122,3 @@ class DiskFullError(RecordingError):
         where = f"give {option} a folder" if option else "write to a folder"
         super().__init__(f"{path}: the disk is full{left} (hint: free disk space or {where} "
                          f"on another disk; what was written so far is kept)")
-
-
-class NotBuiltError(ReliefError):
-    """A subcommand or backend that is not implemented yet; it says so rather than pretend."""

@@ -243,13 +243,6 @@ class StereoRig:
         with np.errstate(divide="ignore", invalid="ignore"):
             return self.rect_left.focal_px * self.baseline_m / z + self.disparity_offset_px
 
-    def disparity_to_points(self, disparity_px: NDArray[np.floating]) -> F64:
-        """World points (H, W, 3) of a rectified-left disparity map; NaN where invalid."""
-        h, w = disparity_px.shape
-        z = self.disparity_to_depth(disparity_px)
-        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        return self.rect_left.backproject(np.stack([u, v], axis=-1), z)
-
     # ---------------------------------------------------------------- what the scene needs
     def disparity_range_px(self, margin_px: int = 1) -> tuple[int, int]:
         """Inclusive integer disparity range that covers every point inside the box.

@@ -264,13 +264,6 @@ class DualBuffer:
         with self._lock:
             return self._gate_open
 
-    def set_live(self, pair: str, live: bool) -> None:
-        """Mark a pair as (not) waited for, e.g. when its client disconnects."""
-        with self._lock:
-            self.stats.pairs[pair].live = live
-            self.stats.pairs[pair].missed_in_row = 0
-            self._check_complete(self._clock())
-
     # ------------------------------------------------------------------ readers
     def front(self) -> FrameSet | None:
         """The current front set (None before the first swap); applies a due deadline."""
@@ -423,15 +416,6 @@ class DualBuffer:
 
     def _live_pairs(self) -> list[str]:
         return [p for p in self.pairs if self.stats.pairs[p].live]
-
-    def _check_complete(self, now: int) -> None:
-        if not self._gate_open:
-            return
-        live = self._live_pairs()
-        for index in sorted(self._open, reverse=True):
-            if all(p in self._open[index] for p in live):
-                self._swap(index, now, by_deadline=False)
-                return
 
     def _unexpect(self, pair: str, trigger_index: int) -> None:
         pending = self._expected.get(trigger_index)

@@ -56,9 +56,6 @@ class SyncGate:
     def is_synced(self) -> bool:
         return self.synced.is_set()
 
-    async def wait_synced(self) -> None:
-        await self.synced.wait()
-
     def admit(self, pair: StereoPair) -> bool:
         s = self.pairer.stats
         unpaired = s.unpaired_left + s.unpaired_right

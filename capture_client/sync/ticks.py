@@ -264,15 +264,6 @@ class TriggerTickListener:
                 self._cond.wait(min(left, 0.1))
         return None
 
-    def wait_for_tick(self, timeout_s: float = 5.0) -> Tick | None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            tick = self.current()
-            if tick is not None:
-                return tick
-            time.sleep(0.005)
-        return None
-
     def index_for(self, timestamp_ns: int, slop_ns: int) -> int | None:
         with self._lock:
             offset = self._offset_ns
