@@ -36,6 +36,8 @@ from capture_client.pipeline import PipelineConfig, ProcessedPair, make_runner
 from capture_client.sources.synthetic import SyntheticCycle, SyntheticCycleConfig
 from capture_client.stereo import DEFAULT_PRESET
 from common.bench import bench_parser, format_table, write_report
+from common.bench.plots import pyplot, save_figure
+from common.bench.timing import process_cpu_s
 from common.cliargs import parse_size
 from common.errors import ReliefError
 from common.geometry import StereoRig
@@ -172,14 +174,14 @@ async def _stream(cfg: PipelineConfig, rig: StereoRig,
         timed = True
         base = runner.workers
         t0 = time.perf_counter()
-        cpu0 = time.process_time()
+        cpu0 = process_cpu_s()
         for k in range(repeat * len(frames)):
             left, right = frames[k % len(frames)]
             await runner.submit_wait(left, right, base + k, time.time_ns())
             submitted[base + k] = time.perf_counter()
         await runner.drain()
         wall_s = time.perf_counter() - t0
-        cpu_s = time.process_time() - cpu0
+        cpu_s = process_cpu_s() - cpu0
         timed = False
         paced = await _paced(runner, frames, base + repeat * len(frames), paced_s, fps,
                              paced_ms) if paced_s > 0 else {}
@@ -283,9 +285,7 @@ def run_row(scene: SceneConfig, cfg: ClientBenchConfig, *, progress: bool = True
 
 def plot(records: list[dict[str, Any]], path: str) -> None:
     """fps (x) against bad-2 of the streamed depth (y), one point per row."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.2))
     for r in records:
         line, = ax.plot([r["fps"]], [r["bad2"]], "o", markersize=8,
@@ -303,10 +303,7 @@ def plot(records: list[dict[str, Any]], path: str) -> None:
     ax.set_title("relief bench client: speed against error")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 COLUMNS = ("width", "height", "preset", "workers", "fps", "cpu_ms_per_frame",

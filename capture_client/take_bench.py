@@ -45,6 +45,7 @@ from capture_client.stereo.bench.methods import cv2_method
 from capture_client.stereo.matcher import MatchResult
 from capture_client.stereo.row_alignment import AlignmentStep, RowAlignment
 from common.bench import bench_parser, format_table, write_report
+from common.bench.plots import pyplot, save_figure
 from common.cliargs import parse_size
 from common.geometry import StereoRig
 from common.points import lift_heights
@@ -213,9 +214,7 @@ def run_take(scene: SceneConfig, face: str, look: str, seed: int, split: str, fr
 
 
 def plot(records: list[dict[str, Any]], path: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     for (method, preset), marker in zip(ROWS, "os^", strict=False):
         rows = [r for r in records if r["method"] == method and r["preset"] == preset]
@@ -226,9 +225,7 @@ def plot(records: list[dict[str, Any]], path: str) -> None:
     ax.set_title("streamed relief in world space, evaluation takes")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 def main(argv: Sequence[str]) -> int:

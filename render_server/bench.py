@@ -14,7 +14,7 @@ plate). With ground-truth relief (depth='gt') and with the relief the product's 
 estimates (depth='estimated'): one recording per pair made by ``relief record --depth
 estimated`` as a process (the synthetic cameras' raw frames through the real client: rectify,
 matte, stereo core, post-processing, relief, encode; cached per commit), read back with
-``common.protocol.recording`` and decoded as the server's ingest does. The scene is recorded at
+``common.protocol.tracks`` and decoded as the server's ingest does. The scene is recorded at
 8 fps
 (the walker does not depend on the rate) so its last frame is the walker at 0.5 s, and every
 view (truth, ground-truth and estimated relief) is scored at that instant. Each marched in the input
@@ -44,11 +44,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.bench import bench_parser, format_table, time_call, write_report
+from common.bench.plots import pyplot, save_figure
+from common.bench.quality import object_region, view_quality
 from common.bench.takes import record_pairs
+from common.bench.timing import cpu_samples_ms
 from common.camera import PinholeCamera
-from common.errors import ConfigError
+from common.errors import ConfigError, ReliefError
 from common.geometry import StereoRig, scene_rigs
-from common.protocol import wire
+from common.protocol.tracks import load_track
 from common.scene import SceneConfig, load_scene
 from render_server.render import (
     FaceTexture,
@@ -100,7 +103,6 @@ def quality_instant(trigger_index: int = ESTIMATED_FRAMES - 1) -> float:
 
 def recording_scene(scene_path: Path, out: Path) -> Path:
     """A copy of the scene TOML whose ``[frames] fps`` is ``RECORD_FPS`` (written to ``out``)."""
-    from common.errors import ConfigError
     text = scene_path.read_text(encoding="utf-8")
     head, sep, tail = text.partition("[frames]")
     lines = tail.splitlines(keepends=True)
@@ -136,27 +138,15 @@ def record_estimated(scene_path: Path, size: tuple[int, int], work: Path) -> lis
     return paths
 
 
-def recorded_frames(path: Path) -> dict[int, wire.FramePacket]:
-    """Every frame message of a recording by trigger index (``common.protocol.recording``)."""
-    from common.protocol.recording import RecordingReader
-    out = {}
-    with RecordingReader(path) as reader:
-        for rec in reader:
-            msg = wire.parse(rec.parts)
-            if isinstance(msg, wire.FramePacket):
-                out[msg.trigger_index] = msg
-    return out
-
-
 def estimated_faces(scene: SceneConfig, size: tuple[int, int], recordings: Sequence[Path]
                     ) -> tuple[list[FaceTexture], float]:
     """Faces as the server gets them from the clients, read back from one recording per
     pair (``record_estimated``): the latest trigger index every recording holds (normally
-    the last, ``ESTIMATED_FRAMES - 1``), decoded as the ingest does (``wire``, ``codecs``)
-    and turned into a face by ``face_from_decoded``, as the server's ``FaceCache`` does.
-    Returns the faces and the synthetic instant (s) they were captured at."""
-    from common.errors import ReliefError
-    frames = {path: recorded_frames(path) for path in recordings}
+    the last, ``ESTIMATED_FRAMES - 1``), parsed and decoded as the ingest does
+    (``common.protocol.tracks``, ``codecs``) and turned into a face by ``face_from_decoded``,
+    as the server's ``FaceCache`` does. Returns the faces and the synthetic instant (s) they
+    were captured at."""
+    frames = {path: load_track(path).packets() for path in recordings}
     common_ix = set.intersection(*(set(f) for f in frames.values())) if frames else set()
     if not common_ix:
         raise ReliefError("estimated relief: the recordings share no trigger index ("
@@ -172,75 +162,6 @@ def estimated_faces(scene: SceneConfig, size: tuple[int, int], recordings: Seque
                               f"{msg.width}x{msg.height}, the bench renders {size[0]}x{size[1]}")
         faces.append(face_from_decoded(rig.rect_left, msg.decode(), msg.pair, scene.box))
     return faces, quality_instant(index)
-
-
-def _ssim_map(a: NDArray[np.floating], b: NDArray[np.floating]) -> NDArray[np.float64]:
-    """Per-pixel SSIM (Wang et al. 2004, Gaussian 11x11, sigma 1.5) of two grey images
-    0-255, (H, W) float."""
-    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
-    blur = lambda x: cv2.GaussianBlur(x, (11, 11), 1.5)  # noqa: E731
-    mu_a, mu_b = blur(a), blur(b)
-    saa = blur(a * a) - mu_a ** 2
-    sbb = blur(b * b) - mu_b ** 2
-    sab = blur(a * b) - mu_a * mu_b
-    num = (2 * mu_a * mu_b + c1) * (2 * sab + c2)
-    den = (mu_a ** 2 + mu_b ** 2 + c1) * (saa + sbb + c2)
-    return np.asarray(num / den, np.float64)
-
-
-def object_region(truth_silhouette: NDArray[np.bool_], rendered_depth_m: NDArray[np.floating]
-                  ) -> NDArray[np.bool_]:
-    """The pixels a novel view is scored on: the union of the object's true silhouette in
-    the virtual view and the pixels the renderer drew the object on (finite depth), both
-    (H, W). A limb the render misses and a phantom it draws outside the object both count."""
-    sil = np.asarray(truth_silhouette, dtype=bool)
-    depth = np.asarray(rendered_depth_m)
-    if sil.shape != depth.shape:
-        raise ConfigError(f"object region: silhouette is {sil.shape}, rendered depth is "
-                          f"{depth.shape}; render the view at the truth's size")
-    return sil | np.isfinite(depth)
-
-
-@dataclasses.dataclass(frozen=True)
-class ViewQuality:
-    """How close a rendered view is to the truth: PSNR (dB) and mean SSIM over the object
-    region, PSNR over its bounding rectangle (8 px margin), and the region's size (px)."""
-
-    psnr_db: float
-    ssim: float
-    psnr_bbox_db: float
-    region_px: int
-
-
-def _psnr(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
-    mse = float(np.mean((a - b) ** 2))
-    return 99.0 if mse == 0 else float(10 * np.log10(255.0 ** 2 / mse))
-
-
-def view_quality(ours_bgr: NDArray[np.uint8], gt_bgr: NDArray[np.uint8],
-                 region: NDArray[np.bool_]) -> ViewQuality:
-    """Score ``ours_bgr`` against ``gt_bgr`` (both (H, W, 3) uint8) over ``region`` ((H, W)
-    bool, ``object_region``): PSNR over the region's pixels (all three channels), SSIM of
-    the grey images averaged over the region's pixels (windows may reach outside it), and
-    the PSNR over its bounding rectangle. NaN figures for an empty region."""
-    if ours_bgr.shape != gt_bgr.shape or gt_bgr.shape[:2] != region.shape:
-        raise ConfigError(f"view quality: ours {ours_bgr.shape}, truth {gt_bgr.shape}, "
-                          f"region {region.shape} must be the same size")
-    ys, xs = np.nonzero(region)
-    if len(ys) == 0:
-        return ViewQuality(float("nan"), float("nan"), float("nan"), 0)
-    a = ours_bgr.astype(np.float64)
-    b = gt_bgr.astype(np.float64)
-    psnr = _psnr(a[region], b[region])
-    ga = cv2.cvtColor(ours_bgr, cv2.COLOR_BGR2GRAY).astype(np.float64)
-    gb = cv2.cvtColor(gt_bgr, cv2.COLOR_BGR2GRAY).astype(np.float64)
-    ssim = float(np.mean(_ssim_map(ga, gb)[region]))
-    m = 8
-    y0, y1 = max(0, ys.min() - m), min(region.shape[0], ys.max() + m + 1)
-    x0, x1 = max(0, xs.min() - m), min(region.shape[1], xs.max() + m + 1)
-    return ViewQuality(psnr_db=psnr, ssim=ssim, psnr_bbox_db=_psnr(a[y0:y1, x0:x1],
-                                                                    b[y0:y1, x0:x1]),
-                       region_px=int(region.sum()))
 
 
 #: the band inside a face's true silhouette whose depth error is reported beside each view
@@ -347,12 +268,7 @@ def _frame_times(ctx: moderngl.Context, r: ReliefRenderer, view: Any, repeats: i
         ctx.finish()
 
     ms, spread = time_call(frame, repeats=repeats, warmup=2)
-    cpu = []
-    for _ in range(max(1, repeats // 2)):
-        c0 = time.process_time()
-        frame()
-        cpu.append((time.process_time() - c0) * 1e3)
-    return ms, spread, float(np.median(cpu))
+    return ms, spread, float(np.median(cpu_samples_ms(frame, repeats=max(1, repeats // 2))))
 
 
 def speed_records(ctx: moderngl.Context, scene5: SceneConfig, in_size: tuple[int, int],
@@ -479,9 +395,7 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
 
 
 def _plot(path: Path, results: list[dict[str, Any]]) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     speed = [x for x in results if x["kind"] == "speed"]
     labels = [f"{x['width']}x{x['height']}\n{x['faces']} f {x['proxy']}"
@@ -505,9 +419,7 @@ def _plot(path: Path, results: list[dict[str, Any]]) -> None:
     b.axhline(27, color="r", ls=":", label="27 dB target (estimated)")
     b.set_ylabel("PSNR over the object (dB)")
     b.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def main(argv: Sequence[str]) -> int:
@@ -556,7 +468,6 @@ def main(argv: Sequence[str]) -> int:
         grid_path.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(grid_path), np.concatenate(rows, axis=0))
     if args.plot:
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
         _plot(args.plot, results)
     ctx.release()
     return 0

@@ -13,7 +13,7 @@ figures differ by the calibration only), the relief comes from an exact matcher 
 pixel's true surface point found in both true frames and triangulated with that
 calibration's rectified cameras), and the faces go through the server's relief renderer
 (``render_server.render``). The novel views between the pairs are scored against the
-walker's exact render over the object (``render_server.bench.view_quality``), so the only
+walker's exact render over the object (``common.bench.quality.view_quality``), so the only
 difference between the figures is the calibration. Records: ``kind: "calibration_view"``
 with ``calibration`` (``true`` / ``recovered`` / ``nominal``), ``azimuth_deg``,
 ``psnr_db``, ``ssim``, ``width``, ``height``; one ``kind: "calibration_poses"`` per pair
@@ -40,12 +40,13 @@ import numpy as np
 from capture_client.sources import SourceUri
 from capture_client.sources.synthetic_board import board_walk
 from common.bench import bench_parser, format_table, write_report
+from common.bench.quality import object_region, view_quality
 from common.camera import PinholeCamera
 from common.errors import ReliefError
 from common.geometry import StereoRig, load_calibration, simple_rig_cameras
 from common.scene import SceneConfig, load_scene
 from common.synthetic.groundtruth import walker_for
-from render_server.bench import object_region, truth_view, view_quality
+from render_server.bench import truth_view
 from render_server.gl import offscreen_target, release_target
 from render_server.render import FaceTexture, ReliefRenderer, face_from_points
 from render_server.render.proxy import face_bounds

@@ -33,6 +33,9 @@ import numpy as np
 import numpy.typing as npt
 
 from common.bench import bench_parser, format_table, time_call, write_report
+from common.bench.plots import pyplot, save_figure
+from common.bench.quality import psnr_db
+from common.cliargs import parse_size
 from common.protocol import codecs, wire
 from common.protocol.codecs import DepthCodec
 
@@ -102,12 +105,10 @@ def _blob(width: int, height: int, seed: int) -> Frame:
     return Frame(bgr, mask, h, "blob")
 
 
-def _psnr(mask: npt.NDArray[np.bool_], a: npt.NDArray[np.uint8],
-          b: npt.NDArray[np.uint8]) -> float:
-    if not mask.any():
-        return float("inf")
-    err = (a.astype(np.float64) - b.astype(np.float64))[mask]
-    return float(10 * np.log10(255.0 ** 2 / max(float(np.mean(err ** 2)), 1e-12)))
+def _masked_psnr(mask: npt.NDArray[np.bool_], a: npt.NDArray[np.uint8],
+                 b: npt.NDArray[np.uint8]) -> float:
+    """PSNR of ``a`` against ``b`` inside ``mask`` (infinite for an empty mask)."""
+    return psnr_db(a[mask], b[mask]) if mask.any() else float("inf")
 
 
 def _packet(frame: Frame, quality: int, depth_codec: DepthCodec, fill: codecs.Fill
@@ -157,7 +158,7 @@ def measure(frame: Frame, quality: int, depth_codec: DepthCodec, fill: codecs.Fi
         "decode_ms": decode_ms, "decode_spread_ms": dec_spread,
         "depth_encode_ms": d_enc_ms, "depth_decode_ms": d_dec_ms, "color_encode_ms": c_enc_ms,
         "depth_max_err_height": err_h, "depth_max_err_px": err_h * px_per_height,
-        "color_psnr_db": _psnr(m, dec.bgr[y:y + h, x:x + w], crop_bgr),
+        "color_psnr_db": _masked_psnr(m, dec.bgr[y:y + h, x:x + w], crop_bgr),
     }
 
 
@@ -249,9 +250,7 @@ def summarise(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def plot(rows: list[dict[str, Any]], path: str | Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     sizes = sorted({(r["width"], r["height"], r["depth"]) for r in rows})
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
@@ -290,14 +289,7 @@ def plot(rows: list[dict[str, Any]], path: str | Path) -> None:
     ax.set_yscale("log")
     ax.set_title("Whole pair-frame: bytes against encode time")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def _size(text: str) -> tuple[int, int]:
-    w, _, h = text.lower().partition("x")
-    return int(w), int(h)
+    save_figure(fig, path, dpi=120)
 
 
 def main(argv: Sequence[str]) -> int:
@@ -305,7 +297,8 @@ def main(argv: Sequence[str]) -> int:
                           quick="fewer variants, frames and runs",
                           frames="frames per size (default 3, quick 1)",
                           repeat="timed runs per value (default 7, quick 3)")
-    parser.add_argument("--sizes", nargs="+", type=_size, default=[(256, 256), (720, 576)],
+    parser.add_argument("--sizes", nargs="+", type=parse_size,
+                        default=[(256, 256), (720, 576)],
                         metavar="WxH")
     parser.add_argument("--px-per-height", type=float, default=30.0,
                         help="disparity px per unit relief height (default 30: 1 m box, "

@@ -67,7 +67,9 @@ from common.app.host_jitter import load as load_jitter
 from common.app.launch import ProcessGroup, free_port, write_run_scene
 from common.app.stall_injector import StallInjector, StallPlan
 from common.bench import bench_parser, format_table, write_report
+from common.bench.plots import pyplot, save_figure
 from common.bench.takes import record_pairs
+from common.bench.timing import cpu_samples_ms, host_busy_s, pid_cpu_s
 from common.cliargs import parse_size
 from common.losses import (
     PLACES,
@@ -410,19 +412,6 @@ def client_p95(recordings: Sequence[Path], client_stats: Path | None = None
     return worst, "recorded capture -> send intervals (worst pair)"
 
 
-def _cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process so far (its threads included)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _host_busy_s() -> float:
-    """CPU seconds every core of the host has been busy (all processes, /proc/stat)."""
-    vals = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
-    idle = vals[3] + vals[4]
-    return (sum(vals[:8]) - idle) / os.sysconf("SC_CLK_TCK")
-
-
 def view_psnr(scene_path: Path, recordings: Sequence[Path], *, view: tuple[int, int],
               render_scale: float, reduction: int, uniform_decode: bool,
               synthetic_frames: int = 50) -> dict[str, float]:
@@ -433,22 +422,19 @@ def view_psnr(scene_path: Path, recordings: Sequence[Path], *, view: tuple[int, 
     ``render_scale``) and at full scale (full decode, render scale 1): ``psnr_db``,
     ``psnr_full_db`` and ``psnr_loss_db`` (their difference).
     The recordings' synthetic loop is ``synthetic_frames`` long (relief record's default)."""
-    from common.app.render_pc_feed import load_recording
+    from common.bench.quality import object_region, view_quality
     from common.geometry import StereoRig
-    from common.protocol import wire
     from common.protocol.codecs import EncodedFrame, decode_frame
+    from common.protocol.tracks import load_track
     from common.scene import load_scene
     from common.synthetic.groundtruth import walker_for
-    from render_server.bench import object_region, truth_view, view_quality
+    from render_server.bench import truth_view
     from render_server.gl import headless_context, offscreen_target, release_target
     from render_server.ingest import ViewInterest, decoded_camera
     from render_server.render import ReliefConfig, ReliefRenderer, face_from_decoded
     from render_server.render.face import FaceTexture
     scene = load_scene(scene_path)
-    frames = {}
-    for path in recordings:
-        rec = load_recording(path)
-        frames[rec.pair] = rec.frames
+    frames = {track.name: track.packets() for track in map(load_track, recordings)}
     index = max(set.intersection(*(set(f) for f in frames.values())))
     time_s = (index % synthetic_frames) / scene.frames.fps
     cameras = {p.face: StereoRig.from_pair(p, scene, size=(scene.frames.width,
@@ -463,9 +449,8 @@ def view_psnr(scene_path: Path, recordings: Sequence[Path], *, view: tuple[int, 
                                 np.asarray(scene.box.centre_m), reduction=r)
         interest.look_from(cam.centre_m)
         out = []
-        for pair, recorded in frames.items():
-            msg = wire.parse(recorded[index][0])
-            assert isinstance(msg, wire.FramePacket)
+        for pair, packets in frames.items():
+            msg = packets[index]
             img = decode_frame(EncodedFrame(msg.crop, msg.color, msg.mask, msg.depth),
                                msg.width, msg.height,
                                reduction=interest.reduction_for(pair) if per_pair else r)
@@ -476,13 +461,7 @@ def view_psnr(scene_path: Path, recordings: Sequence[Path], *, view: tuple[int, 
     def cpu_ms(fn: Any, repeats: int) -> float:
         """The least process CPU time (ms) of ``fn`` over ``repeats`` calls after one: what a
         shared host distorts least."""
-        fn()
-        best = float("inf")
-        for _ in range(repeats):
-            c0 = time.process_time()
-            fn()
-            best = min(best, (time.process_time() - c0) * 1e3)
-        return best
+        return min(cpu_samples_ms(fn, repeats=repeats, warmup=1))
 
     def psnr(scale: float, r: int, per_pair: bool) -> tuple[float, float, float]:
         renderer = ReliefRenderer(ctx, *view, scene.box, background=scene.background.plate_bgr,
@@ -558,7 +537,7 @@ def run_render_pc(work: Path, *, pairs: int, fps: float, size: tuple[int, int],
                          *(["--uniform-decode"] if uniform_decode else []))
     _wait_log(group, "server listening on")
     load0 = os.getloadavg()[0]
-    cpu0, host0, t0 = _cpu_s(server.pid), _host_busy_s(), time.monotonic()
+    cpu0, host0, t0 = pid_cpu_s(server.pid), host_busy_s(), time.monotonic()
     group.start("feed", *map(str, recs), "--server", scene.server.address, "--net", net,
                 "--duration", str(duration_s), "--stats", str(feed_json), "--client-timing",
                 client_timing, module="common.app.render_pc_feed")
@@ -566,7 +545,7 @@ def run_render_pc(work: Path, *, pairs: int, fps: float, size: tuple[int, int],
         if group.wait("feed", 1.0) is not None:
             break
     time.sleep(1.0)   # drain: what arrived is displayed before the server stops
-    cpu1, host1, t1 = _cpu_s(server.pid), _host_busy_s(), time.monotonic()
+    cpu1, host1, t1 = pid_cpu_s(server.pid), host_busy_s(), time.monotonic()
     load1 = os.getloadavg()[0]
     codes = group.stop()
     if codes.get("server") != 0 or codes.get("feed") != 0:
@@ -638,9 +617,7 @@ def render_pc_record(stats: dict[str, Any], fed: dict[str, Any], *, pairs: int, 
 
 
 def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, axes = plt.subplots(len(runs), 2, figsize=(12, 3.6 * len(runs)), squeeze=False)
     for row, (name, run) in zip(axes, runs.items(), strict=True):
         rec = run["record"]
@@ -669,10 +646,7 @@ def plot(path: Path, runs: dict[str, dict[str, Any]]) -> None:
         for ax in row:
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=7, markerscale=4)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def main(argv: Sequence[str]) -> int:

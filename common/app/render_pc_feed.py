@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -39,11 +38,12 @@ import msgpack
 import numpy as np
 import zmq
 
+from common.bench.timing import process_cpu_s
 from common.cliargs import summary
 from common.errors import ConfigError
 from common.netsim import VirtualScheduler, star_network
 from common.protocol import wire
-from common.protocol.recording import RecordingReader
+from common.protocol.tracks import load_track
 
 
 @dataclass(frozen=True)
@@ -59,38 +59,13 @@ class Recorded:
 
 
 def load_recording(path: Path) -> Recorded:
-    """Frames (checked by ``wire.parse`` once, here) and control messages of a recording."""
-    frames: dict[int, tuple[list[bytes], int]] = {}
-    captures: dict[int, int] = {}
-    hello = None
-    counters = None
-    pair = None
-    with RecordingReader(path) as reader:
-        for rec in reader:
-            parts = [bytes(p) for p in rec.parts]
-            msg = wire.parse(parts)
-            if isinstance(msg, wire.FramePacket):
-                pair = pair or msg.pair
-                frames[msg.trigger_index] = (parts, max(0, msg.send_ns - msg.capture_ns))
-                captures[msg.trigger_index] = msg.capture_ns
-            elif isinstance(msg, wire.ClientHello):
-                hello = parts
-            elif isinstance(msg, wire.ClientStats):
-                counters = dict(msg.counters)
-        fps = reader.header.extra.get("fps")
-    if not frames or pair is None:
-        raise ConfigError("recording holds no frame message", file=str(path),
-                          hint="record one with relief record")
-    if isinstance(fps, int | float) and fps > 0:
-        period = int(round(1e9 / fps))
-    else:   # the median capture step per trigger index
-        ix = sorted(captures)
-        steps = [(captures[b] - captures[a]) / (b - a) for a, b in zip(ix, ix[1:], strict=False)]
-        if not steps:
-            raise ConfigError("cannot tell the recording's frame rate (no fps in its header "
-                              "and fewer than two frames)", file=str(path))
-        period = int(round(float(np.median(steps))))
-    return Recorded(pair, frames, hello, period, counters)
+    """One pair's recording as the feed sends it (``common.protocol.tracks.load_track``:
+    every message checked by ``wire.parse`` once): its frames, last hello and counters."""
+    track = load_track(path)
+    hellos = track.control(wire.ClientHello)
+    return Recorded(track.name, {e.trigger: (e.parts, e.interval_ns) for e in track.entries
+                                 if e.trigger is not None},
+                    hellos[-1] if hellos else None, track.period_ns, track.client_counters)
 
 
 @dataclass(order=True)
@@ -232,7 +207,7 @@ def feed(plan: FeedPlan, server: str, *, context: zmq.Context | None = None,
     sent = dict.fromkeys(plan.pairs, 0)
     busy = dict.fromkeys(plan.pairs, 0)
     late_ns: list[int] = []
-    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu0 = process_cpu_s()
     start = time.monotonic_ns()
     for d in plan.deliveries:
         wait = (start + d.due_ns - time.monotonic_ns()) / 1e9
@@ -249,10 +224,10 @@ def feed(plan: FeedPlan, server: str, *, context: zmq.Context | None = None,
             continue
         sent[d.pair] += 1
     seconds = (time.monotonic_ns() - start) / 1e9
-    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu1 = process_cpu_s()
     for s in socks.values():
         s.close(linger=0)
-    cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
+    cpu = cpu1 - cpu0
     late = np.asarray(late_ns, float) / 1e6
     return {"sent": sent, "dropped_busy": busy, "seconds": seconds, "cpu_s": cpu,
             "cpu_pct_of_core": 100.0 * cpu / max(seconds, 1e-9),

@@ -1,8 +1,8 @@
-"""Benchmark records: what every ``relief bench`` writes and how it times.
+"""Benchmark records: what every ``relief bench`` writes.
 
 Every benchmark writes one JSON object ``{commit, machine, versions, results: [flat records]}``
 (DESIGN.md "Bench JSON"), prints a readable table and optionally a plot. The helpers here
-give each benchmark the same header, timing discipline (warm-up, median of runs) and table.
+give each benchmark the same header and table.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import os
 import platform
 import subprocess
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -84,19 +84,6 @@ def _jsonable(value: Any) -> Any:
     except ImportError:  # pragma: no cover
         pass
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
-
-
-def time_call(fn: Callable[[], Any], *, repeats: int = 5, warmup: int = 1) -> tuple[float, float]:
-    """Median and spread (max - min) in ms of ``fn()`` after ``warmup`` untimed calls."""
-    for _ in range(warmup):
-        fn()
-    samples = []
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        fn()
-        samples.append((time.perf_counter() - t0) * 1e3)
-    samples.sort()
-    return samples[len(samples) // 2], samples[-1] - samples[0]
 
 
 def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:

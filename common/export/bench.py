@@ -11,7 +11,6 @@ beside it.
 
 from __future__ import annotations
 
-import resource
 import tempfile
 import time
 from collections.abc import Sequence
@@ -20,6 +19,7 @@ from typing import Any
 
 from common.bench import bench_parser, format_table, write_report
 from common.bench.takes import record_pairs
+from common.bench.timing import process_cpu_s
 from common.cliargs import parse_size
 from common.errors import ReliefError
 from common.export import FORMATS, export_take
@@ -42,17 +42,11 @@ def record_take(scene_path: Path, frames: int, size: tuple[int, int], cache: Pat
                         depth="gt", size=size)
 
 
-def _cpu_s() -> float:
-    own = resource.getrusage(resource.RUSAGE_SELF)
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
-
-
 def bench_format(take: Take, fmt: str, out: Path) -> dict[str, Any]:
     export_take(take, fmt, out / f"warm-{fmt}", stop=2, progress=False)
-    cpu0 = _cpu_s()
+    cpu0 = process_cpu_s(children=True)
     res = export_take(take, fmt, out / fmt, progress=False)
-    cpu = _cpu_s() - cpu0
+    cpu = process_cpu_s(children=True) - cpu0
     points = 0
     if fmt == "ply":
         import json

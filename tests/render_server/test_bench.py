@@ -1,6 +1,6 @@
-"""``relief bench render`` pieces: the object region, the quality metric over it, the faces
-it renders (ground truth and the client's real path), and the quality a known-good render
-of the walker must keep."""
+"""``relief bench render`` pieces: a phantom scored over the object region, the faces it
+renders (ground truth and the client's real path), and the quality a known-good render of
+the walker must keep (the region and the metric themselves: tests/common/test_bench_quality.py)."""
 
 from __future__ import annotations
 
@@ -13,18 +13,17 @@ import numpy as np
 import pytest
 from guard_figures import GUARDS, true_relief_quality
 
-from common.errors import ConfigError, ReliefError
+from common.bench.quality import object_region, view_quality
+from common.errors import ReliefError
 from common.scene import SceneConfig, load_scene
 from common.synthetic.groundtruth import walker_for
 from render_server.bench import (
     SCENES,
     estimated_faces,
     ground_truth_faces,
-    object_region,
     quality_instant,
     record_estimated,
     truth_view,
-    view_quality,
 )
 from render_server.render import ReliefRenderer, offscreen_target
 
@@ -32,43 +31,6 @@ from render_server.render import ReliefRenderer, offscreen_target
 @lru_cache(maxsize=1)
 def _scene() -> SceneConfig:
     return load_scene(SCENES / "four_pairs.toml")
-
-
-def test_view_quality_is_over_the_region_and_its_rectangle() -> None:
-    rng = np.random.default_rng(1)
-    gt = rng.integers(0, 256, (64, 80, 3), dtype=np.uint8)
-    region = np.zeros((64, 80), bool)
-    region[20:40, 30:50] = True
-    q = view_quality(gt, gt, region)
-    assert (q.psnr_db, q.psnr_bbox_db, q.region_px) == (99.0, 99.0, 400)
-    assert q.ssim == pytest.approx(1.0)
-    noisy = np.clip(gt.astype(int) + rng.normal(0, 8, gt.shape), 0, 255).astype(np.uint8)
-    q = view_quality(noisy, gt, region)
-    assert 28.0 < q.psnr_db < 31.5          # sigma 8 noise: 20 log10(255 / 8) = 30.1 dB
-    assert 0.9 < q.ssim < 0.999
-    # errors outside the region: none in the object figure; in the rectangle's, those
-    # within 8 px of the region
-    off = gt.copy()
-    off[:5, :5] = 0                          # far away: neither
-    off[15:18, 30:50] = 0                    # in the rectangle's margin, outside the region
-    q = view_quality(off, gt, region)
-    assert q.psnr_db == 99.0 and q.ssim > 0.9
-    assert q.psnr_bbox_db < 30.0
-    assert np.isnan(view_quality(gt, gt, np.zeros((64, 80), bool)).psnr_db)
-    with pytest.raises(ConfigError, match="same size"):
-        view_quality(gt, gt, region[:10])
-
-
-def test_object_region_is_the_union_of_silhouette_and_coverage() -> None:
-    sil = np.zeros((6, 8), bool)
-    sil[1:4, 1:4] = True
-    depth = np.full((6, 8), np.inf)
-    depth[2:5, 2:6] = 3.0
-    region = object_region(sil, depth)
-    assert np.array_equal(region, sil | np.isfinite(depth))
-    assert region.sum() == 9 + 12 - 4
-    with pytest.raises(ConfigError, match="rendered depth"):
-        object_region(sil, depth[:3])
 
 
 @pytest.mark.gl

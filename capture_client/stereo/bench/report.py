@@ -16,6 +16,7 @@ import numpy as np
 from capture_client.stereo.bench.datasets import ALL_GROUPS, F32, Frame
 from capture_client.stereo.bench.methods import Method, Prepared, product_postprocessor
 from capture_client.stereo.bench.scoring import Score
+from common.bench.plots import pyplot, save_figure
 
 
 # ---------------------------------------------------------------------------- runner
@@ -190,9 +191,7 @@ def targets(records: Sequence[dict[str, Any]], preset: str) -> list[dict[str, An
 
 def plot(records: Sequence[dict[str, Any]], path: str | Path) -> None:
     """Speed (ms, log) against bad-2 per dataset group, one marker per row."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     groups = [g for g in ALL_GROUPS if any(group_of(r["dataset"]) == g and r["bad2"] is not None
                                        for r in records)]
@@ -220,6 +219,4 @@ def plot(records: Sequence[dict[str, Any]], path: str | Path) -> None:
         ax.set_title(f"{g} ({len({r['dataset'] for r in rs})} datasets)")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
