@@ -170,6 +170,14 @@ def _wait_log(group: ProcessGroup, line: str, timeout_s: float = 60.0) -> None:
                        f"{group.tail('server')}")
 
 
+def _check_exits(run: str, group: ProcessGroup, codes: dict[str, int],
+                 names: Sequence[str]) -> None:
+    """Fail ``run`` with the tails of the logs of ``names`` unless each of them exited 0."""
+    if any(codes.get(name) != 0 for name in names):
+        raise RuntimeError(f"{run} failed {codes}:\n"
+                           + "\n".join(group.tail(name) for name in names))
+
+
 def _start_probe(group: ProcessGroup, work: Path, name: str, seconds: float) -> Path:
     out = work / f"host_jitter_{name}.json"
     out.unlink(missing_ok=True)
@@ -258,10 +266,7 @@ def run_replay(work: Path, *, pairs: int, fps: float, size: tuple[int, int], net
             break
     time.sleep(1.0)   # drain: what is in flight is displayed before the server stops
     injected = _end_injection(inj)
-    codes = group.stop()
-    if codes.get("server") != 0 or codes.get("replay") != 0:
-        raise RuntimeError(f"e2e replay failed {codes}:\n{group.tail('server')}\n"
-                           f"{group.tail('replay')}")
+    _check_exits("e2e replay", group, group.stop(), ("server", "replay"))
     stats = json.loads((out / "stats.json").read_text())
     rep = json.loads((work / "replay.json").read_text())
     sent = rep["frames_sent"]
@@ -320,9 +325,7 @@ def run_live(work: Path, *, size: tuple[int, int], fps: float, duration_s: float
     time.sleep(1.5)
     codes = group.stop()
     codes["client"] = client_rc if client_rc is not None else -1
-    if codes.get("server") != 0 or codes.get("client") != 0:
-        raise RuntimeError(f"e2e live run failed {codes}:\n{group.tail('server')}\n"
-                           f"{group.tail('client')}")
+    _check_exits("e2e live run", group, codes, ("server", "client"))
     stats = json.loads((out / "stats.json").read_text())
     client = json.loads(client_json.read_text()) if client_json.exists() else {}
     face = scene.pairs[0].face
@@ -547,10 +550,7 @@ def run_render_pc(work: Path, *, pairs: int, fps: float, size: tuple[int, int],
     time.sleep(1.0)   # drain: what arrived is displayed before the server stops
     cpu1, host1, t1 = pid_cpu_s(server.pid), host_busy_s(), time.monotonic()
     load1 = os.getloadavg()[0]
-    codes = group.stop()
-    if codes.get("server") != 0 or codes.get("feed") != 0:
-        raise RuntimeError(f"render PC run failed {codes}:\n{group.tail('server')}\n"
-                           f"{group.tail('feed')}")
+    _check_exits("render PC run", group, group.stop(), ("server", "feed"))
     stats = json.loads((out / "stats.json").read_text())
     fed = json.loads(feed_json.read_text())
     rec = render_pc_record(stats, fed, pairs=pairs, fps=fps, size=size, view=view, net=net,
