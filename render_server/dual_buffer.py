@@ -42,6 +42,7 @@ from types import MappingProxyType
 from typing import Any
 
 from common.errors import ConfigError
+from render_server.stats import PairStats
 
 log = logging.getLogger(__name__)
 
@@ -92,20 +93,6 @@ class FrameSet:
 
 
 @dataclass
-class PairStats:
-    received: int = 0
-    shown: int = 0
-    dropped_late: int = 0        # trigger index at or below the front's
-    dropped_duplicate: int = 0   # a second frame for an open trigger index
-    dropped_superseded: int = 0  # its set was overtaken by a newer complete set
-    dropped_before_start: int = 0  # arrived before every pair had delivered (start gate)
-    dropped_skipped: int = 0     # in a front the renderer skipped (catch-up, backlog)
-    stale_swaps: int = 0         # swaps where this pair kept an older frame
-    live: bool = True
-    missed_in_row: int = 0
-
-
-@dataclass
 class DualBufferStats:
     swaps: int = 0
     deadline_swaps: int = 0
@@ -123,8 +110,7 @@ class DualBufferStats:
                 "gate_missing": list(self.gate_missing),
                 "gate_first_index": self.gate_first_index, "handed_out": self.handed_out,
                 "handed_out_complete": self.handed_out_complete,
-                "pairs": {k: {n: getattr(v, n) for n in v.__dataclass_fields__}
-                          for k, v in self.pairs.items()}}
+                "pairs": {k: v.counts() for k, v in self.pairs.items()}}
 
 
 class DualBuffer:
@@ -178,6 +164,8 @@ class DualBuffer:
         self.catch_up_ns = int(catch_up_s * 1e9)
         self._waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future[FrameSet], int]] = []
         self.stats = DualBufferStats(pairs={p: PairStats() for p in self.pairs})
+        self._live = dict.fromkeys(self.pairs, True)     # waited for (see dead_after_misses)
+        self._missed = dict.fromkeys(self.pairs, 0)      # deadline swaps missed in a row
         if start_timeout_s <= 0:
             raise ConfigError(f"the start timeout must be positive, got {start_timeout_s} s")
         self._gate_open = not start_gate
@@ -207,9 +195,9 @@ class DualBuffer:
                 raise ConfigError(f"frame for unknown pair '{pair}' (the buffer has "
                                   f"{', '.join(self.pairs)})")
             st.received += 1
-            if not st.live:
-                st.live = True
-                st.missed_in_row = 0
+            if not self._live[pair]:
+                self._live[pair] = True
+                self._missed[pair] = 0
             front_index = self._front.trigger_index if self._front is not None else None
             if front_index is not None and trigger_index <= front_index:
                 st.dropped_late += 1
@@ -257,6 +245,13 @@ class DualBuffer:
             if self._gate_open:
                 return ()
             return tuple(p for p in self.pairs if p not in self._arrived)
+
+    @property
+    def live_pairs(self) -> tuple[str, ...]:
+        """Pairs the buffer waits for: not one that missed ``dead_after_misses`` deadline
+        swaps in a row or that the start gate opened without, until it delivers again."""
+        with self._lock:
+            return tuple(self._live_pairs())
 
     @property
     def started(self) -> bool:
@@ -366,10 +361,10 @@ class DualBuffer:
             log.warning("start: no frame of pair(s) %s within %.0f s; showing the others",
                         ", ".join(missing), self.start_timeout_ns / 1e9)
             for p in missing:   # not waited for until they deliver
-                self.stats.pairs[p].live = False
+                self._live[p] = False
         for index in sorted(k for k in self._open if k < first):
             for p in self._open.pop(index):
-                self.stats.pairs[p].dropped_before_start += 1
+                self.stats.pairs[p].before_start += 1
                 self._dropped(p, "before_start")
             self._opened_ns.pop(index, None)
         for index in [k for k in self._expected if k < first]:
@@ -397,7 +392,7 @@ class DualBuffer:
         late must not make the others pile up decoded frames)."""
         for older in [k for k in self._open if k < index and pair in self._open[k]]:
             del self._open[older][pair]
-            self.stats.pairs[pair].dropped_before_start += 1
+            self.stats.pairs[pair].before_start += 1
             self._dropped(pair, "before_start")
             if not self._open[older]:
                 del self._open[older]
@@ -411,11 +406,18 @@ class DualBuffer:
             unread = self._unread[p]
             while unread and unread[0] <= pf.trigger_index:
                 if unread.popleft() != pf.trigger_index:
-                    self.stats.pairs[p].dropped_skipped += 1
-                    self._dropped(p, "skipped")
+                    self._skipped(p)
+
+    def _skipped(self, pair: str) -> None:
+        """A fresh frame of a front that never reaches the renderer: not displayed after
+        all (it was counted so when it went into its front)."""
+        st = self.stats.pairs[pair]
+        st.displayed -= 1
+        st.dropped_skipped += 1
+        self._dropped(pair, "skipped")
 
     def _live_pairs(self) -> list[str]:
-        return [p for p in self.pairs if self.stats.pairs[p].live]
+        return [p for p in self.pairs if self._live[p]]
 
     def _unexpect(self, pair: str, trigger_index: int) -> None:
         pending = self._expected.get(trigger_index)
@@ -450,18 +452,17 @@ class DualBuffer:
             st = self.stats.pairs[p]
             if p in frames:
                 self._shown[p] = frames[p]
-                st.shown += 1
-                st.missed_in_row = 0
+                st.displayed += 1
+                self._missed[p] = 0
                 unread = self._unread[p]
                 if len(unread) >= self.UNREAD_LIMIT:   # nobody reads: do not grow forever
                     unread.popleft()
-                    st.dropped_skipped += 1
-                    self._dropped(p, "skipped")
+                    self._skipped(p)
                 unread.append(index)
-            elif st.live:
-                st.missed_in_row += 1
-                if by_deadline and st.missed_in_row >= self.dead_after_misses:
-                    st.live = False
+            elif self._live[p]:
+                self._missed[p] += 1
+                if by_deadline and self._missed[p] >= self.dead_after_misses:
+                    self._live[p] = False
                 if p in self._shown:
                     stale.add(p)
                     st.stale_swaps += 1

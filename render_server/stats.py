@@ -58,18 +58,36 @@ STAGES = {
 }
 
 
+#: what happened to a pair's frames, the same word wherever they are counted (PairStats)
+FRAME_COUNTS = ("received", "displayed", "before_start", "dropped_late", "dropped_duplicate",
+                "dropped_superseded", "dropped_skipped", "stale_swaps")
+
+
 @dataclass
 class PairStats:
-    """Counters of one camera pair as the server saw it."""
+    """Counters of one camera pair, with one word for each thing wherever they are kept:
+    :class:`ServerStats` (what the server received and what reached the screen, with the
+    timings) and the dual buffer (what it took in and where each frame went).
+
+    ``received`` frames that arrived (the server: every message; the buffer: every decoded
+    frame put into it); ``displayed`` frames that reached the screen (the buffer: went into
+    a front that was not skipped, so the last fronts at a stop count too); ``before_start``
+    frames that came before the start gate opened (not a loss); ``dropped_late`` (at or
+    below the front's trigger index; the server counts a duplicate here too),
+    ``dropped_duplicate`` (a second frame for an open index: the buffer's alone),
+    ``dropped_superseded`` (its set overtaken by a newer complete one), ``dropped_skipped``
+    (in a front the renderer skipped to catch up); ``stale_swaps`` swaps where the pair kept
+    an older frame. The rest only the server fills."""
 
     received: int = 0
-    decoded: int = 0
     displayed: int = 0
+    before_start: int = 0
     dropped_late: int = 0
+    dropped_duplicate: int = 0
     dropped_superseded: int = 0
     dropped_skipped: int = 0
-    before_start: int = 0
     stale_swaps: int = 0
+    decoded: int = 0
     bytes: int = 0
     last_trigger: int | None = None
     last_displayed_trigger: int | None = None
@@ -84,6 +102,10 @@ class PairStats:
     timeline: deque[tuple[float, float, int]] = field(default_factory=lambda: deque(maxlen=20000))
     latency_timeline: deque[tuple[float, float]] = field(
         default_factory=lambda: deque(maxlen=20000))
+
+    def counts(self) -> dict[str, int]:
+        """The frame counters (``FRAME_COUNTS``) by name."""
+        return {name: int(getattr(self, name)) for name in FRAME_COUNTS}
 
     def fps(self) -> float:
         if self.first_receive_ns is None or self.last_receive_ns is None or self.received < 2:

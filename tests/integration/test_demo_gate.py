@@ -59,8 +59,8 @@ def test_demo_saves_and_counts_only_from_the_start_gate(tmp_path: Path) -> None:
     for face, p in server["pairs"].items():
         buffered = server["dual_buffer"]["pairs"][face]
         assert p["dropped_other"] == 0, (face, p)
-        assert p["displayed"] == buffered["shown"], (face, p, buffered)
-        assert p["before_start"] == buffered["dropped_before_start"], (face, p, buffered)
+        assert p["displayed"] == buffered["displayed"], (face, p, buffered)
+        assert p["before_start"] == buffered["before_start"], (face, p, buffered)
         assert p["displayed"] + p["stale_swaps"] == sets, (face, p, sets)
         assert p["received"] >= buffered["received"] >= p["before_start"] + p["displayed"]
         sent = json.loads((out / "clients" / f"{face}.json").read_text())["frames_sent"]

@@ -98,11 +98,11 @@ def run_soak(out: Path, *, duration_s: float, size: tuple[int, int], fps: float 
     per_pair = {name: {k: p[k] for k in ("received", "displayed", "dropped_late",
                                          "dropped_superseded", "stale_swaps")}
                 for name, p in stats["pairs"].items()}
-    # frames the dual buffer took in and has neither shown nor dropped (for any reason it
+    # frames the dual buffer took in and has neither displayed nor dropped (for any reason it
     # counts, the start gate's included): its queue at the end
     buf = stats.get("dual_buffer", {}).get("pairs", {})
-    backlog = {name: b["received"] - b["shown"] - sum(v for k, v in b.items()
-                                                      if k.startswith("dropped_"))
+    backlog = {name: b["received"] - b["displayed"] - b["before_start"]
+               - sum(v for k, v in b.items() if k.startswith("dropped_"))
                for name, b in buf.items()}
     flat_rss = rss_growth is not None and rss_growth <= rss_slack_mib
     flat_latency = lat_first is not None and lat_last is not None and \

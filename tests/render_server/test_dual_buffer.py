@@ -79,7 +79,7 @@ def test_dead_pair_stops_being_waited_for_and_revives() -> None:
         buf.put("front", k, k, 0)
         clock.now += 20_000_000
         buf.front()
-    assert not buf.stats.pairs["right"].live
+    assert buf.live_pairs == ("front",)
     before = buf.stats.deadline_swaps
     buf.put("front", 10, 10, 0)        # no wait: right is not live
     fs = buf.front()
@@ -87,7 +87,7 @@ def test_dead_pair_stops_being_waited_for_and_revives() -> None:
     assert buf.stats.deadline_swaps == before
     assert fs.missing == frozenset()  # not live -> not missing
     buf.put("right", 11, "r", 0)       # revives
-    assert buf.stats.pairs["right"].live
+    assert buf.live_pairs == ("front", "right")
     assert buf.front().trigger_index == 10  # type: ignore[union-attr]
 
 
@@ -161,10 +161,13 @@ def test_stress_concurrent_writers_never_expose_a_mixed_set(deadline_s: float) -
     s = buf.stats
     if deadline_s > 1:
         assert s.deadline_swaps == 0 and s.swaps == n_frames
-        assert all(p.shown == n_frames for p in s.pairs.values())
+        # nobody hands fronts out (front() only peeks): beyond UNREAD_LIMIT they count skipped
+        assert all(p.displayed + p.dropped_skipped == n_frames for p in s.pairs.values())
+        assert all(p.displayed == DualBuffer.UNREAD_LIMIT for p in s.pairs.values())
     else:
         received = sum(p.received for p in s.pairs.values())
-        accounted = sum(p.shown + p.dropped_late + p.dropped_duplicate + p.dropped_superseded
+        accounted = sum(p.displayed + p.dropped_skipped + p.dropped_late + p.dropped_duplicate
+                        + p.dropped_superseded
                         for p in s.pairs.values())
         open_frames = sum(len(v) for v in buf._open.values())
         assert received == accounted + open_frames
@@ -315,7 +318,7 @@ def test_no_front_before_every_pair_delivered_even_past_deadlines() -> None:
     assert fs is not None and fs.complete and fs.sequence == 0 and fs.trigger_index == 6
     assert {p: f.payload for p, f in fs.frames.items()} == {"front": "f6", "right": "r6",
                                                             "back": "b6"}
-    assert buf.stats.pairs["front"].dropped_before_start == 5
+    assert buf.stats.pairs["front"].before_start == 5
     assert buf.stats.gate_missing == ()
 
 
@@ -372,7 +375,7 @@ def test_gate_opens_without_a_pair_that_never_comes() -> None:
     buf.put("front", 2, "f2", 0)   # the timeout opened the gate: front alone is live
     fs = buf.front()
     assert fs is not None and fs.trigger_index == 2 and set(fs.frames) == {"front"}
-    assert not buf.stats.pairs["right"].live
+    assert buf.live_pairs == ("front",)
     assert buf.stats.gate_missing == ("right",)
     assert drops == [("front", "before_start")]
 
@@ -401,3 +404,8 @@ def test_every_frame_not_handed_on_is_reported_once_with_its_reason() -> None:
     assert buf.wait_next(fs.sequence, timeout_s=0).trigger_index == 5  # type: ignore[union-attr]
     assert drops == []
     assert buf.stats.pairs["front"].dropped_skipped == 2
+    # the renderer got sets 4 and 5: those frames are displayed, the skipped ones are not
+    assert [buf.stats.pairs[p].displayed for p in PAIRS[:2]] == [2, 2]
+    assert buf.stats.as_dict()["pairs"]["right"] == {
+        "received": 6, "displayed": 2, "before_start": 0, "dropped_late": 2,
+        "dropped_duplicate": 0, "dropped_superseded": 0, "dropped_skipped": 2, "stale_swaps": 0}
