@@ -26,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-import subprocess
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -41,8 +40,8 @@ from capture_client.sources import SourceUri
 from capture_client.sources.synthetic_board import board_walk
 from common.bench import bench_parser, format_table, write_report
 from common.bench.quality import object_region, view_quality
+from common.bench.takes import run_relief
 from common.camera import PinholeCamera
-from common.errors import ReliefError
 from common.geometry import StereoRig, load_calibration, simple_rig_cameras
 from common.scene import SceneConfig, load_scene
 from common.synthetic.groundtruth import walker_for
@@ -138,14 +137,12 @@ def rigs_for(scene: SceneConfig, calibration: str, calib_dir: Path | None,
 
 def calibrate(scene_path: Path, out_dir: Path, views: int, origin_frames: int = 8
               ) -> dict[str, Any]:
-    """``relief calibrate studio`` as a process; its report."""
-    args = [sys.executable, "-m", "common.app.cli", "calibrate", "studio", "--scene",
-            str(scene_path), "--out-dir", str(out_dir), "--views", str(views),
-            "--origin-frames", str(origin_frames)]
-    done = subprocess.run(args, capture_output=True, text=True, check=False, timeout=1800)
-    if done.returncode != 0:
-        raise ReliefError(f"relief calibrate studio failed ({done.returncode}): "
-                          f"{done.stderr.strip()[-800:]}")
+    """``relief calibrate studio`` as a process (its log beside ``out_dir``); its report."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    run_relief(["calibrate", "studio", "--scene", str(scene_path), "--out-dir", str(out_dir),
+                "--views", str(views), "--origin-frames", str(origin_frames)],
+               out_dir.parent / "calibrate.log", timeout_s=1800,
+               what="relief calibrate studio")
     return dict(json.loads((out_dir / "report.json").read_text()))
 
 

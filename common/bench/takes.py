@@ -7,7 +7,9 @@ relief (``depth="gt"``), one process per pair and one pair after another, as eac
 pair has its own PC. The recordings are read back with ``common.protocol.tracks``. A folder
 of recordings is kept between runs while its key is unchanged (the scene's geometry and
 rate, the record arguments and the git commit), so a rerun of the same code reuses it; the
-output of each process is kept in ``logs/<pair>.log`` beside the recordings.
+output of each process is kept in ``logs/<pair>.log`` beside the recordings. Any other
+``relief`` command a bench needs as a process (``relief calibrate studio``) goes through
+:func:`run_relief` alike.
 """
 
 from __future__ import annotations
@@ -22,6 +24,23 @@ from tqdm import tqdm
 from common.bench.records import git_commit
 from common.errors import ReliefError
 from common.scene import load_scene
+
+
+def run_relief(args: Sequence[str], log_path: Path, *, timeout_s: float, what: str) -> None:
+    """``relief ARGS`` as a process of this interpreter, its output (stdout and stderr) in
+    ``log_path``; raises :class:`ReliefError` naming ``what`` and the log, with the log's
+    tail, when it exits non-zero or runs past ``timeout_s``."""
+    command = [sys.executable, "-m", "common.app.cli", *args]
+    with open(log_path, "wb") as log:
+        try:
+            rc = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, check=False,
+                                timeout=timeout_s).returncode
+        except subprocess.TimeoutExpired:
+            rc = None
+    if rc != 0:
+        status = f"exit {rc}" if rc is not None else f"still running after {timeout_s:g} s"
+        tail = log_path.read_text(errors="replace").strip()[-1500:]
+        raise ReliefError(f"{what} failed ({status}); its log is {log_path}:\n{tail}")
 
 
 def record_args(*, frames: int, depth: str, size: tuple[int, int] | None = None,
@@ -70,19 +89,8 @@ def record_pairs(scene_path: Path, faces: Sequence[str], folder: Path, *, frames
     for face, path in tqdm(list(zip(faces, paths, strict=True)), desc=f"record ({depth})",
                            unit="pair", disable=not progress):
         path.unlink(missing_ok=True)
-        log_path = logs / f"{face}.log"
-        command = [sys.executable, "-m", "common.app.cli", "record", "--scene", str(scene_path),
-                   "--pair", face, "--out", str(path), *args, *cache]
-        with open(log_path, "wb") as log:
-            try:
-                rc = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, check=False,
-                                    timeout=timeout).returncode
-            except subprocess.TimeoutExpired:
-                rc = None
-        if rc != 0:
-            what = f"exit {rc}" if rc is not None else f"still running after {timeout:g} s"
-            tail = log_path.read_text(errors="replace").strip()[-1500:]
-            raise ReliefError(f"relief record for pair '{face}' failed ({what}); its log is "
-                              f"{log_path}:\n{tail}")
+        run_relief(["record", "--scene", str(scene_path), "--pair", face, "--out", str(path),
+                    *args, *cache], logs / f"{face}.log", timeout_s=timeout,
+                   what=f"relief record for pair '{face}'")
     stamp.write_text(key)
     return paths
