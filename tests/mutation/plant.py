@@ -147,7 +147,7 @@ MUTANTS: tuple[Mutant, ...] = (
            "spike = valid & ((c > hi + t) | ((lo >= 0) & (c < lo - t)))",
            "spike = valid & (c > hi + t)"),
     Mutant("S8", "stereo", _POST, "depth kept outside the silhouette",
-           "        out[~_as_mask(silhouette, out.shape)] = np.nan  # type: ignore[operator]\n",
+           "        out[~as_silhouette(silhouette, out.shape)] = np.nan  # type: ignore[operator]\n",
            "        pass\n"),
     # ---- loss counting: every loss counted at its place, drops their sum
     Mutant("L1", "losses", _LOSS, "losses summed over several parts keep only the last",
@@ -178,11 +178,11 @@ MUTANTS: tuple[Mutant, ...] = (
            "math.cos(math.radians(cfg.fade_full_deg))",
            "math.cos(math.radians(cfg.fade_zero_deg - 1.0))"),
     # ---- relief height: disparity to the face's height, as the client streams it
-    Mutant("H1", "relief", "capture_client/pipeline.py",
+    Mutant("H1", "relief", "capture_client/relief.py",
            "relief heights half a pixel of disparity off (principal points)",
            "self.offset = np.float32(rig.disparity_offset_px)",
            "self.offset = np.float32(rig.disparity_offset_px + 0.5)"),
-    Mutant("H2", "relief", "capture_client/pipeline.py", "relief heights over half the box depth",
+    Mutant("H2", "relief", "capture_client/relief.py", "relief heights over half the box depth",
            "self.beta = cam.focal_px * rig.baseline_m / (2 * e)",
            "self.beta = cam.focal_px * rig.baseline_m / e"),
 )
