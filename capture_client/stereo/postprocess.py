@@ -1,13 +1,13 @@
-"""Disparity error removal, silhouette-bounded smoothing, cropping and relief conversion.
+"""Disparity error removal, silhouette-bounded smoothing and cropping.
 
-Stage 6 of the client pipeline (thesis 4.4.5-4.4.7), between the matcher and the encoder.
+Stage 5 of the client chain (thesis 4.4.5-4.4.7), between the matcher and the relief mapping
+(``capture_client.relief``).
 Each step is a small pure function on a float32 disparity map (NaN = invalid) and can be
 switched off in :class:`PostprocessConfig`; :class:`DisparityPostprocessor` runs the enabled
 steps in order and times each one: crop to the silhouette, remove specks (small connected
 islands of similar disparity), remove spikes (pixels far from their neighbourhood median,
 typical at occlusion edges), fill holes inside the silhouette from valid neighbours, and an
-edge-preserving smoothing that never mixes in pixels outside the silhouette. Disparity ->
-depth -> relief height goes through the rig geometry (common.geometry.StereoRig).
+edge-preserving smoothing that never mixes in pixels outside the silhouette.
 """
 
 from __future__ import annotations

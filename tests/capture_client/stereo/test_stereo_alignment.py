@@ -9,11 +9,11 @@ import logging
 
 import numpy as np
 import pytest
+from testpairs import plane_pair, walker_pair
 
 from capture_client.stereo import FilterBankMatcher, make_config
 from capture_client.stereo.alignment import estimate_row_offset, shift_rows
 from capture_client.stereo.inputs import to_grey
-from capture_client.stereo.testpairs import plane_pair, walker_pair
 
 
 def _down(img: np.ndarray, rows: int) -> np.ndarray:

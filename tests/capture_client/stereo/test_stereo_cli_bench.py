@@ -10,10 +10,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from testpairs import plane_pair, walker_pair
 
 from capture_client.stereo import DEFAULT_PRESET, PRESETS, bench
 from capture_client.stereo.cli import main as depth_main
-from capture_client.stereo.testpairs import plane_pair, walker_pair
 from common.errors import ConfigError
 
 

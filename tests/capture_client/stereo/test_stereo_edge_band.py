@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from testpairs import walker_pair
 
 from capture_client.stereo import FilterBankMatcher
 from capture_client.stereo.matcher import make_config
-from capture_client.stereo.testpairs import walker_pair
 
 
 def _pair():  # type: ignore[no-untyped-def]

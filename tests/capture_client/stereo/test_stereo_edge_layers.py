@@ -10,10 +10,10 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from testpairs import texture
 
 from capture_client.stereo import FilterBankMatcher, make_config
 from capture_client.stereo.edge_layers import decide_edge_layers
-from capture_client.stereo.testpairs import texture
 
 FG, BG = 24, 6            # disparities of the foreground block and the background
 ROWS, COLS = (40, 120), (90, 170)

@@ -12,11 +12,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from testpairs import plane_pair
 
 from capture_client.stereo.filterbank import FilterBankConfig, gaussian_derivative_1d
 from capture_client.stereo.matcher import FilterBankMatcher, MatcherConfig, make_config
 from capture_client.stereo.postprocess import DisparityPostprocessor, PostprocessConfig
-from capture_client.stereo.testpairs import plane_pair
 from common.app import cli
 from common.errors import ConfigError, ReliefError, StereoInputError
 

@@ -7,10 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from guard_figures import GUARDS, hard_case_bad2, hard_case_sample
+from testpairs import plane_pair, walker_pair
 
 from capture_client.stereo import FilterBankMatcher, match
 from capture_client.stereo.postprocess import DisparityPostprocessor, postprocess
-from capture_client.stereo.testpairs import plane_pair, walker_pair
 from common.synthetic import HARD_CASES
 
 

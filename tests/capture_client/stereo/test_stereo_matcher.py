@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from guard_figures import GUARDS, walker720_bad2
+from testpairs import plane_pair, walker_pair
 
 from capture_client.stereo import PRESETS, FilterBankMatcher, make_config, match
-from capture_client.stereo.testpairs import plane_pair, walker_pair
 
 
 @pytest.mark.parametrize("shift", [3.25, -4.5, 0.5, 7.75, 12.1])

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from testpairs import plane_pair
 
 from capture_client.stereo import FilterBankMatcher, make_config
 from capture_client.stereo.pyramid import dense_wta, reduce_features
-from capture_client.stereo.testpairs import plane_pair
 
 
 @pytest.fixture(scope="module")

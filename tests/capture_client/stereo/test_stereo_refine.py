@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from testpairs import plane_pair, walker_pair
 
 from capture_client.stereo import FilterBankMatcher, make_config, match
 from capture_client.stereo.inputs import to_grey
 from capture_client.stereo.refine import RefineParams, refine_disparity
-from capture_client.stereo.testpairs import plane_pair, walker_pair
 from common.errors import StereoInputError
 
 

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from testpairs import plane_pair, texture
 
 from capture_client.stereo import FilterBankMatcher, match
 from capture_client.stereo.sgm import COST_CAP, P2_CAP
-from capture_client.stereo.testpairs import plane_pair, texture
 
 
 def _bad2(d: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
@@ -208,7 +208,7 @@ def test_the_aggregation_is_the_same_upside_down(size: tuple[int, int], time_s: 
     sweep (the four paths from above alone, or twice) breaks that symmetry."""
     # planted, a lost sweep moved 14-18 % of these pixels by more than half a pixel, and the
     # walker guard's bad-2 only from 4.93 to 5.49 % (inside its 15 % margin)
-    from capture_client.stereo.testpairs import walker_pair
+    from testpairs import walker_pair
 
     p = walker_pair(*size, time_s, seed=seed)
 

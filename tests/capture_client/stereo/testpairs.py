@@ -1,4 +1,4 @@
-"""Small exact stereo pairs for the stereo tests and benchmark, independent of the scene renderer.
+"""Small exact stereo pairs for the stereo tests, independent of the scene renderer.
 
 A textured surface seen by two rectified cameras is built row by row: left pixel x sees the
 surface coordinate s = x, the right camera sees s at x_r = s - d(s, y), so the right image is
