@@ -69,7 +69,7 @@ class PipelineConfig:
     matte: MatteConfig = field(default_factory=MatteConfig)
     #: a frame uses the row offset measured this many frames before it (row_alignment.py):
     #: the stream is the same for any number of workers
-    align_lag_frames: int = 2
+    align_lag_frames: int = 4
 
 
 @dataclass(frozen=True)

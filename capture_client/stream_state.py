@@ -25,7 +25,7 @@ class StreamState:
     is fitted on frame 0 (the other frames wait for it); an explicit key is used as it is.
     """
 
-    def __init__(self, matte: MatteConfig, align_lag_frames: int = 2) -> None:
+    def __init__(self, matte: MatteConfig, align_lag_frames: int = 4) -> None:
         self.alignment = RowAlignment(lag=align_lag_frames)
         self._key: tuple[int, int, int] | None = (
             None if matte.key == "auto" else (int(matte.key[0]), int(matte.key[1]),
