@@ -15,8 +15,7 @@ matcher; what a frame gets depends only on its place ``n`` in the stream:
 With ``lag = 1`` that is the rule of one matcher matching one frame after the other; a
 pipeline shares one object with ``lag = 4``, which gives the same stream for any number of
 workers; with two workers in flight the frame 4 before a frame is almost always done, so a
-frame hardly ever waits (lag 2 made every 8th frame wait and cost the live client about 4 %
-of its throughput). Thread-safe.
+frame hardly ever waits. Thread-safe.
 """
 
 from __future__ import annotations
