@@ -456,9 +456,6 @@ def board_from_args(args: argparse.Namespace) -> BoardSpec:
 
 def main(argv: Sequence[str]) -> int:
     argv = list(argv)
-    if argv and argv[0] == "studio":
-        from capture_client.calibration.studio import main as studio_main
-        return studio_main(argv[1:])
     parser = argparse.ArgumentParser(
         prog="relief calibrate",
         description="Stereo calibration of a camera pair from ChArUco / chessboard image pairs "

@@ -17,14 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PROJECT = ("common", "capture_client", "render_server")
 
 #: loops that are known and not yet broken, each with the edge that closes it
-KNOWN: dict[frozenset[str], str] = {
-    frozenset({"capture_client.calibrate", "capture_client.calibration.capture",
-               "capture_client.calibration.check", "capture_client.calibration.registration",
-               "capture_client.calibration.studio", "capture_client.calibration.views",
-               "capture_client.sources.synthetic_board"}):
-        "calibrate.main hands 'relief calibrate studio' to calibration.studio.main (a "
-        "function-local import); calibration.* import calibrate's board and calibration types",
-}
+KNOWN: dict[frozenset[str], str] = {}
 
 Edges = dict[str, dict[str, str]]   # module -> {module it imports: 'path:line'}
 

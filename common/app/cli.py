@@ -35,7 +35,7 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
                "record a pair's stream to a file (and, with --raw, its camera frames)"),
     "process": ("capture_client.offline", "main",
                 "process a raw take or a pair's files into a recording, every frame, any preset"),
-    "calibrate": ("capture_client.calibrate", "main",
+    "calibrate": ("capture_client.calibration.cli", "main",
                   "stereo calibration of a pair from ChArUco / chessboard captures; "
                   "'calibrate studio': every pair from its cameras, in one studio frame"),
     "depth": ("capture_client.stereo.cli", "main",
