@@ -206,12 +206,7 @@ class SyntheticSource(ThreadedFrameSource):
         stack = self.cycle.frames()[0 if self.side == "left" else 1]
         if self._trigger is not None:
             # triggered by the server's clock: both cameras of every pair fire on each tick
-            while True:
-                tick = self._trigger.wait_after(self._last_tick, timeout_s=0.5)
-                if tick is not None:
-                    break
-                if self._stop_event.is_set():
-                    raise SourceEnded(f"source '{self.name}' was stopped")
+            tick = self._trigger.next_tick(self._last_tick, self._stop_event, self.name)
             self._last_tick = tick.index
             self._index += 1
             image = np.ascontiguousarray(stack[tick.index % len(stack)])

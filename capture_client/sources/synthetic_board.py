@@ -151,12 +151,7 @@ class SyntheticBoardSource(ThreadedFrameSource):
     def read_frame(self) -> tuple[NDArray[np.uint8], int | None, int | None]:
         salt = 0 if self.side == "left" else 1
         if self._trigger is not None:
-            while True:
-                tick = self._trigger.wait_after(self._last_tick, timeout_s=0.5)
-                if tick is not None:
-                    break
-                if self._stop_event.is_set():
-                    raise SourceEnded(f"source '{self.name}' was stopped")
+            tick = self._trigger.next_tick(self._last_tick, self._stop_event, self.name)
             self._last_tick = tick.index
             if tick.index >= self.frames_total:
                 raise SourceEnded(f"source '{self.name}': the calibration walk is over")

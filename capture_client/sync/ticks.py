@@ -22,7 +22,7 @@ from typing import ClassVar
 
 import zmq
 
-from common.errors import WireError
+from common.errors import SourceEnded, WireError
 from common.protocol import wire
 
 # the package's logger: log lines keep the name they had before sync.py became a package
@@ -245,6 +245,17 @@ class TriggerTickListener:
         """The latest tick (None before the first)."""
         with self._lock:
             return self._latest
+
+    def next_tick(self, index: int, stop: threading.Event, source: str) -> Tick:
+        """The tick after ``index`` for a triggered camera's reader thread: waits as long as
+        it takes; a camera stopped meanwhile (``stop``) ends (SourceEnded, naming
+        ``source``)."""
+        while True:
+            tick = self.wait_after(index, timeout_s=0.5)
+            if tick is not None:
+                return tick
+            if stop.is_set():
+                raise SourceEnded(f"source '{source}' was stopped")
 
     def wait_after(self, index: int, timeout_s: float = 1.0) -> Tick | None:
         """The oldest kept tick with an index above ``index``; None on timeout or stop.
