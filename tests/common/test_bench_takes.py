@@ -7,8 +7,11 @@ from pathlib import Path
 
 import pytest
 
+from common.app.render_pc_feed import load_recording
 from common.bench.takes import record_args, record_pairs
 from common.errors import ReliefError
+from common.protocol import wire
+from common.protocol.recording import RecordingWriter
 from common.protocol.tracks import load_track
 
 SCENE = Path(__file__).resolve().parents[2] / "common" / "scenes" / "four_pairs.toml"
@@ -30,6 +33,15 @@ def test_a_take_is_kept_until_its_arguments_change(tmp_path: Path) -> None:
     record_pairs(SCENE, ["front"], tmp_path, frames=3, depth="gt", size=(96, 80),
                  progress=False)
     assert sorted(load_track(paths[0]).packets()) == [0, 1, 2]   # another take: recorded
+    # the render PC's feed reads the same take through the same reader: frames by trigger
+    # index with their capture -> send interval (0 for ground truth), the period, the hello
+    hello = wire.ClientHello("front", "c1", "cal", 96, 80, 25.0).serialize()
+    with RecordingWriter.append(paths[0]) as writer:
+        writer.write(hello)
+    fed = load_recording(paths[0])
+    assert (fed.pair, sorted(fed.frames), fed.hello, fed.period_ns) == \
+        ("front", [0, 1, 2], hello, load_track(paths[0]).period_ns)
+    assert {interval for _, interval in fed.frames.values()} == {0}
 
 
 def test_a_failed_record_names_the_pair_and_its_log(tmp_path: Path) -> None:
