@@ -206,9 +206,9 @@ class CaptureClient:
         lossless = left.can_wait and right.can_wait
         pairer = TriggerPairer(mode, int(self.scene.trigger.slop_ms * 1e6), ticks=ticks,
                                max_pending=64 if lossless else 8)
-        # frame-locked files pair exactly by index: there is no sync to settle, and a take
-        # loses none of its first frames to the gate
-        gate = None if mode == "index" else SyncGate(pairer, stable_pairs=3)
+        # files pair on their own media times (frame-locked ones by index): there is no live
+        # sync to settle, and a take loses none of its first frames to the gate
+        gate = None if mode == "index" or lossless else SyncGate(pairer, stable_pairs=3)
         # a camera that stalls or fails is restarted with backoff; while the server's ticks
         # are missing (software trigger) no frames is expected, not a stall. A file that
         # waits for the chain is not stalled (and restarting it would read it again)

@@ -184,3 +184,18 @@ def test_a_raw_take_recorded_live_is_processed_again_every_frame(tmp_path: Path)
     again_masks = [f.decode().mask for f in _frames(again)]
     assert len(again_masks) == pairs
     assert all(np.array_equal(a, b) for a, b in zip(live_masks, again_masks, strict=False))
+
+
+def test_files_without_frame_index_pair_whole_on_their_media_times(take: Path,
+                                                                   tmp_path: Path) -> None:
+    # two image sequences a user named without trigger=index, paired by nearest timestamps:
+    # both are read from one epoch at the same rate, so every frame finds its partner, and
+    # no sync gate holds the first ones back
+    free = tmp_path / "free.toml"
+    free.write_text(take.read_text().replace("?trigger=index&pace=0", "?pace=0")
+                    .replace('mode = "hardware"', 'mode = "free"'))
+    out = tmp_path / "free.relrec"
+    result = run_client(load_scene(free), "front", out, progress=False)
+    summary = OfflineSummary.from_result(result, out)
+    assert (summary.frames_in, summary.frames_out, summary.lost) == (FRAMES, FRAMES, 0)
+    assert summary.exit_status == 0
