@@ -95,9 +95,6 @@ class ServerServices:
         self.opts = opts
         self.buffer = buffer
         self.stats = stats
-        self.loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self.loop.run_forever, name="server-loop",
-                                        daemon=True)
         reduction = opts.decode_reduction or decode_reduction(
             opts.render_scale, (opts.width, opts.height),
             (scene.frames.width, scene.frames.height))
@@ -112,6 +109,11 @@ class ServerServices:
         self.clock = TriggerClock(scene.server.trigger_address, scene.frames.fps,
                                   file=str(scene.source_path) if scene.source_path else None) \
             if opts.trigger else None
+        # the loop last: a scene the receiver refuses (keys missing) leaves no loop open
+        # behind it for the interpreter to close at exit
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="server-loop",
+                                        daemon=True)
         self.started = threading.Event()
         self._stopped = False
 
@@ -164,6 +166,8 @@ class ServerServices:
         finally:
             self.loop.call_soon_threadsafe(self.loop.stop)
             self._thread.join(5)
+            if not self._thread.is_alive():
+                self.loop.close()
 
 
 class FaceCache:
