@@ -32,19 +32,11 @@ class StreamState:
                                               int(matte.key[2])))
         self._fit_failed = False
         self._cond = threading.Condition()
-        self._next_index = 0
 
     def next_index(self) -> int:
-        """The next place in the stream, for a caller that processes frames in order."""
-        with self._cond:
-            n = self._next_index
-            self._next_index += 1
-            return n
-
-    def claim(self, index: int) -> None:
-        """Frame ``index`` is taken (a runner numbers its frames itself)."""
-        with self._cond:
-            self._next_index = max(self._next_index, index + 1)
+        """The next place in the stream, for a caller that processes frames in order (the
+        row alignment keeps the count: every frame it is asked about counts)."""
+        return self.alignment.next_index()
 
     def matte_key(self, index: int, fit: Callable[[], tuple[int, int, int]]
                   ) -> tuple[int, int, int]:
