@@ -245,9 +245,9 @@ class CaptureClient:
             await self.capture.start()
             if self.opts.progress:
                 from tqdm import tqdm
-                total = min(n for n in (left.length, right.length, self.opts.frames, 1 << 62)
-                            if n is not None)
-                self._progress = tqdm(total=total if total < 1 << 62 else None,
+                known = [n for n in (left.length, right.length, self.opts.frames)
+                         if n is not None]
+                self._progress = tqdm(total=min(known) if known else None,
                                       desc=f"{self.pair.face} ({self.opts.preset})",
                                       unit="pair")
             stop_wait = asyncio.create_task(self._stop.wait())
