@@ -27,6 +27,7 @@ from pathlib import Path
 
 import pytest
 import zmq
+from reliability.faultlib import wait_for_log
 
 from common.app.keys import generate_keys
 from common.app.launch import ProcessGroup, free_port, write_run_scene
@@ -35,22 +36,6 @@ from common.protocol.recording import RECORD_HEADER, RecordingReader
 pytestmark = pytest.mark.slow
 
 SIZE = "96x80"
-
-
-def _wait_log(group: ProcessGroup, name: str, text: str, timeout_s: float) -> float:
-    """Seconds until ``text`` is in process ``name``'s log (AssertionError with its tail)."""
-    t0 = time.monotonic()
-    path = group.log_dir / f"{name}.log"
-    while time.monotonic() - t0 < timeout_s:
-        if path.exists() and text in path.read_text(errors="replace"):
-            return time.monotonic() - t0
-        if group.procs[name].poll() is not None:
-            if path.exists() and text in path.read_text(errors="replace"):
-                return time.monotonic() - t0
-            break
-        time.sleep(0.05)
-    raise AssertionError(f"'{text}' not in {name}'s log after {time.monotonic() - t0:.1f} s:\n"
-                         + group.tail(name, 30))
 
 
 def _log(group: ProcessGroup, name: str) -> str:
@@ -86,7 +71,7 @@ class Studio:
         self.group.start(name, "server", "--scene", str(self.scene), "--headless", "--out",
                          str(out), "--duration", "120", "--size", SIZE, "--no-video",
                          "--save-every", "1000000", "--display-fps", "25", *extra)
-        _wait_log(self.group, name, "server listening", 60)
+        wait_for_log(self.group, name, "server listening", 60)
 
     def client_args(self, scene: Path, *extra: str) -> list[str]:
         return ["client", "--scene", str(scene), "--pair", "front", "--synthetic-frames", "4",
@@ -221,13 +206,13 @@ def test_server_rewrites_stats_json_and_names_stale_back_and_absent_pairs(
     st.server(out, "--status-every", "0.5", "--absent-after", "2")
     st.group.start("replay", "replay", str(rec), "--server", f"tcp://127.0.0.1:{st.port}",
                    "--loop")
-    _wait_log(st.group, "server", "pair 'right' has not appeared 2 s after start: no hello "
+    wait_for_log(st.group, "server", "pair 'right' has not appeared 2 s after start: no hello "
                                   "and no frame", 30)
     replay = st.group.procs["replay"]
     replay.send_signal(signal.SIGSTOP)                   # the pair's sender freezes
-    stale_s = _wait_log(st.group, "server", "pair 'front' stale: no frame for", 30)
+    stale_s = wait_for_log(st.group, "server", "pair 'front' stale: no frame for", 30)
     replay.send_signal(signal.SIGCONT)
-    _wait_log(st.group, "server", "pair 'front' back after", 30)
+    wait_for_log(st.group, "server", "pair 'front' back after", 30)
     live = json.loads((out / "stats.json").read_text())
     assert live["running"] is True and live["pairs"]["front"]["received"] > 0
     assert live["pairs"]["right"]["received"] == 0
@@ -297,12 +282,12 @@ def test_absent_server_and_failing_recording_are_named_and_the_stream_goes_on(
     st.group.procs["client"] = client
     endpoint = f"tcp://127.0.0.1:{st.port}"
     # no server yet: the client says so, and the missing ticks are no camera fault
-    _wait_log(st.group, "client", f"server {endpoint} not reachable for", 30)
-    _wait_log(st.group, "client", "no trigger ticks from", 30)
+    wait_for_log(st.group, "client", f"server {endpoint} not reachable for", 30)
+    wait_for_log(st.group, "client", "no trigger ticks from", 30)
     out = tmp_path / "out"
     st.server(out, "--status-every", "0.5")
-    _wait_log(st.group, "client", f"connected to {endpoint} as 'front' (accepted)", 30)
-    _wait_log(st.group, "client", "recording stopped, live streaming goes on", 60)
+    wait_for_log(st.group, "client", f"connected to {endpoint} as 'front' (accepted)", 30)
+    wait_for_log(st.group, "client", "recording stopped, live streaming goes on", 60)
     recorded = int(re.findall(r"the (\d+) earlier records are kept", _log(st.group, "client"))[0])
     deadline = time.monotonic() + 30                    # the stream goes on after it
     while _received(out) < recorded + 15:
@@ -311,7 +296,7 @@ def test_absent_server_and_failing_recording_are_named_and_the_stream_goes_on(
     server = st.group.procs["server"]
     server.kill()                                       # kill -9 of the render server
     server.wait(10)
-    _wait_log(st.group, "client", f"lost the connection to {endpoint}", 30)
+    wait_for_log(st.group, "client", f"lost the connection to {endpoint}", 30)
     _count_log(st.group, "client", "no trigger ticks from", 2, 30)
     client.send_signal(signal.SIGTERM)
     assert client.wait(60) == 2, st.group.tail("client", 30)

@@ -75,8 +75,11 @@ def wait_for_log(group: ProcessGroup, name: str, text: str, timeout_s: float) ->
         if path.exists() and text in path.read_text(errors="replace"):
             return time.monotonic() - t0
         if group.procs[name].poll() is not None:
+            # it may have written the line just before it ended: one last look
+            if path.exists() and text in path.read_text(errors="replace"):
+                return time.monotonic() - t0
             break
-        time.sleep(0.1)
+        time.sleep(0.05)
     raise AssertionError(f"'{text}' not in {name}'s log after {time.monotonic() - t0:.1f} s:\n"
                          + group.tail(name, 40))
 
