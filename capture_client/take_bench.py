@@ -43,7 +43,7 @@ from capture_client.pipeline import PipelineConfig, ProcessedPair, make_runner
 from capture_client.stereo.bench.datasets import Frame
 from capture_client.stereo.bench.methods import cv2_method
 from capture_client.stereo.matcher import MatchResult
-from capture_client.stereo.row_alignment import AlignmentStep, RowAlignment
+from capture_client.stereo.row_alignment import AlignmentStep
 from common.bench import bench_parser, format_table, write_report
 from common.bench.plots import pyplot, save_figure
 from common.cliargs import parse_size
@@ -71,7 +71,6 @@ class SgbmInTheChain:
 
     def __init__(self) -> None:
         self._method = cv2_method("sgbm", use_roi=True)
-        self.alignment = RowAlignment()
 
     @property
     def row_shift_px(self) -> float:
