@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from capture_client.stereo.filterbank import FilterBankConfig
+from capture_client.stereo.interlace import INTERLACE_MODES
 from capture_client.stereo.refine import RefineParams
 from common.errors import StereoInputError
 
@@ -59,6 +60,10 @@ class MatcherConfig:
     ``sgm_reduced_band_px`` the radius of the band of disparities around the half-resolution
     estimate that is matched again semi-globally at full resolution before that
     (band_sgm.py; 0 = off), ``sgm_subpixel_window_px`` the window of the subpixel re-fit.
+    ``interlace`` ("auto", "on", "off"): whether a frame matched at half resolution is
+    interlaced (interlace.py: "auto" looks for the comb of two fields); an interlaced one is
+    matched there with ``sgm_interlaced_p1`` / ``sgm_interlaced_p2`` instead of
+    ``sgm_reduced_p1`` / ``sgm_p2``.
     ``refine_iters`` (with ``refine_sigma_px``, ``refine_robust_grey``,
     ``refine_texture_grey``): passes of the per-pixel refinement by warping inside a mask
     (refine.py; 0 = off, whole frames never). ``align_rows``: measure the right image's
@@ -91,6 +96,9 @@ class MatcherConfig:
     aggregation: str = "window"
     sgm_p1: float = 10.0
     sgm_reduced_p1: float = 25.0
+    interlace: str = "auto"
+    sgm_interlaced_p1: float = 10.0
+    sgm_interlaced_p2: float = 30.0
     sgm_min_texture: float = 0.05
     sgm_p2: float = 120.0
     sgm_p2_edge_grey: float = 10.0
@@ -98,7 +106,7 @@ class MatcherConfig:
     fill: bool = True
     sgm_max_cells: int = 6_000_000
     sgm_subpixel_window_px: int = 5
-    sgm_reduced_edge_window_px: int = 5
+    sgm_reduced_edge_window_px: int = 7
     sgm_reduced_band_px: int = 0
     refine_iters: int = 0
     refine_sigma_px: float = 1.5
@@ -155,7 +163,16 @@ class MatcherConfig:
             raise StereoInputError(f"MatcherConfig.sgm_reduced_edge_window_px must be 0 (off) "
                                    f"or odd and >= 3, got {w}",
                                    field="sgm_reduced_edge_window_px",
-                                   hint="give 5 (the default) or 0 to turn the step off")
+                                   hint="give 7 (the default) or 0 to turn the step off")
+        if self.interlace not in INTERLACE_MODES:
+            raise StereoInputError(f"MatcherConfig.interlace must be one of "
+                                   f"{', '.join(INTERLACE_MODES)}, got {self.interlace!r}",
+                                   field="interlace",
+                                   hint="give 'auto' to decide from each frame")
+        if not (0 < self.sgm_interlaced_p1 <= self.sgm_interlaced_p2):
+            raise StereoInputError(f"MatcherConfig needs 0 < sgm_interlaced_p1 <= "
+                                   f"sgm_interlaced_p2, got {self.sgm_interlaced_p1}, "
+                                   f"{self.sgm_interlaced_p2}", field="sgm_interlaced_p1")
         if not 0 <= self.sgm_reduced_band_px <= 16:
             raise StereoInputError(f"MatcherConfig.sgm_reduced_band_px must be 0 (off) to 16, "
                                    f"got {self.sgm_reduced_band_px}",

@@ -24,9 +24,13 @@ from edges.
 One numba kernel does the work over the edge pixels only (about 7 % of a frame), split
 over the matcher's threads; a pixel that already carries one of the two surfaces (most do:
 the upsampling keeps the nearest estimate at an edge) scores two candidates, not three.
-4-6 ms a 720x576 frame on this 2-core host. Realtex tuning pairs, bad-2 of the default
+4-6 ms a 720x576 frame on this 2-core host. A window without texture (``MIN_TEXTURE``:
+the blue screen around a person in a whole frame) keeps its estimate: every candidate
+scores alike there. Realtex tuning pairs, bad-2 of the default
 ``match()``: 2.35 -> 1.67 % (a 7x7 window: 1.66 % at 4 ms more; full resolution
-throughout, ``preset="precise"``: 1.49 % at 5x the time).
+throughout, ``preset="precise"``: 1.49 % at 5x the time). The default window is 7x7 since
+the texture floor paid for it: walker whole frames of the tuning split 4.93 -> 4.81 %,
+realtex 1.30 -> 1.28 %, at 2-3 ms more.
 """
 
 from __future__ import annotations
@@ -49,20 +53,30 @@ SUPPORT_GREY = 10.0
 TRUNCATE_GREY = 20.0
 #: side of the reduced neighbourhood whose extremes are the two surfaces met nearby
 NEIGHBOURHOOD_PX = 5
+#: least mean squared horizontal gradient (grey levels per px, squared) over a pixel's
+#: window for its surface to be decided: on a plain patch every candidate scores alike
+#: and the choice is the sensor noise's (white noise of 1.5 grey levels alone gives 0.42).
+#: On the blue screen beside the person the reduced map's noise made 40-50 % of a whole
+#: walker frame 'edges', and this step took 17 ms of the match's 43; with the floor the
+#: match took 35 ms at bad-2 4.86 % against 4.82 % without (walker whole frames, tuning
+#: split; realtex tuning pairs 1.29 against 1.30 %)
+MIN_TEXTURE = 1.0
 
 
 def decide_edge_layers(left: F32, right: F32, disp: F32, reduced: F32, dmin: float,
                        dmax: float, roi: tuple[int, int, int, int],
                        mask: BoolArray | None = None, *, window_px: int = 5,
                        jump_px: float = 1.5, run: BandRunner | None = None,
-                       threads: int = 1) -> int:
+                       threads: int = 1, min_texture: float = MIN_TEXTURE) -> int:
     """Re-decide, in place, the pixels of ``disp`` near the depth edges of ``reduced``.
 
     left, right: (H, W) float32 grey of the rectified pair; disp: (H, W) float32 full-
     resolution disparity (NaN = none), upsampled from ``reduced``: (ceil(H/2), ceil(W/2))
     float32, the half-resolution disparity already in full-resolution units. Only finite
     pixels of ``disp`` inside ``roi`` (y0, y1, x0, x1) change, and only to a value in
-    [dmin, dmax]; ``mask`` (H, W) limits the gain/offset statistics. ``run`` splits the
+    [dmin, dmax], and only where the window has texture (``min_texture``, see
+    :data:`MIN_TEXTURE`; 0 = everywhere); ``mask`` (H, W) limits the gain/offset
+    statistics. ``run`` splits the
     edge pixels over ``threads`` workers (inline without it). Returns the number of reduced
     edge pixels of which at least one full-resolution pixel took another surface.
     """
@@ -81,6 +95,8 @@ def decide_edge_layers(left: F32, right: F32, disp: F32, reduced: F32, dmin: flo
     band[(y1 + 1) // 2:] = False
     band[:, :x0 // 2] = False
     band[:, (x1 + 1) // 2:] = False
+    if min_texture > 0:
+        band &= _window_texture(left, roi, window_px, band.shape) >= min_texture
     ys, xs = np.nonzero(band)
     if ys.size == 0:
         return 0
@@ -103,6 +119,23 @@ def decide_edge_layers(left: F32, right: F32, disp: F32, reduced: F32, dmin: flo
     else:
         run(part, bands)
     return int(changed.sum())
+
+
+def _window_texture(left: F32, roi: tuple[int, int, int, int], window_px: int,
+                    shape: tuple[int, int]) -> F32:
+    """Mean squared horizontal gradient (Sobel, grey levels per px) over each full-
+    resolution pixel's ``window_px`` window, averaged over the 2x2 pixels of each reduced
+    pixel: (H2, W2) = ``shape``, 0 outside ``roi`` and its window's margin."""
+    y0, y1, x0, x1 = roi
+    a, b = max(0, y0 - window_px) & ~1, min(left.shape[0], y1 + window_px)
+    c, d = max(0, x0 - window_px) & ~1, min(left.shape[1], x1 + window_px)
+    gx = cv2.Sobel(left[a:b, c:d], cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    en = cv2.blur(gx * gx, (window_px, window_px))
+    red = cv2.resize(en, ((d - c + 1) // 2, (b - a + 1) // 2), interpolation=cv2.INTER_AREA)
+    out = np.zeros(shape, np.float32)
+    h2, w2 = min(shape[0] - a // 2, red.shape[0]), min(shape[1] - c // 2, red.shape[1])
+    out[a // 2:a // 2 + h2, c // 2:c // 2 + w2] = red[:h2, :w2]
+    return out
 
 
 def _roi_gain_offset(left: F32, right: F32, roi: tuple[int, int, int, int],

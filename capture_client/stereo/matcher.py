@@ -299,7 +299,8 @@ class FilterBankMatcher:
                            cfg.lr_tolerance_px if cfg.lr_check else -1, cfg.fill,
                            cfg.sgm_max_cells, cfg.subpixel, cfg.sgm_min_texture,
                            cfg.sgm_subpixel_window_px, cfg.sgm_reduced_p1,
-                           cfg.sgm_reduced_edge_window_px, cfg.sgm_reduced_band_px)
+                           cfg.sgm_reduced_edge_window_px, cfg.sgm_reduced_band_px,
+                           cfg.interlace, cfg.sgm_interlaced_p1, cfg.sgm_interlaced_p2)
         bank = self.bank if m is None else self.mask_bank
         res = sgm_match(bank, params, job.left, job.right, job.dmin, job.dmax, roi, m,
                         job.invalid_l, job.invalid_r, self._map_bands, cfg.threads,

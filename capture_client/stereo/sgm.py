@@ -39,6 +39,7 @@ from capture_client.stereo.bands import BandRunner, split_even
 from capture_client.stereo.edge_layers import decide_edge_layers
 from capture_client.stereo.filterbank import SteerableFilterBank
 from capture_client.stereo.holes import fill_holes
+from capture_client.stereo.interlace import is_interlaced
 from capture_client.stereo.sgm_kernels import (
     COST_CAP,
     LR_MISMATCH,
@@ -77,7 +78,9 @@ class SgmParams:
     reduced_edge_window_px: window of the full-resolution choice of surface at the depth
     edges of a half-resolution match (edge_layers.py; 0 = off); reduced_band_px: radius of
     the band of disparities a half-resolution match is searched again over at full
-    resolution (band_sgm.py; 0 = off).
+    resolution (band_sgm.py; 0 = off); interlace: "auto" / "on" / "off", whether a frame
+    matched at half resolution is interlaced (interlace.py), then matched there with
+    interlaced_p1 / interlaced_p2 instead of reduced_p1 / p2.
     """
 
     p1: float
@@ -91,8 +94,11 @@ class SgmParams:
     min_texture: float = 1.0
     subpixel_window_px: int = 5
     reduced_p1: float = 25.0
-    reduced_edge_window_px: int = 5
+    reduced_edge_window_px: int = 7
     reduced_band_px: int = 0
+    interlace: str = "auto"
+    interlaced_p1: float = 10.0
+    interlaced_p2: float = 30.0
 
 
 @dataclass
@@ -279,8 +285,13 @@ def _reduced(bank: SteerableFilterBank, p: SgmParams, left: F32, right: F32, dmi
     t1 = time.perf_counter()
     # the subpixel re-fit does not pay at half resolution (bad-2 on the tuning pairs
     # 2.59 % without, 2.73 % with, at ~4 ms); P1 of its own (tuning pairs: 25 per channel
-    # here against 10 at full resolution on the walker's tuning looks)
-    res = _full(bank, dataclasses.replace(p, subpixel_window_px=0, p1=p.reduced_p1), gl, gr,
+    # here against 10 at full resolution on the walker's tuning looks), and lower P1 and P2
+    # on an interlaced frame, whose moving parts the reduction shows twice (interlace.py)
+    if is_interlaced(left, p.interlace, roi):
+        p1, p2 = p.interlaced_p1, p.interlaced_p2
+    else:
+        p1, p2 = p.reduced_p1, p.p2
+    res = _full(bank, dataclasses.replace(p, subpixel_window_px=0, p1=p1, p2=p2), gl, gr,
                 lo, hi, r_roi, rm, il, ir, run, threads, ws)
     t2 = time.perf_counter()
     keep = np.zeros((h, w), np.uint8)

@@ -131,3 +131,26 @@ def test_a_bad_window_in_the_config_names_the_field() -> None:
     from common.errors import StereoInputError
     with pytest.raises(StereoInputError, match="sgm_reduced_edge_window_px"):
         make_config("default", sgm_reduced_edge_window_px=4)
+
+
+def test_a_plain_patch_keeps_its_estimate() -> None:
+    """A blue screen beside the person: a flat grey with sensor noise, and a reduced map
+    whose noise makes 'edges' of it. The windows there have no texture (below MIN_TEXTURE):
+    nothing changes. Without the floor the noise picks surfaces at random."""
+    from capture_client.stereo.edge_layers import MIN_TEXTURE
+    rng = np.random.default_rng(4)
+    h, w = 96, 160
+    left = (100.0 + 1.5 * rng.standard_normal((h, w))).astype(np.float32)
+    right = (100.0 + 1.5 * rng.standard_normal((h, w))).astype(np.float32)
+    reduced = rng.uniform(4.0, 14.0, (h // 2, w // 2)).astype(np.float32)
+    start = np.repeat(np.repeat(reduced, 2, axis=0), 2, axis=1) + np.float32(0.3)
+    roi = (0, h, 0, w)
+    gated = start.copy()
+    decide_edge_layers(left, right, gated, reduced, 0, 20, roi)
+    free = start.copy()
+    decide_edge_layers(left, right, free, reduced, 0, 20, roi, min_texture=0.0)
+    # measured: 0.5 % of the pixels change with the floor (the noise's rare strong
+    # windows), 57 % without
+    assert (gated != start).mean() < 0.02, (gated != start).mean()
+    assert (free != start).mean() > 0.3, (free != start).mean()
+    assert MIN_TEXTURE > 0
