@@ -9,9 +9,10 @@ and the full-resolution match lies 0-16 px from a depth edge, at errors of 10-45
 
 This step goes back to the full-resolution images there. Near a depth edge of the reduced
 map (its largest and smallest disparity over a 5x5 reduced neighbourhood more than
-``jump_px`` apart) each full-resolution pixel compares three candidates: its own upsampled
-estimate and the two surfaces met nearby (that neighbourhood's largest and smallest
-disparity). Each is scored by a window (5x5 full-resolution pixels) of truncated grey
+``jump_px`` apart, ``JUMP_PX`` by default) each full-resolution pixel compares three
+candidates: its own upsampled estimate and the two surfaces met nearby (that
+neighbourhood's largest and smallest disparity). Each is scored by a window (7x7 full-
+resolution pixels by default) of truncated grey
 differences between the left image and the right image sampled at the candidate (linear
 along the row), each window pixel weighted by how close its grey is to the centre pixel's
 (adaptive support weights, Yoon & Kweon 2006; here 1 / (1 + (dI / 10)^2)), so the part of
@@ -53,20 +54,24 @@ SUPPORT_GREY = 10.0
 TRUNCATE_GREY = 20.0
 #: side of the reduced neighbourhood whose extremes are the two surfaces met nearby
 NEIGHBOURHOOD_PX = 5
+#: a reduced pixel is near a depth edge when its neighbourhood's disparities span more
+#: than this (full-resolution px): walker whole frames of the tuning split 4.86 % at 1.5,
+#: 4.62 % at 1.0 (2 ms more), realtex tuning pairs 1.29 % either way
+JUMP_PX = 1.0
 #: least mean squared horizontal gradient (grey levels per px, squared) over a pixel's
 #: window for its surface to be decided: on a plain patch every candidate scores alike
-#: and the choice is the sensor noise's (white noise of 1.5 grey levels alone gives 0.42).
-#: On the blue screen beside the person the reduced map's noise made 40-50 % of a whole
-#: walker frame 'edges', and this step took 17 ms of the match's 43; with the floor the
-#: match took 35 ms at bad-2 4.86 % against 4.82 % without (walker whole frames, tuning
-#: split; realtex tuning pairs 1.29 against 1.30 %)
-MIN_TEXTURE = 1.0
+#: and the choice is the sensor noise's (white noise of 1.5 grey levels, the walker's
+#: cameras, alone gives 0.42). On the blue screen beside the person the reduced map's
+#: noise made 40-50 % of a whole walker frame 'edges'. Walker whole frames of the tuning
+#: split: 67 ms a match without the floor, 40 ms with it, bad-2 4.55 and 4.56 %; realtex
+#: tuning pairs 1.30 and 1.28 % (a floor of 1.0: 37 ms, 4.62 %)
+MIN_TEXTURE = 0.5
 
 
 def decide_edge_layers(left: F32, right: F32, disp: F32, reduced: F32, dmin: float,
                        dmax: float, roi: tuple[int, int, int, int],
                        mask: BoolArray | None = None, *, window_px: int = 5,
-                       jump_px: float = 1.5, run: BandRunner | None = None,
+                       jump_px: float = JUMP_PX, run: BandRunner | None = None,
                        threads: int = 1, min_texture: float = MIN_TEXTURE) -> int:
     """Re-decide, in place, the pixels of ``disp`` near the depth edges of ``reduced``.
 

@@ -134,14 +134,15 @@ def test_a_bad_window_in_the_config_names_the_field() -> None:
 
 
 def test_a_plain_patch_keeps_its_estimate() -> None:
-    """A blue screen beside the person: a flat grey with sensor noise, and a reduced map
+    """A blue screen beside the person: a flat grey with sensor noise (1.25 grey levels:
+    window energy 0.27, as on the walker frames' screen, 0.31-0.37), and a reduced map
     whose noise makes 'edges' of it. The windows there have no texture (below MIN_TEXTURE):
-    nothing changes. Without the floor the noise picks surfaces at random."""
+    next to nothing changes. Without the floor the noise picks surfaces at random."""
     from capture_client.stereo.edge_layers import MIN_TEXTURE
     rng = np.random.default_rng(4)
     h, w = 96, 160
-    left = (100.0 + 1.5 * rng.standard_normal((h, w))).astype(np.float32)
-    right = (100.0 + 1.5 * rng.standard_normal((h, w))).astype(np.float32)
+    left = (100.0 + 1.25 * rng.standard_normal((h, w))).astype(np.float32)
+    right = (100.0 + 1.25 * rng.standard_normal((h, w))).astype(np.float32)
     reduced = rng.uniform(4.0, 14.0, (h // 2, w // 2)).astype(np.float32)
     start = np.repeat(np.repeat(reduced, 2, axis=0), 2, axis=1) + np.float32(0.3)
     roi = (0, h, 0, w)
@@ -149,8 +150,8 @@ def test_a_plain_patch_keeps_its_estimate() -> None:
     decide_edge_layers(left, right, gated, reduced, 0, 20, roi)
     free = start.copy()
     decide_edge_layers(left, right, free, reduced, 0, 20, roi, min_texture=0.0)
-    # measured: 0.5 % of the pixels change with the floor (the noise's rare strong
+    # measured: 3.7 % of the pixels change with the floor (the noise's rare strong
     # windows), 57 % without
-    assert (gated != start).mean() < 0.02, (gated != start).mean()
+    assert (gated != start).mean() < 0.08, (gated != start).mean()
     assert (free != start).mean() > 0.3, (free != start).mean()
     assert MIN_TEXTURE > 0

@@ -73,8 +73,8 @@ def _match(frames: list, interlace: str) -> tuple[list[np.ndarray], float]:
 
 def test_an_interlaced_whole_frame_gets_its_own_penalties() -> None:
     """Two DV (interlaced) whole frames of a tuning look at 720x576, wide range: matched at
-    half resolution. Measured bad-2 on the person 8.5 % ("auto") against 10.9 % ("off"),
-    0.78x; the guard is 0.85x (deterministic: the same frames and matcher every run)."""
+    half resolution. Measured bad-2 on the person 7.4 % ("auto") against 10.0 % ("off"),
+    0.74x; the guard is 0.85x (deterministic: the same frames and matcher every run)."""
     frames = _walker_frames("dv")
     auto, bad_auto = _match(frames, "auto")
     on, _ = _match(frames, "on")
