@@ -149,6 +149,12 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("S8", "stereo", _POST, "depth kept outside the silhouette",
            "        out[~as_silhouette(silhouette, out.shape)] = np.nan  # type: ignore[operator]\n",
            "        pass\n"),
+    Mutant("S9", "stereo", "capture_client/stereo/interlace.py",
+           "an interlaced frame never recognised (its half-resolution match as a progressive one)",
+           "    return comb_ratio(grey, roi) > COMB_RATIO\n", "    return False\n"),
+    Mutant("S10", "stereo", "capture_client/stereo/edge_layers.py",
+           "the edge step decides plain windows too (the blue screen: noise picks surfaces)",
+           "    if min_texture > 0:\n", "    if False:\n"),
     # ---- loss counting: every loss counted at its place, drops their sum
     Mutant("L1", "losses", _LOSS, "losses summed over several parts keep only the last",
            "out[place] += int(n)", "out[place] = int(n)"),
