@@ -24,6 +24,10 @@ Beside each estimated-relief view: the depth error of the faces that face it ove
 0-8 px inside their true silhouettes, in disparity px (``band_err_px`` median |error|,
 ``band_bias_px``, ``band_err_p90_px``, ``band_missing_pct``), so depth and picture sit in one
 table.
+With ``--depth-oracles``, the views between the pairs are drawn again from the estimated
+faces with parts of their depth error taken away (true heights everywhere, on all faces but
+one, or wherever the error exceeds 0.1 / 0.2 / 0.5 px; the estimate's silhouette and color
+kept), so the table says which part of the depth error the picture pays for.
 Writes the bench JSON, a plot, and a picture grid (ground truth | ours | error x4, missed
 object red, phantom green) a person can look at.
 """
@@ -209,6 +213,76 @@ def band_fields(errors: Sequence[BandError]) -> dict[str, float | None]:
     return {"band_err_px": float(np.median(np.abs(e))), "band_bias_px": float(np.mean(e)),
             "band_err_p90_px": float(np.percentile(np.abs(e), 90)),
             "band_missing_pct": 100.0 * sum(b.missing for b in errors) / max(1, n)}
+
+
+#: ``--depth-oracles``: disparity errors (px) above which an oracle puts the truth back
+ORACLE_PX = (0.1, 0.2, 0.5)
+
+
+def with_true_heights(truth: FaceTexture, estimated: FaceTexture,
+                      replace: NDArray[np.bool_]) -> FaceTexture:
+    """``estimated`` with ``truth``'s relief height where ``replace`` (H, W) is True and the
+    truth has one; its silhouette and color stay the estimate's."""
+    h = np.where(replace & np.isfinite(truth.height01), truth.height01, estimated.height01)
+    return dataclasses.replace(estimated, height01=h.astype(np.float32))
+
+
+def oracle_sets(rigs: dict[str, StereoRig], truth: dict[str, FaceTexture],
+                estimated: Sequence[FaceTexture]
+                ) -> list[tuple[str, list[FaceTexture]]]:
+    """The estimated faces with part of their depth error taken away, to see which part the
+    picture pays for: all of it (true heights, the estimate's silhouette and color), all but
+    one face's (``estimated: <face>``), and every error above each of ``ORACLE_PX``."""
+    def disparity(rig: StereoRig, f: FaceTexture) -> NDArray[np.float64]:
+        h = np.where(np.asarray(f.alpha) != 0, f.height01, np.nan)
+        return rig.depth_to_disparity(rig.height_to_depth(h))
+
+    everywhere = {f.face: np.ones(f.height01.shape, bool) for f in estimated}
+    err = {f.face: np.abs(disparity(rigs[f.face], f) - disparity(rigs[f.face], truth[f.face]))
+           for f in estimated}
+    sets = [("true heights", [with_true_heights(truth[f.face], f, everywhere[f.face])
+                              for f in estimated])]
+    for kept in estimated:
+        sets.append((f"estimated: {kept.face}",
+                     [f if f.face == kept.face else
+                      with_true_heights(truth[f.face], f, everywhere[f.face])
+                      for f in estimated]))
+    for px in ORACLE_PX:
+        sets.append((f"error > {px:g} px: true",
+                     [with_true_heights(truth[f.face], f, np.nan_to_num(err[f.face]) > px)
+                      for f in estimated]))
+    return sets
+
+
+def oracle_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int, int],
+                   azimuths: list[float], time_s: float, estimated: list[FaceTexture]
+                   ) -> list[dict[str, Any]]:
+    """PSNR over the object of each oracle set (``oracle_sets``) against the walker's exact
+    render, beside the estimated faces' own (records of kind 'depth_oracle')."""
+    from common.synthetic.groundtruth import walker_for
+    w, h = size
+    walker = walker_for(scene4)
+    fbo = offscreen_target(ctx, w, h)
+    fbo.use()
+    r = ReliefRenderer(ctx, w, h, scene4.box, background=scene4.background.plate_bgr)
+    rigs = {rig.face: rig for rig in scene_rigs(scene4, size=size)}
+    truth = {f.face: f for f in ground_truth_faces(scene4, size, time_s)}
+    records = []
+    for name, faces in [("estimated", estimated), *oracle_sets(rigs, truth, estimated)]:
+        r.set_faces(faces)
+        for az in azimuths:
+            view, sil, gt = truth_view(scene4, walker, az, size, time_s)
+            ours = _render(r, view)
+            depth_m = r.read_depth_m()
+            covered = np.isfinite(depth_m)
+            q = view_quality(ours, gt, object_region(sil, depth_m))
+            records.append({"kind": "depth_oracle", "width": w, "height": h, "oracle": name,
+                            "azimuth_deg": az, "psnr_db": q.psnr_db, "ssim": q.ssim,
+                            "missed_px": int((sil & ~covered).sum()),
+                            "phantom_px": int((covered & ~sil).sum())})
+    r.release()
+    fbo.release()
+    return records
 
 
 def facing(view: PinholeCamera, camera: PinholeCamera) -> bool:
@@ -427,6 +501,11 @@ def main(argv: Sequence[str]) -> int:
                       quick="360x288 inputs, fewer repeats and views")
     ap.add_argument("--grid", type=Path, help="picture grid (default: next to --json)")
     ap.add_argument("--no-estimated", action="store_true", help="skip stereo-estimated relief")
+    ap.add_argument("--depth-oracles", action="store_true",
+                    help="also render the estimated faces with parts of their depth error "
+                         "taken away (true heights; all but one face; errors above "
+                         f"{', '.join(f'{p:g}' for p in ORACLE_PX)} px): which part the "
+                         "picture pays for")
     ap.add_argument("--work", type=Path, default=None,
                     help="where the estimated-relief recordings are kept (default: next to "
                          "--json, else a temp folder)")
@@ -451,6 +530,9 @@ def main(argv: Sequence[str]) -> int:
     q, rows = quality_records(ctx, scene4, q_size, azimuths, time_s, estimated,
                               repeats=3 if args.quick else 7)
     results += q
+    if args.depth_oracles and estimated is not None:
+        results += oracle_records(ctx, scene4, q_size, [a for a in azimuths if 0 < a < 90],
+                                  time_s, estimated)
     print(format_table([x for x in results if x["kind"] == "speed"],
                        ["width", "height", "faces", "active_faces", "proxy", "render_scale",
                         "ms_median", "cpu_ms_median", "fps", "psnr_db", "psnr_vs_full_db",
@@ -460,6 +542,11 @@ def main(argv: Sequence[str]) -> int:
                            "azimuth_deg", "region", "psnr_db", "ssim", "band_err_px",
                            "band_bias_px", "band_missing_pct", "psnr_bbox_db", "missed_px",
                            "phantom_px", "ms_median", "convert_ms_per_face"]))
+    oracles = [x for x in results if x["kind"] == "depth_oracle"]
+    if oracles:
+        print()
+        print(format_table(oracles, ["oracle", "azimuth_deg", "psnr_db", "ssim", "missed_px",
+                                     "phantom_px"]))
     write_report(args.json, results, bench="render", gl_renderer=ctx.info["GL_RENDERER"],
                  quick=args.quick)
     grid_path = args.grid or (args.json.with_name(args.json.stem + "_grid.png")

@@ -147,7 +147,8 @@ MUTANTS: tuple[Mutant, ...] = (
            "spike = valid & ((c > hi + t) | ((lo >= 0) & (c < lo - t)))",
            "spike = valid & (c > hi + t)"),
     Mutant("S8", "stereo", _POST, "depth kept outside the silhouette",
-           "        out[~as_silhouette(silhouette, out.shape)] = np.nan  # type: ignore[operator]\n",
+           "        out[~as_silhouette(silhouette, out.shape)] = np.nan"
+           "  # type: ignore[operator]\n",
            "        pass\n"),
     Mutant("S9", "stereo", "capture_client/stereo/interlace.py",
            "an interlaced frame never recognised (its half-resolution match as a progressive one)",

@@ -79,7 +79,7 @@ def test_an_interlaced_whole_frame_gets_its_own_penalties() -> None:
     auto, bad_auto = _match(frames, "auto")
     on, _ = _match(frames, "on")
     off, bad_off = _match(frames, "off")
-    for a, b in zip(auto, on):
+    for a, b in zip(auto, on, strict=True):
         np.testing.assert_array_equal(a, b)
     assert bad_auto < 0.85 * bad_off, (bad_auto, bad_off)
 

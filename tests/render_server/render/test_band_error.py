@@ -75,3 +75,32 @@ def test_facing_faces_are_the_ones_on_the_viewers_side(rig_and_faces) -> None:  
     # a pair seen exactly side-on colors nothing (its axis at 90 deg, cos ~ 1e-16)
     assert not facing(orbit_camera(scene.box, 90.0, 0.0, 3.5, 64, 64, 50.0), cam)
     assert band_fields([])["band_err_px"] is None
+
+
+def test_depth_oracles_take_away_the_part_of_the_error_they_name(rig_and_faces) -> None:  # type: ignore[no-untyped-def]
+    """``relief bench render --depth-oracles``: true heights everywhere (the estimate's
+    silhouette kept), every face but one, and only the errors above a threshold (the planted
+    0.3 px ring and 1 px core: above 0.5 px only the core goes back, above 0.2 px both)."""
+    import dataclasses
+
+    from render_server.bench import ORACLE_PX, oracle_sets
+    rig, truth, est, dist = rig_and_faces
+    other = dataclasses.replace(est, face="left")
+    rigs, truths = {"front": rig, "left": rig}, {"front": truth, "left": truth}
+    sets = dict(oracle_sets(rigs, truths, [est, other]))
+    assert list(sets) == ["true heights", "estimated: front", "estimated: left",
+                          *(f"error > {px:g} px: true" for px in ORACLE_PX)]
+    sil = np.asarray(truth.alpha)
+    hole = ~np.isfinite(est.height01) & sil
+    for f in sets["true heights"]:
+        np.testing.assert_array_equal(f.height01[sil & ~hole], truth.height01[sil & ~hole])
+        assert f.alpha is est.alpha and f.color is est.color
+    front, left = sets["estimated: front"]
+    assert front is est
+    np.testing.assert_array_equal(left.height01[sil], truth.height01[sil])
+    ring, core = sil & (dist <= 3), sil & (dist > 8)
+    for name, back in (("error > 0.5 px: true", core), ("error > 0.2 px: true", ring | core)):
+        f = sets[name][0]
+        np.testing.assert_array_equal(f.height01[back & ~hole], truth.height01[back & ~hole])
+        keep = sil & ~back
+        np.testing.assert_array_equal(f.height01[keep], est.height01[keep])
