@@ -13,6 +13,11 @@ rows above and below it) with the same measure along the row. A progressive imag
 about equal whatever its texture; a combed one has many times more across the rows. On the
 tuning split: progressive and ideal walker frames and the realtex photographs 0.6-1.2,
 interlaced DV walker frames 7-30. Every other column is read (about 0.5 ms a 720x576 frame).
+Horizontal stripes about two rows apart read as a comb too (the evaluation split's striped
+look through a progressive camera: 2.3-6.8, so some of its frames count as interlaced); what
+that costs is small: progressive walker frames matched with the interlaced penalties on
+the tuning split, bad-2 2.73 against 2.67 % (ideal cameras), 2.85 against 2.72 % (progressive
+DV).
 """
 
 from __future__ import annotations
