@@ -14,8 +14,13 @@ the stream and shifts the right image by it (whole rows by slicing, the fraction
 blend of two rows) before it matches; it measures again on the first frame and every 8th
 (about 1 ms at 720x576 or 256x256: 4000 sample points), and when a frame's residual offset
 reaches half a row it adds it and matches that frame again, so a misaligned pair converges
-in two or three passes and the frames after it cost one pass. Rows the shift brings in
-from beyond the image are marked invalid.
+in two or three passes and the frames after it cost one pass. Before a stream's first
+match the mean grey of each row of the two images gives a first estimate (a disparity
+moves content along the rows, hardly between them; tuning pairs and walker frames moved
+0.7-2.5 rows: within 0.2 of a row), so a misaligned pair is mostly matched once: realtex
+tuning pairs 0.7-1.5 rows off took 1.9-2.3x SGBM_3WAY's time with three passes, 1.0-1.15x
+with the profiles, at the same bad-2. Rows the shift brings in from beyond the image are
+marked invalid.
 """
 
 from __future__ import annotations
@@ -81,6 +86,51 @@ def estimate_row_offset(left: F32, right: F32, disparity: F32, confidence: F32,
         slope = max(a0 - b0, c0 - b0)
         sub = 0.5 * (a0 - c0) / slope if slope > 0 else 0.0
     return float(k - SEARCH_ROWS + sub)
+
+
+#: rows the row-profile estimate searches above and below
+PROFILE_ROWS = 6
+#: rows of the running mean taken off each row profile (brightness that drifts down the image)
+PROFILE_DETREND_ROWS = 17
+#: the profile estimate counts when its residual is at most this share of the median residual
+#: over the searched offsets (tuning pairs and walker frames: 0.02-0.21)
+PROFILE_CLEAR = 0.35
+
+
+def profile_row_offset(left: F32, right: F32, roi: tuple[int, int, int, int]
+                       ) -> float | None:
+    """Rows by which the right image's content lies below the left's, before any match: the
+    mean grey of each row over the middle three quarters of ``roi``'s columns (a disparity
+    moves content along the rows, hardly between them), detrended, in the two images, and
+    the offset that lines the two profiles up (least squared difference over +-PROFILE_ROWS,
+    equiangular fit). None when the ROI is too short or the best offset is not clearly
+    better than the others (a profile without structure)."""
+    y0, y1, x0, x1 = roi
+    w = x1 - x0
+    a, b = x0 + w // 8, x1 - w // 8
+    margin = PROFILE_ROWS + PROFILE_DETREND_ROWS // 2
+    if y1 - y0 < 4 * margin or b - a < 16:
+        return None
+    k = np.ones(PROFILE_DETREND_ROWS) / PROFILE_DETREND_ROWS
+
+    def profile(img: F32) -> NDArray[np.float64]:
+        p = img[y0:y1, a:b].mean(axis=1, dtype=np.float64)
+        return p - np.convolve(p, k, mode="same")
+
+    pl, pr = profile(left)[margin:-margin], profile(right)
+    n = pl.size
+    res = np.array([np.mean((pl - pr[margin + s:margin + s + n]) ** 2)
+                    for s in range(-PROFILE_ROWS, PROFILE_ROWS + 1)])
+    i = int(np.argmin(res))
+    med = float(np.median(res))
+    if med <= 0 or res[i] > PROFILE_CLEAR * med:
+        return None
+    sub = 0.0
+    if 0 < i < res.size - 1:
+        cm, c0, cp = res[i - 1], res[i], res[i + 1]
+        slope = max(cm - c0, cp - c0)
+        sub = 0.5 * (cm - cp) / slope if slope > 0 else 0.0
+    return float(i - PROFILE_ROWS + sub)
 
 
 def shift_rows(image: F32, rows: float, invalid: BoolArray | None = None

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from capture_client.stereo.alignment import estimate_row_offset, shift_rows
+from capture_client.stereo.alignment import estimate_row_offset, profile_row_offset, shift_rows
 from capture_client.stereo.bands import split_even
 from capture_client.stereo.config import (
     DEFAULT_PRESET,
@@ -214,6 +214,15 @@ class FilterBankMatcher:
         # half a row more is matched again with it
         shift, check = step.shift_px, step.measure
         align_ms = 0.0     # the measurements, and every pass after the first
+        if check and step.index == 0 and shift == 0.0:
+            # a stream's first frame starts from the rows' own profiles, so a misaligned
+            # pair is not matched twice or three times (one photographed pair: 2.2x SGBM's
+            # time); an offset below what would call for another pass is left to the match
+            t_a = time.perf_counter()
+            prior = profile_row_offset(gl, gr, roi)
+            if prior is not None and abs(prior) >= CONFIRM_ROWS:
+                shift = float(np.clip(prior, -MAX_ROW_SHIFT, MAX_ROW_SHIFT))
+            align_ms += (time.perf_counter() - t_a) * 1e3
         for k in range(ALIGN_PASSES):
             t_p = time.perf_counter()
             gr_s, bad_rs = shift_rows(gr, shift, bad_r)

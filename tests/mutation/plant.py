@@ -156,6 +156,10 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("S10", "stereo", "capture_client/stereo/edge_layers.py",
            "the edge step decides plain windows too (the blue screen: noise picks surfaces)",
            "    if min_texture > 0:\n", "    if False:\n"),
+    Mutant("S11", "stereo", "capture_client/stereo/matcher.py",
+           "a misaligned pair's first frame matched two or three times (row profiles unused)",
+           "            if prior is not None and abs(prior) >= CONFIRM_ROWS:\n",
+           "            if False:\n"),
     # ---- loss counting: every loss counted at its place, drops their sum
     Mutant("L1", "losses", _LOSS, "losses summed over several parts keep only the last",
            "out[place] += int(n)", "out[place] = int(n)"),

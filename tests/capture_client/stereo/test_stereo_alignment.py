@@ -102,3 +102,57 @@ def test_a_rig_knocked_mid_stream_is_caught_within_the_check_interval() -> None:
                   for k in range(3 + ALIGN_EVERY + 1)]
     assert shifts[:3] == [0.0, 0.0, 0.0]
     assert 1.2 < shifts[-1] < 2.6, shifts
+
+
+def _subpixel_down(img: np.ndarray, rows: float) -> np.ndarray:
+    """The content moved down by a fraction of a row (linear between rows, edges repeated)."""
+    h = img.shape[0]
+    src = np.arange(h) - rows
+    a = np.clip(np.floor(src).astype(int), 0, h - 1)
+    b = np.clip(a + 1, 0, h - 1)
+    f = (src - np.floor(src)).reshape((-1,) + (1,) * (img.ndim - 1))
+    return ((1 - f) * img[a].astype(np.float32) + f * img[b].astype(np.float32)).astype(
+        np.float32)
+
+
+@pytest.mark.parametrize("rows", [-2.5, -0.7, 0.0, 0.7, 1.6])
+def test_the_row_profiles_give_the_offset_before_any_match(rows: float) -> None:
+    from capture_client.stereo.alignment import profile_row_offset
+    p = plane_pair(256, 192, 9.0, slant=5.0, seed=3, noise=1.0)
+    left = to_grey(p.left, "l")[0]
+    right = to_grey(_subpixel_down(p.right, rows), "r")[0] * 1.1 + 5
+    est = profile_row_offset(left, right.astype(np.float32), (0, 192, 0, 256))
+    assert est is not None and abs(est - rows) < 0.25, est
+
+
+def test_plain_or_short_images_give_no_profile_offset() -> None:
+    from capture_client.stereo.alignment import profile_row_offset
+    flat = np.full((120, 160), 80.0, np.float32)
+    assert profile_row_offset(flat, flat, (0, 120, 0, 160)) is None
+    p = plane_pair(160, 40, 5.0, seed=1)
+    left, right = to_grey(p.left, "l")[0], to_grey(p.right, "r")[0]
+    assert profile_row_offset(left, right, (0, 40, 0, 160)) is None
+
+
+def test_a_misaligned_pair_is_matched_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A pair's first frame 1.4 rows off: the row profiles say so before the match, so it is
+    matched once (the match's own measurement then finds less than half a row left), where
+    without them it took two passes or three (one photographed pair: 2.2x SGBM's time)."""
+    import capture_client.stereo.matcher as matcher_module
+    p = plane_pair(256, 192, 9.0, slant=5.0, seed=7, noise=1.0)
+    right = _subpixel_down(p.right, 1.4)
+    passes = {}
+    for name in ("profiles", "match only"):
+        if name == "match only":
+            monkeypatch.setattr(matcher_module, "profile_row_offset", lambda *a: None)
+        with FilterBankMatcher(make_config("default")) as m:
+            calls: list[int] = []
+
+            def counted(*a, inner=m._dispatch, calls=calls, **k):  # type: ignore[no-untyped-def]
+                calls.append(1)
+                return inner(*a, **k)
+            monkeypatch.setattr(m, "_dispatch", counted)
+            res = m.match_full(p.left, right, p.min_disparity, p.max_disparity)
+        passes[name] = len(calls)
+        assert abs(res.row_shift_px - 1.4) < 0.3, (name, res.row_shift_px)
+    assert passes["profiles"] == 1 and passes["match only"] >= 2, passes
