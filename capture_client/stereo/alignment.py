@@ -79,13 +79,20 @@ def estimate_row_offset(left: F32, right: F32, disparity: F32, confidence: F32,
         r = a + f * (np.take(flat, base + s * w + 1) - a)
         gain, off = gain_offset(lv, r)
         res[i] = float(np.mean(np.minimum(np.abs(lv - (gain * r + off)), TRUNCATE_GREY)))
+    k, sub = _lowest(res)
+    return float(k - SEARCH_ROWS + sub)
+
+
+def _lowest(res: NDArray[np.float64]) -> tuple[int, float]:
+    """Where the residuals over consecutive offsets are lowest: the index of the least one
+    and the fraction an equiangular fit through it and its two neighbours adds."""
     k = int(np.argmin(res))
     sub = 0.0
     if 0 < k < res.size - 1:
         a0, b0, c0 = res[k - 1], res[k], res[k + 1]
         slope = max(a0 - b0, c0 - b0)
         sub = 0.5 * (a0 - c0) / slope if slope > 0 else 0.0
-    return float(k - SEARCH_ROWS + sub)
+    return k, sub
 
 
 #: rows the row-profile estimate searches above and below
@@ -121,15 +128,10 @@ def profile_row_offset(left: F32, right: F32, roi: tuple[int, int, int, int]
     n = pl.size
     res = np.array([np.mean((pl - pr[margin + s:margin + s + n]) ** 2)
                     for s in range(-PROFILE_ROWS, PROFILE_ROWS + 1)])
-    i = int(np.argmin(res))
     med = float(np.median(res))
-    if med <= 0 or res[i] > PROFILE_CLEAR * med:
+    if med <= 0 or float(res.min()) > PROFILE_CLEAR * med:
         return None
-    sub = 0.0
-    if 0 < i < res.size - 1:
-        cm, c0, cp = res[i - 1], res[i], res[i + 1]
-        slope = max(cm - c0, cp - c0)
-        sub = 0.5 * (cm - cp) / slope if slope > 0 else 0.0
+    i, sub = _lowest(res)
     return float(i - PROFILE_ROWS + sub)
 
 

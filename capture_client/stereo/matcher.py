@@ -214,7 +214,7 @@ class FilterBankMatcher:
         # half a row more is matched again with it
         shift, check = step.shift_px, step.measure
         align_ms = 0.0     # the measurements, and every pass after the first
-        if check and step.index == 0 and shift == 0.0:
+        if check and step.index == 0:
             # a stream's first frame starts from the rows' own profiles, so a misaligned
             # pair is not matched twice or three times (one photographed pair: 2.2x SGBM's
             # time); an offset below what would call for another pass is left to the match
