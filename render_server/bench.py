@@ -183,6 +183,13 @@ class BandError:
     missing: int
 
 
+def face_disparity(rig: StereoRig, face: FaceTexture) -> NDArray[np.float64]:
+    """A face's relief heights (H, W, in ``rig``'s rectified left camera) back to disparity
+    through the rig (height -> depth -> disparity), NaN outside its silhouette."""
+    h = np.where(np.asarray(face.alpha) != 0, face.height01, np.nan)
+    return rig.depth_to_disparity(rig.height_to_depth(h))
+
+
 def band_error(rig: StereoRig, truth: FaceTexture, estimated: FaceTexture,
                band_px: float = BAND_PX) -> BandError:
     """The estimated face's disparity error in the band inside ``truth``'s silhouette: both
@@ -192,12 +199,7 @@ def band_error(rig: StereoRig, truth: FaceTexture, estimated: FaceTexture,
     sil = np.asarray(truth.alpha) != 0
     dist = cv2.distanceTransform(sil.astype(np.uint8), cv2.DIST_L2, 5)
     band = sil & (dist <= band_px)
-
-    def disparity(f: FaceTexture) -> NDArray[np.float64]:
-        h = np.where(np.asarray(f.alpha) != 0, f.height01, np.nan)
-        return rig.depth_to_disparity(rig.height_to_depth(h))
-
-    err = disparity(estimated) - disparity(truth)
+    err = face_disparity(rig, estimated) - face_disparity(rig, truth)
     ok = band & np.isfinite(err)
     return BandError(err[ok], int(band.sum()), int((band & ~ok).sum()))
 
@@ -233,13 +235,9 @@ def oracle_sets(rigs: dict[str, StereoRig], truth: dict[str, FaceTexture],
     """The estimated faces with part of their depth error taken away, to see which part the
     picture pays for: all of it (true heights, the estimate's silhouette and color), all but
     one face's (``estimated: <face>``), and every error above each of ``ORACLE_PX``."""
-    def disparity(rig: StereoRig, f: FaceTexture) -> NDArray[np.float64]:
-        h = np.where(np.asarray(f.alpha) != 0, f.height01, np.nan)
-        return rig.depth_to_disparity(rig.height_to_depth(h))
-
     everywhere = {f.face: np.ones(f.height01.shape, bool) for f in estimated}
-    err = {f.face: np.abs(disparity(rigs[f.face], f) - disparity(rigs[f.face], truth[f.face]))
-           for f in estimated}
+    err = {f.face: np.abs(face_disparity(rigs[f.face], f)
+                          - face_disparity(rigs[f.face], truth[f.face])) for f in estimated}
     sets = [("true heights", [with_true_heights(truth[f.face], f, everywhere[f.face])
                               for f in estimated])]
     for kept in estimated:
@@ -254,35 +252,10 @@ def oracle_sets(rigs: dict[str, StereoRig], truth: dict[str, FaceTexture],
     return sets
 
 
-def oracle_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int, int],
-                   azimuths: list[float], time_s: float, estimated: list[FaceTexture]
-                   ) -> list[dict[str, Any]]:
-    """PSNR over the object of each oracle set (``oracle_sets``) against the walker's exact
-    render, beside the estimated faces' own (records of kind 'depth_oracle')."""
-    from common.synthetic.groundtruth import walker_for
-    w, h = size
-    walker = walker_for(scene4)
-    fbo = offscreen_target(ctx, w, h)
-    fbo.use()
-    r = ReliefRenderer(ctx, w, h, scene4.box, background=scene4.background.plate_bgr)
-    rigs = {rig.face: rig for rig in scene_rigs(scene4, size=size)}
-    truth = {f.face: f for f in ground_truth_faces(scene4, size, time_s)}
-    records = []
-    for name, faces in [("estimated", estimated), *oracle_sets(rigs, truth, estimated)]:
-        r.set_faces(faces)
-        for az in azimuths:
-            view, sil, gt = truth_view(scene4, walker, az, size, time_s)
-            ours = _render(r, view)
-            depth_m = r.read_depth_m()
-            covered = np.isfinite(depth_m)
-            q = view_quality(ours, gt, object_region(sil, depth_m))
-            records.append({"kind": "depth_oracle", "width": w, "height": h, "oracle": name,
-                            "azimuth_deg": az, "psnr_db": q.psnr_db, "ssim": q.ssim,
-                            "missed_px": int((sil & ~covered).sum()),
-                            "phantom_px": int((covered & ~sil).sum())})
-    r.release()
-    fbo.release()
-    return records
+def _oracle_record(name: str, quality: dict[str, Any]) -> dict[str, Any]:
+    """A 'depth_oracle' record: the oracle's name and a view's size, azimuth and scores."""
+    keys = ("width", "height", "azimuth_deg", "psnr_db", "ssim", "missed_px", "phantom_px")
+    return {"kind": "depth_oracle", "oracle": name, **{k: quality[k] for k in keys}}
 
 
 def facing(view: PinholeCamera, camera: PinholeCamera) -> bool:
@@ -293,14 +266,21 @@ def facing(view: PinholeCamera, camera: PinholeCamera) -> bool:
     return float(np.asarray(view.R)[2] @ np.asarray(camera.R)[2]) > cos_zero
 
 
+def _scored_view(r: ReliefRenderer, view: PinholeCamera, sil: NDArray[np.bool_],
+                 gt: NDArray[np.uint8]) -> tuple[NDArray[np.uint8], Any, NDArray[np.bool_]]:
+    """``view`` rendered (BGR), its quality against ``gt`` over the object (the true
+    silhouette ``sil`` and the pixels drawn) and the pixels the renderer drew."""
+    ours = _render(r, view)
+    depth_m = r.read_depth_m()
+    return ours, view_quality(ours, gt, object_region(sil, depth_m)), np.isfinite(depth_m)
+
+
 def _quality_record(ctx: moderngl.Context, r: ReliefRenderer, view: PinholeCamera,
                     sil: NDArray[np.bool_], gt: NDArray[np.uint8], repeats: int,
                     **fields: Any) -> tuple[dict[str, Any], NDArray[np.uint8]]:
     """Render ``view``, score it against the ground truth over the object and time it: one
     'quality' record (``fields`` name the configuration) and the picture-grid row."""
-    ours = _render(r, view)
-    covered = np.isfinite(r.read_depth_m())
-    q = view_quality(ours, gt, object_region(sil, r.read_depth_m()))
+    ours, q, covered = _scored_view(r, view, sil, gt)
     ms, _, cpu_ms = _frame_times(ctx, r, view, repeats)
     rec = {"kind": "quality", "width": r.width, "height": r.height, **fields,
            "active_faces": len(r.active_faces(view)), "proxy": "tight", "region": "object",
@@ -410,11 +390,13 @@ def truth_view(scene: SceneConfig, walker: Any, azimuth_deg: float, size: tuple[
 def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int, int],
                     azimuths: list[float], time_s: float,
                     estimated: list[FaceTexture] | None, repeats: int = 3,
-                    scales: Sequence[float] = (0.75, 0.5)
+                    scales: Sequence[float] = (0.75, 0.5), oracles: bool = False
                     ) -> tuple[list[dict[str, Any]], list[NDArray[np.uint8]]]:
     """Novel-view quality at ``time_s`` against the walker's exact render: ground-truth
     faces (frustum and ortho), ``estimated`` faces (``estimated_faces``, captured at
-    ``time_s``) when given, and ground truth at each render scale."""
+    ``time_s``) when given, and ground truth at each render scale. With ``oracles`` (and
+    estimated faces), records of kind 'depth_oracle' for the views between the pairs: the
+    estimated faces' own and each of ``oracle_sets``."""
     from common.synthetic.groundtruth import walker_for
     w, h = size
     walker = walker_for(scene4)
@@ -451,6 +433,19 @@ def quality_records(ctx: moderngl.Context, scene4: SceneConfig, size: tuple[int,
                                         if facing(view, f.camera)]))
             records.append(rec)
             rows.append(row)
+    if oracles and estimated is not None:
+        between = [az for az in azimuths if 0 < az < 90]
+        records += [_oracle_record("estimated", x) for x in records
+                    if x["depth"] == "estimated" and x["azimuth_deg"] in between]
+        for name, faces in oracle_sets(rigs, truth_of, estimated):
+            r.set_faces(faces)
+            for az in between:
+                view, sil, gt = truths[az]
+                _, q, covered = _scored_view(r, view, sil, gt)
+                records.append(_oracle_record(name, {
+                    "width": w, "height": h, "azimuth_deg": az, "psnr_db": q.psnr_db,
+                    "ssim": q.ssim, "missed_px": int((sil & ~covered).sum()),
+                    "phantom_px": int((covered & ~sil).sum())}))
     r.release()
     # render_scale: ground-truth relief drawn smaller and upscaled, against the same truth
     for scale in scales:
@@ -528,20 +523,18 @@ def main(argv: Sequence[str]) -> int:
     if recordings is not None:
         estimated, time_s = estimated_faces(scene4, q_size, recordings)
     q, rows = quality_records(ctx, scene4, q_size, azimuths, time_s, estimated,
-                              repeats=3 if args.quick else 7)
+                              repeats=3 if args.quick else 7, oracles=args.depth_oracles)
     results += q
-    if args.depth_oracles and estimated is not None:
-        results += oracle_records(ctx, scene4, q_size, [a for a in azimuths if 0 < a < 90],
-                                  time_s, estimated)
     print(format_table([x for x in results if x["kind"] == "speed"],
                        ["width", "height", "faces", "active_faces", "proxy", "render_scale",
                         "ms_median", "cpu_ms_median", "fps", "psnr_db", "psnr_vs_full_db",
                         "upload_ms_per_face"]))
     print()
-    print(format_table(q, ["width", "height", "depth", "projection", "render_scale",
-                           "azimuth_deg", "region", "psnr_db", "ssim", "band_err_px",
-                           "band_bias_px", "band_missing_pct", "psnr_bbox_db", "missed_px",
-                           "phantom_px", "ms_median", "convert_ms_per_face"]))
+    print(format_table([x for x in q if x["kind"] == "quality"],
+                       ["width", "height", "depth", "projection", "render_scale",
+                        "azimuth_deg", "region", "psnr_db", "ssim", "band_err_px",
+                        "band_bias_px", "band_missing_pct", "psnr_bbox_db", "missed_px",
+                        "phantom_px", "ms_median", "convert_ms_per_face"]))
     oracles = [x for x in results if x["kind"] == "depth_oracle"]
     if oracles:
         print()
